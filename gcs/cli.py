@@ -1,0 +1,136 @@
+"""The ``gcs`` command line: the contract users and tests rely on (DESIGN §4).
+
+Parsers are built here, cheaply; each command's work lives in the module that owns it and is
+imported only when that command runs, so ``gcs --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from gcs import __version__
+from gcs.errors import GcsError
+
+# command path -> "module:function"; the function takes the parsed args and returns an exit code.
+HANDLERS = {
+    "inspect navdata": "gcs.link.inspect:inspect_navdata",
+    "inspect video": "gcs.link.inspect:inspect_video",
+    "sim": "gcs.sim.firmware:main",
+    "bench link": "gcs.eval.bench_link:main",
+    "bench sim": "gcs.eval.bench_sim:main",
+    "bench vision": "gcs.eval.bench_vision:main",
+    "laser calibrate": "gcs.vision.calibrate:main",
+}
+
+
+def _add_config(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--config",
+        metavar="PATH",
+        help="TOML config file (default: $GCS_CONFIG or ~/.config/gcs/config.toml if present)",
+    )
+
+
+def _add_json(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--json", action="store_true", help=f"print {what} as JSON")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="gcs",
+        description="Ground control station for small indoor drones flown by one camera.",
+    )
+    parser.add_argument("--version", action="version", version=f"gcs {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    # gcs inspect navdata|video FILE
+    inspect = commands.add_parser("inspect", help="decode a capture file and report what is in it")
+    kinds = inspect.add_subparsers(dest="kind", metavar="KIND", required=True)
+    nav = kinds.add_parser("navdata", help="AR.Drone navdata packets stored back to back")
+    nav.add_argument("file", metavar="FILE")
+    _add_json(nav, "one object per packet per line")
+    vid = kinds.add_parser("video", help="a PaVE capture or raw Annex-B H.264")
+    vid.add_argument("file", metavar="FILE")
+    _add_json(vid, "one summary object")
+
+    # gcs sim
+    sim = commands.add_parser(
+        "sim",
+        help="run the simulated AR.Drone 2.0 on loopback",
+        description="Serve the AR.Drone 2.0 protocol (navdata, video, AT commands) for a "
+        "simulated drone flying an indoor scenario.",
+    )
+    sim.add_argument("--scenario", help="scenario name (default from config: corridor)")
+    sim.add_argument("--seed", type=int, help="random seed (default from config: 0)")
+    sim.add_argument("--host", help="address to bind (default 127.0.0.1)")
+    sim.add_argument(
+        "--port-base",
+        type=int,
+        metavar="B",
+        help="move every port: navdata B, video B+1, AT B+2, control B+5 "
+        "(default: the standard 5554, 5555, 5556, 5559)",
+    )
+    sim.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    _add_config(sim)
+
+    # gcs bench link|sim|vision
+    bench = commands.add_parser("bench", help="measure speed; prints medians")
+    targets = bench.add_subparsers(dest="target", metavar="TARGET", required=True)
+    for name, text in (
+        ("link", "navdata and video decode rates"),
+        ("sim", "simulator render + encode time per frame"),
+        ("vision", "flow, laser and overlay time per frame against bare OpenCV LK"),
+    ):
+        target = targets.add_parser(name, help=text)
+        target.add_argument("--runs", type=int, default=5, help="repetitions (default 5)")
+        _add_json(target, "the figures")
+        _add_config(target)
+
+    # gcs laser calibrate SAMPLES.csv
+    laser = commands.add_parser("laser", help="the laser range finder")
+    laser_cmds = laser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    cal = laser_cmds.add_parser(
+        "calibrate",
+        help="fit m and b (and h) of D = h / tan(m·δy + b) to measured samples",
+        description="Fit the laser range finder's calibration by least squares and write it to "
+        "the config file. SAMPLES.csv has the header delta_y_px,range_m.",
+    )
+    cal.add_argument("samples", metavar="SAMPLES.csv")
+    cal.add_argument("--baseline", type=float, metavar="H", help="known baseline h [m]; fitted if absent")
+    cal.add_argument("--no-write", action="store_true", help="report the fit, leave the config alone")
+    _add_json(cal, "the fit and per-row errors")
+    _add_config(cal)
+    return parser
+
+
+def _handler(args: argparse.Namespace):
+    for key in (f"{args.command} {getattr(args, sub, '')}" for sub in ("kind", "target", "action")):
+        if key in HANDLERS:
+            break
+    else:
+        key = args.command
+    module, _, function = HANDLERS[key].partition(":")
+    return getattr(importlib.import_module(module), function)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(_handler(args)(args) or 0)
+    except GcsError as exc:
+        print(f"gcs: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

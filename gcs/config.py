@@ -1,0 +1,221 @@
+"""Typed defaults for every component, with an optional TOML override.
+
+One frozen options dataclass per component, composed in :class:`Config`. A TOML file overrides any
+of them by section and field name::
+
+    [laser]
+    m_rad_per_px = 0.00287
+    b_rad = 0.0
+
+The file is ``--config PATH``, else ``$GCS_CONFIG``, else ``~/.config/gcs/config.toml`` when it
+exists. Load once at start-up, pass the pieces explicitly, log them (:func:`describe`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from gcs.errors import ConfigError
+
+
+def _focal_for_diagonal_fov(width: int, height: int, fov_deg: float) -> float:
+    """Pinhole focal length [px] whose image diagonal spans ``fov_deg``."""
+    return math.hypot(width, height) / 2.0 / math.tan(math.radians(fov_deg) / 2.0)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The AR.Drone 2.0 front camera: 640×360 at 30 fps, 93° diagonal field of view.
+
+    Projection is pinhole plus two-term radial distortion on normalised coordinates
+    ``(x, y) * (1 + k1 r² + k2 r⁴)``, OpenCV's convention.
+    """
+
+    width_px: int = 640
+    height_px: int = 360
+    fx_px: float = _focal_for_diagonal_fov(640, 360, 93.0)
+    fy_px: float = _focal_for_diagonal_fov(640, 360, 93.0)
+    cx_px: float = 320.0
+    cy_px: float = 180.0
+    k1: float = -0.03
+    k2: float = 0.0
+    fps: float = 30.0
+
+
+@dataclass(frozen=True)
+class LaserConfig:
+    """The green laser pointer beside the camera and its calibration (paper §3.1, eq. 1–3).
+
+    The laser ray is parallel to the optical axis, ``baseline_m`` below the camera centre, so its
+    dot sits ``δy`` pixels below the focal centre; ``D = h / tan(m·δy + b)``.
+    """
+
+    baseline_m: float = 0.05
+    m_rad_per_px: float = 1.0 / _focal_for_diagonal_fov(640, 360, 93.0)
+    b_rad: float = 0.0
+    max_range_m: float = 3.0
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    """A MEMS IMU like the AR.Drone 2.0's (6-axis, 200 Hz), as continuous-time noise densities.
+
+    White noise is ``density / sqrt(dt)`` per sample; biases random-walk with ``*_bias_walk`` and
+    start at a turn-on value drawn with ``*_turn_on_bias`` standard deviation.
+    """
+
+    rate_hz: float = 200.0
+    accel_noise_density: float = 2.0e-3  # m/s²/√Hz (≈ 200 µg/√Hz)
+    gyro_noise_density: float = 3.0e-4  # rad/s/√Hz (≈ 0.017 °/s/√Hz)
+    accel_bias_walk: float = 3.0e-4  # m/s³/√Hz
+    gyro_bias_walk: float = 2.0e-5  # rad/s²/√Hz
+    accel_turn_on_bias: float = 0.05  # m/s² (≈ 5 mg)
+    gyro_turn_on_bias: float = 5.0e-3  # rad/s (≈ 0.3 °/s)
+
+
+@dataclass(frozen=True)
+class DroneLimitsConfig:
+    """The AR.Drone's control limits that scale the stick fractions of a ``Move``."""
+
+    euler_angle_max_rad: float = 0.21  # control:euler_angle_max
+    vz_max_mps: float = 0.7  # control:control_vz_max
+    yaw_rate_max_rad_s: float = 1.75  # control:control_yaw
+    altitude_max_m: float = 3.0  # control:altitude_max
+    takeoff_altitude_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class ArDroneLinkConfig:
+    """Where the AR.Drone is and how the link keeps it talking."""
+
+    host: str = "192.168.1.1"
+    navdata_port: int = 5554
+    video_port: int = 5555
+    at_port: int = 5556
+    control_port: int = 5559
+    keepalive_s: float = 0.03  # REF/PCMD/COMWDG cadence: well under the 50 ms com watchdog
+    navdata_timeout_s: float = 0.5  # silence after which navdata is woken again
+    video_reconnect_s: float = 1.0
+    full_navdata: bool = True  # navdata_demo FALSE: all options at ~200 Hz
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulated AR.Drone 2.0 (``gcs sim``)."""
+
+    host: str = "127.0.0.1"
+    navdata_port: int = 5554
+    video_port: int = 5555
+    at_port: int = 5556
+    control_port: int = 5559
+    scenario: str = "corridor"
+    seed: int = 0
+    navdata_hz: float = 200.0
+    watchdog_s: float = 2.0  # no command for this long: hover (the real firmware's behaviour)
+    battery_drain_percent_per_min: float = 0.5
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every component's options."""
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    laser: LaserConfig = field(default_factory=LaserConfig)
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    drone: DroneLimitsConfig = field(default_factory=DroneLimitsConfig)
+    ardrone: ArDroneLinkConfig = field(default_factory=ArDroneLinkConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+
+def default_path() -> Path:
+    """The config file used when none is named: ``$GCS_CONFIG`` or the user's config dir."""
+    env = os.environ.get("GCS_CONFIG")
+    if env:
+        return Path(env)
+    base = Path(os.environ.get("XDG_CONFIG_HOME") or Path.home() / ".config")
+    return base / "gcs" / "config.toml"
+
+
+def _apply(section: Any, values: dict[str, Any], where: str) -> Any:
+    """Return ``section`` with ``values`` replaced, checking names and types."""
+    fields = {f.name: f for f in dataclasses.fields(section)}
+    changes = {}
+    for name, value in values.items():
+        if name not in fields:
+            raise ConfigError(f"{where}: unknown key {name!r}; expected one of {sorted(fields)}")
+        current = getattr(section, name)
+        if isinstance(current, bool) != isinstance(value, bool):
+            raise ConfigError(f"{where}.{name}: expected {type(current).__name__}, got {value!r}")
+        if isinstance(current, float) and isinstance(value, int):
+            value = float(value)
+        if type(value) is not type(current):
+            raise ConfigError(f"{where}.{name}: expected {type(current).__name__}, got {value!r}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{where}.{name}: expected a finite number, got {value!r}")
+        changes[name] = value
+    return dataclasses.replace(section, **changes)
+
+
+def from_dict(data: dict[str, Any], where: str = "config") -> Config:
+    """Build a :class:`Config` from defaults overridden by a nested dict (a parsed TOML)."""
+    config = Config()
+    sections = {f.name for f in dataclasses.fields(Config)}
+    changes = {}
+    for name, values in data.items():
+        if name not in sections:
+            raise ConfigError(f"{where}: unknown section [{name}]; expected one of {sorted(sections)}")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{where}: [{name}] must be a table, got {values!r}")
+        changes[name] = _apply(getattr(config, name), values, f"{where}[{name}]")
+    return dataclasses.replace(config, **changes)
+
+
+def load(path: str | Path | None = None) -> Config:
+    """Load the config: defaults, overridden by the TOML file when there is one.
+
+    Args:
+        path: the file; ``None`` means :func:`default_path`, which may be absent (defaults then).
+            A path given explicitly must exist.
+    """
+    explicit = path is not None
+    file = Path(path) if explicit else default_path()
+    if not file.exists():
+        if explicit:
+            raise ConfigError(f"config file {file} does not exist")
+        return Config()
+    try:
+        data = tomllib.loads(file.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{file}: not valid TOML: {exc}") from exc
+    return from_dict(data, where=str(file))
+
+
+def save_section(path: str | Path, name: str, section: Any) -> Path:
+    """Write one section into the TOML file at ``path``, keeping the file's other sections."""
+    file = Path(path)
+    data: dict[str, Any] = {}
+    if file.exists():
+        try:
+            data = tomllib.loads(file.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{file}: not valid TOML, not overwriting it: {exc}") from exc
+    data[name] = dataclasses.asdict(section)
+    from_dict(data, where=str(file))  # never write a file that would not load
+    file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = file.with_suffix(file.suffix + ".tmp")
+    tmp.write_text(tomli_w.dumps(data))
+    tmp.replace(file)
+    return file
+
+
+def describe(config: Config) -> str:
+    """One line per section, for the start-up log."""
+    return "\n".join(f"{f.name}: {getattr(config, f.name)}" for f in dataclasses.fields(config))

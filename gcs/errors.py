@@ -1,0 +1,28 @@
+"""The exception hierarchy: one base, one subclass per area.
+
+Messages say what was expected and what came, so that a log line is enough to act on.
+"""
+
+
+class GcsError(Exception):
+    """Base of every error gcs raises on purpose."""
+
+
+class ConfigError(GcsError):
+    """A configuration file or value is invalid."""
+
+
+class ProtocolError(GcsError):
+    """Bytes from or for a drone do not follow its wire protocol."""
+
+
+class VideoError(GcsError):
+    """A video stream cannot be split or decoded."""
+
+
+class SimError(GcsError):
+    """The simulator was asked for something it cannot do."""
+
+
+class VisionError(GcsError):
+    """A vision step was given input it cannot work on."""

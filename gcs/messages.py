@@ -1,0 +1,289 @@
+"""The messages that flow between the parts of the station.
+
+Every message is a frozen dataclass carrying ``t_s`` (seconds on the drone's clock where the drone
+gives one, else the receive clock) and SI units, in the frames of DESIGN §4:
+
+- world ``W``: fixed at take-off, x forward (initial heading), y left, z up;
+- body ``B``: FLU (x forward, y left, z up);
+- camera ``C``: OpenCV (x right, y down, z forward).
+
+Quaternions are ``[w, x, y, z]`` (Hamilton); ``q_WB`` rotates body vectors into the world frame.
+Euler angles are the ZYX (yaw, pitch, roll) angles of ``q_WB`` in FLU: roll > 0 puts the right side
+down, pitch > 0 puts the nose down, yaw > 0 turns left (counter-clockwise seen from above).
+
+Drone-specific units and axes (millidegrees, mm, FRD body axes, ...) never appear here: the link
+converts them at the boundary.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+Camera = Literal["front", "bottom"]
+
+
+# --------------------------------------------------------------------------------------------
+# Sensor data from the drone
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One decoded video frame.
+
+    Attributes:
+        t_s: capture time on the drone's clock [s].
+        image: (H, W, 3) uint8 BGR image, already cropped to the display size.
+        frame_number: the drone's frame counter.
+        camera: which camera the frame comes from.
+        received_s: ``time.monotonic()`` when the frame's last byte arrived, for latency.
+    """
+
+    t_s: float
+    image: np.ndarray
+    frame_number: int
+    camera: Camera = "front"
+    received_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """One IMU sample in the body frame (FLU).
+
+    Attributes:
+        t_s: sample time on the drone's clock [s].
+        accel_mps2: (3,) specific force [m/s²]; at rest and level it is ``(0, 0, +9.81)``.
+        gyro_rad_s: (3,) angular rate of B relative to W, in B [rad/s].
+    """
+
+    t_s: float
+    accel_mps2: np.ndarray
+    gyro_rad_s: np.ndarray
+
+
+class FlightState(enum.StrEnum):
+    """What the drone's own controller says it is doing."""
+
+    UNKNOWN = "unknown"
+    INIT = "init"
+    LANDED = "landed"
+    TAKING_OFF = "taking_off"
+    HOVERING = "hovering"
+    FLYING = "flying"
+    LANDING = "landing"
+    EMERGENCY = "emergency"
+
+
+@dataclass(frozen=True, slots=True)
+class SimTruth:
+    """Ground truth that only the simulated drone knows.
+
+    Attributes:
+        t_s: simulator time [s].
+        p_B_in_W_m: (3,) body position in W [m].
+        q_WB: (4,) wxyz body orientation.
+        v_B_in_W_mps: (3,) body velocity in W [m/s].
+        laser_range_m: true range along the laser ray [m]; ``nan`` when nothing is in range.
+        collided: the drone has touched a surface (a crash).
+    """
+
+    t_s: float
+    p_B_in_W_m: np.ndarray
+    q_WB: np.ndarray
+    v_B_in_W_mps: np.ndarray
+    laser_range_m: float
+    collided: bool
+
+
+@dataclass(frozen=True, slots=True)
+class DroneState:
+    """The drone's state as its navdata reports it.
+
+    Attributes:
+        t_s: navdata time on the drone's clock [s].
+        flight_state: the controller's state.
+        battery_percent: remaining battery [%].
+        roll_rad, pitch_rad, yaw_rad: FLU Euler angles (module docstring) [rad].
+        altitude_m: height above the floor [m].
+        velocity_mps: (3,) velocity in B (FLU) [m/s].
+        flags: the raw 32-bit state word; decode with the protocol's own names.
+        truth: simulator truth, present only when flying the simulated drone.
+    """
+
+    t_s: float
+    flight_state: FlightState
+    battery_percent: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    altitude_m: float
+    velocity_mps: np.ndarray
+    flags: int = 0
+    truth: SimTruth | None = None
+
+
+# --------------------------------------------------------------------------------------------
+# Commands to the drone. Whoever sends them (operator, autopilot), they go through the link's
+# one command queue; ``URGENT_COMMANDS`` jump it.
+
+
+@dataclass(frozen=True, slots=True)
+class TakeOff:
+    """Take off and hover."""
+
+
+@dataclass(frozen=True, slots=True)
+class Land:
+    """Land where the drone is."""
+
+
+@dataclass(frozen=True, slots=True)
+class Emergency:
+    """Cut the motors now (or, when already in emergency, leave it)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Hover:
+    """Stop moving and hold position."""
+
+
+@dataclass(frozen=True, slots=True)
+class FlatTrim:
+    """Re-level the attitude reference; only on the ground."""
+
+
+@dataclass(frozen=True, slots=True)
+class Move:
+    """Fly with the given stick fractions, each in [-1, 1], signs as the FLU angles.
+
+    Attributes:
+        roll: > 0 tilts right (moves right); fraction of the maximum tilt.
+        pitch: > 0 tilts nose down (moves forward); fraction of the maximum tilt.
+        gaz: > 0 climbs; fraction of the maximum vertical speed.
+        yaw: > 0 turns left (counter-clockwise from above); fraction of the maximum yaw rate.
+    """
+
+    roll: float = 0.0
+    pitch: float = 0.0
+    gaz: float = 0.0
+    yaw: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class SelectCamera:
+    """Switch the video stream to the front or the bottom camera."""
+
+    camera: Camera = "front"
+
+
+@dataclass(frozen=True, slots=True)
+class SetConfig:
+    """Set one of the drone's configuration keys (protocol-specific names)."""
+
+    key: str
+    value: str
+
+
+Command = TakeOff | Land | Emergency | Hover | FlatTrim | Move | SelectCamera | SetConfig
+URGENT_COMMANDS: tuple[type, ...] = (Emergency, Land)
+
+
+# --------------------------------------------------------------------------------------------
+# Link health
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelHealth:
+    """Counters of one channel of a link (navdata, video, commands).
+
+    Attributes:
+        age_s: time since the last packet [s]; ``inf`` before the first.
+        packets: packets received (or sent, for commands).
+        bytes: bytes received (or sent).
+        drops: packets dropped as malformed, out of order or undecodable.
+    """
+
+    age_s: float = float("inf")
+    packets: int = 0
+    bytes: int = 0
+    drops: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class LinkHealth:
+    """How the link to the drone is doing."""
+
+    connected: bool
+    navdata: ChannelHealth = field(default_factory=ChannelHealth)
+    video: ChannelHealth = field(default_factory=ChannelHealth)
+    commands: ChannelHealth = field(default_factory=ChannelHealth)
+    checksum_failures: int = 0
+    reconnects: int = 0
+
+
+# --------------------------------------------------------------------------------------------
+# Vision results (one per frame)
+
+
+@dataclass(frozen=True, slots=True)
+class FlowResult:
+    """Optical-flow balancing on one frame pair (paper §3.2).
+
+    Attributes:
+        t_s: time of the newer frame [s].
+        points_left, points_right: (N, 2) float32 pixel positions of the tracked features in the
+            newer frame, per hemifield.
+        flow_left, flow_right: (N, 2) float32 flow vectors [px] of those features (after
+            de-rotation when it is on).
+        sum_left, sum_right: Σ‖OF‖ per hemifield [px].
+        omega: the paper's balance ``(ΣL − ΣR) / (ΣL + ΣR)`` in [-1, 1]; > 0 means more flow on
+            the left, so the drone should turn right.
+        yaw_command: the smoothed, saturated turn command in [-1, 1], FLU sign (> 0 turns left);
+            it is ``-omega`` filtered.
+        confidence: in [0, 1]; 0 when the view is blank or nothing moves.
+        expansion_rate_per_s: divergence of the flow in the central region [1/s], the flow cue
+            for time to collision.
+        ttc_s: time to collision from the expansion [s]; ``inf`` when not approaching.
+    """
+
+    t_s: float
+    points_left: np.ndarray
+    flow_left: np.ndarray
+    points_right: np.ndarray
+    flow_right: np.ndarray
+    sum_left: float
+    sum_right: float
+    omega: float
+    yaw_command: float
+    confidence: float
+    expansion_rate_per_s: float = 0.0
+    ttc_s: float = float("inf")
+
+
+@dataclass(frozen=True, slots=True)
+class LaserReading:
+    """The laser range finder on one frame (paper §3.1).
+
+    Attributes:
+        t_s: frame time [s].
+        valid: a single dot was found and its range computed.
+        range_m: ``D = h / tan(m·δy + b)`` [m]; ``nan`` when not valid.
+        pixel: (x, y) sub-pixel dot centroid, or ``None``.
+        delta_y_px: the dot's offset from the focal centre along the baseline [px]; ``nan`` when
+            not valid.
+        reason: why the reading is invalid (``"no dot"``, ``"ambiguous"``, ...); empty when valid.
+        range_rate_mps: filtered d(range)/dt [m/s]; < 0 when approaching.
+        ttc_s: time to collision from range and range rate [s]; ``inf`` when not approaching.
+    """
+
+    t_s: float
+    valid: bool
+    range_m: float = float("nan")
+    pixel: tuple[float, float] | None = None
+    delta_y_px: float = float("nan")
+    reason: str = ""
+    range_rate_mps: float = 0.0
+    ttc_s: float = float("inf")

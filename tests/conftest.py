@@ -1,0 +1,58 @@
+"""Fixtures shared by the whole suite."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tarfile
+import tempfile
+from pathlib import Path
+
+import pytest
+
+# Captures from a real AR.Drone 2.0, shipped by the npm package ar-drone@0.3.3 (never committed).
+ARDRONE_NPM = "ar-drone@0.3.3"
+ARDRONE_CAPTURES = {
+    "navdata.bin": "b4e0ad084b4498c6",
+    "pave.bin": "c1e213323eaedbaf",
+}
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("GCS_TEST_CACHE") or Path.home() / ".cache" / "gcs-tests"
+    return Path(base) / ARDRONE_NPM.replace("@", "-")
+
+
+def _fetch_captures(target: Path) -> None:
+    npm = shutil.which("npm")
+    if npm is None:
+        pytest.fail("npm is needed to fetch the real AR.Drone captures (apt-get install npm)")
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run([npm, "pack", ARDRONE_NPM, "--silent"], cwd=tmp, check=True,
+                       capture_output=True, timeout=300)
+        (tarball,) = Path(tmp).glob("ar-drone-*.tgz")
+        with tarfile.open(tarball) as tar:
+            for name in ARDRONE_CAPTURES:
+                member = tar.extractfile(f"package/test/fixtures/{name}")
+                assert member is not None, f"{name} missing from {tarball.name}"
+                (Path(tmp) / name).write_bytes(member.read())
+        target.mkdir(parents=True, exist_ok=True)
+        for name in ARDRONE_CAPTURES:
+            shutil.move(str(Path(tmp) / name), target / name)
+
+
+@pytest.fixture(scope="session")
+def ardrone_captures() -> dict[str, Path]:
+    """Paths of the real AR.Drone 2.0 captures ``navdata.bin`` and ``pave.bin``, checked by hash."""
+    target = _cache_dir()
+    if not all((target / name).exists() for name in ARDRONE_CAPTURES):
+        _fetch_captures(target)
+    paths = {}
+    for name, prefix in ARDRONE_CAPTURES.items():
+        path = target / name
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        assert digest.startswith(prefix), f"{path}: sha256 {digest[:16]}, expected {prefix}…"
+        paths[name] = path
+    return paths

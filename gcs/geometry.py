@@ -1,0 +1,172 @@
+"""Rotations and the camera model shared by the simulator, the vision steps and the filter.
+
+Quaternions are ``[w, x, y, z]`` (Hamilton, unit); ``q_AB`` rotates vectors from frame B into
+frame A: ``v_A = R(q_AB) v_B``. Pure functions on numpy arrays.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gcs.config import CameraConfig
+
+# Camera C (OpenCV: x right, y down, z forward) in body B (FLU): columns are C's axes in B.
+R_BC = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def quat_multiply(q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Hamilton product ``q ⊗ r`` of two wxyz quaternions."""
+    w0, x0, y0, z0 = q
+    w1, x1, y1, z1 = r
+    return np.array(
+        [
+            w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
+            w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
+            w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
+        ]
+    )
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    """Inverse of a unit wxyz quaternion."""
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion with non-negative w (the same rotation, one representative)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def quat_to_rotation(q: np.ndarray) -> np.ndarray:
+    """3×3 rotation matrix of a unit wxyz quaternion."""
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotation_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit wxyz quaternion (w ≥ 0) of a 3×3 rotation matrix (Shepperd's method)."""
+    trace = np.trace(R)
+    candidates = np.array([trace, R[0, 0], R[1, 1], R[2, 2]])
+    i = int(np.argmax(candidates))
+    if i == 0:
+        s = 2.0 * np.sqrt(1.0 + trace)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    elif i == 1:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+    elif i == 2:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+    return quat_normalize(np.array(q))
+
+
+def quat_from_rotvec(theta: np.ndarray) -> np.ndarray:
+    """Quaternion of the rotation vector ``theta`` (axis × angle [rad]); exact for small angles."""
+    theta = np.asarray(theta, dtype=float)
+    angle = float(np.linalg.norm(theta))
+    if angle < 1e-12:
+        return quat_normalize(np.array([1.0, *(0.5 * theta)]))
+    half = 0.5 * angle
+    return np.array([np.cos(half), *(np.sin(half) / angle * theta)])
+
+
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis × angle, angle in [0, π]) of a unit wxyz quaternion."""
+    q = quat_normalize(q)
+    s = float(np.linalg.norm(q[1:]))
+    if s < 1e-12:
+        return 2.0 * q[1:]
+    return 2.0 * np.arctan2(s, q[0]) / s * q[1:]
+
+
+def euler_zyx_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """``q_WB`` of ZYX Euler angles: yaw about z, then pitch about y, then roll about x."""
+    cr, sr = np.cos(roll_rad / 2), np.sin(roll_rad / 2)
+    cp, sp = np.cos(pitch_rad / 2), np.sin(pitch_rad / 2)
+    cy, sy = np.cos(yaw_rad / 2), np.sin(yaw_rad / 2)
+    return np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
+
+
+def quat_to_euler_zyx(q: np.ndarray) -> np.ndarray:
+    """(roll, pitch, yaw) [rad] of a wxyz quaternion, ZYX convention; pitch in [-π/2, π/2]."""
+    w, x, y, z = q
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([roll, pitch, yaw])
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """3×3 matrix ``[v]×`` with ``[v]× u = v × u``."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def camera_matrix(camera: CameraConfig) -> np.ndarray:
+    """3×3 intrinsic matrix K."""
+    return np.array(
+        [[camera.fx_px, 0.0, camera.cx_px], [0.0, camera.fy_px, camera.cy_px], [0.0, 0.0, 1.0]]
+    )
+
+
+def distortion_coefficients(camera: CameraConfig) -> np.ndarray:
+    """OpenCV ``(k1, k2, p1, p2, k3)`` for the camera's radial distortion."""
+    return np.array([camera.k1, camera.k2, 0.0, 0.0, 0.0])
+
+
+def project(p_C: np.ndarray, camera: CameraConfig) -> np.ndarray:
+    """Pixel coordinates of points in the camera frame, with radial distortion.
+
+    ``x = X/Z, y = Y/Z``, ``d = 1 + k1 r² + k2 r⁴`` with ``r² = x² + y²``, ``u = fx·d·x + cx``,
+    ``v = fy·d·y + cy`` (the paper's eq. 10 plus distortion).
+
+    Args:
+        p_C: (N, 3) points in C [m]; Z must be > 0.
+
+    Returns:
+        (N, 2) pixel coordinates.
+    """
+    p_C = np.atleast_2d(p_C)
+    xy = p_C[:, :2] / p_C[:, 2:3]
+    r2 = np.sum(xy * xy, axis=1, keepdims=True)
+    d = 1.0 + camera.k1 * r2 + camera.k2 * r2 * r2
+    return np.column_stack(
+        [camera.fx_px * d[:, 0] * xy[:, 0] + camera.cx_px, camera.fy_px * d[:, 0] * xy[:, 1] + camera.cy_px]
+    )
+
+
+def undistort_normalized(uv: np.ndarray, camera: CameraConfig, iterations: int = 8) -> np.ndarray:
+    """Normalised undistorted coordinates ``(X/Z, Y/Z)`` of pixels: the inverse of :func:`project`.
+
+    Args:
+        uv: (N, 2) pixel coordinates.
+        iterations: fixed-point steps; the lens's mild distortion converges in a few.
+
+    Returns:
+        (N, 2) normalised coordinates.
+    """
+    uv = np.atleast_2d(np.asarray(uv, dtype=float))
+    xd = np.column_stack([(uv[:, 0] - camera.cx_px) / camera.fx_px, (uv[:, 1] - camera.cy_px) / camera.fy_px])
+    xy = xd.copy()
+    for _ in range(iterations):
+        r2 = np.sum(xy * xy, axis=1, keepdims=True)
+        xy = xd / (1.0 + camera.k1 * r2 + camera.k2 * r2 * r2)
+    return xy

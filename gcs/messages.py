@@ -142,7 +142,10 @@ class Land:
 
 @dataclass(frozen=True, slots=True)
 class Emergency:
-    """Cut the motors now (or, when already in emergency, leave it)."""
+    """Cut the motors now. Idempotent: a drone already in emergency stays there.
+
+    A later ``TakeOff`` first clears the emergency state, then takes off.
+    """
 
 
 @dataclass(frozen=True, slots=True)

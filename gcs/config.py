@@ -65,6 +65,71 @@ class LaserConfig:
 
 
 @dataclass(frozen=True)
+class FlowConfig:
+    """Optical-flow balancing (paper §3.2) and what gcs adds to it; every addition switchable.
+
+    The image is split at ``cx`` into left and right hemifields with up to
+    ``max_features_per_side`` Shi–Tomasi corners each, tracked by pyramidal Lucas–Kanade.
+    """
+
+    max_features_per_side: int = 200
+    reseed_below_fraction: float = 0.8  # re-detect a hemifield when it keeps fewer tracks than this
+    corner_quality: float = 0.01  # Shi–Tomasi quality level, relative to the strongest corner
+    corner_min_distance_px: int = 10
+    corner_block_size_px: int = 7
+    lk_window_px: int = 21
+    lk_levels: int = 3  # pyramid levels above the full-resolution image
+    lk_iterations: int = 20
+    fb_check: bool = True  # forward–backward consistency check
+    fb_max_error_px: float = 0.5
+    derotate: bool = True  # subtract the flow the gyro predicts
+    max_rotation_rad: float = 0.5  # larger rotations between two frames are treated as bad gyro data
+    smoothing: bool = True  # first-order low pass of the yaw command
+    smoothing_alpha: float = 0.3  # weight of the newest frame, in (0, 1]
+    saturation: bool = True
+    yaw_gain: float = 1.0  # yaw command = -gain · Ω before smoothing and saturation
+    yaw_limit: float = 0.6  # |yaw command| bound when saturation is on (it never exceeds 1)
+    min_features_per_side: int = 15  # fewer tracks in a hemifield: confidence falls to 0
+    min_flow_px: float = 0.2  # mean |flow| below this: nothing moves, confidence falls to 0
+    min_confidence: float = 0.3  # below it the command decays to 0 instead of following Ω
+    expansion: bool = True  # flow divergence in the central region, the flow TTC cue
+    central_fraction: float = 0.5  # central region: this fraction of the width and of the height
+    min_central_features: int = 8
+    expansion_alpha: float = 0.3  # low-pass weight of the newest expansion estimate
+    min_frame_px: int = 48  # frames with a side shorter than this are not tracked
+
+
+@dataclass(frozen=True)
+class LaserFinderConfig:
+    """Finding the green dot and filtering its range (paper §3.1)."""
+
+    min_dominance: int = 40  # G − max(R, B) a pixel needs to be part of the dot
+    dominance_fraction: float = 0.5  # the dot is where dominance ≥ this × the peak
+    min_dot_area_px: int = 2
+    max_dot_area_px: int = 400
+    max_candidates: int = 1  # more separate green blobs than this: "ambiguous"
+    range_alpha: float = 0.5  # α-β filter on range: position gain
+    range_beta: float = 0.2  # α-β filter on range: rate gain
+    max_gap_s: float = 0.5  # no valid reading for this long: the range filter restarts
+    min_closing_speed_mps: float = 0.02  # slower approach: TTC is inf
+
+
+@dataclass(frozen=True)
+class OverlayConfig:
+    """What the video overlay draws (paper Fig. 5 and more); each layer switchable."""
+
+    corners: bool = True
+    flow: bool = True
+    bars: bool = True
+    laser: bool = True
+    ttc: bool = True
+    warnings: bool = True
+    flow_scale: float = 3.0  # drawn vector length per pixel of flow
+    wall_close_m: float = 0.6  # laser range below this: "WALL CLOSE"
+    ttc_warning_s: float = 2.0  # TTC below this: drawn as a warning
+
+
+@dataclass(frozen=True)
 class ImuConfig:
     """A MEMS IMU like the AR.Drone 2.0's (6-axis, 200 Hz), as continuous-time noise densities.
 
@@ -129,6 +194,9 @@ class Config:
 
     camera: CameraConfig = field(default_factory=CameraConfig)
     laser: LaserConfig = field(default_factory=LaserConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    laser_finder: LaserFinderConfig = field(default_factory=LaserFinderConfig)
+    overlay: OverlayConfig = field(default_factory=OverlayConfig)
     imu: ImuConfig = field(default_factory=ImuConfig)
     drone: DroneLimitsConfig = field(default_factory=DroneLimitsConfig)
     ardrone: ArDroneLinkConfig = field(default_factory=ArDroneLinkConfig)

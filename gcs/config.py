@@ -134,15 +134,21 @@ class ImuConfig:
     """A MEMS IMU like the AR.Drone 2.0's (6-axis, 200 Hz), as continuous-time noise densities.
 
     White noise is ``density / sqrt(dt)`` per sample; biases random-walk with ``*_bias_walk`` and
-    start at a turn-on value drawn with ``*_turn_on_bias`` standard deviation.
+    start at a turn-on value drawn with ``*_turn_on_bias`` standard deviation per axis.
+
+    Magnitudes: consumer MEMS parts of the navboard's class have datasheet noise of
+    400–500 µg/√Hz (accelerometer) and 0.005–0.01 °/s/√Hz (gyro; in flight, motor vibration
+    raises it, hence the value below). Parrot specifies the accelerometer at ±50 mg; a real
+    AR.Drone 2.0 at rest (the ar-drone capture) reads |a| = 946 mg, tens of mg off, and gyro
+    rates of ≈ 0.1 °/s after the firmware's own offset calibration.
     """
 
     rate_hz: float = 200.0
-    accel_noise_density: float = 2.0e-3  # m/s²/√Hz (≈ 200 µg/√Hz)
+    accel_noise_density: float = 4.0e-3  # m/s²/√Hz (≈ 400 µg/√Hz)
     gyro_noise_density: float = 3.0e-4  # rad/s/√Hz (≈ 0.017 °/s/√Hz)
     accel_bias_walk: float = 3.0e-4  # m/s³/√Hz
     gyro_bias_walk: float = 2.0e-5  # rad/s²/√Hz
-    accel_turn_on_bias: float = 0.05  # m/s² (≈ 5 mg)
+    accel_turn_on_bias: float = 0.2  # m/s² (≈ 20 mg, residual after flat trim)
     gyro_turn_on_bias: float = 5.0e-3  # rad/s (≈ 0.3 °/s)
 
 
@@ -155,6 +161,26 @@ class DroneLimitsConfig:
     yaw_rate_max_rad_s: float = 1.75  # control:control_yaw
     altitude_max_m: float = 3.0  # control:altitude_max
     takeoff_altitude_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """The simulated AR.Drone 2.0's airframe and onboard controller (``gcs.sim.dynamics``).
+
+    Time constants are first-order lags of the onboard loops; the drag makes full tilt
+    (``DroneLimitsConfig.euler_angle_max_rad`` = 0.21 rad) settle at ``g·tan(0.21) / 0.8`` ≈ 2.6 m/s.
+    """
+
+    radius_m: float = 0.3  # rotor tips with the indoor hull (517 × 451 mm): closer is a crash
+    tilt_time_constant_s: float = 0.15  # roll/pitch follow the commanded tilt
+    yaw_rate_time_constant_s: float = 0.15
+    vz_time_constant_s: float = 0.2  # vertical speed follows its command
+    altitude_gain_per_s: float = 1.25  # altitude hold: vz = k·error; 1/(4·τ_vz) is critically damped
+    drag_per_s: float = 0.8  # linear horizontal drag [1/s]
+    hover_brake_per_s: float = 2.0  # hover decelerates as dv/dt = −k·v
+    landing_speed_mps: float = 0.5  # descent speed when landing, far from the floor
+    touchdown_speed_mps: float = 0.15  # descent speed when landing, at the floor
+    crash_speed_mps: float = 1.0  # powered floor contact faster than this is a crash
 
 
 @dataclass(frozen=True)
@@ -199,6 +225,7 @@ class Config:
     overlay: OverlayConfig = field(default_factory=OverlayConfig)
     imu: ImuConfig = field(default_factory=ImuConfig)
     drone: DroneLimitsConfig = field(default_factory=DroneLimitsConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     ardrone: ArDroneLinkConfig = field(default_factory=ArDroneLinkConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 

@@ -6,7 +6,8 @@ drone that sends no framing) goes through :meth:`H264Decoder.decode_annexb`, whi
 parser find the access units.
 
 A live stream joins mid-GOP: until the first IDR the decoder has no SPS/PPS and no reference, so
-packets before it are skipped (and counted) rather than fed to FFmpeg. Decoder errors are counted
+packets before it are skipped (and counted) rather than fed to FFmpeg; parameter sets sent on
+their own (SPS/PPS without a slice) are fed, since the IDR needs them. Decoder errors are counted
 and logged at debug level, never raised; after one, packets are skipped until the next IDR, so that
 the vision pipeline never sees a picture predicted from a broken reference.
 """
@@ -24,12 +25,13 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 _START_CODE = b"\x00\x00\x01"
+_SLICE_TYPES = frozenset(range(1, 6))  # NAL types that carry picture data
 
 
 class NalType(enum.IntEnum):
     """H.264 NAL unit types used here (ITU-T H.264 Table 7-1)."""
 
-    SLICE = 1  # coded slice of a non-IDR picture
+    SLICE = 1  # coded slice of a non-IDR picture (types 2–4: data partitions)
     IDR = 5  # coded slice of an IDR picture
     SEI = 6
     SPS = 7
@@ -54,16 +56,6 @@ def annexb_nal_units(data: bytes) -> list[tuple[int, int, int]]:
         i = data.find(_START_CODE, i + len(_START_CODE))
     ends = [start for start, _ in headers[1:]] + [len(data)]
     return [(data[nal] & 0x1F, start, end) for (start, nal), end in zip(headers, ends)]
-
-
-def contains_idr(data: bytes) -> bool:
-    """Whether an Annex-B access unit holds an IDR slice (NAL type 5): where decoding can start."""
-    i = data.find(_START_CODE)
-    while 0 <= i < len(data) - len(_START_CODE):
-        if data[i + len(_START_CODE)] & 0x1F == NalType.IDR:
-            return True
-        i = data.find(_START_CODE, i + len(_START_CODE))
-    return False
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,8 +119,17 @@ class H264Decoder:
         self._packets += 1
         if not payload:
             return []
+        first = payload.find(_START_CODE, 0, 8)
+        leading = payload[first + 3] & 0x1F if 0 <= first < len(payload) - 3 else None
+        if not self._waiting and leading in _SLICE_TYPES:
+            # fast path, most packets: a picture, nothing to wait for
+            return self._decode_packet(av.Packet(payload), display_size)
+        types = {nal_type for nal_type, _, _ in annexb_nal_units(payload)}
+        if types and types.isdisjoint(_SLICE_TYPES):
+            self._feed_parameter_sets(payload)
+            return []
         if self._waiting:
-            if not contains_idr(payload):
+            if NalType.IDR not in types:
                 if self._started:
                     self._skipped_after_error += 1
                 else:
@@ -152,6 +153,14 @@ class H264Decoder:
         if self._started:
             images += self._decode_packet(None, None)
         return images
+
+    def _feed_parameter_sets(self, payload: bytes) -> None:
+        """SPS/PPS/SEI without a slice: FFmpeg stores them, then calls the picture-less packet
+        invalid; that is not a stream error."""
+        try:
+            self._codec.decode(av.Packet(payload))
+        except av.FFmpegError as exc:
+            logger.debug("H.264 parameter sets stored; FFmpeg says: %s", exc)
 
     def _decode_parsed(self, packets: list[av.Packet]) -> list[np.ndarray]:
         images = []

@@ -9,7 +9,11 @@ import numpy as np
 import pytest
 
 from gcs.link.ardrone.pave import PaveSplitter, decode_pave_frames, encode_pave, h264_pave_header
-from gcs.link.video import H264Decoder, H264Encoder, NalType, annexb_nal_units, contains_idr
+from gcs.link.video import H264Decoder, H264Encoder, NalType, annexb_nal_units
+
+
+def _is_idr(unit: bytes) -> bool:
+    return NalType.IDR in {nal_type for nal_type, _, _ in annexb_nal_units(unit)}
 
 
 def _pattern(i: int, width: int = 640, height: int = 360) -> np.ndarray:
@@ -64,7 +68,7 @@ def test_real_capture_decodes_from_the_first_keyframe(capture_packets):
 
 def test_pave_round_trip_with_libx264():
     images, units = _encode(31)
-    assert [contains_idr(u) for u in units] == [i % 15 == 0 for i in range(31)]
+    assert [_is_idr(u) for u in units] == [i % 15 == 0 for i in range(31)]
     stream = b"".join(
         encode_pave(h264_pave_header(u, frame_number=100 + i, timestamp_ms=33 * i), u)
         for i, u in enumerate(units)
@@ -119,10 +123,22 @@ def test_raw_annexb_starting_mid_gop_skips_to_the_keyframe():
     assert decoder.stats.errors == 0
 
 
+def test_parameter_sets_in_their_own_packet_are_kept_for_the_idr(small_stream):
+    _, units = small_stream
+    (sps, _, _), (pps, _, _), *rest = annexb_nal_units(units[0])
+    idr_start = next(start for nal_type, start, _ in rest if nal_type == NalType.IDR)
+    decoder = H264Decoder()
+    headers, idr = units[0][:idr_start], units[0][idr_start:]
+    out = [decoder.decode(unit) for unit in (units[1], headers, idr, units[1], headers, units[2])]
+    assert [len(images) for images in out] == [0, 0, 1, 1, 0, 1]  # also mid-stream, as PaVE "headers"
+    stats = decoder.stats
+    assert (stats.skipped_before_keyframe, stats.errors, stats.frames) == (1, 0, 3)
+
+
 def test_forced_keyframe():
     encoder = H264Encoder(160, 96, gop=100)
     units = [u for i in range(6) for u in encoder.encode(_pattern(i, 160, 96), keyframe=i == 4)]
-    assert [contains_idr(u) for u in units] == [True, False, False, False, True, False]
+    assert [_is_idr(u) for u in units] == [True, False, False, False, True, False]
 
 
 # --------------------------------------------------------------------------------------------
@@ -184,8 +200,5 @@ def test_fuzz_decoder_with_mutated_payloads(small_stream):
 def test_annexb_nal_units_with_3_and_4_byte_start_codes():
     data = b"\x00\x00\x00\x01\x67SPS\x00\x00\x01\x68PP\x00\x00\x00\x01\x65slice"
     assert annexb_nal_units(data) == [(NalType.SPS, 0, 8), (NalType.PPS, 8, 14), (NalType.IDR, 14, 24)]
-    assert contains_idr(data)
-    assert not contains_idr(data[:14])
     assert annexb_nal_units(b"no start code") == []
     assert annexb_nal_units(b"\x00\x00\x01") == []  # a start code with no NAL header
-    assert not contains_idr(b"\x00\x00\x01")

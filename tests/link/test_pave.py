@@ -226,6 +226,10 @@ def test_truncated_header_waits_then_completes():
     assert splitter.feed(data[:first + 30]) == [PavePacket(decode_pave_header(data), payloads[0])]
     assert splitter.buffered_bytes == 30
     assert [p.payload for p in splitter.feed(data[first + 30:])] == [payloads[1]]
+    # a header cut short by the end of the stream is reported as truncated
+    assert splitter.feed(data[:30]) == []
+    assert splitter.finish() == 30
+    assert splitter.stats.truncated_bytes == 30
 
 
 def test_truncated_payload_waits_and_is_reported_at_end_of_stream():

@@ -59,8 +59,12 @@ class LaserConfig:
     """
 
     baseline_m: float = 0.05
-    m_rad_per_px: float = 1.0 / _focal_for_diagonal_fov(640, 360, 93.0)
-    b_rad: float = 0.0
+    # m, b: least-squares fit of θ = atan(h / D) = m·δy + b for the simulated laser (gcs.sim.render:
+    # h = 0.05 m, the default camera with its k1 = −0.03 distortion), δy = project((0, h, D))_y − cy
+    # for 1000 ranges D evenly spaced over 0.25–3 m. Range error of the fit ≤ 0.63 % there (plain
+    # pinhole m = 1/fy, b = 0 would give 1.2 %). Refit (gcs laser calibrate) if h or the lens change.
+    m_rad_per_px: float = 2.84866e-3
+    b_rad: float = 2.2953e-4
     max_range_m: float = 3.0
 
 

@@ -17,7 +17,6 @@ texture image whose column axis runs along ``u`` and row axis along ``v``; they 
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -284,7 +283,7 @@ class _Builder:
     """Collects surfaces; walls are split into panels of at most 3 m (mipmap level per panel)."""
 
     rng: np.random.Generator
-    surfaces: list[Surface] = dataclasses.field(default_factory=list)
+    surfaces: list[Surface] = field(default_factory=list)
     panel_m: float = 3.0
 
     def rect(self, name: str, p0, u, v, texture_fn, featureless: bool = False) -> None:

@@ -40,8 +40,9 @@ def test_white_noise_std_is_density_over_sqrt_dt():
 def test_bias_random_walk_steps_have_the_configured_std():
     config = ImuConfig()
     _, _, b_a, b_g = sample_run(ImuModel(config, seed=2), 4000)
-    np.testing.assert_allclose(np.diff(b_a, axis=0).std(axis=0), config.accel_bias_walk * math.sqrt(DT), rtol=0.1)
-    np.testing.assert_allclose(np.diff(b_g, axis=0).std(axis=0), config.gyro_bias_walk * math.sqrt(DT), rtol=0.1)
+    step_a, step_g = np.diff(b_a, axis=0), np.diff(b_g, axis=0)
+    np.testing.assert_allclose(step_a.std(axis=0), config.accel_bias_walk * math.sqrt(DT), rtol=0.1)
+    np.testing.assert_allclose(step_g.std(axis=0), config.gyro_bias_walk * math.sqrt(DT), rtol=0.1)
 
 
 def test_turn_on_bias_spread_matches_config():
@@ -54,7 +55,9 @@ def test_turn_on_bias_spread_matches_config():
 
 
 def test_the_turn_on_bias_is_in_the_samples():
-    config = ImuConfig(accel_noise_density=0.0, gyro_noise_density=0.0, accel_bias_walk=0.0, gyro_bias_walk=0.0)
+    config = ImuConfig(
+        accel_noise_density=0.0, gyro_noise_density=0.0, accel_bias_walk=0.0, gyro_bias_walk=0.0
+    )
     imu = ImuModel(config, seed=5)
     b_a, b_g = imu.accel_bias_mps2, imu.gyro_bias_rad_s
     assert np.linalg.norm(b_a) > 0.0 and np.linalg.norm(b_g) > 0.0

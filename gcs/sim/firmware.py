@@ -1,0 +1,691 @@
+"""The simulated AR.Drone 2.0's firmware, and ``gcs sim`` which serves it on loopback.
+
+:class:`SimDrone` is the drone without I/O: AT datagrams in, navdata datagrams and video frames
+out, time advanced only by :meth:`SimDrone.tick` (5 ms). :class:`SimServer` runs it in real time
+on the AR.Drone's ports (``shared/protocols/ardrone2.md``); :class:`Lockstep` runs it as fast as
+the CPU allows and hands over exactly what the link would deliver, for evaluation.
+
+What the firmware does, as the real one does:
+
+- navdata starts in *bootstrap* (header + checksum only) after a client's wake-up datagram, to
+  the sender's address:port, from the navdata port; ``general:navdata_demo`` TRUE gives the demo
+  option at ~15 Hz, FALSE the full set at 200 Hz. A CONFIG sets state bit 6 (command ack) until
+  ``CTRL 5``.
+- the simulator truth option (:data:`gcs.link.ardrone.navdata.SIM_TRUTH_TAG`) is added only once a
+  client sends ``AT*CONFIG=n,"gcs:sim_truth","TRUE"``: strict clients (pyardrone) stop on an
+  unknown tag, so nobody gets it unasked. Like every CONFIG it applies to the drone, not to one
+  client.
+- AT commands: sequence numbers below the last accepted one are ignored, 1 restarts the count,
+  as does 2 s of silence; malformed or unknown commands and absurd PCMD values are ignored and
+  counted.
+- watchdog: 50 ms without a command sets the com-watchdog bit; ``watchdog_s`` without one is a
+  lost link: bit 13, the drone hovers, navdata stops until a client wakes it again.
+- REF bit 9 takes off / lands; bit 8 toggles emergency on its rising edge (clients repeat REF, the
+  drone must not flip on every copy); emergency cuts the motors.
+- video: each TCP client starts on an IDR, PaVE with 64-byte headers, H.264 640×368 coded with a
+  640×360 display crop, an IDR every 15 frames.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Iterator
+
+import numpy as np
+
+from gcs import config as gcs_config
+from gcs.config import Config
+from gcs.geometry import euler_zyx_to_quat, quat_multiply, quat_to_euler_zyx, quat_to_rotation
+from gcs.inertial import GRAVITY_MPS2
+from gcs.link.ardrone import at
+from gcs.link.ardrone.navdata import (
+    SIM_TRUTH_CONFIG_KEY,
+    AltitudeOption,
+    CtrlState,
+    DemoOption,
+    DroneFlags,
+    EulerAnglesOption,
+    Navdata,
+    PhysMeasuresOption,
+    RawMeasuresOption,
+    SimTruthOption,
+    TimeOption,
+    decode_navdata,
+    encode_navdata,
+    to_drone_state,
+    to_imu_sample,
+)
+from gcs.link.ardrone.pave import PaveFrameType, PaveSplitter, encode_pave, h264_pave_header
+from gcs.link.clock import Unwrapper
+from gcs.link.video import H264Decoder, H264Encoder
+from gcs.messages import DroneState, Emergency, FlightState, Frame, ImuSample, Land, SimTruth, TakeOff
+from gcs.sim.dynamics import DroneDynamics
+from gcs.sim.imu import ImuModel
+from gcs.sim.render import Render, Renderer
+from gcs.sim.world import make_world
+
+log = logging.getLogger(__name__)
+
+TICK_S = 0.005  # navdata and physics at 200 Hz
+DEMO_EVERY_TICKS = 13  # demo navdata at ~15 Hz
+COM_WATCHDOG_S = 0.05
+GOP = 15
+FIRMWARE_VERSION = "2.4.8"
+# The bottom camera looks down: the front camera's pose pitched 90° nose down.
+Q_FRONT_TO_BOTTOM = euler_zyx_to_quat(0.0, math.pi / 2, 0.0)
+
+_CTRL_STATES = {
+    FlightState.LANDED: CtrlState.LANDED,
+    FlightState.TAKING_OFF: CtrlState.TAKING_OFF,
+    FlightState.HOVERING: CtrlState.HOVERING,
+    FlightState.FLYING: CtrlState.FLYING,
+    FlightState.LANDING: CtrlState.LANDING,
+    FlightState.EMERGENCY: CtrlState.DEFAULT,
+}
+_MOTORS_ON = frozenset({FlightState.TAKING_OFF, FlightState.HOVERING, FlightState.FLYING, FlightState.LANDING})
+_ALWAYS_ON = (
+    DroneFlags.VIDEO_ON
+    | DroneFlags.CAMERA_READY
+    | DroneFlags.PIC_VERSION_OK
+    | DroneFlags.AT_CODEC_THREAD
+    | DroneFlags.NAVDATA_THREAD
+    | DroneFlags.VIDEO_THREAD
+    | DroneFlags.ACQUISITION_THREAD
+)
+
+
+@dataclasses.dataclass
+class FirmwareCounters:
+    """What the firmware accepted and ignored."""
+
+    datagrams: int = 0
+    commands: int = 0
+    malformed: int = 0  # syntax errors, unknown commands, bad arguments, oversized datagrams
+    out_of_order: int = 0  # sequence number below the last accepted one
+    absurd: int = 0  # PCMD values that are not finite or outside [-1, 1]
+    navdata_sent: int = 0
+    frames_rendered: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class VideoFrame:
+    """One rendered and encoded frame, ready for PaVE framing."""
+
+    t_s: float
+    frame_number: int
+    payload: bytes
+    keyframe: bool
+    render: Render
+
+
+class SimDrone:
+    """The simulated AR.Drone 2.0 without I/O.
+
+    Args:
+        config: every option; the scenario, seed, camera, laser, IMU and limits come from here.
+        scenario, seed: override ``config.sim``'s.
+    """
+
+    def __init__(self, config: Config, scenario: str | None = None, seed: int | None = None) -> None:
+        self.config = config
+        self.scenario = scenario or config.sim.scenario
+        self.seed = config.sim.seed if seed is None else seed
+        self.world = make_world(self.scenario, self.seed)
+        self.renderer = Renderer(self.world, config.camera, config.laser, self.seed)
+        self.dynamics = DroneDynamics(
+            config.drone,
+            config.dynamics,
+            distance_fn=self.world.distance_to_surfaces,
+            battery_drain_percent_per_min=config.sim.battery_drain_percent_per_min,
+        )
+        self.imu = ImuModel(config.imu, self.seed)
+        self.counters = FirmwareCounters()
+        self.t_s = 0.0
+        self.ticks = 0
+        self.last_imu: ImuSample | None = None
+        self.camera = "front"
+        self._sequence = 0
+        self._frame_number = 0
+        self._next_frame_t = 0.0
+        self._mode = "bootstrap"  # then "demo" or "full"
+        self._truth_on = False
+        self._ack = False
+        self._configs: dict[str, str] = {"general:navdata_demo": "TRUE", "video:video_channel": "0"}
+        self._last_seq = 0
+        self._last_command_t: float | None = None
+        self._com_lost = True  # no client yet
+        self._emergency_bit = False
+        self._laser_range_m = math.nan
+
+    # ---------------------------------------------------------------------------------------
+    # AT commands
+
+    def handle_datagram(self, data: bytes) -> None:
+        """Apply one AT datagram; whatever is malformed, out of order or absurd is ignored."""
+        decoded = at.decode_datagram(data)
+        self.counters.datagrams += 1
+        self.counters.malformed += len(decoded.errors)
+        for numbered in decoded.commands:
+            self._handle(numbered)
+
+    def _handle(self, numbered: at.NumberedCommand) -> None:
+        silent = self._last_command_t is None or self.t_s - self._last_command_t > self.config.sim.watchdog_s
+        if numbered.seq != 1 and not silent and numbered.seq <= self._last_seq:
+            self.counters.out_of_order += 1
+            return
+        self._last_seq = numbered.seq
+        self._last_command_t = self.t_s
+        self._com_lost = False
+        self.counters.commands += 1
+        match numbered.command:
+            case at.Ref() as ref:
+                self._ref(ref)
+            case at.Pcmd() | at.PcmdMag() as pcmd:
+                self._pcmd(pcmd)
+            case at.Ftrim():
+                self.dynamics.flat_trim()
+            case at.Config(key=key, value=value):
+                self._config(key, value)
+            case at.Ctrl(mode=mode):
+                if mode == at.CTRL_ACK:
+                    self._ack = False
+            case at.Comwdg() | at.Calib() | at.ConfigIds():
+                pass
+
+    def _ref(self, ref: at.Ref) -> None:
+        if ref.emergency and not self._emergency_bit:
+            self.dynamics.emergency()
+        self._emergency_bit = ref.emergency
+        if ref.emergency:
+            return
+        if ref.takeoff:
+            self.dynamics.takeoff()
+        else:
+            self.dynamics.land()
+
+    def _pcmd(self, pcmd: at.Pcmd | at.PcmdMag) -> None:
+        if not pcmd.flag & at.PCMD_PROGRESSIVE:
+            self.dynamics.hover()
+            return
+        sticks = np.array([pcmd.roll, pcmd.pitch, pcmd.gaz, pcmd.yaw])
+        if not np.all(np.isfinite(sticks)) or np.any(np.abs(sticks) > 1.0):
+            self.counters.absurd += 1
+            self.dynamics.hover()
+            return
+        # PCMD has the drone's signs (pitch < 0 forward, yaw > 0 clockwise); the dynamics FLU's.
+        self.dynamics.set_sticks(pcmd.roll, -pcmd.pitch, pcmd.gaz, -pcmd.yaw)
+
+    def _config(self, key: str, value: str) -> None:
+        self._configs[key] = value
+        self._ack = True
+        truthy = value.upper() == "TRUE"
+        if key == "general:navdata_demo":
+            self._mode = "demo" if truthy else "full"
+        elif key == SIM_TRUTH_CONFIG_KEY:
+            self._truth_on = truthy
+        elif key == "video:video_channel":
+            self.camera = "bottom" if value.strip() == "1" else "front"
+        elif key == "control:altitude_max":
+            with contextlib.suppress(ValueError):
+                limits = dataclasses.replace(self.config.drone, altitude_max_m=int(value) / 1000.0)
+                self.dynamics.set_limits(limits)
+
+    def config_file(self) -> str:
+        """The configuration as ``CTRL 4`` returns it on the control port: ``key = value`` lines."""
+        return "".join(f"{key} = {value}\n" for key, value in sorted(self._configs.items()))
+
+    def wake(self) -> None:
+        """A client's wake-up datagram on the navdata port: navdata (re)starts."""
+        if self._com_lost:
+            self._last_command_t = self.t_s
+            self._com_lost = False
+
+    # ---------------------------------------------------------------------------------------
+    # Time
+
+    def tick(self) -> bytes | None:
+        """Advance 5 ms: physics, IMU, watchdog. Returns the navdata datagram to send, if any."""
+        f_B, omega_B = self.dynamics.step(TICK_S)
+        self.ticks += 1
+        self.t_s = self.ticks * TICK_S
+        self.last_imu = self.imu.measure(self.t_s, f_B, omega_B, TICK_S)
+        silence = math.inf if self._last_command_t is None else self.t_s - self._last_command_t
+        if not self._com_lost and silence > self.config.sim.watchdog_s:
+            log.info("no AT command for %.1f s: link lost, hovering", silence)
+            self._com_lost = True
+            self.dynamics.hover()
+        if self._com_lost:
+            return None
+        if self._mode == "demo" and self.ticks % DEMO_EVERY_TICKS:
+            return None
+        self.counters.navdata_sent += 1
+        return encode_navdata(self._navdata(silence))
+
+    def frame_due(self) -> bool:
+        """Whether a camera frame is due at the current tick (30 fps on the 5 ms grid)."""
+        if self.t_s + 1e-9 < self._next_frame_t:
+            return False
+        self._next_frame_t += 1.0 / self.config.camera.fps
+        return True
+
+    def render(self) -> tuple[float, int, Render]:
+        """Render the camera at the current pose: ``(t_s, frame_number, render)``."""
+        q_WB = self.dynamics.q_WB
+        if self.camera == "bottom":
+            q_WB = quat_multiply(q_WB, Q_FRONT_TO_BOTTOM)
+        frame_number = self._frame_number
+        self._frame_number += 1
+        render = self.renderer.render(self.dynamics.p_W_m, q_WB, frame_number)
+        self.counters.frames_rendered += 1
+        if self.camera == "front":
+            self._laser_range_m = render.laser_range_m
+        return self.t_s, frame_number, render
+
+    def truth(self) -> SimTruth:
+        """Ground truth now; the laser range is the last front frame's."""
+        return dataclasses.replace(self.dynamics.truth(self.t_s), laser_range_m=self._laser_range_m)
+
+    # ---------------------------------------------------------------------------------------
+    # Navdata
+
+    def _flags(self, silence_s: float) -> int:
+        state = self.dynamics.flight_state
+        flags = _ALWAYS_ON
+        if state in _MOTORS_ON:
+            flags |= DroneFlags.FLYING | DroneFlags.ALTITUDE_CONTROL
+        if self._ack:
+            flags |= DroneFlags.COMMAND_ACK
+        if self._mode == "demo":
+            flags |= DroneFlags.NAVDATA_DEMO
+        if self._mode == "bootstrap":
+            flags |= DroneFlags.BOOTSTRAP
+        if self.dynamics.battery_percent < 20.0:
+            flags |= DroneFlags.BATTERY_LOW
+        if state == FlightState.EMERGENCY:
+            flags |= DroneFlags.EMERGENCY
+            if self.dynamics.collided:
+                flags |= DroneFlags.CUTOUT
+            else:
+                flags |= DroneFlags.USER_EMERGENCY
+        if silence_s > COM_WATCHDOG_S:
+            flags |= DroneFlags.COM_WATCHDOG
+        return int(flags)
+
+    def _navdata(self, silence_s: float) -> Navdata:
+        self._sequence += 1
+        options: list = []
+        if self._mode != "bootstrap":
+            options.append(self._demo())
+        if self._mode == "full":
+            options += self._full_options()
+        if self._truth_on:
+            options.append(SimTruthOption.from_message(self.truth()))
+        return Navdata(self._flags(silence_s), self._sequence, 1, tuple(options))
+
+    def _demo(self) -> DemoOption:
+        d = self.dynamics
+        roll, pitch, yaw = quat_to_euler_zyx(d.q_WB)
+        vx, vy, vz = d.v_B_mps
+        return DemoOption(
+            ctrl_state=int(_CTRL_STATES.get(d.flight_state, CtrlState.DEFAULT)) << 16,
+            battery_percent=int(round(d.battery_percent)),
+            # The drone's axes are FRD: θ > 0 nose up, ψ > 0 clockwise; FLU flips y and z.
+            pitch_rad=-pitch,
+            roll_rad=roll,
+            yaw_rad=-yaw,
+            altitude_m=round(max(d.altitude_m, 0.0), 3),
+            velocity_mps=(vx, -vy, -vz),
+            num_frames=self._frame_number,
+        )
+
+    def _full_options(self) -> list:
+        d, sample = self.dynamics, self.last_imu
+        assert sample is not None
+        f, w = sample.accel_mps2, sample.gyro_rad_s
+        accs_frd = (float(f[0]), float(-f[1]), float(-f[2]))
+        gyros_frd = (float(w[0]), float(-w[1]), float(-w[2]))
+        altitude_m = round(max(d.altitude_m, 0.0), 3)
+        # Accelerometer tilt angles, as the drone computes them from gravity alone.
+        theta_a = math.atan2(-accs_frd[0], -accs_frd[2])
+        phi_a = math.atan2(accs_frd[1], -accs_frd[2])
+        # Raw counts: ≈2048 at 0 g and ≈512 LSB per g (inverted), ~16.4 LSB per °/s.
+        accs_lsb = tuple(int(np.clip(2048 - a / GRAVITY_MPS2 * 512, 0, 4095)) for a in accs_frd)
+        gyros_lsb = tuple(int(np.clip(math.degrees(g) * 16.4, -32768, 32767)) for g in gyros_frd)
+        return [
+            TimeOption(self.t_s % 2048.0),
+            RawMeasuresOption(accs_lsb, gyros_lsb, (0, 0), 12.0 * d.battery_percent / 100 + 0.6,
+                              alt_temp_m=altitude_m),
+            PhysMeasuresOption(35.0, 0, accs_frd, gyros_frd),
+            EulerAnglesOption(theta_a, phi_a),
+            AltitudeOption(altitude_m, -float(d.v_W_mps[2]), altitude_m, altitude_m),
+        ]
+
+
+class VideoEncoder:
+    """Encodes rendered frames and frames them as PaVE, as the drone's video thread does."""
+
+    def __init__(self, config: Config) -> None:
+        cam = config.camera
+        self._encoder = H264Encoder(cam.width_px, cam.height_px, cam.fps, gop=GOP)
+        self._width, self._height = cam.width_px, cam.height_px
+        self._keyframe_wanted = True
+        self._position = 0
+
+    def request_keyframe(self) -> None:
+        """The next frame is an IDR (a new client must start on one)."""
+        self._keyframe_wanted = True
+
+    def encode(self, t_s: float, frame_number: int, image: np.ndarray) -> list[tuple[bytes, bool]]:
+        """PaVE packets (bytes, is_keyframe) for one image."""
+        packets = []
+        for payload in self._encoder.encode(image, keyframe=self._keyframe_wanted):
+            header = h264_pave_header(
+                payload, frame_number=frame_number, timestamp_ms=int(round(t_s * 1000)),
+                display_size=(self._width, self._height), stream_position=self._position,
+            )
+            self._position += header.payload_size
+            packets.append((encode_pave(header, payload), header.frame_type == PaveFrameType.IDR))
+        self._keyframe_wanted = False
+        return packets
+
+
+# ---------------------------------------------------------------------------------------------
+# Real time on sockets
+
+
+class _Navdata(asyncio.DatagramProtocol):
+    def __init__(self, server: SimServer) -> None:
+        self._server = server
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr: tuple) -> None:
+        # Any datagram wakes navdata, sent back to exactly that address:port.
+        self._server.navdata_client = addr
+        self._server.drone.wake()
+
+
+class _At(asyncio.DatagramProtocol):
+    def __init__(self, server: SimServer) -> None:
+        self._server = server
+
+    def datagram_received(self, data: bytes, addr: tuple) -> None:
+        self._server.drone.handle_datagram(data)
+
+
+@dataclasses.dataclass
+class _VideoClient:
+    writer: asyncio.StreamWriter
+    started: bool = False  # has had its first IDR
+
+
+class SimServer:
+    """Serves a :class:`SimDrone` in real time on the AR.Drone 2.0's ports.
+
+    Args:
+        drone: the simulated drone.
+        host: address to bind (127.0.0.1 by default: the simulator is not for the network).
+        ports: navdata, video, AT and control port; 0 picks a free one (see :attr:`ports`).
+    """
+
+    def __init__(self, drone: SimDrone, host: str, navdata_port: int, video_port: int, at_port: int,
+                 control_port: int) -> None:
+        self.drone = drone
+        self.host = host
+        self._wanted = {"navdata": navdata_port, "video": video_port, "at": at_port, "control": control_port}
+        self.ports: dict[str, int] = {}
+        self.navdata_client: tuple | None = None
+        self._navdata: asyncio.DatagramTransport | None = None
+        self._closers: list = []
+        self._video_clients: list[_VideoClient] = []
+        self._control_writers: list[asyncio.StreamWriter] = []
+        self._encoder = VideoEncoder(drone.config)
+        self._render_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-render")
+        self._render_busy = False
+        self.frames_skipped = 0
+        self._tasks: list[asyncio.Task] = []
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._navdata, _ = await loop.create_datagram_endpoint(
+            lambda: _Navdata(self), local_addr=(self.host, self._wanted["navdata"])
+        )
+        at_transport, _ = await loop.create_datagram_endpoint(
+            lambda: _At(self), local_addr=(self.host, self._wanted["at"])
+        )
+        video = await asyncio.start_server(self._on_video_client, self.host, self._wanted["video"])
+        control = await asyncio.start_server(self._on_control_client, self.host, self._wanted["control"])
+        self._closers = [self._navdata, at_transport, video, control]
+        self.ports = {
+            "navdata": self._navdata.get_extra_info("sockname")[1],
+            "at": at_transport.get_extra_info("sockname")[1],
+            "video": video.sockets[0].getsockname()[1],
+            "control": control.sockets[0].getsockname()[1],
+        }
+        self._tasks = [asyncio.create_task(self._run(), name="sim-clock")]
+        log.info("simulated AR.Drone 2.0 (%s, seed %d) on %s ports %s",
+                 self.drone.scenario, self.drone.seed, self.host, self.ports)
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        for closer in self._closers:
+            closer.close()
+        for client in self._video_clients:
+            client.writer.close()
+        for writer in self._control_writers:
+            writer.close()
+        self._render_thread.shutdown(wait=True, cancel_futures=True)
+
+    async def _run(self) -> None:
+        """The drone's clock: tick every 5 ms of wall time, catching up after a stall."""
+        start = time.monotonic()
+        while True:
+            due = int((time.monotonic() - start) / TICK_S)
+            while self.drone.ticks < due:
+                datagram = self.drone.tick()
+                if datagram is not None and self.navdata_client is not None and self._navdata is not None:
+                    self._navdata.sendto(datagram, self.navdata_client)
+                if self.drone.frame_due():
+                    self._start_frame()
+            await asyncio.sleep(max(0.0, start + (self.drone.ticks + 1) * TICK_S - time.monotonic()))
+
+    def _start_frame(self) -> None:
+        if self._render_busy:
+            self.frames_skipped += 1  # the renderer is behind: drop this frame, like a busy camera
+            return
+        if not self._video_clients:
+            return
+        self._render_busy = True
+        t_s, frame_number, render = self.drone.render()
+        future = asyncio.get_running_loop().run_in_executor(
+            self._render_thread, self._encoder.encode, t_s, frame_number, render.image
+        )
+        future.add_done_callback(self._frame_done)
+
+    def _frame_done(self, future: asyncio.Future) -> None:
+        self._render_busy = False
+        if future.cancelled() or future.exception() is not None:
+            log.warning("video encode failed: %s", None if future.cancelled() else future.exception())
+            return
+        for data, keyframe in future.result():
+            for client in list(self._video_clients):
+                if not client.started and not keyframe:
+                    continue
+                client.started = True
+                if client.writer.transport.get_write_buffer_size() > 1 << 20:
+                    # A client that does not read: drop its frames until the next IDR.
+                    client.started = False
+                    continue
+                client.writer.write(data)
+
+    async def _on_video_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        client = _VideoClient(writer)
+        self._video_clients.append(client)
+        self._encoder.request_keyframe()
+        try:
+            while await reader.read(4096):
+                pass  # clients send nothing useful here; read to notice the close
+        except OSError:
+            pass
+        finally:
+            self._video_clients.remove(client)
+            writer.close()
+
+    async def _on_control_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self._control_writers.append(writer)
+        writer.write(self.drone.config_file().encode())
+        try:
+            while await reader.read(4096):
+                pass
+        except OSError:
+            pass
+        finally:
+            self._control_writers.remove(writer)
+            writer.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Lock-step, in process
+
+
+@dataclasses.dataclass(frozen=True)
+class LockstepStep:
+    """What one 5 ms tick delivered, decoded as the link decodes it.
+
+    Attributes:
+        t_s: simulator time at the end of the tick [s].
+        imu: the tick's IMU sample (from navdata, in B FLU).
+        state: the drone state from navdata (with ``truth``).
+        frame: a decoded camera frame when one was due, else ``None``.
+        render: the renderer's output for that frame (image before compression, depth truth).
+    """
+
+    t_s: float
+    imu: ImuSample | None
+    state: DroneState | None
+    frame: Frame | None = None
+    render: Render | None = None
+
+
+class Lockstep:
+    """Runs a :class:`SimDrone` as fast as the CPU allows, through the real codecs.
+
+    Commands go in as AT datagrams, navdata comes out as bytes decoded by the link's decoder, and
+    each frame is H.264-encoded, PaVE-framed, split and decoded as on the wire. So the sensor
+    stream is the one ``gcs serve`` would see for the same commands at the same ticks, only
+    without waiting for the wall clock. Configured as the station's link configures the drone:
+    full navdata, simulator truth on.
+
+    Args:
+        drone: a fresh simulated drone.
+        video: encode and decode frames (``False`` skips the camera entirely: IMU-only runs).
+    """
+
+    def __init__(self, drone: SimDrone, video: bool = True) -> None:
+        self.drone = drone
+        self._video = video
+        self._sequencer = at.AtSequencer()
+        self._encoder = VideoEncoder(drone.config)
+        self._splitter, self._decoder = PaveSplitter(), H264Decoder()
+        self._time = Unwrapper(2048.0)
+        self.send_at(at.Config("general:navdata_demo", "FALSE"), at.Config(SIM_TRUTH_CONFIG_KEY, "TRUE"),
+                     at.Ctrl(at.CTRL_ACK))
+
+    def send_at(self, *commands: at.AtCommand) -> None:
+        """Deliver AT commands to the drone, numbered and packed as a client would."""
+        for datagram in at.pack_datagrams(self._sequencer.stamp(commands)):
+            self.drone.handle_datagram(datagram)
+
+    def send(self, command) -> None:
+        """Deliver a station command (``gcs.messages``), with the REF state it implies."""
+        match command:
+            case TakeOff():
+                self.send_at(at.Ref(at.REF_TAKEOFF))
+            case Land():
+                self.send_at(at.Ref(at.REF_LAND))
+            case Emergency():
+                self.send_at(at.Ref(at.REF_EMERGENCY), at.Ref(at.REF_LAND))
+            case _:
+                self.send_at(at.to_at(command))
+
+    def step(self) -> LockstepStep:
+        """Advance one tick, keeping the drone's watchdog fed."""
+        self.send_at(at.Comwdg())
+        datagram = self.drone.tick()
+        imu = state = None
+        if datagram is not None:
+            navdata = decode_navdata(datagram)
+            t_s = self._time(navdata.time.t_s) if navdata.time is not None else self.drone.t_s
+            state, imu = to_drone_state(navdata, t_s), to_imu_sample(navdata, t_s)
+        frame = render = None
+        if self._video and self.drone.frame_due():
+            t_s, frame_number, render = self.drone.render()
+            for data, _ in self._encoder.encode(t_s, frame_number, render.image):
+                for packet in self._splitter.feed(data):
+                    for image in self._decoder.decode(packet.payload, packet.header.display_size):
+                        frame = Frame(packet.header.t_s, image, packet.header.frame_number, self.drone.camera)
+        return LockstepStep(self.drone.t_s, imu, state, frame, render)
+
+    def run(self, duration_s: float) -> Iterator[LockstepStep]:
+        """Step for ``duration_s`` seconds of simulated time."""
+        end_tick = self.drone.ticks + int(round(duration_s / TICK_S))
+        while self.drone.ticks < end_tick:
+            yield self.step()
+
+
+# ---------------------------------------------------------------------------------------------
+# gcs sim
+
+
+def server_from_config(config: Config, *, scenario: str | None = None, seed: int | None = None,
+                       host: str | None = None, port_base: int | None = None) -> SimServer:
+    """A :class:`SimServer` on the configured (or moved) ports."""
+    sim = config.sim
+    if port_base is not None:
+        ports = (port_base, port_base + 1, port_base + 2, port_base + 5)
+    else:
+        ports = (sim.navdata_port, sim.video_port, sim.at_port, sim.control_port)
+    return SimServer(SimDrone(config, scenario, seed), host or sim.host, *ports)
+
+
+async def serve(server: SimServer, duration_s: float | None = None, ready=None) -> None:
+    """Run ``server`` until cancelled or ``duration_s`` passes; ``ready(server)`` once bound."""
+    await server.start()
+    try:
+        if ready is not None:
+            ready(server)
+        if duration_s is None:
+            await asyncio.Event().wait()
+        else:
+            await asyncio.sleep(duration_s)
+    finally:
+        await server.stop()
+
+
+def main(args) -> int:
+    """``gcs sim``: serve the simulated drone until interrupted."""
+    config = gcs_config.load(args.config)
+    server = server_from_config(config, scenario=args.scenario, seed=args.seed, host=args.host,
+                                port_base=args.port_base)
+
+    def ready(srv: SimServer) -> None:
+        print(json.dumps({"scenario": srv.drone.scenario, "seed": srv.drone.seed, "host": srv.host,
+                          "ports": srv.ports}), flush=True)
+        print(f"simulated AR.Drone 2.0 ready on {srv.host}: navdata {srv.ports['navdata']}, "
+              f"video {srv.ports['video']}, AT {srv.ports['at']}, control {srv.ports['control']}",
+              file=sys.stderr, flush=True)
+
+    asyncio.run(serve(server, args.duration, ready))
+    return 0

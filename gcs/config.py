@@ -81,11 +81,14 @@ class FlowConfig:
     corner_quality: float = 0.01  # Shi–Tomasi quality level, relative to the strongest corner
     corner_min_distance_px: int = 10
     corner_block_size_px: int = 7
-    lk_window_px: int = 21
+    lk_window_px: int = 15
     lk_levels: int = 3  # pyramid levels above the full-resolution image
     lk_iterations: int = 20
+    balance_by_mean: bool = True  # Ω from the hemifields' mean |flow| (the paper: sums)
+    # Ω = (L − R) / (L + R + 2·flow_noise_px) (per feature): 0 gives the paper's law exactly
     fb_check: bool = True  # forward–backward consistency check
     fb_max_error_px: float = 0.5
+    fb_window_px: int = 9  # the backward pass only confirms: a smaller window, a third of the cost
     derotate: bool = True  # subtract the flow the gyro predicts
     max_rotation_rad: float = 0.5  # larger rotations between two frames are treated as bad gyro data
     smoothing: bool = True  # first-order low pass of the yaw command
@@ -94,7 +97,8 @@ class FlowConfig:
     yaw_gain: float = 1.0  # yaw command = -gain · Ω before smoothing and saturation
     yaw_limit: float = 0.6  # |yaw command| bound when saturation is on (it never exceeds 1)
     min_features_per_side: int = 15  # fewer tracks in a hemifield: confidence falls to 0
-    min_flow_px: float = 0.2  # mean |flow| below this: nothing moves, confidence falls to 0
+    flow_noise_px: float = 0.5  # tracking noise of one feature: the balance's floor, and no motion
+    min_flow_px: float = 1.0  # mean |flow| this far above the noise: full confidence
     min_confidence: float = 0.3  # below it the command decays to 0 instead of following Ω
     expansion: bool = True  # flow divergence in the central region, the flow TTC cue
     central_fraction: float = 0.5  # central region: this fraction of the width and of the height
@@ -131,6 +135,7 @@ class OverlayConfig:
     flow_scale: float = 3.0  # drawn vector length per pixel of flow
     wall_close_m: float = 0.6  # laser range below this: "WALL CLOSE"
     ttc_warning_s: float = 2.0  # TTC below this: drawn as a warning
+    low_confidence: float = 0.3  # flow confidence below this: "LOW FLOW CONFIDENCE"
 
 
 @dataclass(frozen=True)

@@ -250,6 +250,8 @@ class FlowResult:
         expansion_rate_per_s: divergence of the flow in the central region [1/s], the flow cue
             for time to collision.
         ttc_s: time to collision from the expansion [s]; ``inf`` when not approaching.
+        derotated: the gyro's rotation was subtracted from this frame pair's flow (False when
+            de-rotation is off or the gyro samples were missing or unusable).
     """
 
     t_s: float
@@ -264,6 +266,7 @@ class FlowResult:
     confidence: float
     expansion_rate_per_s: float = 0.0
     ttc_s: float = float("inf")
+    derotated: bool = False
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,305 @@
+"""The visual laser range finder (paper §3.1, Fig. 1, eq. 1–3, Table 1).
+
+A green laser beside the camera, parallel to the optical axis and ``h`` below it, puts a dot ``δy``
+pixels below the focal centre; the ray to the dot makes the angle ``θ = m·δy + b`` with the optical
+axis and the range is ``D = h / tan θ``. The dot is the peak of *green dominance*
+``G − max(R, B)``, not of raw green, so that white or grey surfaces (high G, but as high R and B)
+do not look like the dot. Time to collision comes from an α-β filter on the range.
+
+The pure functions do the math; :class:`RangeFinder` holds the range filter. No I/O here.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from gcs.config import CameraConfig, LaserConfig, LaserFinderConfig
+from gcs.errors import VisionError
+from gcs.messages import LaserReading
+
+log = logging.getLogger(__name__)
+
+_HALF_WINDOW_PX = 12  # the dot's neighbourhood for the centroid: larger than any dot we accept
+
+
+def green_dominance(image: np.ndarray) -> np.ndarray:
+    """``max(G − max(R, B), 0)`` per pixel.
+
+    Args:
+        image: (H, W, 3) uint8 BGR.
+
+    Returns:
+        (H, W) uint8.
+
+    Raises:
+        VisionError: when ``image`` is not an (H, W, 3) uint8 array.
+    """
+    if (not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3
+            or image.size == 0):
+        shape = getattr(image, "shape", None)
+        dtype = getattr(image, "dtype", type(image).__name__)
+        raise VisionError(f"expected a non-empty (H, W, 3) uint8 BGR image, got shape {shape} dtype {dtype}")
+    blue, green, red = cv2.split(np.ascontiguousarray(image))
+    return cv2.subtract(green, cv2.max(blue, red))  # saturates at 0
+
+
+def find_dot(image: np.ndarray, config: LaserFinderConfig) -> tuple[tuple[float, float] | None, str]:
+    """The sub-pixel centroid of the laser dot, or why there is none.
+
+    The dot is the set of pixels whose dominance is at least ``max(min_dominance,
+    dominance_fraction × peak)``, around the peak; its centroid is weighted by the dominance above
+    that threshold. Pixels over the threshold outside the peak's neighbourhood mean a second green
+    blob ("ambiguous"); a blob filling the neighbourhood is not a dot ("green area too large").
+
+    Args:
+        image: (H, W, 3) uint8 BGR frame.
+        config: the detection thresholds.
+
+    Returns:
+        ``((x, y), "")`` in pixels, or ``(None, reason)``.
+    """
+    dominance = green_dominance(image)
+    _, peak, _, (px, py) = cv2.minMaxLoc(dominance)
+    if peak < config.min_dominance:
+        return None, "no dot"
+    threshold = max(float(config.min_dominance), config.dominance_fraction * peak)
+    above = dominance >= threshold
+    total = int(np.count_nonzero(above))
+    height, width = dominance.shape
+    x0, x1 = max(px - _HALF_WINDOW_PX, 0), min(px + _HALF_WINDOW_PX + 1, width)
+    y0, y1 = max(py - _HALF_WINDOW_PX, 0), min(py + _HALF_WINDOW_PX + 1, height)
+    window = above[y0:y1, x0:x1]
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(window.astype(np.uint8), connectivity=8)
+    peak_label = labels[py - y0, px - x0]
+    area = int(stats[peak_label, cv2.CC_STAT_AREA])
+    if area > config.max_dot_area_px or total > config.max_dot_area_px * (config.max_candidates + 1):
+        return None, "green area too large"
+    if area < config.min_dot_area_px:
+        return None, "no dot"
+    blobs = count - 1 + (total - int(np.count_nonzero(window)) > 0)
+    if blobs > config.max_candidates:
+        return None, "ambiguous"
+    weights = np.where(labels == peak_label, dominance[y0:y1, x0:x1].astype(float) - threshold + 1.0, 0.0)
+    ys, xs = np.mgrid[y0:y1, x0:x1]
+    total_weight = weights.sum()
+    return (float((weights * xs).sum() / total_weight), float((weights * ys).sum() / total_weight)), ""
+
+
+def delta_y_px(pixel: tuple[float, float], camera: CameraConfig) -> float:
+    """The dot's offset below the focal centre [px]: ``v − cy`` on the image as it comes.
+
+    As in the paper, on the raw (distorted) image: the calibration of m and b absorbs the lens's
+    mild distortion along the column through the centre where the dot runs.
+    """
+    return float(pixel[1] - camera.cy_px)
+
+
+def range_from_delta_y(delta_y: np.ndarray | float, m_rad_per_px: float, b_rad: float, baseline_m: float) -> np.ndarray:
+    """Eq. (1)–(2): ``D = h / tan(m·δy + b)`` [m]; ``nan`` where ``θ`` is outside (0, π/2)."""
+    theta = m_rad_per_px * np.asarray(delta_y, dtype=float) + b_rad
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where((theta > 0) & (theta < math.pi / 2), baseline_m / np.tan(theta), np.nan)
+
+
+@dataclass(frozen=True)
+class LaserFit:
+    """A least-squares fit of ``D = h / tan(m·δy + b)``.
+
+    Attributes:
+        m_rad_per_px, b_rad, baseline_m: the model.
+        baseline_fitted: ``h`` came out of the fit (else it was given, or the data could not
+            determine it and it was held at the value given as fallback).
+        baseline_rel_std: the fit's relative standard error of ``h`` when it was tried (``nan``
+            otherwise).
+        relative_errors: (N,) ``(predicted − actual) / actual`` per sample.
+    """
+
+    m_rad_per_px: float
+    b_rad: float
+    baseline_m: float
+    baseline_fitted: bool
+    baseline_rel_std: float
+    relative_errors: np.ndarray
+
+
+def fit_calibration(
+    delta_y: np.ndarray,
+    range_m: np.ndarray,
+    baseline_m: float | None = None,
+    fallback_baseline_m: float = LaserConfig.baseline_m,
+    max_baseline_rel_std: float = 0.25,
+) -> LaserFit:
+    """Fit m and b (and h when not given) to (δy, range) samples.
+
+    What is minimised is the *relative range error* ``(D(δy) − D) / D``: it is what the drone
+    cares about (a 5 cm error at 25 cm is worse than at 2 m), whereas residuals in θ or in 1/D
+    weight the near samples far more than the far ones.
+
+    ``h`` is only seen through the curvature of ``tan``: for small θ, ``D ≈ h / (m·δy + b)`` and
+    ``(h, m, b)`` and ``(k·h, k·m, k·b)`` give the same ranges. When ``baseline_m`` is ``None`` the
+    three are fitted, and if the fit leaves ``h`` undetermined (relative standard error above
+    ``max_baseline_rel_std``) ``h`` is held at ``fallback_baseline_m`` and m, b fitted alone: the
+    ranges are as good either way, and a physical ``h`` is kept.
+
+    Args:
+        delta_y: (N,) dot offsets [px], N ≥ 2 (N ≥ 3 to fit h).
+        range_m: (N,) true ranges [m], > 0.
+        baseline_m: known h [m], or ``None`` to fit it.
+        fallback_baseline_m: h used when it cannot be fitted [m], > 0.
+        max_baseline_rel_std: the identifiability bound on h.
+
+    Raises:
+        VisionError: too few samples, non-finite or non-positive values, or no fit found.
+    """
+    delta_y = np.asarray(delta_y, dtype=float)
+    range_m = np.asarray(range_m, dtype=float)
+    if delta_y.shape != range_m.shape or delta_y.ndim != 1:
+        raise VisionError(f"expected two equal-length 1-D arrays, got shapes {delta_y.shape} and {range_m.shape}")
+    if len(delta_y) < 2:
+        raise VisionError(f"need at least 2 samples to fit m and b, got {len(delta_y)}")
+    if not (np.all(np.isfinite(delta_y)) and np.all(np.isfinite(range_m))):
+        raise VisionError("samples must be finite numbers")
+    if np.any(range_m <= 0):
+        raise VisionError(f"ranges must be > 0 m, got {range_m[range_m <= 0].tolist()}")
+    if np.ptp(delta_y) <= 0:
+        raise VisionError("all samples have the same δy: the line θ = m·δy + b is undetermined")
+    for name, value in (("baseline", baseline_m), ("fallback baseline", fallback_baseline_m)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise VisionError(f"{name} must be a positive number of metres, got {value}")
+
+    def residuals(params: np.ndarray, h: float | None) -> np.ndarray:
+        m, b, h = (*params, h) if h is not None else params
+        theta = np.clip(m * delta_y + b, 1e-6, math.pi / 2 - 1e-6)
+        return h / np.tan(theta) / range_m - 1.0
+
+    def fit_mb(h: float) -> np.ndarray:
+        # Start from the line through θ = atan(h / D), weighted like relative range errors
+        # (dD/D ≈ dθ/θ for small θ), then refine on the exact model.
+        theta = np.arctan(h / range_m)
+        A = np.column_stack([delta_y, np.ones_like(delta_y)]) / theta[:, None]
+        start = np.linalg.lstsq(A, np.ones_like(theta), rcond=None)[0]
+        result = least_squares(residuals, start, args=(h,), method="lm")
+        if not result.success:
+            raise VisionError(f"the fit of m and b did not converge: {result.message}")
+        return result.x
+
+    h = baseline_m if baseline_m is not None else fallback_baseline_m
+    m, b = fit_mb(h)
+    fitted, rel_std = False, float("nan")
+    if baseline_m is None and len(delta_y) >= 3:
+        result = least_squares(residuals, [m, b, h], args=(None,), method="lm")
+        rel_std = _relative_std(result, index=2)
+        if result.success and result.x[2] > 0 and rel_std <= max_baseline_rel_std:
+            m, b, h = result.x
+            fitted = True
+        else:
+            log.info("h is not determined by these samples (relative std %.2g): held at %.4g m", rel_std, h)
+    errors = residuals(np.array([m, b]), h)
+    return LaserFit(float(m), float(b), float(h), fitted, rel_std, errors)
+
+
+def _relative_std(result, index: int) -> float:
+    """Relative standard error of parameter ``index`` of a least-squares result (Gauss–Newton)."""
+    J = result.jac
+    dof = max(len(result.fun) - len(result.x), 1)
+    sigma2 = float(result.fun @ result.fun) / dof
+    try:
+        covariance = np.linalg.inv(J.T @ J) * sigma2
+    except np.linalg.LinAlgError:
+        return float("inf")
+    std = math.sqrt(max(covariance[index, index], 0.0))
+    value = abs(result.x[index])
+    return float(std / value) if value > 0 else float("inf")
+
+
+class RangeFinder:
+    """The range finder step: one call per frame, holding the α-β range filter.
+
+    Args:
+        camera: intrinsics of the frames.
+        laser: the calibration ``m``, ``b``, ``h`` and the maximum range.
+        config: the dot detection and filter options.
+    """
+
+    def __init__(self, camera: CameraConfig | None = None, laser: LaserConfig | None = None,
+                 config: LaserFinderConfig | None = None):
+        self.camera = camera or CameraConfig()
+        self.laser = laser or LaserConfig()
+        self.config = config or LaserFinderConfig()
+        self._range_m = float("nan")
+        self._rate_mps = 0.0
+        self._t_s = float("nan")
+
+    def reset(self) -> None:
+        """Forget the range filter."""
+        self._range_m, self._rate_mps, self._t_s = float("nan"), 0.0, float("nan")
+
+    def step(self, image: np.ndarray, t_s: float) -> LaserReading:
+        """Find the dot in ``image`` and update the range filter.
+
+        Args:
+            image: (H, W, 3) uint8 BGR frame.
+            t_s: its time [s].
+
+        Returns:
+            The reading; invalid (``range_m`` nan, ``reason`` set) without exactly one dot or when
+            the dot is beyond ``max_range_m``. The rate and TTC come from the filter, which
+            coasts through short gaps and restarts after ``max_gap_s``.
+
+        Raises:
+            VisionError: ``image`` is not an (H, W, 3) uint8 image.
+        """
+        pixel, reason = find_dot(image, self.config)
+        dy = float("nan")
+        range_m = float("nan")
+        if pixel is not None:
+            dy = delta_y_px(pixel, self.camera)
+            range_m = float(range_from_delta_y(dy, self.laser.m_rad_per_px, self.laser.b_rad, self.laser.baseline_m))
+            if not math.isfinite(range_m) or range_m > self.laser.max_range_m:
+                reason, range_m = "out of range", float("nan")
+        valid = math.isfinite(range_m)
+        self._update_filter(range_m if valid else None, float(t_s))
+        return LaserReading(
+            t_s=float(t_s),
+            valid=valid,
+            range_m=range_m,
+            pixel=pixel,
+            delta_y_px=dy if valid else float("nan"),
+            reason=reason,
+            range_rate_mps=self._rate_mps,
+            ttc_s=self._ttc(float(t_s)),
+        )
+
+    def _update_filter(self, range_m: float | None, t_s: float) -> None:
+        """α-β filter: zero lag on a constant closing speed, which is what TTC assumes."""
+        c = self.config
+        if not math.isfinite(t_s):
+            return
+        alive = math.isfinite(self._range_m) and t_s - self._t_s <= c.max_gap_s
+        if range_m is None:
+            if not alive:
+                self.reset()
+            return
+        dt = t_s - self._t_s
+        if not alive or not dt > 0:
+            if not alive:
+                self._range_m, self._rate_mps, self._t_s = range_m, 0.0, t_s
+            return
+        predicted = self._range_m + self._rate_mps * dt
+        residual = range_m - predicted
+        self._range_m = predicted + c.range_alpha * residual
+        self._rate_mps += c.range_beta * residual / dt
+        self._t_s = t_s
+
+    def _ttc(self, t_s: float) -> float:
+        """Time to collision at ``t_s``, coasting on the filter's range rate through a gap."""
+        if math.isfinite(self._range_m) and -self._rate_mps > self.config.min_closing_speed_mps:
+            elapsed = t_s - self._t_s if t_s > self._t_s else 0.0
+            return max(self._range_m / -self._rate_mps - elapsed, 0.0)
+        return float("inf")

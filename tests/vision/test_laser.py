@@ -1,0 +1,189 @@
+"""The laser range finder on drawn dots: detection, sub-pixel centroid, range, TTC, the fit."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gcs.config import CameraConfig, LaserConfig, LaserFinderConfig
+from gcs.errors import VisionError
+from gcs.geometry import project
+from gcs.vision.laser import (
+    RangeFinder,
+    delta_y_px,
+    find_dot,
+    fit_calibration,
+    green_dominance,
+    range_from_delta_y,
+)
+
+from .conftest import draw_dot, shifted
+
+FINDER = LaserFinderConfig()
+
+
+def dot_pixel(range_m: float, camera: CameraConfig = CameraConfig(), laser: LaserConfig = LaserConfig()):
+    """Where the dot of a laser ``h`` below the camera, parallel to its axis, shows at ``range_m``."""
+    return project(np.array([[0.0, laser.baseline_m, range_m]]), camera)[0]
+
+
+def test_green_dominance_is_not_raw_green():
+    image = np.array([[[255, 255, 255], [60, 255, 90], [0, 200, 250], [10, 30, 20]]], np.uint8)
+    np.testing.assert_array_equal(green_dominance(image), [[0, 165, 0, 10]])
+
+
+@pytest.mark.parametrize("x, y", [(320.0, 200.0), (100.37, 300.81), (601.5, 20.25)])
+def test_the_dot_is_found_to_a_tenth_of_a_pixel_on_texture(texture, x, y):
+    image = draw_dot(shifted(texture, 0.0, 0.0), x, y)
+    pixel, reason = find_dot(image, FINDER)
+    assert reason == ""
+    assert pixel == pytest.approx((x, y), abs=0.1)
+
+
+def test_a_white_wall_does_not_fool_it():
+    white = np.full((360, 640, 3), 250, np.uint8)
+    assert find_dot(white, FINDER) == (None, "no dot")
+    pixel, _ = find_dot(draw_dot(white, 330.2, 215.7), FINDER)
+    assert pixel == pytest.approx((330.2, 215.7), abs=0.1)
+
+
+def test_no_dot_two_dots_and_green_areas_are_rejected(texture):
+    scene = shifted(texture, 0.0, 0.0)
+    assert find_dot(scene, FINDER) == (None, "no dot")
+    assert find_dot(np.zeros((360, 640, 3), np.uint8), FINDER) == (None, "no dot")
+    two = draw_dot(draw_dot(scene, 320.0, 200.0), 100.0, 50.0)
+    assert find_dot(two, FINDER) == (None, "ambiguous")
+    near_two = draw_dot(draw_dot(scene, 320.0, 200.0), 328.0, 200.0)  # within the dot's window
+    assert find_dot(near_two, FINDER) == (None, "ambiguous")
+    green = np.zeros((360, 640, 3), np.uint8)
+    green[..., 1] = 255
+    assert find_dot(green, FINDER) == (None, "green area too large")
+    board = scene.copy()
+    board[50:150, 50:200] = (30, 220, 30)  # a green poster
+    assert find_dot(draw_dot(board, 320.0, 250.0), FINDER)[0] is None
+
+
+def test_range_model_is_eq_1_to_3():
+    m, b, h = 0.004, 0.01, 0.06
+    ranges = np.array([0.3, 1.0, 2.5])
+    theta = np.arctan(h / ranges)
+    np.testing.assert_allclose(range_from_delta_y((theta - b) / m, m, b, h), ranges)
+    assert np.isnan(range_from_delta_y(-10.0, m, b, h))  # beyond infinity: θ ≤ 0
+
+
+@pytest.mark.parametrize("range_m", [0.25, 0.5, 1.0, 1.75, 2.5])
+def test_the_default_calibration_ranges_a_drawn_dot_within_2_percent(texture, range_m):
+    u, v = dot_pixel(range_m)
+    reading = RangeFinder().step(draw_dot(shifted(texture, 0.0, 0.0), u, v), 0.0)
+    assert reading.valid and reading.reason == ""
+    assert reading.range_m == pytest.approx(range_m, rel=0.02)
+    assert reading.delta_y_px == pytest.approx(delta_y_px((u, v), CameraConfig()), abs=0.1)
+
+
+def test_beyond_max_range_is_invalid_not_a_number(texture):
+    u, v = dot_pixel(5.0)
+    reading = RangeFinder().step(draw_dot(shifted(texture, 0.0, 0.0), u, v), 0.0)
+    assert not reading.valid and reading.reason == "out of range" and np.isnan(reading.range_m)
+    above = RangeFinder().step(draw_dot(shifted(texture, 0.0, 0.0), 320.0, 100.0), 0.0)  # θ < 0
+    assert not above.valid and np.isnan(above.range_m)
+
+
+def test_ttc_from_a_constant_approach(texture):
+    finder = RangeFinder()
+    scene = shifted(texture, 0.0, 0.0)
+    speed, dt = 0.6, 1.0 / 30.0
+    for k in range(60):
+        range_m = 2.4 - speed * k * dt
+        reading = finder.step(draw_dot(scene, *dot_pixel(range_m)), k * dt)
+    assert reading.range_rate_mps == pytest.approx(-speed, rel=0.05)
+    assert reading.ttc_s == pytest.approx(range_m / speed, rel=0.1)
+    # a short gap coasts (the TTC keeps counting down), a long one restarts the filter
+    coasting = finder.step(scene, 60 * dt)
+    assert not coasting.valid and coasting.ttc_s == pytest.approx(reading.ttc_s - dt, rel=1e-6)
+    restarted = finder.step(draw_dot(scene, *dot_pixel(1.0)), 60 * dt + 1.0)
+    assert restarted.range_rate_mps == 0.0 and np.isinf(restarted.ttc_s)
+
+
+def test_receding_or_still_gives_infinite_ttc(texture):
+    finder = RangeFinder()
+    scene = shifted(texture, 0.0, 0.0)
+    for k in range(20):
+        reading = finder.step(draw_dot(scene, *dot_pixel(1.0 + 0.01 * k)), k / 30.0)
+    assert reading.range_rate_mps > 0 and np.isinf(reading.ttc_s)
+
+
+@pytest.mark.parametrize(
+    "image", [np.zeros((360, 640), np.uint8), np.zeros((360, 640, 3), np.float64), np.zeros((0, 0, 3), np.uint8), None],
+    ids=["grey", "float", "empty", "none"],
+)
+def test_non_images_raise_a_vision_error(image):
+    with pytest.raises(VisionError):
+        RangeFinder().step(image, 0.0)
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 3), (5, 7, 3), (359, 641, 3)])
+def test_tiny_and_odd_frames_are_read(shape):
+    image = np.zeros(shape, np.uint8)
+    assert not RangeFinder().step(image, 0.0).valid
+    image[shape[0] // 2, shape[1] // 2] = (0, 255, 0)
+    RangeFinder().step(image, 0.0)  # a dot or a reason, no exception
+
+
+# --- the fit ---------------------------------------------------------------------------------
+
+
+def test_fit_recovers_m_b_and_h_when_the_angles_are_large_enough():
+    m, b, h = 0.003, 0.02, 0.1
+    delta_y = np.linspace(20.0, 250.0, 10)
+    ranges = range_from_delta_y(delta_y, m, b, h)
+    fit = fit_calibration(delta_y, ranges)
+    assert fit.baseline_fitted
+    assert (fit.m_rad_per_px, fit.b_rad, fit.baseline_m) == pytest.approx((m, b, h), rel=1e-4)
+    assert np.max(np.abs(fit.relative_errors)) < 1e-6
+
+
+def test_fit_holds_h_when_the_samples_cannot_determine_it():
+    """Small angles: (h, m, b) and (k·h, k·m, k·b) range alike, so h stays at the fallback."""
+    m, b, h = 0.0012, -0.01, 0.05
+    delta_y = np.linspace(15.0, 60.0, 8)
+    rng = np.random.default_rng(0)
+    ranges = range_from_delta_y(delta_y, m, b, h) * (1 + 0.02 * rng.standard_normal(8))
+    fit = fit_calibration(delta_y, ranges, fallback_baseline_m=0.08)
+    assert not fit.baseline_fitted and fit.baseline_m == 0.08
+    assert np.mean(np.abs(fit.relative_errors)) < 0.03
+    given = fit_calibration(delta_y, ranges, baseline_m=0.05)
+    assert not given.baseline_fitted and given.baseline_m == 0.05
+
+
+@pytest.mark.parametrize(
+    "delta_y, ranges, baseline",
+    [
+        ([30.0], [1.0], None),
+        ([30.0, 40.0], [1.0, np.nan], None),
+        ([30.0, 40.0], [1.0, -0.5], None),
+        ([30.0, 30.0], [1.0, 0.5], None),
+        ([30.0, 40.0], [1.0, 0.5], -0.05),
+        ([30.0, 40.0, 50.0], [1.0, 0.5], None),
+    ],
+    ids=["one-sample", "nan", "negative-range", "same-delta-y", "negative-baseline", "unequal-lengths"],
+)
+def test_fit_rejects_bad_samples(delta_y, ranges, baseline):
+    with pytest.raises(VisionError):
+        fit_calibration(np.array(delta_y), np.array(ranges), baseline_m=baseline)
+
+
+def test_the_fitted_calibration_ranges_through_the_finder(texture):
+    """Calibrate on drawn dots, then range with the fitted config: the loop closes."""
+    camera = CameraConfig()
+    truth = LaserConfig(baseline_m=0.07)
+    ranges = np.array([0.3, 0.5, 0.8, 1.2, 1.8, 2.5])
+    scene = shifted(texture, 0.0, 0.0)
+    finder = RangeFinder(camera, truth)
+    delta_y = [finder.step(draw_dot(scene, *dot_pixel(r, camera, truth)), 0.0).delta_y_px for r in ranges]
+    fit = fit_calibration(np.array(delta_y), ranges, baseline_m=0.07)
+    calibrated = dataclasses.replace(truth, m_rad_per_px=fit.m_rad_per_px, b_rad=fit.b_rad)
+    for r in (0.4, 1.0, 2.2):
+        reading = RangeFinder(camera, calibrated).step(draw_dot(scene, *dot_pixel(r, camera, truth)), 0.0)
+        assert reading.range_m == pytest.approx(r, rel=0.01)

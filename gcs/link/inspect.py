@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import statistics
 from pathlib import Path
 from typing import Any, BinaryIO
 
 from gcs.errors import ProtocolError, VideoError
+from gcs.link.ardrone.navdata import (
+    DemoOption,
+    Navdata,
+    OpaqueOption,
+    decode_navdata,
+    option_name,
+    split_navdata,
+    state_dict,
+)
 from gcs.link.ardrone.pave import PAVE_SIGNATURE, PaveSplitter, decode_pave_header
 from gcs.link.video import H264Decoder
 
@@ -135,3 +146,116 @@ def _video_text(path: Path, s: dict[str, Any]) -> str:
             f"{p['truncated_bytes']} bytes truncated at the end"
         )
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# gcs inspect navdata
+
+
+def inspect_navdata(args: argparse.Namespace) -> int:
+    """Decode AR.Drone navdata packets stored back to back in a file.
+
+    Packets are split by walking their option sizes to the checksum option; a piece that cannot
+    be framed is reported and skipped up to the next magic. With ``--json`` each packet is one
+    line (:func:`navdata_record`) and each skipped piece a line with ``offset``, ``error``,
+    ``error_type`` and ``skipped_bytes``; else a short summary per packet and a total.
+
+    Returns:
+        0, or 1 when the file holds no packet at all.
+    """
+    path = Path(args.file)
+    try:
+        stream = path.read_bytes()
+    except OSError as exc:
+        raise ProtocolError(f"cannot read {path}: {exc.strerror}") from exc
+    packets = bad_checksums = corrupt = skipped = 0
+    for chunk in split_navdata(stream):
+        if chunk.error is not None:
+            corrupt += 1
+            skipped += len(chunk.data)
+            record: dict[str, Any] = {
+                "offset": chunk.offset,
+                "error": str(chunk.error),
+                "error_type": type(chunk.error).__name__,
+                "skipped_bytes": len(chunk.data),
+            }
+            print(json.dumps(record) if args.json else _corrupt_text(record))
+            continue
+        navdata = decode_navdata(chunk.data)
+        packets += 1
+        bad_checksums += not navdata.checksum_ok
+        if args.json:
+            print(json.dumps(navdata_record(navdata, chunk.offset)))
+        else:
+            print(_navdata_text(navdata, chunk.offset))
+    if not args.json:
+        print(
+            f"{path}: {packets} packets ({bad_checksums} with a bad checksum), "
+            f"{corrupt} corrupt pieces skipped ({skipped} bytes)"
+        )
+    return 0 if packets else 1
+
+
+def navdata_record(navdata: Navdata, offset: int | None = None) -> dict[str, Any]:
+    """One packet as JSON-ready data.
+
+    Keys: ``offset`` (when given), ``sequence``, ``vision_flag``, ``checksum_ok``, ``checksum``,
+    ``state`` (flag name → bool), ``options`` (names in order, ``"tag_<n>"`` when unknown) and
+    each option under its name: decoded fields in SI units and the drone's axes (bytes fields
+    left out; non-finite floats as ``null``), or ``{"tag", "size"}`` for an opaque option.
+    """
+    record: dict[str, Any] = {} if offset is None else {"offset": offset}
+    record.update(
+        sequence=navdata.sequence,
+        vision_flag=navdata.vision_flag,
+        checksum_ok=navdata.checksum_ok,
+        checksum=navdata.checksum,
+        state=state_dict(navdata.state),
+        options=navdata.option_names,
+    )
+    for option in navdata.options:
+        if isinstance(option, OpaqueOption):
+            record[option.name] = {"tag": option.tag, "size": 4 + len(option.payload)}
+            continue
+        fields = {
+            f.name: _jsonable(getattr(option, f.name))
+            for f in dataclasses.fields(option)
+            if not isinstance(getattr(option, f.name), bytes)
+        }
+        if isinstance(option, DemoOption):
+            fields.update(
+                ctrl_major=option.ctrl_major, ctrl_minor=option.ctrl_minor, ctrl_name=option.ctrl_name
+            )
+        record[option_name(option.TAG)] = fields
+    return record
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _navdata_text(navdata: Navdata, offset: int) -> str:
+    on = [name for name, value in state_dict(navdata.state).items() if value]
+    checksum = "ok" if navdata.checksum_ok else f"BAD ({navdata.checksum})"
+    lines = [
+        f"@{offset}: sequence {navdata.sequence}, vision flag {navdata.vision_flag}, "
+        f"checksum {checksum}, state {navdata.state:#010x} ({', '.join(on) or 'none'})",
+        f"  options: {', '.join(navdata.option_names) or 'none'}",
+    ]
+    demo = navdata.demo
+    if demo is not None:
+        lines.append(
+            f"  demo: {demo.ctrl_name}, battery {demo.battery_percent} %, "
+            f"pitch {math.degrees(demo.pitch_rad):.3f}°, roll {math.degrees(demo.roll_rad):.3f}°, "
+            f"yaw {math.degrees(demo.yaw_rad):.3f}°, altitude {demo.altitude_m:.3f} m"
+        )
+    return "\n".join(lines)
+
+
+def _corrupt_text(record: dict[str, Any]) -> str:
+    offset, skipped = record["offset"], record["skipped_bytes"]
+    return f"@{offset}: corrupt, skipped {skipped} bytes: {record['error']}"

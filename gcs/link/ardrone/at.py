@@ -404,10 +404,13 @@ _VIDEO_CHANNELS = {"front": "0", "bottom": "1"}
 
 
 def _stick(value: float, name: str, sign: float = 1.0) -> float:
-    """``value`` clamped to [−1, 1] and multiplied by ``sign``, never −0.0 (bits 0x80000000)."""
+    """``sign · value`` clamped to [−1, 1] and rounded to the float32 the drone receives.
+
+    ``+ 0.0`` turns −0.0 (bits 0x80000000, which no client sends) into 0.0.
+    """
     if not math.isfinite(value):
         raise AtArgumentError(f"Move.{name}={value} is not finite")
-    return sign * min(1.0, max(-1.0, float(value))) + 0.0
+    return bits_to_float(float_to_bits(sign * min(1.0, max(-1.0, float(value))) + 0.0))
 
 
 def to_at(command: messages.Command) -> AtCommand:
@@ -415,7 +418,8 @@ def to_at(command: messages.Command) -> AtCommand:
 
     ``Move`` is FLU (roll > 0 right, pitch > 0 nose down, yaw > 0 counter-clockwise) and PCMD is
     the drone's (roll > 0 right, pitch < 0 nose down, yaw > 0 clockwise), so roll and gaz pass,
-    pitch and yaw flip; values are clamped to [−1, 1] (a NaN is refused). ``Emergency`` maps to
+    pitch and yaw flip; values are clamped to [−1, 1] (a NaN is refused) and rounded to float32,
+    so that the result equals what a decoder of the datagram gets. ``Emergency`` maps to
     the REF emergency *toggle*: keeping it idempotent (not sending it while navdata shows the
     emergency bit) is the link's job.
 

@@ -17,8 +17,12 @@ an :class:`OpaqueOption` (tag + payload bytes), skipped by its size and re-encod
 Exactness: ``encode_navdata(decode_navdata(b)) == b`` for every valid packet ``b`` (a correct
 checksum, no trailing bytes), including the real capture. Scaled values are float64, and
 converting back and rounding to the wire's float32 or integer recovers the same bits. Two
-exceptions, neither seen from a real drone: float32 NaN payload bits are not kept, and a time
+exceptions, neither seen from a real drone: float32 NaN payload bits may not be kept, and a time
 option whose microsecond field is ≥ 10⁶ comes back normalised (carry into the seconds).
+
+Speed: :func:`decode_navdata` checks the whole packet (framing, sizes, checksum) at once but
+unpacks each option only when it is read (:class:`OptionBlocks`): a full 2120-byte packet
+decodes at > 20,000 packets/s, and a consumer pays only for the options it reads.
 
 Wrong sizes: an option this module decodes (a *typed* option) must have exactly its layout's
 size, else :class:`OptionSizeError`; a typed layout is never guessed at. Options kept opaque may
@@ -56,8 +60,9 @@ SIM_TRUTH_TAG = 0x5347
 """Option tag of the simulator's ground truth (an :class:`SimTruthOption`).
 
 The official tags stop at 27; 0x5347 reads ``GS`` ("gcs sim") in a little-endian hex dump. Real
-clients do not skip unknown tags (pyardrone raises ``KeyError``), so the simulated drone sends this
-option only to a client that sent ``AT*CONFIG=n,"gcs:sim_truth","TRUE"`` (:data:`SIM_TRUTH_CONFIG_KEY`).
+clients do not skip unknown tags (pyardrone raises ``KeyError``), so the simulated drone sends
+this option only to a client that sent ``AT*CONFIG=n,"gcs:sim_truth","TRUE"``
+(:data:`SIM_TRUTH_CONFIG_KEY`).
 """
 SIM_TRUTH_CONFIG_KEY = "gcs:sim_truth"
 """CONFIG key a client sets to ``"TRUE"`` to receive the :data:`SIM_TRUTH_TAG` option."""

@@ -516,8 +516,10 @@ class SimServer:
 
     def _frame_done(self, future: asyncio.Future) -> None:
         self._render_busy = False
-        if future.cancelled() or future.exception() is not None:
-            log.warning("video encode failed: %s", None if future.cancelled() else future.exception())
+        if future.cancelled():
+            return
+        if future.exception() is not None:
+            log.warning("video encode failed: %s", future.exception())
             return
         for data, keyframe in future.result():
             for client in list(self._video_clients):

@@ -148,10 +148,13 @@ class ArDroneLink:
         self._config_acked = False  # its ack came; CTRL 5 sent, waiting for the bit to clear
         self._camera = "front"
         self._pending_camera: str | None = None
+        # What the drone must be told after every (re)connection: it may have rebooted.
+        self._session_configs: list[tuple[str, str]] = []
         if config.full_navdata:
-            self._configs.append(("general:navdata_demo", "FALSE"))
+            self._session_configs.append(("general:navdata_demo", "FALSE"))
         if sim_truth:
-            self._configs.append((SIM_TRUTH_CONFIG_KEY, "TRUE"))
+            self._session_configs.append((SIM_TRUTH_CONFIG_KEY, "TRUE"))
+        self._configs.extend(self._session_configs)
 
     # ---------------------------------------------------------------------------------------
     # Lifecycle
@@ -215,6 +218,13 @@ class ArDroneLink:
     def state(self) -> DroneState | None:
         """The latest drone state, ``None`` before the first navdata."""
         return self._state
+
+    @property
+    def navdata_address(self) -> tuple[str, int] | None:
+        """The local address navdata arrives on (``None`` before :meth:`start`)."""
+        if self._nav_transport is None:
+            return None
+        return self._nav_transport.get_extra_info("sockname")[:2]
 
     @property
     def camera(self) -> str:
@@ -287,8 +297,8 @@ class ArDroneLink:
                 return [at.Ctrl(at.CTRL_ACK)]
             else:
                 return []
-        if not self._configs or acked:
-            return []
+        if not self._configs or acked or now - self._nav.last_s > self._config.navdata_timeout_s:
+            return []  # nothing to send, the last ack not cleared yet, or nobody listening
         key, value = self._configs[0]
         self._config_sent_s, self._config_acked = now, False
         if key == "video:video_channel":
@@ -339,8 +349,11 @@ class ArDroneLink:
         while True:
             await asyncio.sleep(self._config.navdata_timeout_s / 2)
             if self._clock() - self._nav.last_s > self._config.navdata_timeout_s:
-                if self._nav.packets:
+                if self._nav.packets and self._last_sequence is not None:
+                    # Lost: whatever answers next may be a rebooted drone with a new count
+                    # and its configuration reset.
                     self._reconnects += 1
+                    self._last_sequence = None
                     log.info("navdata silent for %.1f s: waking the drone", self._clock() - self._nav.last_s)
                 self._wake()
 
@@ -361,10 +374,14 @@ class ArDroneLink:
             self._nav.drops += 1
             return
         last = self._last_sequence
-        # Older than the last packet: reordered, drop. Far older: the drone restarted, accept.
-        if last is not None and last - 1000 < navdata.sequence <= last:
+        # Not newer than the last packet: reordered or repeated, drop (after a silence the count
+        # starts afresh, see _navdata_watchdog).
+        if last is not None and navdata.sequence <= last:
             self._nav.drops += 1
             return
+        if last is None and self._nav.packets:
+            # Back after a silence: the drone may have rebooted, so configure it afresh.
+            self._configs.extend(c for c in self._session_configs if c not in self._configs)
         self._last_sequence = navdata.sequence
         self._nav.packets += 1
         self._nav.last_s = now

@@ -864,9 +864,15 @@ def flight_state(navdata: Navdata) -> FlightState:
     Major states without an equivalent (default, test) and packets without a demo option give
     ``UNKNOWN``; go-to-fix and looping count as ``FLYING``.
     """
-    if navdata.state & DroneFlags.EMERGENCY:
+    return _flight_state(navdata.state, navdata.demo)
+
+
+_EMERGENCY_BIT = DroneFlags.EMERGENCY.value  # a plain int: IntFlag arithmetic costs µs
+
+
+def _flight_state(state: int, demo: DemoOption | None) -> FlightState:
+    if state & _EMERGENCY_BIT:
         return FlightState.EMERGENCY
-    demo = navdata.demo
     if demo is None:
         return FlightState.UNKNOWN
     return _FLIGHT_STATES.get(demo.ctrl_major, FlightState.UNKNOWN)  # type: ignore[call-overload]
@@ -904,7 +910,7 @@ def to_drone_state(navdata: Navdata, t_s: float) -> DroneState:
         battery, roll, pitch, yaw = demo.battery_percent, demo.roll_rad, -demo.pitch_rad, -demo.yaw_rad
         altitude, velocity = demo.altitude_m, _frd_to_flu(demo.velocity_mps)
     return DroneState(
-        t_s=t_s, flight_state=flight_state(navdata), battery_percent=float(battery),
+        t_s=t_s, flight_state=_flight_state(navdata.state, demo), battery_percent=float(battery),
         roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, altitude_m=altitude, velocity_mps=velocity,
         flags=navdata.state, truth=None if truth is None else truth.to_message(),
     )

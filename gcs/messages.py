@@ -293,3 +293,47 @@ class LaserReading:
     reason: str = ""
     range_rate_mps: float = 0.0
     ttc_s: float = float("inf")
+
+
+# --------------------------------------------------------------------------------------------
+# What the pipeline makes of each frame
+
+
+@dataclass(frozen=True, slots=True)
+class PoseEstimate:
+    """A body pose estimate in W.
+
+    Attributes:
+        t_s: time of the estimate [s].
+        p_B_in_W_m: (3,) position [m].
+        q_WB: (4,) wxyz orientation.
+        v_B_in_W_mps: (3,) velocity [m/s].
+    """
+
+    t_s: float
+    p_B_in_W_m: np.ndarray
+    q_WB: np.ndarray
+    v_B_in_W_mps: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    """Everything the station knows after processing one frame.
+
+    Attributes:
+        t_s: the frame's time [s].
+        frame: the frame (without overlays).
+        state: the latest drone state at the frame, ``None`` before navdata arrives.
+        flow: the optical-flow balance on this frame.
+        laser: the laser range finder on this frame.
+        dead_reckoning: IMU-only integration since take-off (``None`` while landed).
+        processing_ms: the pipeline's time for this frame, vision to snapshot [ms].
+    """
+
+    t_s: float
+    frame: Frame
+    state: DroneState | None
+    flow: FlowResult
+    laser: LaserReading
+    dead_reckoning: PoseEstimate | None = None
+    processing_ms: float = 0.0

@@ -31,6 +31,7 @@ from gcs.link.ardrone.navdata import (
     DemoOption,
     Navdata,
     OpaqueOption,
+    SimTruthOption,
     TimeOption,
     decode_navdata,
     encode_navdata,
@@ -92,6 +93,15 @@ def test_pyardrone_parses_gcs_navdata(ardrone_captures):
     assert theirs.eular_angles.theta_a == _f32(ours.euler_angles.theta_a_rad / MILLIDEG)
     assert theirs.altitude.altitude_vision == round(ours.altitude.vision_m * 1000) == 243
     assert theirs.watchdog.watchdog == 4822
+
+
+def test_pyardrone_cannot_skip_the_sim_truth_option():
+    """Why the simulator sends its truth option only to clients that opt in (SIM_TRUTH_CONFIG_KEY)."""
+    truth = SimTruthOption(1.0, (0.0, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 2.0, False)
+    packet = encode_navdata(Navdata(0, 1, 0, (TimeOption(1.0), truth)))
+    assert decode_navdata(packet).sim_truth == truth
+    with pytest.raises(KeyError):
+        PyNavData(packet)
 
 
 def test_state_bits_agree_with_pyardrone(ardrone_captures):

@@ -137,8 +137,9 @@ def test_capture_reencodes_byte_exact(capture):
     navdata = decode_navdata(capture)
     assert encode_navdata(navdata) == capture
     # also through eagerly decoded option objects, not just the lazy view of the bytes
-    assert encode_navdata(Navdata(navdata.state, navdata.sequence, navdata.vision_flag,
-                                  tuple(navdata.options))) == capture
+    eager = Navdata(navdata.state, navdata.sequence, navdata.vision_flag, tuple(navdata.options))
+    assert encode_navdata(eager) == capture
+    assert eager == navdata and hash(eager) == hash(navdata)
 
 
 def test_bootstrap_packet():

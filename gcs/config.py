@@ -78,14 +78,20 @@ class FlowConfig:
 
     max_features_per_side: int = 200
     reseed_below_fraction: float = 0.8  # re-detect a hemifield when it keeps fewer tracks than this
+    reseed_interval_frames: int = 3  # and at most every this many frames (detection is costly)
     corner_quality: float = 0.01  # Shi–Tomasi quality level, relative to the strongest corner
     corner_min_distance_px: int = 10
     corner_block_size_px: int = 7
     lk_window_px: int = 15
     lk_levels: int = 3  # pyramid levels above the full-resolution image
     lk_iterations: int = 20
-    balance_by_mean: bool = True  # Ω from the hemifields' mean |flow| (the paper: sums)
-    # Ω = (L − R) / (L + R + 2·flow_noise_px) (per feature): 0 gives the paper's law exactly
+    # What Ω balances: "flow" is the paper's Σ‖OF‖ per hemifield (eq. 4); "nearness" is the
+    # median per hemifield of each feature's lateral nearness fx·|Δx|/x² (x: undistorted
+    # normalised column), which for forward flight is fx·v·Δt / (lateral distance), wherever on
+    # the wall the feature is, so that texture layout does not bias the balance.
+    balance_cue: str = "nearness"
+    min_lateral_norm: float = 0.2  # nearness: features closer to the centre column are skipped
+    nearness_floor_px: float = 4.0  # nearness: the balance's floor, a few times the cue's noise
     fb_check: bool = True  # forward–backward consistency check
     fb_max_error_px: float = 0.5
     fb_window_px: int = 9  # the backward pass only confirms: a smaller window, a third of the cost
@@ -97,7 +103,7 @@ class FlowConfig:
     yaw_gain: float = 1.0  # yaw command = -gain · Ω before smoothing and saturation
     yaw_limit: float = 0.6  # |yaw command| bound when saturation is on (it never exceeds 1)
     min_features_per_side: int = 15  # fewer tracks in a hemifield: confidence falls to 0
-    flow_noise_px: float = 0.5  # tracking noise of one feature: the balance's floor, and no motion
+    flow_noise_px: float = 0.75  # tracking noise of one feature: "flow" balance floor; no motion
     min_flow_px: float = 1.0  # mean |flow| this far above the noise: full confidence
     min_confidence: float = 0.3  # below it the command decays to 0 instead of following Ω
     expansion: bool = True  # flow divergence in the central region, the flow TTC cue
@@ -116,8 +122,12 @@ class LaserFinderConfig:
     min_dot_area_px: int = 2
     max_dot_area_px: int = 400
     max_candidates: int = 1  # more separate green blobs than this: "ambiguous"
-    range_alpha: float = 0.5  # α-β filter on range: position gain
-    range_beta: float = 0.2  # α-β filter on range: rate gain
+    candidate_peak_fraction: float = 0.8  # weaker blobs than this × the strongest are scene colour
+    min_green_level: int = 200  # a laser dot saturates the green channel; dimmer blobs are scene
+    search_half_width_px: int = 24  # search the band this wide round the centre column (0: all)
+    min_range_m: float = 0.2  # the nearest the dot is looked for (with max_range_m: the band's rows)
+    range_alpha: float = 0.4  # α-β filter on range: position gain
+    range_beta: float = 0.1  # α-β filter on range: rate gain (settles in ~15 frames)
     max_gap_s: float = 0.5  # no valid reading for this long: the range filter restarts
     min_closing_speed_mps: float = 0.02  # slower approach: TTC is inf
 

@@ -6,8 +6,10 @@ previous frame; the paper's law ``Ω = (Σ‖OF_L‖ − Σ‖OF_R‖) / (Σ‖O
 
 Beyond the paper, each switchable in :class:`gcs.config.FlowConfig`:
 
-- the balance of the hemifields' *mean* flow rather than their sums, so that the hemifield with
-  more texture (more tracks) does not win regardless of distance;
+- the balance of the hemifields' *lateral nearness* (:func:`lateral_nearness`) rather than of
+  their raw flow sums, so that where the texture happens to be (near the centre, where flow is
+  small, or at the edges; many tracks or few) does not decide the turn, the walls' distances do;
+  ``balance_cue = "flow"`` gives the paper's law;
 - forward–backward check: a track is kept only if tracking it back lands where it started;
 - de-rotation: the rotation between the frames, integrated from the gyro, predicts each feature's
   rotational flow through the camera model, and that is subtracted (rotational flow does not
@@ -31,7 +33,7 @@ import cv2
 import numpy as np
 
 from gcs.config import CameraConfig, FlowConfig
-from gcs.errors import VisionError
+from gcs.errors import ConfigError, VisionError
 from gcs.geometry import R_BC, project, quat_from_rotvec, quat_multiply, quat_to_rotation, undistort_normalized
 from gcs.messages import FlowResult, ImuSample
 
@@ -81,6 +83,37 @@ def balance(left: float, right: float, floor: float = 0.0) -> float:
     if not total > 1e-9:
         return 0.0
     return float((left - right) / total)
+
+
+def lateral_nearness(points_px: np.ndarray, flow_px: np.ndarray, camera: CameraConfig,
+                     min_lateral_norm: float) -> np.ndarray:
+    """Each feature's lateral nearness ``fx·|Δx| / x̄²`` [px], from its horizontal flow.
+
+    For a camera translating along its axis by ``v·Δt``, a point at lateral offset ``X`` and depth
+    ``Z`` is seen at ``x = X / Z`` and moves by ``Δx = x² · v·Δt / X``: ``|Δx| / x² = v·Δt / |X|``,
+    the inverse of its lateral distance whatever its depth. On a wall, that is the wall's
+    distance; on the floor, the point's sideways offset. Multiplied by ``fx`` it reads in pixels
+    (the flow the point would have at 45°).
+
+    Args:
+        points_px: (N, 2) positions in the newer frame.
+        flow_px: (N, 2) their flow (rotation removed).
+        camera: the intrinsics.
+        min_lateral_norm: features with ``|x̄|`` below this (near the centre column, where the
+            division amplifies noise) get ``nan``.
+
+    Returns:
+        (N,) nearness [px]; ``nan`` for the features skipped.
+    """
+    if len(points_px) == 0:
+        return np.zeros(0)
+    x1 = undistort_normalized(points_px, camera)[:, 0]
+    x0 = undistort_normalized(points_px - flow_px, camera)[:, 0]
+    x_mean = 0.5 * (x0 + x1)
+    ok = np.abs(x_mean) >= max(min_lateral_norm, 1e-6)
+    near = np.full(len(points_px), np.nan)
+    near[ok] = camera.fx_px * np.abs(x1 - x0)[ok] / x_mean[ok] ** 2
+    return near
 
 
 def integrate_gyro(samples: Sequence[ImuSample], t0_s: float, t1_s: float,
@@ -205,19 +238,18 @@ class FlowBalancer:
         self.camera = camera or CameraConfig()
         self.config = config or FlowConfig()
         c = self.config
+        if c.balance_cue not in ("flow", "nearness"):
+            raise ConfigError(f"flow.balance_cue: expected 'flow' or 'nearness', got {c.balance_cue!r}")
         self._window = (c.lk_window_px, c.lk_window_px)
         self._criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, c.lk_iterations, 0.03)
-        self._prev_grey: np.ndarray | None = None
-        self._prev_t_s = float("nan")
-        self._points = _EMPTY
-        self._yaw_command = 0.0
-        self._expansion_per_s = 0.0
+        self.reset()
 
     def reset(self) -> None:
         """Forget the previous frame, the tracks and the filter states."""
-        self._prev_grey = None
+        self._prev_grey: np.ndarray | None = None
         self._prev_t_s = float("nan")
         self._points = _EMPTY
+        self._frames_since_detection = [self.config.reseed_interval_frames] * 2  # per hemifield
         self._yaw_command = 0.0
         self._expansion_per_s = 0.0
 
@@ -263,6 +295,7 @@ class FlowBalancer:
             return self._still(t_s)
         prev = self._prev_grey
         if prev is None or prev.shape != grey.shape:
+            self.reset()
             self._prev_grey, self._prev_t_s = grey, t_s
             self._points = self._reseed(grey, _EMPTY)
             return self._still(t_s)
@@ -286,8 +319,11 @@ class FlowBalancer:
         magnitude = np.linalg.norm(flow, axis=1)
         sum_left, sum_right = float(magnitude[left].sum()), float(magnitude[~left].sum())
         n_left, n_right = int(left.sum()), int((~left).sum())
-        if c.balance_by_mean:
-            omega = balance(sum_left / max(n_left, 1), sum_right / max(n_right, 1), 2.0 * c.flow_noise_px)
+        if c.balance_cue == "nearness" and matched:
+            near = lateral_nearness(p1, flow, self.camera, c.min_lateral_norm)
+            near_left, near_right = near[left & np.isfinite(near)], near[~left & np.isfinite(near)]
+            omega = balance(float(np.median(near_left)) if len(near_left) else 0.0,
+                            float(np.median(near_right)) if len(near_right) else 0.0, 2.0 * c.nearness_floor_px)
         else:
             omega = balance(sum_left, sum_right, (n_left + n_right) * c.flow_noise_px)
         mean_flow = (sum_left + sum_right) / max(n_left + n_right, 1)
@@ -350,11 +386,15 @@ class FlowBalancer:
         height, width = grey.shape
         split = int(round(self.camera.cx_px)) if (width, height) == (self.camera.width_px, self.camera.height_px) else width // 2
         kept = []
-        for x0, x1 in ((0, split), (split, width)):
+        for index, (x0, x1) in enumerate(((0, split), (split, width))):
             side = points[(points[:, 0] >= x0) & (points[:, 0] < x1)][: c.max_features_per_side]
             need = c.max_features_per_side - len(side)
-            if need > (1.0 - c.reseed_below_fraction) * c.max_features_per_side and x1 - x0 >= c.lk_window_px:
+            due = self._frames_since_detection[index] >= c.reseed_interval_frames
+            if due and need > (1.0 - c.reseed_below_fraction) * c.max_features_per_side and x1 - x0 >= c.lk_window_px:
                 side = np.concatenate([side, self._detect(grey[:, x0:x1], side - (x0, 0), need) + (x0, 0)])
+                self._frames_since_detection[index] = 0
+            else:
+                self._frames_since_detection[index] += 1
             kept.append(side)
         return np.concatenate(kept).astype(np.float32)
 

@@ -25,7 +25,13 @@ from gcs.messages import LaserReading
 
 log = logging.getLogger(__name__)
 
-_HALF_WINDOW_PX = 12  # the dot's neighbourhood for the centroid: larger than any dot we accept
+
+def _check_bgr(image: np.ndarray) -> None:
+    if (not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3
+            or image.size == 0):
+        shape = getattr(image, "shape", None)
+        dtype = getattr(image, "dtype", type(image).__name__)
+        raise VisionError(f"expected a non-empty (H, W, 3) uint8 BGR image, got shape {shape} dtype {dtype}")
 
 
 def green_dominance(image: np.ndarray) -> np.ndarray:
@@ -40,55 +46,95 @@ def green_dominance(image: np.ndarray) -> np.ndarray:
     Raises:
         VisionError: when ``image`` is not an (H, W, 3) uint8 array.
     """
-    if (not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3
-            or image.size == 0):
-        shape = getattr(image, "shape", None)
-        dtype = getattr(image, "dtype", type(image).__name__)
-        raise VisionError(f"expected a non-empty (H, W, 3) uint8 BGR image, got shape {shape} dtype {dtype}")
+    _check_bgr(image)
     blue, green, red = cv2.split(np.ascontiguousarray(image))
     return cv2.subtract(green, cv2.max(blue, red))  # saturates at 0
 
 
-def find_dot(image: np.ndarray, config: LaserFinderConfig) -> tuple[tuple[float, float] | None, str]:
+def search_window(camera: CameraConfig, laser: LaserConfig, config: LaserFinderConfig,
+                  width: int, height: int) -> tuple[int, int, int, int]:
+    """Where in a ``width`` × ``height`` frame the dot can be: ``(x0, x1, y0, y1)``, half-open.
+
+    The laser ray is parallel to the optical axis and offset along the image's vertical, so its
+    dot runs down the column through the focal centre, from ``δy(max_range_m)`` (far) to
+    ``δy(min_range_m)`` (near) below the centre, by the calibration inverted:
+    ``δy = (atan(h / D) − b) / m``. The band is ``search_half_width_px`` either side (and that
+    margin above and below); 0 searches the whole frame. Frames of another size than the camera's
+    are searched whole.
+    """
+    if config.search_half_width_px <= 0 or (width, height) != (camera.width_px, camera.height_px):
+        return 0, width, 0, height
+    half = config.search_half_width_px
+    far, near = (
+        (math.atan(laser.baseline_m / d) - laser.b_rad) / laser.m_rad_per_px
+        for d in (laser.max_range_m, config.min_range_m)
+    )
+    lo, hi = sorted((far, near))
+    x0 = int(np.clip(round(camera.cx_px) - half, 0, width))
+    x1 = int(np.clip(round(camera.cx_px) + half + 1, 0, width))
+    y0 = int(np.clip(math.floor(camera.cy_px + lo) - half, 0, height))
+    y1 = int(np.clip(math.ceil(camera.cy_px + hi) + half + 1, 0, height))
+    return x0, x1, y0, y1
+
+
+def find_dot(image: np.ndarray, config: LaserFinderConfig,
+             window: tuple[int, int, int, int] | None = None) -> tuple[tuple[float, float] | None, str]:
     """The sub-pixel centroid of the laser dot, or why there is none.
 
-    The dot is the set of pixels whose dominance is at least ``max(min_dominance,
-    dominance_fraction × peak)``, around the peak; its centroid is weighted by the dominance above
-    that threshold. Pixels over the threshold outside the peak's neighbourhood mean a second green
-    blob ("ambiguous"); a blob filling the neighbourhood is not a dot ("green area too large").
+    In the searched area (``window`` from :func:`search_window`, else the whole image), the pixels
+    whose dominance is at least ``max(min_dominance, dominance_fraction × peak)`` form blobs.
+    Blobs larger than ``max_dot_area_px`` are green surfaces, not a dot; blobs whose green channel
+    stays below ``min_green_level`` (a laser dot saturates it) or whose dominance peak is below
+    ``candidate_peak_fraction`` of the strongest are scene colour; of the rest there must be
+    exactly one (more: "ambiguous"). Its centroid is weighted by the dominance above the threshold.
 
     Args:
         image: (H, W, 3) uint8 BGR frame.
         config: the detection thresholds.
+        window: ``(x0, x1, y0, y1)`` to search, or ``None`` for the whole image.
 
     Returns:
         ``((x, y), "")`` in pixels, or ``(None, reason)``.
     """
+    _check_bgr(image)
+    x0 = y0 = 0
+    if window is not None:
+        x0, x1, y0, y1 = window
+        image = image[y0:y1, x0:x1]
+        if image.size == 0:
+            return None, "no dot"
     dominance = green_dominance(image)
-    _, peak, _, (px, py) = cv2.minMaxLoc(dominance)
+    green = image[..., 1]
+    _, peak, _, _ = cv2.minMaxLoc(dominance)
     if peak < config.min_dominance:
         return None, "no dot"
     threshold = max(float(config.min_dominance), config.dominance_fraction * peak)
-    above = dominance >= threshold
-    total = int(np.count_nonzero(above))
-    height, width = dominance.shape
-    x0, x1 = max(px - _HALF_WINDOW_PX, 0), min(px + _HALF_WINDOW_PX + 1, width)
-    y0, y1 = max(py - _HALF_WINDOW_PX, 0), min(py + _HALF_WINDOW_PX + 1, height)
-    window = above[y0:y1, x0:x1]
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(window.astype(np.uint8), connectivity=8)
-    peak_label = labels[py - y0, px - x0]
-    area = int(stats[peak_label, cv2.CC_STAT_AREA])
-    if area > config.max_dot_area_px or total > config.max_dot_area_px * (config.max_candidates + 1):
-        return None, "green area too large"
-    if area < config.min_dot_area_px:
+    above = (dominance >= threshold).astype(np.uint8)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(above, connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    sized = (areas >= config.min_dot_area_px) & (areas <= config.max_dot_area_px)
+    if not np.any(sized):
+        return None, "green area too large" if np.any(areas > config.max_dot_area_px) else "no dot"
+    mask = above.astype(bool)  # only the few pixels over the threshold: cheap per-blob peaks
+    blob_of = labels[mask] - 1
+    peaks, greens = np.zeros(count - 1), np.zeros(count - 1)
+    np.maximum.at(peaks, blob_of, dominance[mask])
+    np.maximum.at(greens, blob_of, green[mask])
+    sized &= greens >= config.min_green_level
+    if not np.any(sized):
         return None, "no dot"
-    blobs = count - 1 + (total - int(np.count_nonzero(window)) > 0)
-    if blobs > config.max_candidates:
+    strongest = peaks[sized].max()
+    dots = np.flatnonzero(sized & (peaks >= config.candidate_peak_fraction * strongest)) + 1
+    if len(dots) > config.max_candidates:
         return None, "ambiguous"
-    weights = np.where(labels == peak_label, dominance[y0:y1, x0:x1].astype(float) - threshold + 1.0, 0.0)
-    ys, xs = np.mgrid[y0:y1, x0:x1]
-    total_weight = weights.sum()
-    return (float((weights * xs).sum() / total_weight), float((weights * ys).sum() / total_weight)), ""
+    label = int(dots[0])
+    left, top = stats[label, cv2.CC_STAT_LEFT], stats[label, cv2.CC_STAT_TOP]
+    width, height = stats[label, cv2.CC_STAT_WIDTH], stats[label, cv2.CC_STAT_HEIGHT]
+    box = (slice(top, top + height), slice(left, left + width))
+    weights = np.where(labels[box] == label, dominance[box].astype(float) - threshold + 1.0, 0.0)
+    ys, xs = np.mgrid[top : top + height, left : left + width]
+    total = weights.sum()
+    return (float((weights * xs).sum() / total + x0), float((weights * ys).sum() / total + y0)), ""
 
 
 def delta_y_px(pixel: tuple[float, float], camera: CameraConfig) -> float:
@@ -235,6 +281,8 @@ class RangeFinder:
         self._range_m = float("nan")
         self._rate_mps = 0.0
         self._t_s = float("nan")
+        self._window_size: tuple[int, int] | None = None
+        self._window = (0, 0, 0, 0)
 
     def reset(self) -> None:
         """Forget the range filter."""
@@ -255,7 +303,14 @@ class RangeFinder:
         Raises:
             VisionError: ``image`` is not an (H, W, 3) uint8 image.
         """
-        pixel, reason = find_dot(image, self.config)
+        window = None
+        if isinstance(image, np.ndarray) and image.ndim == 3:
+            size = (image.shape[1], image.shape[0])
+            if self._window_size != size:
+                self._window = search_window(self.camera, self.laser, self.config, *size)
+                self._window_size = size
+            window = self._window
+        pixel, reason = find_dot(image, self.config, window)
         dy = float("nan")
         range_m = float("nan")
         if pixel is not None:

@@ -150,12 +150,14 @@ def test_smoothing_and_saturation_of_the_command(texture):
         return np.ascontiguousarray(np.concatenate([left, right], axis=1))
 
     frames = [frame(k) for k in range(8)]
-    raw = run(FlowBalancer(config=dataclasses.replace(FlowConfig(), smoothing=False, saturation=False)), frames)
-    smooth = run(FlowBalancer(), frames)
-    assert raw[1].yaw_command == pytest.approx(-raw[1].omega)
-    assert abs(smooth[1].yaw_command) < abs(raw[1].yaw_command)  # the low pass lags
-    assert all(abs(r.yaw_command) <= FlowConfig().yaw_limit + 1e-12 for r in smooth)
-    assert abs(smooth[-1].yaw_command) == pytest.approx(FlowConfig().yaw_limit)  # saturated
+    free = dataclasses.replace(FlowConfig(), smoothing=False, saturation=False)
+    raw = run(FlowBalancer(config=free), frames)
+    assert all(r.yaw_command == pytest.approx(-r.omega) for r in raw)
+    lagging = run(FlowBalancer(config=dataclasses.replace(free, smoothing=True)), frames)
+    assert lagging[1].yaw_command == pytest.approx(FlowConfig().smoothing_alpha * raw[1].yaw_command)
+    strong = run(FlowBalancer(config=dataclasses.replace(FlowConfig(), yaw_gain=5.0)), frames)
+    assert all(abs(r.yaw_command) <= FlowConfig().yaw_limit + 1e-12 for r in strong)
+    assert abs(strong[-1].yaw_command) == pytest.approx(FlowConfig().yaw_limit)  # saturated
 
 
 def test_forward_backward_check_drops_tracks_into_an_occlusion(texture):

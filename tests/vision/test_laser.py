@@ -17,6 +17,7 @@ from gcs.vision.laser import (
     fit_calibration,
     green_dominance,
     range_from_delta_y,
+    search_window,
 )
 
 from .conftest import draw_dot, shifted
@@ -61,8 +62,25 @@ def test_no_dot_two_dots_and_green_areas_are_rejected(texture):
     green[..., 1] = 255
     assert find_dot(green, FINDER) == (None, "green area too large")
     board = scene.copy()
-    board[50:150, 50:200] = (30, 220, 30)  # a green poster
-    assert find_dot(draw_dot(board, 320.0, 250.0), FINDER)[0] is None
+    board[50:150, 50:200] = (30, 220, 30)  # a green poster is a surface, not a dot
+    assert find_dot(draw_dot(board, 320.0, 250.0), FINDER)[0] == pytest.approx((320.0, 250.0), abs=0.1)
+    dim = scene.copy()
+    dim[240:243, 300:303] = (20, 150, 20)  # a small dim green speck is scene colour
+    assert find_dot(draw_dot(dim, 320.0, 200.0), FINDER)[0] == pytest.approx((320.0, 200.0), abs=0.1)
+
+
+def test_the_search_window_follows_the_laser_column(texture):
+    camera, laser = CameraConfig(), LaserConfig()
+    x0, x1, y0, y1 = search_window(camera, laser, FINDER, 640, 360)
+    assert x0 < camera.cx_px < x1 and x1 - x0 <= 2 * FINDER.search_half_width_px + 1
+    for range_m in (FINDER.min_range_m, laser.max_range_m):
+        u, v = dot_pixel(range_m)
+        assert x0 <= u < x1 and y0 <= v < y1
+    scene = shifted(texture, 0.0, 0.0)
+    off_column = draw_dot(draw_dot(scene, *dot_pixel(1.0)), 100.0, 300.0)  # green elsewhere
+    reading = RangeFinder().step(off_column, 0.0)
+    assert reading.valid and reading.range_m == pytest.approx(1.0, rel=0.02)
+    assert search_window(camera, laser, FINDER, 641, 360) == (0, 641, 0, 360)  # another size: all
 
 
 def test_range_model_is_eq_1_to_3():

@@ -34,12 +34,15 @@ import numpy as np
 
 from gcs.config import CameraConfig, FlowConfig
 from gcs.errors import ConfigError, VisionError
-from gcs.geometry import R_BC, project, quat_from_rotvec, quat_multiply, quat_to_rotation, undistort_normalized
+from gcs.geometry import R_BC, project, quat_multiply, quat_to_rotation, undistort_normalized
 from gcs.messages import FlowResult, ImuSample
 
 log = logging.getLogger(__name__)
 
 _EMPTY = np.zeros((0, 2), dtype=np.float32)
+# Fixed-point steps of undistort_normalized: each shrinks the error by ~|2·k1·r²| (≈ 0.07 for the
+# AR.Drone's k1 = −0.03), so 5 leave well under 0.01 px, for less than the default 8's cost.
+_UNDISTORT_ITERATIONS = 5
 
 
 def to_grey(image: np.ndarray) -> np.ndarray:
@@ -107,8 +110,8 @@ def lateral_nearness(points_px: np.ndarray, flow_px: np.ndarray, camera: CameraC
     """
     if len(points_px) == 0:
         return np.zeros(0)
-    x1 = undistort_normalized(points_px, camera)[:, 0]
-    x0 = undistort_normalized(points_px - flow_px, camera)[:, 0]
+    x1 = undistort_normalized(points_px, camera, _UNDISTORT_ITERATIONS)[:, 0]
+    x0 = undistort_normalized(points_px - flow_px, camera, _UNDISTORT_ITERATIONS)[:, 0]
     x_mean = 0.5 * (x0 + x1)
     ok = np.abs(x_mean) >= max(min_lateral_norm, 1e-6)
     near = np.full(len(points_px), np.nan)
@@ -147,13 +150,18 @@ def integrate_gyro(samples: Sequence[ImuSample], t0_s: float, t1_s: float,
     usable.sort(key=lambda s: s[0])
     times = np.clip([t for t, _ in usable], t0_s, t1_s)
     bounds = np.concatenate([[t0_s], times[1:], [t1_s]])
-    steps = [gyro * dt for (_, gyro), dt in zip(usable, np.diff(bounds), strict=True)]
-    if sum(float(np.linalg.norm(step)) for step in steps) > max_angle_rad:
+    steps = np.array([gyro for _, gyro in usable]) * np.diff(bounds)[:, None]  # (N, 3) rotation vectors
+    angles = np.linalg.norm(steps, axis=1)
+    if angles.sum() > max_angle_rad:
         return None
-    q = np.array([1.0, 0.0, 0.0, 0.0])
-    for step in steps:
-        q = quat_multiply(q, quat_from_rotvec(step))
-    return quat_to_rotation(q)
+    # exp of each step as a quaternion, vectorised; then composed in time order
+    half = 0.5 * angles
+    scale = np.where(angles > 1e-12, np.sin(half) / np.maximum(angles, 1e-300), 0.5)
+    quats = np.column_stack([np.cos(half), steps * scale[:, None]])
+    q = quats[0]
+    for r in quats[1:]:
+        q = quat_multiply(q, r)
+    return quat_to_rotation(q / np.linalg.norm(q))
 
 
 def rotate_pixels(points_px: np.ndarray, R_B0B1: np.ndarray, camera: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -175,7 +183,7 @@ def rotate_pixels(points_px: np.ndarray, R_B0B1: np.ndarray, camera: CameraConfi
     if len(points_px) == 0:
         return _EMPTY, np.zeros(0, dtype=bool)
     R_C0C1 = R_BC.T @ R_B0B1 @ R_BC
-    xy = undistort_normalized(points_px, camera)
+    xy = undistort_normalized(points_px, camera, _UNDISTORT_ITERATIONS)
     f0 = np.column_stack([xy, np.ones(len(xy))])
     f1 = f0 @ R_C0C1  # rows: (R_C0C1ᵀ f₀)ᵀ
     ok = f1[:, 2] > 1e-3

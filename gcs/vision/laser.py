@@ -59,10 +59,11 @@ def search_window(camera: CameraConfig, laser: LaserConfig, config: LaserFinderC
     dot runs down the column through the focal centre, from ``δy(max_range_m)`` (far) to
     ``δy(min_range_m)`` (near) below the centre, by the calibration inverted:
     ``δy = (atan(h / D) − b) / m``. The band is ``search_half_width_px`` either side (and that
-    margin above and below); 0 searches the whole frame. Frames of another size than the camera's
-    are searched whole.
+    margin above and below); 0 searches the whole frame. Frames of another size than the camera's,
+    and calibrations that cannot be inverted (m ≤ 0), are searched whole.
     """
-    if config.search_half_width_px <= 0 or (width, height) != (camera.width_px, camera.height_px):
+    if (config.search_half_width_px <= 0 or (width, height) != (camera.width_px, camera.height_px)
+            or not laser.m_rad_per_px > 0 or not 0 < config.min_range_m < laser.max_range_m):
         return 0, width, 0, height
     half = config.search_half_width_px
     far, near = (

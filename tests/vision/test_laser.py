@@ -81,6 +81,8 @@ def test_the_search_window_follows_the_laser_column(texture):
     reading = RangeFinder().step(off_column, 0.0)
     assert reading.valid and reading.range_m == pytest.approx(1.0, rel=0.02)
     assert search_window(camera, laser, FINDER, 641, 360) == (0, 641, 0, 360)  # another size: all
+    odd = dataclasses.replace(laser, m_rad_per_px=0.0)  # not invertible: search all
+    assert search_window(camera, odd, FINDER, 640, 360) == (0, 640, 0, 360)
 
 
 def test_range_model_is_eq_1_to_3():

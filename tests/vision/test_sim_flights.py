@@ -120,3 +120,17 @@ def test_laser_ttc_approaching_at_constant_speed_within_15_percent(end_wall):
             assert reading.ttc_s == pytest.approx(render.laser_range_m / speed, rel=0.15), k
             checked += 1
     assert checked > 50
+
+
+@pytest.mark.slow
+def test_flow_expansion_ttc_approaching_the_end_wall(end_wall):
+    """The second TTC cue: divergence of the central flow, without the laser."""
+    speed = 0.8
+    q_WB = euler_zyx_to_quat(0.0, 0.0, HEADING)
+    balancer = FlowBalancer()
+    for k in range(45):
+        range_m = 3.0 - speed * k * DT
+        image = end_wall.render(np.array([CENTRE_X, -18.0 + range_m, HEIGHT]), q_WB, k).image
+        result = balancer.step(image, k * DT, gyro((k - 1) * DT, k * DT, [0.0, 0.0, 0.0]) if k else [])
+        if k >= 20:
+            assert result.ttc_s == pytest.approx(range_m / speed, rel=0.2), k

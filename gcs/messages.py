@@ -242,8 +242,9 @@ class FlowResult:
         flow_left, flow_right: (N, 2) float32 flow vectors [px] of those features (after
             de-rotation when it is on).
         sum_left, sum_right: Σ‖OF‖ per hemifield [px].
-        omega: the paper's balance ``(ΣL − ΣR) / (ΣL + ΣR)`` in [-1, 1]; > 0 means more flow on
-            the left, so the drone should turn right.
+        omega: the balance ``(L − R) / (L + R)`` in [-1, 1] of the configured cue per hemifield
+            (``FlowConfig.balance_cue``: the paper's Σ‖OF‖, or by default the median nearness
+            that Σ‖OF‖ stands for); > 0 means the left side is nearer, so turn right.
         yaw_command: the smoothed, saturated turn command in [-1, 1], FLU sign (> 0 turns left);
             it is ``-omega`` filtered.
         confidence: in [0, 1]; 0 when the view is blank or nothing moves.
@@ -336,4 +337,78 @@ class Snapshot:
     flow: FlowResult
     laser: LaserReading
     dead_reckoning: PoseEstimate | None = None
+    processing_ms: float = 0.0
+
+
+# --------------------------------------------------------------------------------------------
+# The EKF visual-inertial odometry (gcs.slam), one per frame
+
+
+@dataclass(frozen=True, slots=True)
+class EkfSnapshot:
+    """The EKF's estimate and map after one frame (paper §4–§5).
+
+    Covariances are of the error state: position error ``δp`` [m] additive, attitude error ``δθ``
+    [rad] a rotation vector in W with ``q_true = exp(δθ) ⊗ q_WB`` (so for NEES use
+    ``δθ = rotvec(q_true ⊗ q_WB⁻¹)``).
+
+    Attributes:
+        t_s: time of the estimate (the frame's) [s].
+        p_B_in_W_m: (3,) body position in W [m].
+        q_WB: (4,) wxyz body orientation.
+        v_B_in_W_mps: (3,) body velocity in W [m/s].
+        omega_B_rad_s: (3,) bias-corrected body rate in B [rad/s].
+        accel_bias_mps2: (3,) accelerometer bias estimate in B [m/s²].
+        gyro_bias_rad_s: (3,) gyro bias estimate in B [rad/s].
+        pose_covariance: (6, 6) covariance of ``[δp, δθ]``.
+        velocity_covariance: (3, 3) covariance of the velocity [m²/s²].
+        bias_sigma: (6,) standard deviations of ``[b_a (m/s²), b_g (rad/s)]``.
+        feature_ids: (N,) int64 ids of the map features (stable while a feature lives).
+        features_W_m: (N, 3) feature positions in W [m] (inverse-depth features at very low ρ
+            are placed at ``1/ρ_min``: finite, far).
+        feature_confidence: (N,) in [0, 1] (up on a match, down on a miss).
+        feature_sigma_m: (N,) positional uncertainty (square root of the largest eigenvalue of the
+            position covariance) [m], capped at 100 m.
+        feature_inverse_depth: (N,) bool: still in inverse depth (else converted to XYZ).
+        feature_is_target: (N,) bool: a corner of the known target.
+        feature_matched: (N,) bool: matched and used in this frame's update.
+        n_in_view: features predicted in the image this frame.
+        n_matched: features matched (NCC ≥ threshold) and accepted by RANSAC / the gate.
+        n_new: features seeded this frame.
+        n_deleted: features deleted this frame (out of view or low confidence).
+        vision_ok: enough matches updated the state; False means IMU-only propagation.
+        status: ``"ok"``, ``"lost"`` (too few matches), ``"waiting_for_target"``,
+            ``"target_acquired"`` (this frame), ``"bad_frame"`` (unusable image).
+        target_acquired: the known target has fixed the scale.
+        imu_samples: IMU samples integrated since the previous snapshot.
+        imu_dropped: IMU samples dropped so far (non-finite, absurd, out of order).
+        processing_ms: the filter's time for this frame (propagation not included) [ms].
+    """
+
+    t_s: float
+    p_B_in_W_m: np.ndarray
+    q_WB: np.ndarray
+    v_B_in_W_mps: np.ndarray
+    omega_B_rad_s: np.ndarray
+    accel_bias_mps2: np.ndarray
+    gyro_bias_rad_s: np.ndarray
+    pose_covariance: np.ndarray
+    velocity_covariance: np.ndarray
+    bias_sigma: np.ndarray
+    feature_ids: np.ndarray
+    features_W_m: np.ndarray
+    feature_confidence: np.ndarray
+    feature_sigma_m: np.ndarray
+    feature_inverse_depth: np.ndarray
+    feature_is_target: np.ndarray
+    feature_matched: np.ndarray
+    n_in_view: int
+    n_matched: int
+    n_new: int
+    n_deleted: int
+    vision_ok: bool
+    status: str
+    target_acquired: bool
+    imu_samples: int = 0
+    imu_dropped: int = 0
     processing_ms: float = 0.0

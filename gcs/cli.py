@@ -18,10 +18,13 @@ from gcs.errors import GcsError
 HANDLERS = {
     "inspect navdata": "gcs.link.inspect:inspect_navdata",
     "inspect video": "gcs.link.inspect:inspect_video",
+    "serve": "gcs.server.app:main",
     "sim": "gcs.sim.firmware:main",
     "bench link": "gcs.eval.bench_link:main",
     "bench sim": "gcs.eval.bench_sim:main",
     "bench vision": "gcs.eval.bench_vision:main",
+    "bench slam": "gcs.eval.bench_slam:main",
+    "eval": "gcs.eval.run:main",
     "laser calibrate": "gcs.vision.calibrate:main",
 }
 
@@ -57,6 +60,24 @@ def build_parser() -> argparse.ArgumentParser:
     vid.add_argument("file", metavar="FILE")
     _add_json(vid, "one summary object")
 
+    # gcs serve
+    serve = commands.add_parser(
+        "serve",
+        help="run the station: drone link, vision, dashboard and 3D view",
+        description="Connect to the drone (the simulated one by default), run the vision pipeline "
+        "and serve the operator dashboard and the viser 3D view.",
+    )
+    serve.add_argument("--source", default="sim", metavar="SOURCE",
+                       help="sim (default: a simulated AR.Drone 2.0 in a child process) or ardrone://HOST")
+    serve.add_argument("--host", default="127.0.0.1",
+                       help="address to serve the dashboard on (default 127.0.0.1; any other needs a token)")
+    serve.add_argument("--port", type=int, default=8000, help="dashboard and API port (default 8000)")
+    serve.add_argument("--viser-port", type=int, default=8080, help="3D view port (default 8080, loopback)")
+    serve.add_argument("--sim-port-base", type=int, metavar="B",
+                       help="move the simulated drone's ports: navdata B, video B+1, AT B+2, control B+5")
+    serve.add_argument("--token", help="API token (generated and printed when --host is not loopback)")
+    _add_config(serve)
+
     # gcs sim
     sim = commands.add_parser(
         "sim",
@@ -84,11 +105,33 @@ def build_parser() -> argparse.ArgumentParser:
         ("link", "navdata and video decode rates"),
         ("sim", "simulator render + encode time per frame"),
         ("vision", "flow, laser and overlay time per frame against bare OpenCV LK"),
+        ("slam", "EKF time per frame for 10, 25, 50 and 100 features, beside the vision steps"),
     ):
         target = targets.add_parser(name, help=text)
         target.add_argument("--runs", type=int, default=5, help="repetitions (default 5)")
         _add_json(target, "the figures")
         _add_config(target)
+        if name == "slam":
+            target.add_argument("--frames", type=int, default=150, metavar="N",
+                                help="frames of the recorded flight replayed per feature count (default 150)")
+
+    # gcs eval
+    evaluate = commands.add_parser(
+        "eval",
+        help="fly a scenario in lock-step and score the EKF and IMU-only against the truth",
+        description="Run the simulated drone in lock-step through a scenario (take off facing the "
+        "target, hover, follow the free path out and back) and report ATE, RPE, drift and NEES of "
+        "the EKF and of IMU-only dead reckoning.",
+    )
+    evaluate.add_argument("--scenario", help="scenario name (default from config: corridor)")
+    evaluate.add_argument("--seed", type=int, help="random seed (default from config: 0)")
+    evaluate.add_argument("--duration", type=float, default=60.0, metavar="S",
+                          help="simulated seconds from take-off (default 60)")
+    evaluate.add_argument("--plot", metavar="DIR", help="write the paper's Figs 6-11 as PNG files into DIR")
+    evaluate.add_argument("--tum", metavar="FILE", help="write the EKF trajectory to FILE in TUM format, "
+                          "the truth and IMU-only beside it (FILE's stem + .truth / .imu)")
+    _add_json(evaluate, "the metrics")
+    _add_config(evaluate)
 
     # gcs laser calibrate SAMPLES.csv
     laser = commands.add_parser("laser", help="the laser range finder")

@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from gcs.geometry import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_rotation
+from gcs.geometry import euler_zyx_to_quat, quat_from_rotvec, quat_multiply, quat_normalize, quat_to_rotation
+from gcs.messages import ImuSample, PoseEstimate
 
 GRAVITY_MPS2 = 9.80665  # standard gravity
 GRAVITY_W_MPS2 = np.array([0.0, 0.0, -GRAVITY_MPS2])  # gravity in W (z up)
 GRAVITY_W_MPS2.setflags(write=False)
+MAX_GAP_S = 0.1  # a longer silence between IMU samples is a gap, not one integration step
 
 
 def strapdown_step(
@@ -69,3 +71,51 @@ def specific_force_B(q_WB: np.ndarray, a_W: np.ndarray) -> np.ndarray:
         (3,) specific force in B [m/s²].
     """
     return quat_to_rotation(q_WB).T @ (np.asarray(a_W, dtype=float) - GRAVITY_W_MPS2)
+
+
+class DeadReckoning:
+    """IMU-only navigation: every sample integrated with :func:`strapdown_step`, nothing else.
+
+    What the paper's Figs 6–11 call "IMU": with MEMS biases it drifts within seconds, which is
+    the point of comparing it with the EKF. W is fixed where :meth:`start` is called (take-off):
+    origin, zero velocity, the given roll and pitch and zero yaw.
+    """
+
+    def __init__(self) -> None:
+        self._p = np.zeros(3)
+        self._v = np.zeros(3)
+        self._q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._t_s: float | None = None
+
+    @property
+    def started(self) -> bool:
+        return self._t_s is not None
+
+    def start(self, t_s: float, roll_rad: float = 0.0, pitch_rad: float = 0.0) -> None:
+        """Fix W here: the pose is the origin, level but for ``roll``/``pitch`` [rad], at rest."""
+        self._p, self._v = np.zeros(3), np.zeros(3)
+        self._q = euler_zyx_to_quat(roll_rad, pitch_rad, 0.0)
+        self._t_s = t_s
+
+    def feed(self, sample: ImuSample) -> None:
+        """Integrate one sample over the interval since the previous one (ignored before start,
+        out of order, after a gap over ``MAX_GAP_S``, or when not finite)."""
+        if self._t_s is None:
+            return
+        dt = sample.t_s - self._t_s
+        if not 0.0 < dt <= MAX_GAP_S:
+            if dt > MAX_GAP_S:
+                self._t_s = sample.t_s  # a gap: skip it rather than integrate one huge step
+            return
+        if not (np.all(np.isfinite(sample.accel_mps2)) and np.all(np.isfinite(sample.gyro_rad_s))):
+            return
+        self._p, self._v, self._q = strapdown_step(
+            self._p, self._v, self._q, sample.accel_mps2, sample.gyro_rad_s, dt
+        )
+        self._t_s = sample.t_s
+
+    def estimate(self) -> PoseEstimate | None:
+        """The current pose, or ``None`` before :meth:`start`."""
+        if self._t_s is None:
+            return None
+        return PoseEstimate(self._t_s, self._p.copy(), self._q.copy(), self._v.copy())

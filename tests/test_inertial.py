@@ -64,3 +64,23 @@ def test_specific_force_inverts_the_strapdown_acceleration(roll, pitch, yaw, a_W
     a_W = np.array(a_W)
     _, v, _ = strapdown_step(np.zeros(3), np.zeros(3), q, specific_force_B(q, a_W), np.zeros(3), 1.0)
     np.testing.assert_allclose(v, a_W, atol=1e-12)
+
+
+def test_dead_reckoning_follows_a_perfect_imu_and_skips_gaps():
+    from gcs.inertial import DeadReckoning
+    from gcs.messages import ImuSample
+
+    dr = DeadReckoning()
+    assert dr.estimate() is None
+    dr.feed(ImuSample(0.0, np.array([1.0, 0, 9.80665]), np.zeros(3)))  # before start: ignored
+    dr.start(0.0)
+    dt = 0.005
+    for k in range(1, 201):  # 1 s of 1 m/s² forward
+        dr.feed(ImuSample(k * dt, np.array([1.0, 0, 9.80665]), np.zeros(3)))
+    est = dr.estimate()
+    np.testing.assert_allclose(est.p_B_in_W_m, [0.5, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(est.v_B_in_W_mps, [1.0, 0, 0], atol=1e-9)
+    # A 2 s gap and a NaN sample are skipped, not integrated.
+    dr.feed(ImuSample(3.0, np.array([1.0, 0, 9.80665]), np.zeros(3)))
+    dr.feed(ImuSample(3.005, np.array([np.nan, 0, 9.8]), np.zeros(3)))
+    np.testing.assert_allclose(dr.estimate().p_B_in_W_m, est.p_B_in_W_m)

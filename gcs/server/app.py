@@ -1,0 +1,323 @@
+"""The station's HTTP side: REST commands, WebSocket video and telemetry, the dashboard.
+
+OpenAPI at ``/docs``. Errors: 422 names the field that failed validation; 409 says why the drone
+cannot take a command now (link down, landed and asked to move, ...); emergency is always
+accepted. Security (token, cross-origin refusal) is :mod:`gcs.server.security`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, Field
+
+from gcs import config as gcs_config
+from gcs.config import LaserConfig
+from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
+from gcs.server.hub import Client
+from gcs.server.security import StationGuard, is_loopback, new_token
+from gcs.server.station import CommandRefused, Station, StationSettings
+from gcs.vision.overlay import LAYERS, layers_of
+
+log = logging.getLogger(__name__)
+
+WEB_DIR = Path(__file__).resolve().parents[2] / "web"
+MAX_WS_MESSAGE = 4096  # a layer toggle is a few dozen bytes
+
+Stick = Annotated[float, Field(ge=-1.0, le=1.0)]
+
+
+# ------------------------------------------------------------------------------------------------
+# Models
+
+
+class CommandResult(BaseModel):
+    accepted: bool = True
+    command: str
+
+
+class MoveRequest(BaseModel):
+    """Stick fractions in [-1, 1], signs as the FLU angles: roll > 0 right, pitch > 0 forward,
+    gaz > 0 up, yaw > 0 turns left. Without ``duration_s`` the move lasts until the next command
+    or the station's move timeout (1 s), so hold a key by repeating the request."""
+
+    roll: Stick = 0.0
+    pitch: Stick = 0.0
+    gaz: Stick = 0.0
+    yaw: Stick = 0.0
+    duration_s: Annotated[float, Field(gt=0.0, le=10.0)] | None = None
+
+
+class ModeRequest(BaseModel):
+    mode: Literal["manual", "autonomous"]
+
+
+class CameraRequest(BaseModel):
+    camera: Literal["front", "bottom"]
+
+
+class LaserCalibration(BaseModel):
+    """``D = h / tan(m·δy + b)``: h the baseline, m rad per pixel, b the offset."""
+
+    baseline_m: Annotated[float, Field(gt=0.0, le=1.0)]
+    m_rad_per_px: Annotated[float, Field(gt=0.0, le=0.1)]
+    b_rad: Annotated[float, Field(ge=-0.5, le=0.5)]
+    max_range_m: Annotated[float, Field(gt=0.0, le=100.0)]
+
+
+class ChannelModel(BaseModel):
+    age_s: float | None
+    packets: int
+    bytes: int
+    drops: int
+
+
+class LinkModel(BaseModel):
+    connected: bool
+    navdata: ChannelModel
+    video: ChannelModel
+    commands: ChannelModel
+    checksum_failures: int
+    reconnects: int
+
+
+class StatusModel(BaseModel):
+    source: str
+    simulated: bool
+    mode: Literal["manual", "autonomous"]
+    flight_state: str
+    battery_percent: float | None
+    camera: str
+    fps: float
+    latency_ms: float | None
+    uptime_s: float
+    link: LinkModel
+    counters: dict[str, float | int | None]
+    viewers: dict[str, int]
+    viser_port: int
+
+
+# ------------------------------------------------------------------------------------------------
+# Routes
+
+
+def _station(request: Request) -> Station:
+    return request.app.state.station
+
+
+StationDep = Annotated[Station, Depends(_station)]
+
+
+def _send(station: Station, command, name: str, duration_s: float | None = None) -> CommandResult:
+    try:
+        station.command(command, duration_s)
+    except CommandRefused as exc:
+        raise HTTPException(status_code=409, detail=str(exc)) from exc
+    return CommandResult(command=name)
+
+
+status_router = APIRouter(prefix="/api", tags=["status"])
+commands_router = APIRouter(prefix="/api/commands", tags=["commands"])
+settings_router = APIRouter(prefix="/api", tags=["settings"])
+stream_router = APIRouter(tags=["streams"])
+
+
+@status_router.get("/status", response_model=StatusModel)
+def get_status(station: StationDep) -> dict:
+    """Link health per channel, flight state, battery, mode, fps, latency, counters."""
+    return station.status()
+
+
+_SIMPLE = {"takeoff": TakeOff, "land": Land, "emergency": Emergency, "hover": Hover, "flat_trim": FlatTrim}
+
+
+def _simple_command(name: str):
+    def endpoint(station: StationDep) -> CommandResult:
+        return _send(station, _SIMPLE[name](), name)
+
+    endpoint.__name__ = f"command_{name}"
+    endpoint.__doc__ = {
+        "takeoff": "Take off and hover (clears an emergency first).",
+        "land": "Land now; sent ahead of anything queued.",
+        "emergency": "Cut the motors. Always accepted, link up or not.",
+        "hover": "Stop and hold position.",
+        "flat_trim": "Re-level the attitude reference; on the ground only.",
+    }[name]
+    return endpoint
+
+
+for _name in _SIMPLE:
+    commands_router.post(f"/{_name}", response_model=CommandResult,
+                         responses={409: {"description": "the drone cannot take it now"}})(_simple_command(_name))
+
+
+@commands_router.post("/move", response_model=CommandResult, responses={409: {"description": "not flying"}})
+def command_move(body: MoveRequest, station: StationDep) -> CommandResult:
+    """Fly with stick fractions (see the model); switches autonomous mode to manual."""
+    return _send(station, Move(body.roll, body.pitch, body.gaz, body.yaw), "move", body.duration_s)
+
+
+@settings_router.post("/mode", responses={409: {"description": "mode not available"}})
+def set_mode(body: ModeRequest, station: StationDep) -> dict:
+    """Manual (the operator flies) or autonomous (the autopilot flies, the operator may override)."""
+    try:
+        station.set_mode(body.mode)
+    except CommandRefused as exc:
+        raise HTTPException(status_code=409, detail=str(exc)) from exc
+    return {"mode": station.mode}
+
+
+@settings_router.post("/camera", response_model=CommandResult, responses={409: {"description": "link down"}})
+def set_camera(body: CameraRequest, station: StationDep) -> CommandResult:
+    """Stream the front or the bottom camera."""
+    try:
+        station.select_camera(body.camera)
+    except CommandRefused as exc:
+        raise HTTPException(status_code=409, detail=str(exc)) from exc
+    return CommandResult(command=f"camera {body.camera}")
+
+
+@settings_router.get("/config/laser", response_model=LaserCalibration)
+def get_laser(station: StationDep) -> dict:
+    """The laser range finder's calibration in use."""
+    return dataclasses.asdict(station.pipeline.laser)
+
+
+@settings_router.put("/config/laser", response_model=LaserCalibration)
+def put_laser(body: LaserCalibration, station: StationDep) -> dict:
+    """Use a new calibration from the next frame on (not written to the config file)."""
+    station.set_laser(LaserConfig(**body.model_dump()))
+    return dataclasses.asdict(station.pipeline.laser)
+
+
+def _parse_layers(text: str) -> frozenset[str]:
+    """Layer names from a WebSocket message ``{"layers": [...]}``; ValueError when malformed."""
+    message = json.loads(text)
+    layers = message.get("layers") if isinstance(message, dict) else None
+    if not isinstance(layers, list) or not all(isinstance(name, str) for name in layers):
+        raise ValueError('expected {"layers": [names]}')
+    unknown = set(layers) - set(LAYERS)
+    if unknown:
+        raise ValueError(f"unknown layers {sorted(unknown)}; known: {list(LAYERS)}")
+    return frozenset(layers)
+
+
+async def _serve_client(ws: WebSocket, clients: set[Client], client: Client, send, on_message=None) -> None:
+    """Run one client: a sender draining its latest-wins slot, a reader for its messages."""
+    await ws.accept()
+    clients.add(client)
+
+    async def sender() -> None:
+        while True:
+            await send(await client.get())
+
+    async def reader() -> None:
+        while True:
+            text = await ws.receive_text()
+            if len(text) > MAX_WS_MESSAGE:
+                await ws.send_text(json.dumps({"error": f"message over {MAX_WS_MESSAGE} bytes"}))
+            elif on_message is not None:
+                await on_message(text)
+
+    tasks = [asyncio.create_task(sender()), asyncio.create_task(reader())]
+    try:
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        clients.discard(client)
+        for task in tasks:
+            task.cancel()
+        results = await asyncio.gather(*tasks, return_exceptions=True)
+        for result in results:
+            if isinstance(result, Exception) and not isinstance(result, (WebSocketDisconnect, RuntimeError)):
+                log.debug("WebSocket client %d ended: %r", client.id, result)
+
+
+@stream_router.websocket("/ws/video")
+async def ws_video(ws: WebSocket) -> None:
+    """JPEG frames with the vision overlays (binary messages), latest wins.
+
+    Send ``{"layers": ["corners", "flow", ...]}`` (text) to choose this viewer's layers.
+    """
+    station: Station = ws.app.state.station
+    hub = station.hub
+    client = Client(layers_of(station.config.overlay))
+
+    async def send(item) -> None:
+        data, received_s = item
+        await ws.send_bytes(data)
+        hub.record_sent(received_s)
+
+    async def on_message(text: str) -> None:
+        try:
+            client.layers = _parse_layers(text)
+        except (ValueError, json.JSONDecodeError) as exc:
+            await ws.send_text(json.dumps({"error": str(exc)}))
+        else:
+            await ws.send_text(json.dumps({"layers": sorted(client.layers)}))
+
+    await _serve_client(ws, hub.video_clients, client, send, on_message)
+
+
+@stream_router.websocket("/ws/telemetry")
+async def ws_telemetry(ws: WebSocket) -> None:
+    """JSON telemetry at 25 Hz: state, IMU, attitude, altitude, flow, range, TTC, poses, counters."""
+    hub = ws.app.state.station.hub
+    await _serve_client(ws, hub.telemetry_clients, Client(), ws.send_text)
+
+
+# ------------------------------------------------------------------------------------------------
+# The app
+
+
+def create_app(station: Station, *, token: str | None, loopback_only: bool) -> FastAPI:
+    """The ASGI app around a station (started and stopped by the app's lifespan)."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await station.start()
+        try:
+            yield
+        finally:
+            await station.stop()
+
+    app = FastAPI(title="gcs", summary="Ground control station for one-camera indoor drones",
+                  version="0.1.0", lifespan=lifespan)
+    app.state.station = station
+    for router in (status_router, commands_router, settings_router, stream_router):
+        app.include_router(router)
+    if WEB_DIR.is_dir():
+        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="dashboard")
+    else:
+        log.warning("dashboard files not found in %s: serving the API only", WEB_DIR)
+    app.add_middleware(StationGuard, token=token, loopback_only=loopback_only)
+    return app
+
+
+def main(args) -> int:
+    """``gcs serve``."""
+    import uvicorn
+
+    config = gcs_config.load(args.config)
+    loopback = is_loopback(args.host)
+    token = args.token
+    if token is None and not loopback:
+        token = new_token()
+        print(f"gcs: bound to {args.host}: every /api and /ws request needs the token {token}\n"
+              f"     open http://{args.host}:{args.port}/?token={token}", file=sys.stderr, flush=True)
+    # viser has no authentication of its own: the 3D view stays on loopback whatever --host says.
+    settings = StationSettings(source=args.source, viser_port=args.viser_port, sim_port_base=args.sim_port_base)
+    station = Station(config, settings)
+    app = create_app(station, token=token, loopback_only=loopback)
+    print(f"gcs: dashboard on http://{args.host}:{args.port}/  3D view on http://127.0.0.1:{args.viser_port}/",
+          file=sys.stderr, flush=True)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning" if args.verbose == 0 else "info")
+    return 0

@@ -26,3 +26,7 @@ class SimError(GcsError):
 
 class VisionError(GcsError):
     """A vision step was given input it cannot work on."""
+
+
+class EvalError(GcsError):
+    """An evaluation was given input it cannot compare (bad trajectory file, empty run)."""

@@ -1,0 +1,381 @@
+"""``gcs eval``: fly a scenario in lock-step and measure the estimators against the truth.
+
+The run (paper §6.2, with the whole drone simulated): :class:`gcs.sim.firmware.Lockstep` drives the
+simulated AR.Drone through the real codecs; the drone takes off facing the known target, hovers
+``PilotConfig.hover_s`` (the EKF initialises from the target), turns clockwise towards the free
+path and follows the scenario's ``World.path_W`` out and back, again and again, until ``duration``
+seconds of simulated time have passed. Every IMU sample goes to IMU-only dead reckoning
+(:class:`gcs.inertial.DeadReckoning`, started at take-off: W is fixed there) and to the EKF when
+there is one; at every camera frame the truth and both estimates are recorded.
+
+The pilot (:class:`PathPilot`) flies on the simulator's *truth*: it is the evaluation harness, not
+an estimator, and flying the same path whatever the estimators do keeps runs comparable. It is a
+pure-pursuit controller: aim at the point ``look_ahead_m`` further along the path, yaw towards it,
+fly forward at ``cruise_mps`` when facing it (slower the larger the heading error, turning on the
+spot at the ends of the path) and damp sideways drift with roll.
+
+The metrics (:mod:`gcs.eval.metrics`) are unaligned, since W is fixed at take-off; the report
+adds the SE(3)-aligned ATE for the shape alone. Distance travelled is the truth's path length from
+take-off to the end of the run; drift is the final error over it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gcs import config as gcs_config
+from gcs.config import Config
+from gcs.errors import EvalError
+from gcs.eval import metrics
+from gcs.geometry import quat_to_euler_zyx, quat_to_rotation
+from gcs.inertial import GRAVITY_MPS2, DeadReckoning
+from gcs.messages import FlightState, Hover, Move, SimTruth, TakeOff
+from gcs.sim.firmware import Lockstep, SimDrone
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PilotConfig:
+    """The evaluation flight: how long to hover at the target, and how to follow the path."""
+
+    hover_s: float = 2.0  # hover facing the target after take-off before leaving [s]
+    cruise_mps: float = 0.7  # forward speed along the path
+    look_ahead_m: float = 1.0  # pure pursuit: aim this far along the path
+    end_tolerance_m: float = 0.4  # this close to an end of the path: turn round
+    yaw_gain: float = 1.0  # yaw stick per rad of heading error
+    yaw_stick_max: float = 0.5
+    full_speed_heading_rad: float = 0.1  # heading error below this: cruise speed
+    stop_heading_rad: float = 0.6  # heading error above this: turn on the spot
+    speed_gain: float = 0.6  # pitch stick per m/s of forward speed error
+    lateral_gain: float = 0.6  # roll stick per m/s of sideways speed
+    stick_max: float = 0.4
+    rpe_delta_s: float = 1.0  # the RPE's time delta [s]
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class PathPilot:
+    """Pure pursuit along a polyline, out and back, on the simulator's truth (module doc).
+
+    Args:
+        path_W: (K, 3) path centre line in W [m]; only x and y are used (altitude is held).
+        pilot: gains and speeds.
+        limits: the drone's stick scales (tilt for the speed feed-forward).
+        drag_per_s: the airframe's linear drag: steady speed ``v`` needs a tilt ``atan(v·drag/g)``.
+    """
+
+    def __init__(self, path_W: np.ndarray, pilot: PilotConfig, euler_angle_max_rad: float, drag_per_s: float) -> None:
+        xy = np.asarray(path_W, dtype=float)[:, :2]
+        if len(xy) < 2:
+            raise EvalError(f"the path needs at least two points, got {len(xy)}")
+        self._xy = xy
+        self._s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        self._pilot = pilot
+        self._tilt_max = euler_angle_max_rad
+        self._drag = drag_per_s
+        self.direction = +1  # +1 out along the path, −1 back
+        self.legs = 0  # turn-rounds so far
+
+    @property
+    def length_m(self) -> float:
+        return float(self._s[-1])
+
+    def _point(self, s: float) -> np.ndarray:
+        s = float(np.clip(s, 0.0, self._s[-1]))
+        return np.array([np.interp(s, self._s, self._xy[:, 0]), np.interp(s, self._s, self._xy[:, 1])])
+
+    def _progress(self, p_xy: np.ndarray) -> float:
+        """Arc length of the path point nearest ``p_xy``."""
+        a, b = self._xy[:-1], self._xy[1:]
+        ab = b - a
+        u = np.clip(np.einsum("ij,ij->i", p_xy - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+        d = np.linalg.norm(a + u[:, None] * ab - p_xy, axis=1)
+        k = int(np.argmin(d))
+        return float(self._s[k] + u[k] * (self._s[k + 1] - self._s[k]))
+
+    def command(self, truth: SimTruth) -> Move:
+        """The stick command for the drone at ``truth``."""
+        pilot = self._pilot
+        p_xy = truth.p_B_in_W_m[:2]
+        s = self._progress(p_xy)
+        if self.direction > 0 and s >= self.length_m - pilot.end_tolerance_m:
+            self.direction, self.legs = -1, self.legs + 1
+        elif self.direction < 0 and s <= pilot.end_tolerance_m:
+            self.direction, self.legs = +1, self.legs + 1
+        goal = self._point(s + self.direction * pilot.look_ahead_m)
+        yaw = float(quat_to_euler_zyx(truth.q_WB)[2])
+        to_goal = goal - p_xy
+        error = _wrap(math.atan2(to_goal[1], to_goal[0]) - yaw) if np.linalg.norm(to_goal) > 1e-6 else 0.0
+        full, stop = pilot.full_speed_heading_rad, pilot.stop_heading_rad
+        speed_fraction = float(np.clip((stop - abs(error)) / (stop - full), 0.0, 1.0))
+        end_s = self.length_m if self.direction > 0 else 0.0
+        speed_fraction *= float(np.clip(abs(end_s - s) / pilot.look_ahead_m, 0.3, 1.0))
+        v_target = pilot.cruise_mps * speed_fraction
+        v_B = quat_to_rotation(truth.q_WB).T @ truth.v_B_in_W_mps
+        feed_forward = math.atan(v_target * self._drag / GRAVITY_MPS2) / self._tilt_max
+        pitch = feed_forward + pilot.speed_gain * (v_target - v_B[0])
+        roll = pilot.lateral_gain * v_B[1]  # moving left (v_y > 0): tilt right (roll > 0)
+        yaw_stick = pilot.yaw_gain * error
+        clip = pilot.stick_max
+        return Move(
+            roll=float(np.clip(roll, -clip, clip)),
+            pitch=float(np.clip(pitch, -clip, clip)),
+            gaz=0.0,
+            yaw=float(np.clip(yaw_stick, -pilot.yaw_stick_max, pilot.yaw_stick_max)),
+        )
+
+
+@dataclass(frozen=True)
+class Track:
+    """One trajectory sampled at the run's frame times; rows are NaN where there is no estimate.
+
+    Attributes:
+        p_B_in_W_m: (N, 3) positions [m].
+        q_WB: (N, 4) wxyz orientations.
+        position_cov_m2: (N, 3, 3) the estimator's position covariance, or ``None``.
+        attitude_cov_rad2: (N, 3, 3) covariance of the attitude error (small rotation in B), or
+            ``None``.
+    """
+
+    p_B_in_W_m: np.ndarray
+    q_WB: np.ndarray
+    position_cov_m2: np.ndarray | None = None
+    attitude_cov_rad2: np.ndarray | None = None
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(N,) bool: the rows with an estimate."""
+        return np.all(np.isfinite(self.p_B_in_W_m), axis=1) & np.all(np.isfinite(self.q_WB), axis=1)
+
+
+@dataclass(frozen=True)
+class EvalRun:
+    """What an evaluation flight recorded, one row per camera frame.
+
+    Attributes:
+        scenario, seed: the world flown.
+        duration_s: simulated time flown [s].
+        t_s: (N,) frame times on the simulator clock [s].
+        truth: the simulator's truth.
+        imu: IMU-only dead reckoning.
+        ekf: the EKF, or ``None`` when the run had none.
+        collided: the drone touched a surface (the pilot failed; the numbers are still valid).
+        wall_s: CPU wall-clock time of the run [s].
+        legs: how many times the pilot turned round at an end of the path.
+    """
+
+    scenario: str
+    seed: int
+    duration_s: float
+    t_s: np.ndarray
+    truth: Track
+    imu: Track
+    ekf: Track | None
+    collided: bool
+    wall_s: float
+    legs: int = 0
+
+
+def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: PilotConfig | None = None) -> EvalRun:
+    """Fly one evaluation run in lock-step (module doc).
+
+    Args:
+        config: every option (camera, IMU noise, dynamics, ...).
+        scenario: one of :data:`gcs.sim.world.SCENARIOS`.
+        seed: the world's, renderer's and IMU's seed.
+        duration_s: simulated time from the take-off command [s], > 0.
+        pilot: the flight; defaults when ``None``.
+
+    Raises:
+        EvalError: a non-positive duration, or a run without a single frame.
+        SimError: an unknown scenario.
+    """
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise EvalError(f"duration must be a positive number of seconds, got {duration_s!r}")
+    pilot = pilot or PilotConfig()
+    started = time.perf_counter()
+    drone = SimDrone(config, scenario, seed)
+    lockstep = Lockstep(drone, video=True)
+    navigator = PathPilot(drone.world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s)
+    dead_reckoning = DeadReckoning()
+    lockstep.send(TakeOff())
+    hover_since: float | None = None
+    times, truth_p, truth_q, imu_p, imu_q = [], [], [], [], []
+    collided = False
+    for step in lockstep.run(duration_s):
+        if step.imu is not None:
+            if dead_reckoning.started:
+                dead_reckoning.feed(step.imu)
+            elif step.state is not None:
+                dead_reckoning.start(step.imu.t_s, step.state.roll_rad, step.state.pitch_rad)
+        state = step.state
+        if step.frame is None or state is None or state.truth is None:
+            continue
+        truth = state.truth
+        collided = collided or truth.collided
+        times.append(step.t_s)
+        truth_p.append(truth.p_B_in_W_m)
+        truth_q.append(truth.q_WB)
+        estimate = dead_reckoning.estimate()
+        imu_p.append(estimate.p_B_in_W_m if estimate else np.full(3, np.nan))
+        imu_q.append(estimate.q_WB if estimate else np.full(4, np.nan))
+        if hover_since is None and state.flight_state == FlightState.HOVERING:
+            hover_since = step.t_s
+        if hover_since is not None and step.t_s - hover_since >= pilot.hover_s and not collided:
+            lockstep.send(navigator.command(truth))
+        elif collided:
+            lockstep.send(Hover())
+    if not times:
+        raise EvalError(f"{duration_s} s gave no camera frame with truth to evaluate")
+    return EvalRun(
+        scenario=drone.scenario,
+        seed=drone.seed,
+        duration_s=float(duration_s),
+        t_s=np.array(times),
+        truth=Track(np.array(truth_p), np.array(truth_q)),
+        imu=Track(np.array(imu_p), np.array(imu_q)),
+        ekf=None,
+        collided=collided,
+        wall_s=time.perf_counter() - started,
+        legs=navigator.legs,
+    )
+
+
+def score(run: EvalRun, track: Track, rpe_delta_s: float = 1.0) -> dict[str, float | int | list | None]:
+    """The metrics of one estimator's track against the run's truth, over its valid rows.
+
+    Returns:
+        ``ate_rmse_m`` (unaligned), ``ate_rmse_se3_m`` (after the SE(3) Umeyama alignment),
+        ``rpe_m`` and ``rpe_deg`` (RMSE over ``rpe_delta_s``), ``drift_percent`` (final error over
+        the whole run's distance), ``final_error_m``, ``nees_mean`` (position NEES, ``None``
+        without a covariance), ``nees_dim``, ``nees_bounds95`` and ``samples``.
+    """
+    valid = track.valid
+    if not np.any(valid):
+        raise EvalError("the estimator produced no pose to evaluate")
+    t = run.t_s[valid]
+    p, q = track.p_B_in_W_m[valid], track.q_WB[valid]
+    p_ref, q_ref = run.truth.p_B_in_W_m[valid], run.truth.q_WB[valid]
+    R, t_align, _ = metrics.align_umeyama(p, p_ref) if len(p) >= 3 else (np.eye(3), np.zeros(3), 1.0)
+    rpe = metrics.relative_pose_error(t, p, q, p_ref, q_ref, delta_s=rpe_delta_s)
+    distance = metrics.path_length_m(run.truth.p_B_in_W_m)
+    nees_mean = nees_bounds = None
+    if track.position_cov_m2 is not None:
+        values = metrics.nees(metrics.position_errors_m(p, p_ref), track.position_cov_m2[valid])
+        finite = values[np.isfinite(values)]
+        if len(finite):
+            nees_mean = float(finite.mean())
+            nees_bounds = [round(b, 4) for b in metrics.nees_bounds(len(finite), 3)]
+    return {
+        "ate_rmse_m": _round(metrics.ate_rmse_m(p, p_ref)),
+        "ate_rmse_se3_m": _round(metrics.ate_rmse_m(metrics.apply_alignment(p, R, t_align), p_ref)),
+        "rpe_m": _round(rpe.translation_rmse_m),
+        "rpe_deg": _round(rpe.rotation_rmse_deg),
+        "drift_percent": _round(metrics.final_drift_percent(p, p_ref, distance)),
+        "final_error_m": _round(float(np.linalg.norm(p[-1] - p_ref[-1]))),
+        "nees_mean": None if nees_mean is None else _round(nees_mean),
+        "nees_dim": 3,
+        "nees_bounds95": nees_bounds,
+        "samples": int(valid.sum()),
+    }
+
+
+def _round(x: float) -> float | None:
+    return round(float(x), 6) if math.isfinite(x) else None
+
+
+def report(run: EvalRun, rpe_delta_s: float = 1.0) -> dict:
+    """The JSON of ``gcs eval``: the run, ``distance_m``, and the metrics under ``imu`` and ``ekf``."""
+    return {
+        "scenario": run.scenario,
+        "seed": run.seed,
+        "duration_s": run.duration_s,
+        "frames": int(len(run.t_s)),
+        "distance_m": round(metrics.path_length_m(run.truth.p_B_in_W_m), 4),
+        "collided": run.collided,
+        "legs": run.legs,
+        "rpe_delta_s": rpe_delta_s,
+        "alignment": "none (W fixed at take-off); ate_rmse_se3_m after SE(3) Umeyama",
+        "wall_s": round(run.wall_s, 3),
+        "imu": score(run, run.imu, rpe_delta_s),
+        "ekf": None if run.ekf is None else score(run, run.ekf, rpe_delta_s),
+    }
+
+
+def tum_paths(path: str | Path) -> dict[str, Path]:
+    """Where ``--tum FILE`` writes: the EKF at FILE, the truth and IMU-only beside it.
+
+    ``traj.tum`` gives ``traj.tum`` (EKF), ``traj.truth.tum`` and ``traj.imu.tum``; a name
+    without a suffix gets ``.truth`` and ``.imu`` appended.
+    """
+    file = Path(path)
+    suffix = file.suffix
+    stem = file.with_suffix("") if suffix else file
+    return {
+        "ekf": file,
+        "truth": stem.with_name(stem.name + ".truth" + suffix),
+        "imu": stem.with_name(stem.name + ".imu" + suffix),
+    }
+
+
+def write_tum_files(run: EvalRun, path: str | Path) -> dict[str, Path]:
+    """Write the run's trajectories (valid rows) as TUM files (:func:`tum_paths`); returns them."""
+    from gcs.eval.tum import write_tum
+
+    written = {}
+    tracks = {"truth": run.truth, "imu": run.imu, "ekf": run.ekf}
+    for name, target in tum_paths(path).items():
+        track = tracks[name]
+        if track is None:
+            continue
+        valid = track.valid
+        written[name] = write_tum(
+            target, run.t_s[valid], track.p_B_in_W_m[valid], track.q_WB[valid],
+            comment=f"gcs eval {name}: {run.scenario} seed {run.seed}; t x y z qx qy qz qw (W fixed at take-off)",
+        )
+    return written
+
+
+def main(args: argparse.Namespace) -> int:
+    """``gcs eval``: fly, score, and print (one JSON object with ``--json``)."""
+    config = gcs_config.load(getattr(args, "config", None))
+    scenario = args.scenario or config.sim.scenario
+    seed = config.sim.seed if args.seed is None else args.seed
+    pilot = PilotConfig()
+    run = fly(config, scenario, seed, args.duration, pilot)
+    result = report(run, pilot.rpe_delta_s)
+    if args.plot:
+        from gcs.eval.plots import write_figures
+
+        result["plots"] = [str(p) for p in write_figures(run, args.plot)]
+    if args.tum:
+        result["tum"] = {name: str(p) for name, p in write_tum_files(run, args.tum).items()}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{scenario} seed {seed}: {result['duration_s']:.0f} s, {result['frames']} frames, "
+              f"{result['distance_m']:.2f} m travelled")
+        for name in ("ekf", "imu"):
+            m = result[name]
+            if m is None:
+                print(f"  {name}: not run")
+                continue
+            nees = "n/a" if m["nees_mean"] is None else f"{m['nees_mean']:.2f}"
+            print(f"  {name}: ATE {m['ate_rmse_m']:.3f} m, RPE({pilot.rpe_delta_s:.0f} s) {m['rpe_m']:.3f} m, "
+                  f"drift {m['drift_percent']:.2f} %, NEES {nees}")
+    return 0
+
+
+__all__ = ["EvalRun", "PathPilot", "PilotConfig", "Track", "fly", "main", "report", "score", "tum_paths",
+           "write_tum_files"]

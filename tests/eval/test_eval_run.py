@@ -1,0 +1,70 @@
+"""``gcs eval`` end to end on short lock-step runs: sane figures, written plots, the pilot flies."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gcs.config import Config
+from gcs.errors import EvalError, SimError
+from gcs.eval.plots import ATTITUDE_FIGURES, POSITION_FIGURES
+from gcs.eval.run import PilotConfig, fly, report
+from gcs.geometry import quat_to_euler_zyx
+
+from .conftest import EVAL_SECONDS
+
+KEYS = ("ate_rmse_m", "rpe_m", "drift_percent", "nees_mean")
+
+
+def test_json_has_the_issue_keys_and_sane_values(eval_cli_run):
+    result, _, _ = eval_cli_run
+    assert result["scenario"] == "corridor" and result["seed"] == 1
+    assert result["duration_s"] == EVAL_SECONDS
+    assert result["frames"] == pytest.approx(30 * EVAL_SECONDS, abs=2)
+    # take-off to 1 m and a hover: about a metre travelled, all of it up
+    assert 0.8 < result["distance_m"] < 1.5
+    assert not result["collided"]
+    imu = result["imu"]
+    for key in KEYS:
+        assert key in imu
+    assert imu["samples"] == result["frames"]
+    assert imu["ate_rmse_m"] > 0 and imu["rpe_m"] > 0 and imu["drift_percent"] > 0
+    # IMU-only integrates a biased accelerometer: wrong by decimetres within seconds, not kilometres
+    assert 0.05 < imu["final_error_m"] < 10.0
+    assert imu["ate_rmse_se3_m"] <= imu["ate_rmse_m"] + 1e-9
+    if result["ekf"] is not None:
+        for key in KEYS:
+            assert key in result["ekf"]
+
+
+def test_plots_are_written(eval_cli_run):
+    result, _, plots = eval_cli_run
+    names = [name for name, _, _ in POSITION_FIGURES + ATTITUDE_FIGURES]
+    assert sorted(p.rsplit("/", 1)[-1] for p in result["plots"]) == sorted(names)
+    for name in names:
+        data = (plots / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n"
+        assert len(data) > 10_000, name  # axes, three curves and a legend, not an empty canvas
+
+
+@pytest.mark.slow
+def test_the_pilot_follows_the_free_path_out_of_the_start():
+    run = fly(Config(), "l_turn", 0, 6.0, PilotConfig(hover_s=0.0))
+    p = run.truth.p_B_in_W_m
+    assert not run.collided
+    assert p[-1, 1] < -0.6  # it turned right (clockwise) and went down the corridor towards −y
+    assert abs(p[-1, 2] - 1.0) < 0.1  # at the take-off altitude
+    yaw = math.degrees(quat_to_euler_zyx(run.truth.q_WB[-1])[2])
+    assert -120 < yaw < -45  # facing down the corridor
+    result = report(run)
+    assert result["distance_m"] > 1.8
+    assert np.all(run.imu.valid)
+
+
+def test_bad_arguments_are_specific():
+    with pytest.raises(EvalError, match="positive"):
+        fly(Config(), "corridor", 0, 0.0)
+    with pytest.raises(SimError, match="unknown scenario"):
+        fly(Config(), "moon", 0, 1.0)

@@ -18,8 +18,9 @@ What the firmware does, as the real one does:
 - AT commands: sequence numbers below the last accepted one are ignored, 1 restarts the count,
   as does 2 s of silence; malformed or unknown commands and absurd PCMD values are ignored and
   counted.
-- watchdog: 50 ms without a command sets the com-watchdog bit; ``watchdog_s`` without one is a
-  lost link: bit 13, the drone hovers, navdata stops until a client wakes it again.
+- watchdog: 50 ms without a command sets the com-watchdog bit; ``watchdog_s`` without a command
+  (or wake-up) is a lost link: the drone hovers, navdata stops and the AT count restarts. A
+  wake-up restarts navdata, with bit 13 (com lost) set until the next command.
 - REF bit 9 takes off / lands; bit 8 toggles emergency on its rising edge (clients repeat REF, the
   drone must not flip on every copy); emergency cuts the motors.
 - video: each TCP client starts on an IDR, PaVE with 64-byte headers, H.264 640×368 coded with a
@@ -160,8 +161,10 @@ class SimDrone:
         self._ack = False
         self._configs: dict[str, str] = {"general:navdata_demo": "TRUE", "video:video_channel": "0"}
         self._last_seq = 0
-        self._last_command_t: float | None = None
-        self._com_lost = True  # no client yet
+        self._last_command_t: float | None = None  # last accepted command
+        self._link_t: float | None = None  # last accepted command or wake-up: the watchdog's start
+        self._navdata_on = False  # a client woke navdata and the link has not been lost since
+        self._com_lost = False  # state bit 13: the link was lost, no command since
         self._emergency_bit = False
         self._laser_range_m = math.nan
 
@@ -182,7 +185,7 @@ class SimDrone:
             self.counters.out_of_order += 1
             return
         self._last_seq = numbered.seq
-        self._last_command_t = self.t_s
+        self._last_command_t = self._link_t = self.t_s
         self._com_lost = False
         self.counters.commands += 1
         match numbered.command:
@@ -244,9 +247,9 @@ class SimDrone:
 
     def wake(self) -> None:
         """A client's wake-up datagram on the navdata port: navdata (re)starts."""
-        if self._com_lost:
-            self._last_command_t = self.t_s
-            self._com_lost = False
+        if not self._navdata_on:
+            self._navdata_on = True
+            self._link_t = self.t_s  # the client gets ``watchdog_s`` to send its first command
 
     # ---------------------------------------------------------------------------------------
     # Time
@@ -257,13 +260,15 @@ class SimDrone:
         self.ticks += 1
         self.t_s = self.ticks * TICK_S
         self.last_imu = self.imu.measure(self.t_s, f_B, omega_B, TICK_S)
-        silence = math.inf if self._last_command_t is None else self.t_s - self._last_command_t
-        if not self._com_lost and silence > self.config.sim.watchdog_s:
-            log.info("no AT command for %.1f s: link lost, hovering", silence)
+        if self._link_t is not None and self.t_s - self._link_t > self.config.sim.watchdog_s:
+            log.info("no AT command for %.1f s: link lost, hovering", self.t_s - self._link_t)
+            self._link_t = None
+            self._navdata_on = False
             self._com_lost = True
             self.dynamics.hover()
-        if self._com_lost:
+        if not self._navdata_on:
             return None
+        silence = math.inf if self._last_command_t is None else self.t_s - self._last_command_t
         if self._mode == "demo" and self.ticks % DEMO_EVERY_TICKS:
             return None
         self.counters.navdata_sent += 1
@@ -317,6 +322,8 @@ class SimDrone:
                 flags |= DroneFlags.USER_EMERGENCY
         if silence_s > COM_WATCHDOG_S:
             flags |= DroneFlags.COM_WATCHDOG
+        if self._com_lost:
+            flags |= DroneFlags.COM_LOST
         return int(flags)
 
     def _navdata(self, silence_s: float) -> Navdata:
@@ -602,6 +609,7 @@ class Lockstep:
         self._encoder = VideoEncoder(drone.config)
         self._splitter, self._decoder = PaveSplitter(), H264Decoder()
         self._time = Unwrapper(2048.0)
+        drone.wake()
         self.send_at(at.Config("general:navdata_demo", "FALSE"), at.Config(SIM_TRUTH_CONFIG_KEY, "TRUE"),
                      at.Ctrl(at.CTRL_ACK))
 

@@ -15,9 +15,11 @@ What the firmware does, as the real one does:
   client sends ``AT*CONFIG=n,"gcs:sim_truth","TRUE"``: strict clients (pyardrone) stop on an
   unknown tag, so nobody gets it unasked. Like every CONFIG it applies to the drone, not to one
   client.
-- AT commands: sequence numbers below the last accepted one are ignored, 1 restarts the count,
-  as does 2 s of silence; malformed or unknown commands and absurd PCMD values are ignored and
-  counted.
+- AT commands: sequence numbers up to the last accepted one are ignored, 1 restarts the count,
+  as does 2 s of silence; malformed or unknown commands and CONFIG values a key cannot take
+  (``control:altitude_max`` outside 500–100000 mm, a boolean that is not TRUE/FALSE) are
+  ignored and counted; an absurd PCMD (NaN, infinite, outside [−1, 1]) is not obeyed: the drone
+  hovers, and it is counted.
 - watchdog: 50 ms without a command sets the com-watchdog bit; ``watchdog_s`` without a command
   (or wake-up) is a lost link: the drone hovers, navdata stops and the AT count restarts. A
   wake-up restarts navdata, with bit 13 (com lost) set until the next command.
@@ -80,6 +82,8 @@ DEMO_EVERY_TICKS = 13  # demo navdata at ~15 Hz
 COM_WATCHDOG_S = 0.05
 GOP = 15
 FIRMWARE_VERSION = "2.4.8"
+ALTITUDE_MAX_MM = (500, 100_000)  # control:altitude_max values the firmware takes [mm]
+_BOOLEAN_KEYS = frozenset({"general:navdata_demo", SIM_TRUTH_CONFIG_KEY})
 # The bottom camera looks down: the front camera's pose pitched 90° nose down.
 Q_FRONT_TO_BOTTOM = euler_zyx_to_quat(0.0, math.pi / 2, 0.0)
 
@@ -103,13 +107,26 @@ _ALWAYS_ON = (
 )
 
 
+def _config_value_ok(key: str, value: str) -> bool:
+    """Whether a CONFIG value is one the key can take (an unknown key takes anything)."""
+    if key in _BOOLEAN_KEYS:
+        return value.strip().upper() in ("TRUE", "FALSE")
+    if key == "control:altitude_max":
+        try:
+            altitude_mm = int(value)
+        except ValueError:
+            return False
+        return ALTITUDE_MAX_MM[0] <= altitude_mm <= ALTITUDE_MAX_MM[1]
+    return True
+
+
 @dataclasses.dataclass
 class FirmwareCounters:
     """What the firmware accepted and ignored."""
 
     datagrams: int = 0
     commands: int = 0
-    malformed: int = 0  # syntax errors, unknown commands, bad arguments, oversized datagrams
+    malformed: int = 0  # syntax errors, unknown commands, bad arguments, oversized or empty datagrams
     out_of_order: int = 0  # sequence number below the last accepted one
     absurd: int = 0  # PCMD values that are not finite or outside [-1, 1]
     navdata_sent: int = 0
@@ -176,6 +193,8 @@ class SimDrone:
         decoded = at.decode_datagram(data)
         self.counters.datagrams += 1
         self.counters.malformed += len(decoded.errors)
+        if not decoded.commands and not decoded.errors:
+            self.counters.malformed += 1  # empty, or bare terminators
         for numbered in decoded.commands:
             self._handle(numbered)
 
@@ -227,9 +246,12 @@ class SimDrone:
         self.dynamics.set_sticks(pcmd.roll, -pcmd.pitch, pcmd.gaz, -pcmd.yaw)
 
     def _config(self, key: str, value: str) -> None:
+        if not _config_value_ok(key, value):
+            self.counters.malformed += 1
+            return
         self._configs[key] = value
         self._ack = True
-        truthy = value.upper() == "TRUE"
+        truthy = value.strip().upper() == "TRUE"
         if key == "general:navdata_demo":
             self._mode = "demo" if truthy else "full"
         elif key == SIM_TRUTH_CONFIG_KEY:
@@ -237,9 +259,8 @@ class SimDrone:
         elif key == "video:video_channel":
             self.camera = "bottom" if value.strip() == "1" else "front"
         elif key == "control:altitude_max":
-            with contextlib.suppress(ValueError):
-                limits = dataclasses.replace(self.config.drone, altitude_max_m=int(value) / 1000.0)
-                self.dynamics.set_limits(limits)
+            limits = dataclasses.replace(self.config.drone, altitude_max_m=int(value) / 1000.0)
+            self.dynamics.set_limits(limits)
 
     def config_file(self) -> str:
         """The configuration as ``CTRL 4`` returns it on the control port: ``key = value`` lines."""

@@ -385,7 +385,7 @@ class Scene:
         self._drone = api.add_frame("/drone", axes_length=0.25, axes_radius=0.012)
         self._frustum = api.add_camera_frustum(
             "/drone/camera", fov=camera_vertical_fov_rad(self._camera),
-            aspect=self._camera.width_px / self._camera.height_px, scale=0.2, color=(60, 60, 60),
+            aspect=self._camera.width_px / self._camera.height_px, scale=0.15, color=(60, 60, 60),
             format="jpeg", wxyz=rotation_to_quat(R_BC))
         self._trajectories = {name: _TrajectoryLayer(api, name, spec)
                               for name, spec in self.TRAJECTORIES.items()}

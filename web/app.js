@@ -1,0 +1,285 @@
+// The operator dashboard: video, telemetry, plots, commands, the 3D view. Plain ES modules, no
+// build step, nothing from the network but the station itself.
+
+import { Keyboard } from "./keys.js";
+import { api, CommandLine, ReconnectingSocket } from "./net.js";
+import { LinePlot } from "./plot.js";
+
+const TELEMETRY_STALE_MS = 1000;  // no telemetry for this long: the link is lost
+const VIDEO_STALE_MS = 1000;
+const STATUS_POLL_MS = 1000;
+const TOAST_MS = 4000;
+const DEG_PER_RAD = 180 / Math.PI;
+
+const $ = (id) => document.getElementById(id);
+
+// ---------------------------------------------------------------------------------------------
+// Messages for the operator
+
+let toastTimer = null;
+function toast(text) {
+  const el = $("toast");
+  el.textContent = text;
+  el.hidden = false;
+  clearTimeout(toastTimer);
+  toastTimer = setTimeout(() => { el.hidden = true; }, TOAST_MS);
+}
+
+function report(result, what) {
+  if (!result.ok) toast(`${what}: ${result.error}`);
+  return result;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Video: JPEG blobs drawn on a canvas, latest wins (a frame that arrives while one is being
+// decoded replaces the waiting one, so a slow page shows the newest frame, not a backlog).
+
+const video = {
+  canvas: $("video"),
+  ctx: $("video").getContext("2d"),
+  pending: null,
+  decoding: false,
+  frames: 0,
+  lastFrameMs: 0,
+  socket: null,
+  frameTimes: [],
+};
+
+async function drawFrames() {
+  if (video.decoding) return;
+  video.decoding = true;
+  while (video.pending !== null) {
+    const blob = video.pending;
+    video.pending = null;
+    let bitmap;
+    try {
+      bitmap = await createImageBitmap(blob);
+    } catch {
+      continue;  // a corrupt JPEG: skip it, the next one will come
+    }
+    const { canvas, ctx } = video;
+    if (canvas.width !== bitmap.width || canvas.height !== bitmap.height) {
+      canvas.width = bitmap.width;
+      canvas.height = bitmap.height;
+    }
+    ctx.drawImage(bitmap, 0, 0);
+    bitmap.close();
+    video.frames += 1;
+    video.lastFrameMs = performance.now();
+    video.frameTimes.push(video.lastFrameMs);
+    canvas.dataset.frames = String(video.frames);
+  }
+  video.decoding = false;
+}
+
+function selectedLayers() {
+  return [...document.querySelectorAll('input[name="layer"]:checked')].map((el) => el.value);
+}
+
+function sendLayers() {
+  video.socket.send(JSON.stringify({ layers: selectedLayers() }));
+}
+
+function onVideoMessage(event) {
+  if (event.data instanceof Blob) {
+    video.pending = event.data;
+    drawFrames();
+    return;
+  }
+  const message = JSON.parse(event.data);
+  if (message.error) toast(`overlay: ${message.error}`);
+  // the layers the station now draws for this page (the tests wait for it)
+  else if (message.layers) video.canvas.dataset.layers = message.layers.join(",");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Telemetry: status bar, readouts, plots
+
+const plots = {
+  flow: new LinePlot($("plot-flow"), {
+    series: [
+      { name: "ΣL", colour: "#ff9a2e" },
+      { name: "ΣR", colour: "#2ed8ff" },
+      { name: "Ω", colour: "#e8e8e8", axis: "right" },
+    ],
+    rightRange: [-1, 1],
+    minTop: 10,
+  }),
+  range: new LinePlot($("plot-range"), { series: [{ name: "range", colour: "#4be37a" }], minTop: 1 }),
+  alt: new LinePlot($("plot-alt"), { series: [{ name: "altitude", colour: "#b48cff" }], minTop: 1 }),
+};
+
+const link = { telemetry: null, lastMs: 0, last: null };
+
+function fixed(v, digits, unit = "") {
+  return Number.isFinite(v) ? `${v.toFixed(digits)}${unit}` : "—";
+}
+
+function setPill(el, text, level) {
+  el.textContent = text;
+  el.className = `pill ${level}`;
+}
+
+const FLIGHT_LEVEL = {
+  hovering: "ok", flying: "ok", taking_off: "warn", landing: "warn", landed: "",
+  emergency: "bad", unknown: "bad", init: "warn",
+};
+
+function onTelemetry(event) {
+  const m = JSON.parse(event.data);
+  link.last = m;
+  link.lastMs = performance.now();
+  const tS = link.lastMs / 1000;
+
+  setPill($("st-flight"), m.flight_state, FLIGHT_LEVEL[m.flight_state] ?? "");
+  document.body.dataset.flightState = m.flight_state;
+  $("st-mode").textContent = m.mode;
+  if (!modeRequest) $("autonomous").checked = m.mode === "autonomous";
+  const battery = m.battery_percent;
+  $("st-battery").textContent = fixed(battery, 0, " %");
+  $("st-battery").className = battery < 15 ? "bad-text" : battery < 30 ? "warn-text" : "";
+  const viewFps = video.frameTimes.length / 2;
+  $("st-fps").textContent = `${fixed(m.fps, 1)} (view ${viewFps.toFixed(1)})`;
+  $("st-latency").textContent = fixed(m.latency_ms, 1, " ms");
+
+  const att = m.attitude;
+  $("ro-roll").textContent = fixed(att && att.roll_rad * DEG_PER_RAD, 1, "°");
+  $("ro-pitch").textContent = fixed(att && att.pitch_rad * DEG_PER_RAD, 1, "°");
+  $("ro-yaw").textContent = fixed(att && att.yaw_rad * DEG_PER_RAD, 1, "°");
+  $("ro-alt").textContent = fixed(m.altitude_m, 2, " m");
+  const laser = m.laser, flow = m.flow;
+  $("ro-range").textContent = laser ? (laser.valid ? fixed(laser.range_m, 2, " m") : laser.reason || "invalid") : "—";
+  $("ro-ttc-laser").textContent = fixed(laser?.ttc_s, 1, " s");
+  $("ro-ttc-flow").textContent = fixed(flow?.ttc_s, 1, " s");
+  $("ro-omega").textContent = fixed(flow?.omega, 2);
+  $("ro-conf").textContent = fixed(flow?.confidence, 2);
+  $("ro-features").textContent = flow ? String(flow.features) : "—";
+
+  plots.flow.push(tS, [flow?.sum_left, flow?.sum_right, flow?.omega]);
+  plots.range.push(tS, [laser?.valid ? laser.range_m : null]);
+  plots.alt.push(tS, [m.altitude_m]);
+}
+
+/** Whether the operator has a live drone, and if not, why. Checked 4 times a second. */
+function checkLink() {
+  const now = performance.now();
+  video.frameTimes = video.frameTimes.filter((t) => now - t < 2000);
+  const m = link.last;
+  let reason = null;
+  if (!link.telemetry.open) reason = "station unreachable: telemetry WebSocket closed, reconnecting";
+  else if (m === null || now - link.lastMs > TELEMETRY_STALE_MS) {
+    reason = `no telemetry for ${((now - link.lastMs) / 1000).toFixed(1)} s`;
+  } else if (!m.link.connected) {
+    reason = `no navdata from the drone for ${fixed(m.link.navdata_age_s, 1, " s")}`;
+  }
+  const lost = reason !== null;
+  $("lost-link").hidden = !lost;
+  $("lost-link-reason").textContent = reason ?? "";
+  document.body.dataset.link = lost ? "lost" : "ok";
+  document.body.classList.toggle("link-lost", lost);
+  if (lost) setPill($("st-link"), "LOST", "bad");
+  else {
+    const ms = (s) => (s === null ? "—" : fixed(s * 1000, 0, " ms"));
+    setPill($("st-link"), `connected · nav ${ms(m.link.navdata_age_s)} · video ${ms(m.link.video_age_s)}`, "ok");
+  }
+  const videoStale = lost || now - video.lastFrameMs > VIDEO_STALE_MS;
+  $("video-box").classList.toggle("stale", videoStale);
+  $("video-none").hidden = video.frames > 0;
+}
+
+async function pollStatus() {
+  const result = await api("GET", "/api/status");
+  if (!result.ok) return;
+  const s = result.data;
+  $("st-camera").textContent = s.camera;
+  $("st-source").textContent = s.simulated ? "simulated drone" : s.source;
+  if (!cameraRequest) {
+    const radio = document.querySelector(`input[name="camera"][value="${s.camera}"]`);
+    if (radio) radio.checked = true;
+  }
+  const scene = $("scene");
+  const sceneUrl = `http://${location.hostname}:${s.viser_port}/`;
+  if (scene.dataset.src !== sceneUrl) {
+    scene.dataset.src = sceneUrl;
+    scene.src = sceneUrl;
+    $("scene-link").href = sceneUrl;
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Commands
+
+const commands = new CommandLine((result, path) => report(result, path.split("/").pop().replace("_", " ")));
+
+function command(name) {
+  if (name === "emergency") {
+    // straight out, never behind a queued move
+    commands.clear();
+    api("POST", "/api/commands/emergency").then((r) => report(r, "EMERGENCY"));
+    return;
+  }
+  commands.send(`/api/commands/${name}`);
+}
+
+let modeRequest = false;
+async function setMode(event) {
+  const want = event.target.checked ? "autonomous" : "manual";
+  modeRequest = true;
+  const result = report(await api("POST", "/api/mode", { mode: want }), `mode ${want}`);
+  modeRequest = false;
+  $("mode-reason").textContent = result.ok ? "" : result.error;
+  if (!result.ok) event.target.checked = !event.target.checked;
+}
+
+let cameraRequest = false;
+async function setCamera(event) {
+  cameraRequest = true;
+  report(await api("POST", "/api/camera", { camera: event.target.value }), `camera ${event.target.value}`);
+  cameraRequest = false;
+  pollStatus();
+}
+
+function bindButtons() {
+  const buttons = {
+    "btn-emergency": "emergency", "btn-takeoff": "takeoff", "btn-land": "land",
+    "btn-hover": "hover", "btn-flat-trim": "flat_trim",
+  };
+  for (const [id, name] of Object.entries(buttons)) {
+    $(id).addEventListener("click", (e) => {
+      command(name);
+      e.currentTarget.blur();  // keep the keyboard for flying
+    });
+  }
+  document.querySelectorAll('input[name="layer"]').forEach((el) => el.addEventListener("change", sendLayers));
+  document.querySelectorAll('input[name="camera"]').forEach((el) => el.addEventListener("change", setCamera));
+  $("autonomous").addEventListener("change", setMode);
+  $("gain").addEventListener("input", () => { $("gain-value").textContent = Number($("gain").value).toFixed(2); });
+}
+
+function showKey(key, down) {
+  document.querySelectorAll(`kbd[data-key="${CSS.escape(key)}"]`).forEach((el) => el.classList.toggle("down", down));
+}
+
+// ---------------------------------------------------------------------------------------------
+
+function start() {
+  bindButtons();
+  new Keyboard({
+    move: (sticks) => commands.send("/api/commands/move", sticks),
+    action: command,
+    gain: () => Number($("gain").value),
+    show: showKey,
+  });
+  video.socket = new ReconnectingSocket("/ws/video", { onOpen: sendLayers, onMessage: onVideoMessage });
+  link.telemetry = new ReconnectingSocket("/ws/telemetry", { onMessage: onTelemetry });
+  setInterval(checkLink, 250);
+  setInterval(pollStatus, STATUS_POLL_MS);
+  pollStatus();
+  const drawPlots = () => {
+    for (const plot of Object.values(plots)) plot.draw();
+    requestAnimationFrame(drawPlots);
+  };
+  requestAnimationFrame(drawPlots);
+}
+
+start();

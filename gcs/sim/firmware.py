@@ -476,6 +476,7 @@ class SimServer:
         self._closers: list = []
         self._video_clients: list[_VideoClient] = []
         self._control_writers: list[asyncio.StreamWriter] = []
+        self._handlers: set[asyncio.Task] = set()  # one per connected TCP client
         self._encoder = VideoEncoder(drone.config)
         self._render_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-render")
         self._render_busy = False
@@ -514,6 +515,10 @@ class SimServer:
             client.writer.close()
         for writer in self._control_writers:
             writer.close()
+        if self._handlers:
+            # Each handler ends on its closed socket. Left pending, the loop's shutdown would
+            # cancel them, and Python 3.11's asyncio logs a CancelledError traceback for each.
+            await asyncio.wait(self._handlers, timeout=1.0)
         self._render_thread.shutdown(wait=True, cancel_futures=True)
 
     async def _run(self) -> None:
@@ -562,6 +567,7 @@ class SimServer:
 
     async def _on_video_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         client = _VideoClient(writer)
+        self._handlers.add(asyncio.current_task())
         self._video_clients.append(client)
         self._encoder.request_keyframe()
         try:
@@ -571,9 +577,11 @@ class SimServer:
             pass
         finally:
             self._video_clients.remove(client)
+            self._handlers.discard(asyncio.current_task())
             writer.close()
 
     async def _on_control_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self._handlers.add(asyncio.current_task())
         self._control_writers.append(writer)
         writer.write(self.drone.config_file().encode())
         try:
@@ -583,6 +591,7 @@ class SimServer:
             pass
         finally:
             self._control_writers.remove(writer)
+            self._handlers.discard(asyncio.current_task())
             writer.close()
 
 

@@ -25,6 +25,7 @@ the EKF issue puts its map features under ``/ekf`` so that the EKF toggle hides 
 from __future__ import annotations
 
 import collections
+import ipaddress
 import logging
 import math
 import threading
@@ -230,6 +231,26 @@ def segment_chunks(points_W_m: np.ndarray, changed_from: int,
 # The viser side
 
 
+class _LocalViserServer(viser.ViserServer):
+    """A viser server that never opens viser's public share tunnel.
+
+    Any page the operator's browser visits may open a WebSocket to localhost (WebSockets have no
+    same-origin rule) and ask for a share URL, which would publish the view, camera images
+    included, through viser's relay on the internet.
+    """
+
+    def request_share_url(self, verbose: bool = True) -> str | None:
+        log.warning("3D view: a share URL was requested and refused; the view stays local")
+        return None
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 class _TrajectoryLayer:
     """One trajectory's buffer and the line nodes that draw it, under its layer node ``/<name>``."""
 
@@ -317,7 +338,10 @@ class Scene:
         """Start the viser server on host:port, build the scene and start the publisher."""
         if self._server is not None:
             raise RuntimeError("the scene is already started")
-        self._server = viser.ViserServer(host=self._host, port=self._requested_port,
+        if not _is_loopback(self._host):
+            log.warning("3D view bound to %s: viser has no authentication, whoever reaches it sees "
+                        "the camera and the trajectories", self._host)
+        self._server = _LocalViserServer(host=self._host, port=self._requested_port,
                                          label="gcs 3D view", verbose=False)
         if self._requested_port not in (0, self.port):
             log.warning("3D view: port %d is taken, bound %d instead", self._requested_port, self.port)
@@ -378,6 +402,7 @@ class Scene:
 
     def _build(self, server: viser.ViserServer) -> None:
         api = server.scene
+        server.gui.configure_theme(show_share_button=False)
         server.initial_camera.position = (-2.5, 2.5, 2.5)
         server.initial_camera.look_at = (1.0, 0.0, 0.8)
         grid = api.add_grid("/grid", width=20.0, height=20.0, plane="xy", cell_size=0.5,

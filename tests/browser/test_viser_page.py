@@ -70,11 +70,11 @@ def test_viser_page_renders_the_scene(flown_scene: Scene, browser_page: Page,
 
     truth_rgb = Scene.TRAJECTORIES["truth"].color_rgb
     imu_rgb = Scene.TRAJECTORIES["imu"].color_rgb
-    image = wait_until(
-        page,
-        lambda im: im.std() > 10.0 and colour_pixels(im, truth_rgb) > 200 and colour_pixels(im, imu_rgb) > 200,
-        "the grid and both trajectories",
-    )
+
+    def drawn(im: np.ndarray) -> bool:
+        return im.std() > 10.0 and colour_pixels(im, truth_rgb) > 200 and colour_pixels(im, imu_rgb) > 200
+
+    image = wait_until(page, drawn, "the grid and both trajectories")
     save_screenshot(page, "viser_page")
     assert image.std() > 10.0  # not a blank canvas
     imu_pixels = colour_pixels(image, imu_rgb)  # the line, and the orange of viser's notices

@@ -94,6 +94,12 @@ def test_binds_loopback_by_default() -> None:
         scene.stop()
 
 
+def test_share_tunnel_is_refused(scene: Scene, caplog: pytest.LogCaptureFixture) -> None:
+    assert scene.server is not None
+    assert scene.server.request_share_url() is None  # what a client's share request calls
+    assert "refused" in caplog.text
+
+
 def test_stop_leaves_no_thread_and_is_idempotent() -> None:
     before = set(threading.enumerate())
     scene = Scene(CameraConfig(), port=0)

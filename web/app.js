@@ -109,7 +109,8 @@ const plots = {
   alt: new LinePlot($("plot-alt"), { series: [{ name: "altitude", colour: "#b48cff" }], minTop: 1 }),
 };
 
-const link = { telemetry: null, lastMs: 0, last: null };
+// refused: why the station turned the page away (a missing or wrong token), from /api/status
+const link = { telemetry: null, lastMs: 0, last: null, refused: null };
 
 function fixed(v, digits, unit = "") {
   return Number.isFinite(v) ? `${v.toFixed(digits)}${unit}` : "—";
@@ -166,7 +167,10 @@ function checkLink() {
   video.frameTimes = video.frameTimes.filter((t) => now - t < 2000);
   const m = link.last;
   let reason = null;
-  if (!link.telemetry.open) reason = "station unreachable: telemetry WebSocket closed, reconnecting";
+  if (!link.telemetry.open) {
+    reason = link.refused ? `the station refused this page: ${link.refused}`
+      : "station unreachable: telemetry WebSocket closed, reconnecting";
+  }
   else if (m === null || now - link.lastMs > TELEMETRY_STALE_MS) {
     reason = `no telemetry for ${((now - link.lastMs) / 1000).toFixed(1)} s`;
   } else if (!m.link.connected) {
@@ -189,6 +193,7 @@ function checkLink() {
 
 async function pollStatus() {
   const result = await api("GET", "/api/status");
+  link.refused = result.status === 401 || result.status === 403 ? result.error : null;
   if (!result.ok) return;
   const s = result.data;
   $("st-camera").textContent = s.camera;

@@ -1,6 +1,7 @@
 // A small scrolling line plot on a <canvas>: a time window of samples, auto-scaled y from 0 (the
-// plotted quantities are magnitudes, ranges and heights), optional second y axis on the right. Samples are pushed as they arrive; draw() is cheap enough to call
-// on every animation frame, and does nothing when no sample came since the last one.
+// plotted quantities are magnitudes, ranges and heights), optional second y axis on the right.
+// Samples are pushed as they arrive; draw() is cheap enough to call on every animation frame,
+// and does nothing when no sample came since the last one.
 
 const AXIS_COLOUR = "#8a93a6";
 const GRID_COLOUR = "#2a303c";

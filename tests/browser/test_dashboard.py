@@ -1,0 +1,306 @@
+"""The operator dashboard in headless Chromium against a real ``gcs serve`` with the simulated drone.
+
+One station for the module, started with a token on free ports, so every test also goes through
+the token path (the page is opened as ``/?token=T``). The tests run in file order and share the
+drone: look, toggle layers, take off, fly with the keyboard, EMERGENCY with the space bar, and
+last, kill the simulated drone and see the lost-link banner. The viser iframe is blocked except in
+the test that checks it: software WebGL would take the CPU the video needs on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from playwright.sync_api import Page
+from websockets.sync.client import connect
+
+REPO = Path(__file__).resolve().parents[2]
+START_TIMEOUT_S = 40.0  # the sim child and viser start on a loaded 2-core machine
+STOP_TIMEOUT_S = 10.0
+WAIT_MS = 8000  # any state the page should reach
+TOKEN = "browser-test-token"
+
+# The page's own pixel statistic for the overlay: pixels much bluer than they are red or green.
+# The corner circles are drawn blue (BGR 255, 80, 0); the corridor has little of that colour.
+BLUE_PIXELS_JS = """() => {
+  const c = document.getElementById("video");
+  const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+  let n = 0;
+  for (let i = 0; i < d.length; i += 4) if (d[i + 2] - Math.max(d[i], d[i + 1]) > 40) n++;
+  return n;
+}"""
+
+
+@dataclass(frozen=True)
+class Station:
+    port: int
+    viser_port: int
+    process: subprocess.Popen
+    sim_pid: int
+
+    @property
+    def url(self) -> str:
+        """The dashboard, opened with the token."""
+        return f"http://127.0.0.1:{self.port}/?token={TOKEN}"
+
+
+def _port_free(port: int, kind: int) -> bool:
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _free_tcp_ports(n: int) -> list[int]:
+    """``n`` distinct free TCP ports (all held open until all are chosen)."""
+    sockets = [socket.socket() for _ in range(n)]
+    try:
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
+
+
+def _free_sim_base() -> int:
+    """A base B with navdata B (UDP), video B+1 (TCP), AT B+2 (UDP), control B+5 (TCP) free."""
+    rng = random.Random()
+    for _ in range(100):
+        base = rng.randrange(20000, 60000)
+        if all(_port_free(p, k) for p, k in ((base, socket.SOCK_DGRAM), (base + 1, socket.SOCK_STREAM),
+                                             (base + 2, socket.SOCK_DGRAM), (base + 5, socket.SOCK_STREAM))):
+            return base
+    raise RuntimeError("no free port base for the simulated drone")
+
+
+def _get_json(url: str) -> dict:
+    request = urllib.request.Request(url, headers={"Authorization": f"Bearer {TOKEN}"})
+    with urllib.request.urlopen(request, timeout=2.0) as response:
+        return json.load(response)
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+@pytest.fixture(scope="module")
+def station(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Station]:
+    (port, viser_port), base = _free_tcp_ports(2), _free_sim_base()
+    log_path = tmp_path_factory.mktemp("station") / "serve.log"  # a file: a full pipe would stall it
+    with log_path.open("w") as log:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "gcs", "serve", "--port", str(port), "--viser-port", str(viser_port),
+             "--sim-port-base", str(base), "--token", TOKEN],
+            cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + START_TIMEOUT_S
+    status = None
+    while status is None:
+        if process.poll() is not None:
+            pytest.fail(f"gcs serve exited with {process.returncode}: {log_path.read_text()[-2000:]}")
+        if time.monotonic() > deadline:
+            process.kill()
+            pytest.fail(f"gcs serve did not answer /api/status within {START_TIMEOUT_S} s")
+        try:
+            status = _get_json(f"http://127.0.0.1:{port}/api/status")
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            time.sleep(0.25)
+    sims = _children(process.pid)
+    assert len(sims) == 1, f"expected the simulated drone as the one child of gcs serve, got {sims}"
+    yield Station(port, status["viser_port"], process, sims[0])
+    process.send_signal(signal.SIGINT)
+    try:
+        process.wait(STOP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait(STOP_TIMEOUT_S)
+    for pid in sims:  # a sim the station could not stop (it was killed with it)
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+@dataclass
+class Dashboard:
+    page: Page
+    errors: list[str]  # uncaught exceptions in the page
+    urls: list[str]  # every URL the page requested
+
+    def frames(self) -> int:
+        return int(self.page.get_attribute("#video", "data-frames"))
+
+    def wait_frames(self, more: int) -> None:
+        """Until ``more`` frames are drawn after now."""
+        target = self.frames() + more
+        self.page.wait_for_function(f"() => Number(document.getElementById('video').dataset.frames) >= {target}",
+                                    timeout=WAIT_MS)
+
+    def wait_flight_state(self, *states: str) -> None:
+        self.page.wait_for_function(f"() => {json.dumps(states)}.includes(document.body.dataset.flightState)",
+                                    timeout=WAIT_MS)
+
+
+def _open(page: Page, station: Station, url: str | None = None, *, block_viser: bool = True) -> Dashboard:
+    dashboard = Dashboard(page, [], [])
+    page.on("pageerror", lambda exc: dashboard.errors.append(str(exc)))
+    page.on("request", lambda request: dashboard.urls.append(request.url))
+    if block_viser:
+        page.route(f"http://127.0.0.1:{station.viser_port}/**", lambda route: route.abort())
+    response = page.goto(url or station.url, timeout=WAIT_MS)
+    assert response is not None and response.ok
+    return dashboard
+
+
+@pytest.fixture
+def dashboard(browser_page: Page, station: Station) -> Iterator[Dashboard]:
+    """The dashboard with a live link (telemetry flowing, drone connected)."""
+    dashboard = _open(browser_page, station)
+    browser_page.wait_for_function("() => document.body.dataset.link === 'ok'", timeout=WAIT_MS)
+    yield dashboard
+    assert dashboard.errors == [], "uncaught exceptions in the page"
+
+
+def _wait_truth_y_m(station: Station, below_m: float | None = None) -> float:
+    """The simulated drone's true y in W [m] from the telemetry; with ``below_m``, the first one
+    below it (the sim's attitude lags the stick, so the drift shows after the key is up)."""
+    deadline = time.monotonic() + WAIT_MS / 1000
+    with connect(f"ws://127.0.0.1:{station.port}/ws/telemetry?token={TOKEN}", open_timeout=5, close_timeout=1) as ws:
+        while True:
+            y_m = json.loads(ws.recv(timeout=5))["pose"]["truth"]["p_m"][1]
+            if below_m is None or y_m < below_m or time.monotonic() > deadline:
+                return y_m
+
+
+def test_dashboard_loads_offline_and_video_keeps_arriving(dashboard: Dashboard, station: Station) -> None:
+    page = dashboard.page
+    counts = [dashboard.frames()]
+    for _ in range(2):
+        page.wait_for_timeout(1000)
+        counts.append(dashboard.frames())
+    assert counts[1] > counts[0] and counts[2] > counts[1], f"frames drawn at 0, 1, 2 s: {counts}"
+    assert page.get_attribute("#video-box", "class") != "stale"
+    assert page.is_hidden("#lost-link")
+    assert page.inner_text("#st-link").startswith("connected")
+    assert page.inner_text("#st-battery").endswith("%")
+    assert page.inner_text("#st-flight") == "landed"
+    assert page.inner_text("#ro-alt").endswith(" m")
+    assert page.inner_text("#ro-features").isdigit()
+    # no CDN, no fonts from elsewhere: every request went to the station (or its 3D view)
+    hosts = {url.split("/")[2].split(":")[0] for url in dashboard.urls if not url.startswith("data:")}
+    assert hosts == {"127.0.0.1"}, dashboard.urls
+
+
+def test_page_without_the_token_shows_the_link_lost(browser_page: Page, station: Station) -> None:
+    page = _open(browser_page, station, station.url.split("?")[0]).page
+    page.wait_for_function("() => document.getElementById('lost-link-reason').textContent.includes('token')",
+                           timeout=WAIT_MS)
+    assert page.is_visible("#lost-link")
+    assert "refused" in page.inner_text("#lost-link")
+    assert page.get_attribute("#video", "data-frames") == "0"
+
+
+def test_layer_toggle_changes_what_is_drawn(dashboard: Dashboard) -> None:
+    page = dashboard.page
+
+    def blue_pixels_with(layers: set[str]) -> int:
+        for box in page.locator('input[name="layer"]').all():
+            box.set_checked(box.get_attribute("value") in layers)
+        acked = ",".join(sorted(layers))
+        page.wait_for_function(f"() => document.getElementById('video').dataset.layers === '{acked}'", timeout=WAIT_MS)
+        dashboard.wait_frames(3)  # frames encoded after the station took the new layers
+        return page.evaluate(BLUE_PIXELS_JS)
+
+    off = blue_pixels_with(set())
+    on = blue_pixels_with({"corners", "flow"})
+    off_again = blue_pixels_with(set())
+    assert on > 2 * max(off, off_again) + 300, f"blue pixels: off {off}, corners+flow {on}, off {off_again}"
+
+
+def test_refused_command_is_shown(dashboard: Dashboard) -> None:
+    page = dashboard.page
+    page.keyboard.down("w")  # flying forward while landed: the station answers 409
+    page.wait_for_selector("#toast", state="visible", timeout=WAIT_MS)
+    page.keyboard.up("w")
+    assert "take off first" in page.inner_text("#toast")
+    page.wait_for_selector("#toast", state="hidden", timeout=WAIT_MS)  # briefly, then gone
+
+
+def test_takeoff_changes_the_flight_state_and_the_keyboard_flies(dashboard: Dashboard, station: Station) -> None:
+    page = dashboard.page
+    page.click("#btn-takeoff")
+    dashboard.wait_flight_state("taking_off", "hovering", "flying")
+    dashboard.wait_flight_state("hovering")
+    page.wait_for_function("() => parseFloat(document.getElementById('ro-alt').textContent) > 0.5", timeout=WAIT_MS)
+
+    # hold D (roll right): the drone moves right, i.e. towards −y in the FLU world frame
+    y0_m = _wait_truth_y_m(station)
+    page.keyboard.down("d")
+    assert "down" in page.get_attribute('kbd[data-key="d"]', "class")
+    page.wait_for_timeout(1300)  # longer than the station's 1 s move timeout: the page re-sends
+    page.keyboard.up("d")
+    assert "down" not in page.get_attribute('kbd[data-key="d"]', "class")
+    y1_m = _wait_truth_y_m(station, below_m=y0_m - 0.05)
+    assert y1_m < y0_m - 0.05, f"y went from {y0_m:.2f} m to {y1_m:.2f} m after holding D"
+    assert page.is_hidden("#toast"), page.inner_text("#toast")
+    dashboard.wait_flight_state("hovering")
+
+
+def test_autonomous_switch_shows_why_it_is_refused(dashboard: Dashboard) -> None:
+    page = dashboard.page
+    page.click("#autonomous")
+    page.wait_for_function("() => document.getElementById('mode-reason').textContent.length > 0", timeout=WAIT_MS)
+    assert "autopilot" in page.inner_text("#mode-reason")
+    assert page.is_visible("#toast")
+    assert not page.is_checked("#autonomous")
+    assert page.inner_text("#st-mode") == "manual"
+
+
+def test_3d_view_is_embedded(browser_page: Page, station: Station) -> None:
+    page = _open(browser_page, station, block_viser=False).page
+    src = f"http://127.0.0.1:{station.viser_port}/"
+    page.wait_for_function(f"() => document.getElementById('scene').src === '{src}'", timeout=WAIT_MS)
+    frame = page.frame_locator("#scene")
+    frame.locator("canvas").first.wait_for(state="attached", timeout=20000)
+
+
+def test_space_bar_is_emergency(dashboard: Dashboard, save_screenshot: Callable[[Page, str], Path]) -> None:
+    page = dashboard.page
+    dashboard.wait_flight_state("hovering", "flying")
+    dashboard.wait_frames(3)
+    save_screenshot(page, "dashboard")
+    page.focus("#btn-takeoff")  # space on a focused button would click it: the page must not let it
+    page.keyboard.press(" ")
+    dashboard.wait_flight_state("emergency")
+    page.wait_for_timeout(1000)
+    assert page.get_attribute("body", "data-flight-state") == "emergency"
+
+
+def test_lost_link_banner_when_the_drone_dies(dashboard: Dashboard, station: Station,
+                                               save_screenshot: Callable[[Page, str], Path]) -> None:
+    page = dashboard.page
+    assert page.is_hidden("#lost-link")
+    os.kill(station.sim_pid, signal.SIGKILL)
+    page.wait_for_selector("#lost-link", state="visible", timeout=WAIT_MS)
+    assert "navdata" in page.inner_text("#lost-link")
+    assert "stale" in page.get_attribute("#video-box", "class")
+    assert page.inner_text("#st-link") == "LOST"
+    save_screenshot(page, "dashboard-link-lost")

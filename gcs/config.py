@@ -172,6 +172,53 @@ class ImuConfig:
 
 
 @dataclass(frozen=True)
+class EkfConfig:
+    """The EKF visual-inertial odometry (paper §4–§5, ``gcs.slam``).
+
+    The IMU process noise is :class:`ImuConfig`'s densities times ``imu_noise_scale``; the bias
+    priors are its turn-on biases.
+    """
+
+    max_features: int = 30  # map size cap (features in view); the paper's speed/accuracy knob
+    min_matched_features: int = 20  # fewer matches in a frame: seed new features in empty cells
+    min_vision_matches: int = 3  # fewer accepted matches: the snapshot says vision is lost
+    grid_cols: int = 8  # seeding grid: at most one new feature per empty cell
+    grid_rows: int = 5
+    seed_border_px: int = 8  # no seeds this close to the border (beyond the patch's half size)
+    corner_quality: float = 0.01  # Shi–Tomasi quality level
+    corner_min_distance_px: int = 12
+    corner_block_size_px: int = 5
+    min_patch_std: float = 12.0  # grey-level std a patch needs to be kept (flat ones match anything)
+    ncc_threshold: float = 0.80  # paper §5
+    chi2_gate: float = 9.21  # χ²(2 dof) at 99 %: the search ellipse and the rescue gate
+    max_search_half_px: int = 40  # search box cap round each prediction
+    pixel_sigma_px: float = 2.0  # per axis: H.264 blocks and unwarped patches, not just NCC's sub-pixel noise
+    rho_init_per_m: float = 1.0  # new inverse depth: ρ ± 2σ = [0, 2] covers 0.5 m to infinity
+    rho_sigma_per_m: float = 0.5
+    linearity_threshold: float = 0.1  # Civera 2008: switch inverse depth to XYZ below this
+    confidence_init: float = 0.5
+    confidence_up: float = 0.1
+    confidence_down: float = 0.2
+    confidence_delete: float = 0.15  # a feature whose confidence falls below this is deleted
+    ransac_hypotheses: int = 30  # 1-point RANSAC hypotheses per frame (at most one per match)
+    ransac_threshold_px: float = 2.0
+    ransac_seed: int = 0
+    target_cols: int = 7  # the known target's inner corners (checkerboard)
+    target_rows: int = 5
+    target_sigma_m: float = 0.002  # prior on the known target's corner positions
+    target_iterations: int = 5  # Gauss–Newton iterations of the update that acquires the target
+    init_position_sigma_m: float = 0.01
+    init_velocity_sigma_mps: float = 0.02
+    init_tilt_sigma_rad: float = 0.02  # roll and pitch at start
+    init_yaw_sigma_rad: float = 0.005  # W's heading is the start heading
+    imu_noise_scale: float = 1.5  # × ImuConfig densities: covers what the model leaves out
+    max_imu_gap_s: float = 0.5  # longer gaps are integrated only up to this (held last sample)
+    gap_noise_scale: float = 10.0  # process noise std × this across an IMU gap
+    max_accel_mps2: float = 160.0  # samples beyond these (16 g, 2000 °/s) are dropped as corrupt
+    max_gyro_rad_s: float = 35.0
+
+
+@dataclass(frozen=True)
 class DroneLimitsConfig:
     """The AR.Drone's control limits that scale the stick fractions of a ``Move``."""
 
@@ -243,6 +290,7 @@ class Config:
     laser_finder: LaserFinderConfig = field(default_factory=LaserFinderConfig)
     overlay: OverlayConfig = field(default_factory=OverlayConfig)
     imu: ImuConfig = field(default_factory=ImuConfig)
+    ekf: EkfConfig = field(default_factory=EkfConfig)
     drone: DroneLimitsConfig = field(default_factory=DroneLimitsConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     ardrone: ArDroneLinkConfig = field(default_factory=ArDroneLinkConfig)

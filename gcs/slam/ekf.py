@@ -1,0 +1,442 @@
+"""The EKF manager: ``feed_imu`` for every IMU sample, ``feed_frame`` for every frame (paper §5).
+
+Per frame (the filter loop of §5, with Civera 2010's 1-point RANSAC):
+
+1. propagate to the frame time (the last IMU sample held over the remainder);
+2. before the known target is acquired (when one was given with :meth:`Ekf.init_target`): look for
+   the checkerboard; once found, its corners enter the map as XYZ features at their known
+   positions and the detected pixels update the state (iterated, since the pose may have drifted
+   while only the IMU was integrated), which fixes position, attitude and scale (§4.2);
+3. predict every feature; those out of view are deleted (only visible features are kept);
+4. active search of each one's patch inside its innovation ellipse (NCC ≥ 0.80);
+5. 1-point RANSAC on the matches, the EKF update with its inliers, then the rest re-predicted and
+   accepted by a χ² gate in a second update;
+6. confidence up for the accepted, down for the others; deletion below the threshold;
+7. inverse-depth features whose linearity index is small become XYZ;
+8. when fewer than ``min_matched_features`` were accepted: Shi–Tomasi corners in empty image
+   cells become new inverse-depth features, up to ``max_features``.
+
+Whatever comes in (no texture, lost frames, IMU gaps, corrupt samples), nothing non-finite enters
+the state: updates that would are refused, and the filter degrades to propagation.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import cv2
+import numpy as np
+
+from gcs.config import Config
+from gcs.errors import GcsError
+from gcs.geometry import quat_to_rotation
+from gcs.messages import EkfSnapshot, Frame, ImuSample
+from gcs.slam import features as feat
+from gcs.slam.propagate import propagate
+from gcs.slam.state import (
+    BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, V_SLICE, XYZ,
+    Feature, State, augment, ekf_update, remove_features, reparametrize,
+)
+from gcs.slam.update import (
+    in_image, innovation_covariances, measurement_fn, one_point_ransac, predict, search_patch,
+)
+
+log = logging.getLogger(__name__)
+
+RHO_MIN_PER_M = 0.01  # inverse-depth features nearer infinity are drawn at 100 m
+SIGMA_CAP_M = 100.0
+
+
+class Ekf:
+    """MonoSLAM-style EKF visual-inertial odometry with the IMU as control input.
+
+    W is fixed where the filter starts (at the first IMU sample, or :meth:`reset`): origin, level,
+    heading along x, at rest, as the drone sits before take-off.
+
+    Args:
+        config: uses ``config.ekf``, ``config.imu`` (noise densities) and ``config.camera``.
+    """
+
+    def __init__(self, config: Config) -> None:
+        self._config = config
+        self._ekf = config.ekf
+        self._target_W: np.ndarray | None = None
+        self._target_px: np.ndarray | None = None
+        self.reset()
+
+    # -------------------------------------------------------------------------------------------
+    # Control
+
+    def reset(self) -> None:
+        """Forget everything: the next IMU sample starts the filter again at the origin.
+
+        The known target, if one was given, is looked for again.
+        """
+        e, imu = self._ekf, self._config.imu
+        sigmas = np.concatenate([
+            np.full(3, e.init_position_sigma_m),
+            [e.init_tilt_sigma_rad, e.init_tilt_sigma_rad, e.init_yaw_sigma_rad],
+            np.full(3, e.init_velocity_sigma_mps),
+            np.full(3, max(imu.accel_turn_on_bias, 1e-6)),
+            np.full(3, max(imu.gyro_turn_on_bias, 1e-9)),
+        ])
+        self._state: State | None = None
+        self._P0 = np.diag(sigmas**2)
+        self._last_u: tuple[np.ndarray, np.ndarray] | None = None
+        self._next_id = 0
+        self._rng = np.random.default_rng(e.ransac_seed)
+        self._target_acquired = False
+        self._imu_since_frame = 0
+        self._imu_dropped = 0
+        self._last: EkfSnapshot | None = None
+
+    def init_target(self, target_corners_W: np.ndarray, corners_px: np.ndarray | None = None) -> None:
+        """Give the known target (§4.2): its inner corners' positions in W, row by row.
+
+        Until the target is acquired the filter only propagates and looks for it (a
+        ``target_cols × target_rows`` checkerboard) in every frame; ``corners_px`` (N, 2), when
+        given, are taken as the detections in the next frame instead.
+
+        Raises:
+            GcsError: the arrays have the wrong shape or are not finite.
+        """
+        e = self._ekf
+        n = e.target_cols * e.target_rows
+        corners = np.asarray(target_corners_W, dtype=float)
+        if corners.shape != (n, 3) or not np.all(np.isfinite(corners)):
+            raise GcsError(f"target corners: expected a finite ({n}, 3) array, got shape {corners.shape}")
+        if corners_px is not None:
+            corners_px = np.asarray(corners_px, dtype=float)
+            if corners_px.shape != (n, 2) or not np.all(np.isfinite(corners_px)):
+                raise GcsError(f"target pixels: expected a finite ({n}, 2) array, got shape {corners_px.shape}")
+        self._target_W, self._target_px = corners, corners_px
+        self._target_acquired = False
+
+    @property
+    def state(self) -> State | None:
+        """The filter's state (read it; only this class writes it)."""
+        return self._state
+
+    # -------------------------------------------------------------------------------------------
+    # IMU
+
+    def feed_imu(self, sample: ImuSample) -> None:
+        """Propagate with one IMU sample (it measures the step that ends at ``sample.t_s``).
+
+        Samples that are not finite, beyond the sensor's range or not newer than the state are
+        dropped and counted. Gaps longer than one period are bridged with the previous sample
+        held, at most ``max_imu_gap_s``, with inflated process noise.
+        """
+        e = self._ekf
+        a = np.asarray(sample.accel_mps2, dtype=float)
+        w = np.asarray(sample.gyro_rad_s, dtype=float)
+        t = float(sample.t_s)
+        if (a.shape != (3,) or w.shape != (3,) or not math.isfinite(t) or not np.all(np.isfinite(a))
+                or not np.all(np.isfinite(w)) or np.abs(a).max() > e.max_accel_mps2
+                or np.abs(w).max() > e.max_gyro_rad_s):
+            self._imu_dropped += 1
+            return
+        if self._state is None:
+            self._state = State(t, self._P0.copy())
+            self._last_u = (a, w)
+            return
+        dt = t - self._state.t_s
+        if dt <= 0.0:
+            self._imu_dropped += 1
+            return
+        period = 1.0 / self._config.imu.rate_hz
+        if dt > 1.5 * period:  # a gap: bridge it with the last sample, then this one's period
+            self._bridge(min(dt - period, e.max_imu_gap_s))
+            self._state.t_s = t - period
+            dt = period
+        propagate(self._state, a, w, dt, self._config.imu, e.imu_noise_scale)
+        self._last_u = (a, w)
+        self._imu_since_frame += 1
+
+    def _bridge(self, duration_s: float) -> None:
+        """Integrate ``duration_s`` with the last sample held, in steps of one IMU period."""
+        if duration_s <= 0.0 or self._last_u is None:
+            return
+        period = 1.0 / self._config.imu.rate_hz
+        steps = max(1, int(math.ceil(duration_s / period)))
+        scale = self._ekf.imu_noise_scale * self._ekf.gap_noise_scale
+        for _ in range(steps):
+            propagate(self._state, *self._last_u, duration_s / steps, self._config.imu, scale)
+
+    # -------------------------------------------------------------------------------------------
+    # Camera
+
+    def feed_frame(self, frame: Frame) -> EkfSnapshot:
+        """Run the filter loop on one frame (module docstring) and return the estimate."""
+        start = time.perf_counter()
+        if self._state is None:
+            self._state = State(float(frame.t_s), self._P0.copy())
+        state = self._state
+        t = float(frame.t_s) if math.isfinite(frame.t_s) else state.t_s
+        if t > state.t_s:
+            self._bridge_to(t)
+        grey = self._grey(frame.image)
+        if grey is None:
+            return self._snapshot(start, "bad_frame", stats=(0, 0, 0, 0), matched_ids=set())
+        if self._target_W is not None and not self._target_acquired:
+            if self._acquire_target(grey):
+                return self._snapshot(start, "target_acquired", stats=(len(self._target_W),) * 3 + (0,),
+                                      matched_ids={f.id for f in state.features})
+            return self._snapshot(start, "waiting_for_target", stats=(0, 0, 0, 0), matched_ids=set())
+        return self._track(grey, start)
+
+    def snapshot(self) -> EkfSnapshot | None:
+        """The latest frame's snapshot (None before the first frame)."""
+        return self._last
+
+    def _bridge_to(self, t: float) -> None:
+        """Propagate from the last IMU sample to the frame time with that sample held."""
+        state = self._state
+        dt = t - state.t_s
+        if self._last_u is None:
+            state.t_s = t
+            return
+        if dt > 1.5 / self._config.imu.rate_hz:
+            self._bridge(min(dt, self._ekf.max_imu_gap_s))
+        else:
+            propagate(state, *self._last_u, dt, self._config.imu, self._ekf.imu_noise_scale)
+        state.t_s = t
+
+    def _grey(self, image: np.ndarray) -> np.ndarray | None:
+        cam = self._config.camera
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+            return None
+        if image.ndim == 3 and image.shape[2] == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        if image.shape != (cam.height_px, cam.width_px):
+            return None
+        return image
+
+    # -------------------------------------------------------------------------------------------
+    # Known target (§4.2)
+
+    def _acquire_target(self, grey: np.ndarray) -> bool:
+        e, cam, state = self._ekf, self._config.camera, self._state
+        px = self._target_px
+        self._target_px = None
+        if px is None:
+            found, corners = cv2.findChessboardCorners(
+                grey, (e.target_cols, e.target_rows), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_FAST_CHECK
+            )
+            if not found:
+                return False
+            corners = cv2.cornerSubPix(grey, corners, (5, 5), (-1, -1),
+                                       (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01))
+            px = corners.reshape(-1, 2).astype(float)
+            px = self._order_like_prediction(px)
+        patches = [feat.extract_patch(grey, uv) for uv in px]
+        if any(p is None for p in patches):
+            return False
+        first = len(state.features)
+        for corner_W, patch in zip(self._target_W, patches, strict=True):
+            feature = Feature(self._new_id(), XYZ, corner_W.copy(), patch, e.confidence_init, is_target=True)
+            augment(state, feature, np.zeros((3, IMU_DIM)), np.eye(3) * e.target_sigma_m**2)
+        indices = np.arange(first, len(state.features))
+        R = np.full(2 * len(indices), e.pixel_sigma_px**2)
+        if not ekf_update(state, measurement_fn(indices, cam), px.reshape(-1), R, e.target_iterations):
+            remove_features(state, {state.features[i].id for i in indices})
+            return False
+        self._target_acquired = True
+        log.info("known target acquired at t=%.2f s: p_W=%s", state.t_s, np.round(state.p_W, 3))
+        return True
+
+    def _order_like_prediction(self, px: np.ndarray) -> np.ndarray:
+        """Detected corners in the order of the known ones (a checkerboard's order can be reversed).
+
+        The attitude is what the IMU knows best, so compare the board's direction in the image
+        (first corner → last corner) with the direction the predicted projections have.
+        """
+        state = self._state
+        R_CW = (quat_to_rotation(state.q_WB) @ feat.R_BC).T
+        ends = (self._target_W[[0, -1]] - state.p_W) @ R_CW.T
+        if np.all(ends[:, 2] > 0):
+            predicted = ends[1, :2] / ends[1, 2] - ends[0, :2] / ends[0, 2]
+            if predicted @ (px[-1] - px[0]) < 0:
+                return px[::-1].copy()
+        return px
+
+    # -------------------------------------------------------------------------------------------
+    # Tracking
+
+    def _track(self, grey: np.ndarray, start: float) -> EkfSnapshot:
+        e, cam, state = self._ekf, self._config.camera, self._state
+        n_deleted = 0
+        if state.features:
+            prediction = predict(state, state.features, cam)
+            visible = prediction.in_front & in_image(prediction.uv, cam, feat.PATCH_HALF_PX)
+            gone = {f.id for f, v in zip(state.features, visible, strict=True) if not v}
+            remove_features(state, gone)
+            n_deleted += len(gone)
+        n_in_view = len(state.features)
+        accepted: set[int] = set()
+        if state.features:
+            accepted = self._measure(grey)
+            low = set()
+            for f in state.features:
+                f.confidence = feat.update_confidence(f.confidence, f.id in accepted, e)
+                if f.confidence < e.confidence_delete:
+                    low.add(f.id)
+            remove_features(state, low)
+            n_deleted += len(low)
+            self._convert_linear_features()
+        n_new = 0
+        if len(accepted) < e.min_matched_features and len(state.features) < e.max_features:
+            n_new = self._seed(grey, e.max_features - len(state.features))
+        vision_ok = len(accepted) >= e.min_vision_matches
+        return self._snapshot(start, "ok" if vision_ok else "lost",
+                              stats=(n_in_view, len(accepted), n_new, n_deleted), matched_ids=accepted)
+
+    def _measure(self, grey: np.ndarray) -> set[int]:
+        """Search, RANSAC and update; the ids of the features whose match updated the state."""
+        e, cam, state = self._ekf, self._config.camera, self._state
+        pixel_var = e.pixel_sigma_px**2
+        prediction = predict(state, state.features, cam)
+        PHt = state.P @ prediction.H.T
+        S = innovation_covariances(prediction.H, PHt, pixel_var)
+        matches: list[int] = []
+        z: list[np.ndarray] = []
+        for i, f in enumerate(state.features):
+            uv, _ = search_patch(grey, f.patch, prediction.uv[i], S[i], e)
+            if uv is not None:
+                matches.append(i)
+                z.append(uv)
+        if not matches:
+            return set()
+        idx = np.array(matches)
+        z_arr = np.array(z)
+        rows = np.column_stack([2 * idx, 2 * idx + 1]).reshape(-1)
+        innovation = z_arr - prediction.uv[idx]
+        inlier = one_point_ransac(innovation, prediction.H[rows], PHt[:, rows], S[idx], e, self._rng)
+        ids = [f.id for f in state.features]
+        accepted: set[int] = set()
+        first = idx[inlier]
+        if len(first) and ekf_update(state, measurement_fn(first, cam), z_arr[inlier].reshape(-1),
+                                     np.full(2 * len(first), pixel_var)):
+            accepted.update(ids[i] for i in first)
+        rest = idx[~inlier] if accepted else idx
+        z_rest = z_arr[~inlier] if accepted else z_arr
+        if len(rest):
+            again = predict(state, [state.features[i] for i in rest], cam)
+            S_rest = innovation_covariances(again.H, state.P @ again.H.T, pixel_var)
+            nu = z_rest - again.uv
+            m2 = np.einsum("ia,iab,ib->i", nu, np.linalg.inv(S_rest), nu)
+            ok = again.in_front & (m2 <= e.chi2_gate)
+            if ok.any() and ekf_update(state, measurement_fn(rest[ok], cam), z_rest[ok].reshape(-1),
+                                       np.full(2 * int(ok.sum()), pixel_var)):
+                accepted.update(ids[i] for i in rest[ok])
+        return accepted
+
+    def _convert_linear_features(self) -> None:
+        state, e = self._state, self._ekf
+        for f in list(state.features):
+            if f.kind != INVERSE_DEPTH:
+                continue
+            sigma_rho = math.sqrt(max(state.P[f.offset + 5, f.offset + 5], 0.0))
+            if feat.linearity_index(f.value, sigma_rho, state.p_W) < e.linearity_threshold:
+                xyz, J = feat.inverse_depth_to_xyz(f.value)
+                reparametrize(state, f, XYZ, xyz, J)
+
+    def _seed(self, grey: np.ndarray, count: int) -> int:
+        """New inverse-depth features at corners in empty cells (paper §5); how many were added."""
+        e, cam, state = self._ekf, self._config.camera, self._state
+        occupied = np.zeros((0, 2))
+        if state.features:
+            prediction = predict(state, state.features, cam)
+            occupied = prediction.uv[prediction.in_front]
+        corners = feat.detect_new_corners(grey, occupied, count, e)
+        R_WB = quat_to_rotation(state.q_WB)
+        pixel_cov = np.eye(2) * e.pixel_sigma_px**2
+        added = 0
+        for uv in corners:
+            patch = feat.extract_patch(grey, uv)
+            if patch is None or not feat.patch_is_textured(patch, e):
+                continue
+            y, J_imu, J_uv = feat.inverse_depth_from_pixel(state.p_W, R_WB, uv, cam, e.rho_init_per_m)
+            cov = J_uv @ pixel_cov @ J_uv.T
+            cov[5, 5] += e.rho_sigma_per_m**2
+            augment(state, Feature(self._new_id(), INVERSE_DEPTH, y, patch, e.confidence_init), J_imu, cov)
+            added += 1
+        return added
+
+    def _new_id(self) -> int:
+        self._next_id += 1
+        return self._next_id
+
+    # -------------------------------------------------------------------------------------------
+    # Output
+
+    @staticmethod
+    def _feature_points(state: State) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) positions in W and (N,) σ [m] (largest axis of the position covariance)."""
+        n = len(state.features)
+        points = np.zeros((n, 3))
+        cov = np.zeros((n, 3, 3))
+        idp = [i for i, f in enumerate(state.features) if f.kind == INVERSE_DEPTH]
+        for i, f in enumerate(state.features):
+            if f.kind == XYZ:
+                points[i], cov[i] = f.value, state.P[f.slice, f.slice]
+        if idp:
+            y = np.array([state.features[i].value for i in idp])
+            blocks = np.array([state.P[state.features[i].slice, state.features[i].slice] for i in idp])
+            rho = np.maximum(y[:, 5], RHO_MIN_PER_M)
+            m = feat.ray_direction(y[:, 3], y[:, 4])
+            dm_dtheta, dm_dphi = feat.ray_direction_jacobian(y[:, 3], y[:, 4])
+            J = np.zeros((len(idp), 3, 6))
+            J[:, :, 0:3] = np.eye(3)
+            J[:, :, 3] = dm_dtheta / rho[:, None]
+            J[:, :, 4] = dm_dphi / rho[:, None]
+            J[:, :, 5] = -m / (rho * rho)[:, None]
+            points[idp] = y[:, 0:3] + m / rho[:, None]
+            cov[idp] = J @ blocks @ J.transpose(0, 2, 1)
+        if n == 0:
+            return points, np.zeros(0)
+        cov = np.nan_to_num(0.5 * (cov + cov.transpose(0, 2, 1)), nan=SIGMA_CAP_M**2, posinf=SIGMA_CAP_M**2)
+        eig = np.linalg.eigvalsh(cov)[:, -1]
+        return points, np.minimum(np.sqrt(np.clip(eig, 0.0, None)), SIGMA_CAP_M)
+
+    def _snapshot(self, start: float, status: str, stats: tuple[int, int, int, int], matched_ids: set[int]) -> EkfSnapshot:
+        state = self._state
+        P = state.P
+        points, sigma = self._feature_points(state)
+        features = state.features
+        n_in_view, n_matched, n_new, n_deleted = stats
+        snapshot = EkfSnapshot(
+            t_s=state.t_s,
+            p_B_in_W_m=state.p_W.copy(),
+            q_WB=state.q_WB.copy(),
+            v_B_in_W_mps=state.v_W.copy(),
+            omega_B_rad_s=state.omega_B.copy(),
+            accel_bias_mps2=state.b_a.copy(),
+            gyro_bias_rad_s=state.b_g.copy(),
+            pose_covariance=P[POSE_SLICE, POSE_SLICE].copy(),
+            velocity_covariance=P[V_SLICE, V_SLICE].copy(),
+            bias_sigma=np.sqrt(np.clip(np.diag(P)[np.r_[BA_SLICE, BG_SLICE]], 0.0, None)),
+            feature_ids=np.array([f.id for f in features], dtype=np.int64),
+            features_W_m=points,
+            feature_confidence=np.array([f.confidence for f in features], dtype=float),
+            feature_sigma_m=sigma,
+            feature_inverse_depth=np.array([f.kind == INVERSE_DEPTH for f in features], dtype=bool),
+            feature_is_target=np.array([f.is_target for f in features], dtype=bool),
+            feature_matched=np.array([f.id in matched_ids for f in features], dtype=bool),
+            n_in_view=n_in_view,
+            n_matched=n_matched,
+            n_new=n_new,
+            n_deleted=n_deleted,
+            vision_ok=status in ("ok", "target_acquired"),
+            status=status,
+            target_acquired=self._target_acquired,
+            imu_samples=self._imu_since_frame,
+            imu_dropped=self._imu_dropped,
+            processing_ms=(time.perf_counter() - start) * 1000.0,
+        )
+        self._imu_since_frame = 0
+        self._last = snapshot
+        return snapshot
+

@@ -1,0 +1,196 @@
+"""Map features: Shi–Tomasi corners and 15×15 patches, inverse depth (paper eq. 11–13), confidence.
+
+Inverse depth (Civera, Davison & Montiel 2008): ``y = [x y z θ φ ρ]``, the point
+``p = [x y z] + m(θ, φ) / ρ`` (eq. 12) with the anchor ``[x y z]`` the camera centre in W where the
+feature was first seen and ``m`` the unit ray (eq. 13)::
+
+    m_c(θ, φ) = [cos φ sin θ, −sin φ, cos φ cos θ]
+
+The paper (and Civera) write eq. 13 in a camera-like world (x right, y down, z forward); our W is
+x forward, y left, z up, so the angles are taken in the camera frame of the start pose:
+``m_W = R_BC m_c``. θ is then the azimuth about the vertical and φ the elevation, and the
+parametrisation's singularity (φ = ±90°) is straight up or down, where the front camera never looks.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from gcs.config import CameraConfig, EkfConfig
+from gcs.geometry import R_BC, skew, undistort_normalized
+from gcs.slam.state import IMU_DIM, P_SLICE, THETA_SLICE
+
+PATCH_HALF_PX = 7  # 15 × 15 patches (paper §4.6)
+
+
+def ray_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Unit rays ``m_W(θ, φ)`` (eq. 13, module docstring). theta, phi: (N,). Returns (N, 3)."""
+    m_c = np.column_stack([np.cos(phi) * np.sin(theta), -np.sin(phi), np.cos(phi) * np.cos(theta)])
+    return m_c @ R_BC.T
+
+
+def ray_direction_jacobian(theta: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``∂m_W/∂θ`` and ``∂m_W/∂φ``, each (N, 3)."""
+    dtheta = np.column_stack([np.cos(phi) * np.cos(theta), np.zeros_like(phi), -np.cos(phi) * np.sin(theta)])
+    dphi = np.column_stack([-np.sin(phi) * np.sin(theta), -np.cos(phi), -np.sin(phi) * np.cos(theta)])
+    return dtheta @ R_BC.T, dphi @ R_BC.T
+
+
+def ray_angles(d_W: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """Azimuth θ, elevation φ of a (not necessarily unit) direction in W, and ``∂(θ, φ)/∂d_W`` (2, 3).
+
+    In the start camera frame ``d_c = R_BCᵀ d_W = (x, y, z)``: ``θ = atan2(x, z)``,
+    ``φ = atan2(−y, √(x² + z²))``, both invariant to the length of ``d``.
+    """
+    x, y, z = R_BC.T @ d_W
+    rxz2 = x * x + z * z
+    rxz = np.sqrt(rxz2)
+    n2 = rxz2 + y * y
+    J_c = np.array([[z / rxz2, 0.0, -x / rxz2], [y * x / (rxz * n2), -rxz / n2, y * z / (rxz * n2)]])
+    return float(np.arctan2(x, z)), float(np.arctan2(-y, rxz)), J_c @ R_BC.T
+
+
+def projection_jacobian_normalized(xy: np.ndarray, camera: CameraConfig) -> np.ndarray:
+    """``∂(u, v)/∂(x, y)`` (N, 2, 2) of the distorted projection at normalised coordinates ``xy`` (N, 2).
+
+    ``u = fx d x + cx``, ``v = fy d y + cy``, ``d = 1 + k1 r² + k2 r⁴``, ``∂d/∂x = 2x (k1 + 2 k2 r²)``.
+    """
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    d = 1.0 + camera.k1 * r2 + camera.k2 * r2 * r2
+    dd = 2.0 * (camera.k1 + 2.0 * camera.k2 * r2)
+    J = np.empty((len(xy), 2, 2))
+    J[:, 0, 0] = camera.fx_px * (d + x * x * dd)
+    J[:, 0, 1] = camera.fx_px * x * y * dd
+    J[:, 1, 0] = camera.fy_px * x * y * dd
+    J[:, 1, 1] = camera.fy_px * (d + y * y * dd)
+    return J
+
+
+def inverse_depth_from_pixel(
+    p_W: np.ndarray, q_R_WB: np.ndarray, uv: np.ndarray, camera: CameraConfig, rho_per_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A new inverse-depth feature seen at pixel ``uv`` from the body pose ``(p_W, R_WB)``.
+
+    The anchor is the camera centre (the body origin: the camera sits there, ``R_BC`` fixed), the
+    ray ``d_W = R_WB R_BC [x_n, y_n, 1]`` with ``(x_n, y_n)`` the undistorted normalised pixel, and
+    ``ρ`` the prior (its variance is added by the caller). Jacobians for :func:`gcs.slam.state.augment`:
+    ``∂anchor/∂δp = I``; ``∂d_W/∂δθ = −[d_W]×``; ``∂d_W/∂uv = R_WB R_BC [∂(x_n, y_n)/∂uv; 0]`` with
+    ``∂(x_n, y_n)/∂uv`` the inverse of the projection's Jacobian.
+
+    Args:
+        p_W: (3,) body position in W [m].
+        q_R_WB: (3, 3) body-to-world rotation.
+        uv: (2,) pixel.
+        rho_per_m: initial inverse depth [1/m].
+
+    Returns:
+        ``(y (6,), J_imu (6, 15), J_uv (6, 2))``.
+    """
+    xy = undistort_normalized(uv, camera)
+    d_W = q_R_WB @ R_BC @ np.array([xy[0, 0], xy[0, 1], 1.0])
+    theta, phi, J_ang = ray_angles(d_W)
+    y = np.array([*p_W, theta, phi, rho_per_m])
+    J_imu = np.zeros((6, IMU_DIM))
+    J_imu[0:3, P_SLICE] = np.eye(3)
+    J_imu[3:5, THETA_SLICE] = J_ang @ -skew(d_W)
+    J_xy_uv = np.linalg.inv(projection_jacobian_normalized(xy, camera)[0])
+    J_uv = np.zeros((6, 2))
+    J_uv[3:5, :] = J_ang @ (q_R_WB @ R_BC[:, :2]) @ J_xy_uv
+    return y, J_imu, J_uv
+
+
+def inverse_depth_to_xyz(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Euclidean point of an inverse-depth feature (eq. 12) and its Jacobian (3, 6)."""
+    theta, phi, rho = y[3:4], y[4:5], float(y[5])
+    m = ray_direction(theta, phi)[0]
+    dm_dtheta, dm_dphi = ray_direction_jacobian(theta, phi)
+    J = np.zeros((3, 6))
+    J[:, 0:3] = np.eye(3)
+    J[:, 3] = dm_dtheta[0] / rho
+    J[:, 4] = dm_dphi[0] / rho
+    J[:, 5] = -m / (rho * rho)
+    return y[0:3] + m / rho, J
+
+
+def linearity_index(y: np.ndarray, sigma_rho: float, p_camera_W: np.ndarray) -> float:
+    """Civera et al.'s linearity index of the inverse-depth → XYZ map: small means XYZ is safe.
+
+    ``L = 4 σ_d / d₁ · |cos α|``: ``σ_d = σ_ρ / ρ²`` the depth's standard deviation along the ray
+    from the anchor, ``d₁`` the distance from the current camera to the point, ``α`` the angle
+    between the anchor's ray and the current camera's ray (Civera 2008, §VI).
+    """
+    rho = float(y[5])
+    if rho <= 1e-6:
+        return float("inf")
+    m = ray_direction(y[3:4], y[4:5])[0]
+    p = y[0:3] + m / rho
+    h = p - p_camera_W
+    d1 = float(np.linalg.norm(h))
+    if d1 < 1e-6:
+        return float("inf")
+    cos_alpha = float(m @ h) / d1
+    return 4.0 * sigma_rho / (rho * rho) / d1 * abs(cos_alpha)
+
+
+def extract_patch(grey: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
+    """The 15×15 patch centred on the nearest pixel to ``uv``, or None too close to the border."""
+    u, v = int(round(float(uv[0]))), int(round(float(uv[1])))
+    h, w = grey.shape
+    if not (PATCH_HALF_PX <= u < w - PATCH_HALF_PX and PATCH_HALF_PX <= v < h - PATCH_HALF_PX):
+        return None
+    return grey[v - PATCH_HALF_PX : v + PATCH_HALF_PX + 1, u - PATCH_HALF_PX : u + PATCH_HALF_PX + 1].copy()
+
+
+def empty_cells_mask(shape: tuple[int, int], occupied_uv: np.ndarray, config: EkfConfig) -> np.ndarray:
+    """uint8 mask (H, W), 255 inside the grid cells that hold none of ``occupied_uv`` (N, 2)."""
+    h, w = shape
+    rows, cols = config.grid_rows, config.grid_cols
+    free = np.ones((rows, cols), dtype=bool)
+    if len(occupied_uv):
+        c = np.clip((occupied_uv[:, 0] * cols / w).astype(int), 0, cols - 1)
+        r = np.clip((occupied_uv[:, 1] * rows / h).astype(int), 0, rows - 1)
+        free[r, c] = False
+    cell = np.repeat(np.repeat(free, -(-h // rows), axis=0), -(-w // cols), axis=1)[:h, :w]
+    mask = np.where(cell, 255, 0).astype(np.uint8)
+    border = PATCH_HALF_PX + config.seed_border_px
+    mask[:border, :] = mask[-border:, :] = 0
+    mask[:, :border] = mask[:, -border:] = 0
+    return mask
+
+
+def detect_new_corners(grey: np.ndarray, occupied_uv: np.ndarray, count: int, config: EkfConfig) -> np.ndarray:
+    """Up to ``count`` Shi–Tomasi corners, at most one per empty grid cell, strongest first.
+
+    Returns:
+        (K, 2) float pixel positions, K ≤ count.
+    """
+    if count <= 0:
+        return np.zeros((0, 2))
+    mask = empty_cells_mask(grey.shape, occupied_uv, config)
+    if not mask.any():
+        return np.zeros((0, 2))
+    corners = cv2.goodFeaturesToTrack(
+        grey, maxCorners=4 * config.grid_rows * config.grid_cols, qualityLevel=config.corner_quality,
+        minDistance=config.corner_min_distance_px, mask=mask, blockSize=config.corner_block_size_px,
+    )
+    if corners is None:
+        return np.zeros((0, 2))
+    corners = corners.reshape(-1, 2).astype(float)  # sorted strongest first
+    h, w = grey.shape
+    cells = (np.clip((corners[:, 1] * config.grid_rows / h).astype(int), 0, config.grid_rows - 1) * config.grid_cols
+             + np.clip((corners[:, 0] * config.grid_cols / w).astype(int), 0, config.grid_cols - 1))
+    _, first = np.unique(cells, return_index=True)
+    return corners[np.sort(first)][:count]
+
+
+def patch_is_textured(patch: np.ndarray, config: EkfConfig) -> bool:
+    """Enough contrast for a stable correlation peak (a flat patch correlates with anything)."""
+    return float(patch.std()) >= config.min_patch_std
+
+
+def update_confidence(confidence: float, matched: bool, config: EkfConfig) -> float:
+    """Paper §5: up on a match, down on a miss, clamped to [0, 1]."""
+    step = config.confidence_up if matched else -config.confidence_down
+    return min(1.0, max(0.0, confidence + step))

@@ -1,0 +1,271 @@
+"""The filter's state, its index (variable → slice of ``P``), and the only code that changes ``P``.
+
+Error-state EKF. The nominal state holds the paper's body state (eq. 6) plus the IMU biases and
+the map (eq. 5)::
+
+    x = [p_W (3), q_WB (4), v_W (3), b_a (3), b_g (3), y_1, y_2, ...]
+
+with each feature ``y_i`` either inverse depth ``[x y z θ φ ρ]`` (eq. 11–13, 6 values) or a
+Euclidean point ``[X Y Z]`` in W (3 values). ``P`` is the covariance of the *error* state::
+
+    δx = [δp (3), δθ (3), δv (3), δb_a (3), δb_g (3), δy_1, δy_2, ...]
+
+where the attitude error is a world-frame rotation vector: ``q_WB = exp(δθ) ⊗ q̂_WB``, i.e.
+``R = (I + [δθ]×) R̂``; every other error is additive. The quaternion stays unit because it is
+only ever changed by multiplying unit quaternions (and re-normalised after each).
+
+The paper's ``ω_B`` is not a separate filter variable: with the IMU as the control input (eq. 7)
+the body rate is the gyro reading minus the gyro bias, so ``State.omega_B`` is that value and its
+uncertainty is the gyro bias's plus the gyro's white noise.
+
+Only the functions of this module write ``P`` (OpenVINS' StateHelper): :func:`propagate_covariance`,
+:func:`ekf_update`, :func:`augment`, :func:`remove_features`, :func:`reparametrize`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+
+from gcs.geometry import quat_from_rotvec, quat_multiply, quat_normalize
+
+IMU_DIM = 15
+P_SLICE = slice(0, 3)  # δp, position of B in W [m]
+THETA_SLICE = slice(3, 6)  # δθ, world-frame attitude error [rad]
+V_SLICE = slice(6, 9)  # δv, velocity of B in W [m/s]
+BA_SLICE = slice(9, 12)  # δb_a, accelerometer bias in B [m/s²]
+BG_SLICE = slice(12, 15)  # δb_g, gyro bias in B [rad/s]
+POSE_SLICE = slice(0, 6)
+
+INVERSE_DEPTH = "inverse_depth"
+XYZ = "xyz"
+FEATURE_DIM = {INVERSE_DEPTH: 6, XYZ: 3}
+
+
+@dataclass
+class Feature:
+    """One map feature: its parameters, its appearance and its bookkeeping.
+
+    Attributes:
+        id: unique for the filter's lifetime.
+        kind: :data:`INVERSE_DEPTH` (``[x y z θ φ ρ]``: anchor in W [m], azimuth, elevation [rad],
+            inverse depth [1/m]) or :data:`XYZ` (``[X Y Z]`` in W [m]).
+        value: (6,) or (3,) parameters.
+        patch: (15, 15) uint8 grey template cut round the corner where it was first seen.
+        confidence: in [0, 1]; up on a match, down on a miss (paper §5).
+        is_target: a corner of the known target (known position, fixes the scale, §4.2).
+        offset: first index of the feature's error in ``P`` (kept up to date by :class:`State`).
+    """
+
+    id: int
+    kind: str
+    value: np.ndarray
+    patch: np.ndarray
+    confidence: float
+    is_target: bool = False
+    offset: int = 0
+
+    @property
+    def dim(self) -> int:
+        return FEATURE_DIM[self.kind]
+
+    @property
+    def slice(self) -> slice:
+        return slice(self.offset, self.offset + self.dim)
+
+
+class State:
+    """Nominal state, feature list and error covariance ``P`` (``dim × dim``).
+
+    Attributes:
+        t_s: time of the state [s].
+        p_W: (3,) position of B in W [m].
+        q_WB: (4,) wxyz unit quaternion, body to world.
+        v_W: (3,) velocity of B in W [m/s].
+        b_a: (3,) accelerometer bias in B [m/s²].
+        b_g: (3,) gyro bias in B [rad/s].
+        omega_B: (3,) last bias-corrected body rate [rad/s] (not a filter variable, see module).
+        features: the map, in the order of their blocks in ``P``.
+        P: error-state covariance.
+    """
+
+    def __init__(self, t_s: float, P_imu: np.ndarray) -> None:
+        self.t_s = t_s
+        self.p_W = np.zeros(3)
+        self.q_WB = np.array([1.0, 0.0, 0.0, 0.0])
+        self.v_W = np.zeros(3)
+        self.b_a = np.zeros(3)
+        self.b_g = np.zeros(3)
+        self.omega_B = np.zeros(3)
+        self.features: list[Feature] = []
+        self.P = np.array(P_imu, dtype=float)
+
+    @property
+    def dim(self) -> int:
+        return self.P.shape[0]
+
+    def copy_nominal(self) -> State:
+        """A copy of the nominal values (features' values copied, ``P`` shared, not to be written)."""
+        other = State.__new__(State)
+        other.t_s = self.t_s
+        other.p_W, other.q_WB, other.v_W = self.p_W.copy(), self.q_WB.copy(), self.v_W.copy()
+        other.b_a, other.b_g, other.omega_B = self.b_a.copy(), self.b_g.copy(), self.omega_B.copy()
+        other.features = [
+            Feature(f.id, f.kind, f.value.copy(), f.patch, f.confidence, f.is_target, f.offset) for f in self.features
+        ]
+        other.P = self.P
+        return other
+
+    def inject(self, dx: np.ndarray) -> None:
+        """Apply an error-state correction: ``x ← x ⊞ δx`` (module docstring)."""
+        self.p_W = self.p_W + dx[P_SLICE]
+        self.q_WB = quat_normalize(quat_multiply(quat_from_rotvec(dx[THETA_SLICE]), self.q_WB))
+        self.v_W = self.v_W + dx[V_SLICE]
+        self.b_a = self.b_a + dx[BA_SLICE]
+        self.b_g = self.b_g + dx[BG_SLICE]
+        for f in self.features:
+            f.value = f.value + dx[f.slice]
+
+    def _reindex(self) -> None:
+        offset = IMU_DIM
+        for f in self.features:
+            f.offset = offset
+            offset += f.dim
+
+
+def _symmetrise(P: np.ndarray) -> np.ndarray:
+    return 0.5 * (P + P.T)
+
+
+def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
+    """``P ← Φ P Φᵀ + Q`` where Φ and Q act on the IMU block only (features are static).
+
+    Args:
+        Phi: (15, 15) error-state transition of the IMU block.
+        Q: (15, 15) discrete process noise of the IMU block.
+    """
+    P = state.P
+    P[:IMU_DIM, :IMU_DIM] = _symmetrise(Phi @ P[:IMU_DIM, :IMU_DIM] @ Phi.T + Q)
+    if state.dim > IMU_DIM:
+        cross = Phi @ P[:IMU_DIM, IMU_DIM:]
+        P[:IMU_DIM, IMU_DIM:] = cross
+        P[IMU_DIM:, :IMU_DIM] = cross.T
+
+
+MeasureFn = Callable[[State], tuple[np.ndarray, np.ndarray]]
+
+
+def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarray, iterations: int = 1) -> bool:
+    """(Iterated) EKF update with a Joseph-form covariance; ``iterations=1`` is the plain EKF.
+
+    Each iterate ``x_i = x₀ ⊞ δx_i`` relinearises ``h``:
+    ``δx_{i+1} = K_i (z − h(x_i) + H_i δx_i)``, ``K_i = P H_iᵀ (H_i P H_iᵀ + R)⁻¹`` (Gauss–Newton on
+    the prior and the measurements). The covariance uses the Joseph form
+    ``(I − KH) P (I − KH)ᵀ + K R Kᵀ`` because it stays symmetric positive semi-definite under
+    rounding and for any gain, where ``(I − KH) P`` does not; it is evaluated in factored order
+    (``M = P − K(HP)``, ``M − (M Hᵀ) Kᵀ + K R Kᵀ``) so that it costs O(n² m), not O(n³).
+
+    Args:
+        measure: ``state → (h (m,), H (m, dim))``, the predicted measurements and their Jacobian
+            w.r.t. the error state.
+        z: (m,) measurements.
+        R_diag: (m,) measurement noise variances.
+        iterations: Gauss–Newton iterations (≥ 1).
+
+    Returns:
+        False (and nothing changed) when the update is not finite or ``S`` is not positive
+        definite: the filter then simply keeps its propagated state.
+    """
+    P = state.P
+    dx = np.zeros(state.dim)
+    for _ in range(max(1, iterations)):
+        trial = state.copy_nominal()
+        trial.inject(dx)
+        h, H = measure(trial)
+        if not (np.all(np.isfinite(h)) and np.all(np.isfinite(H)) and np.all(np.isfinite(z))):
+            return False
+        PHt = P @ H.T
+        S = H @ PHt
+        S[np.diag_indices_from(S)] += R_diag
+        try:
+            factor = cho_factor(S)
+        except np.linalg.LinAlgError:
+            return False
+        K = cho_solve(factor, PHt.T).T
+        dx = K @ (z - h + H @ dx)
+        if not np.all(np.isfinite(dx)):
+            return False
+    M = P - K @ PHt.T
+    P_new = M - (M @ H.T) @ K.T + (K * R_diag) @ K.T
+    if not np.all(np.isfinite(P_new)):
+        return False
+    state.inject(dx)
+    state.P = _symmetrise(P_new)
+    return True
+
+
+def augment(state: State, feature: Feature, J_imu: np.ndarray, cov_new: np.ndarray) -> None:
+    """Append a feature whose initial value depends on the IMU block and on fresh noise.
+
+    ``y = g(x_imu, n)``: ``P_yy = J P_II Jᵀ + cov_new``, ``P_yx = J P_I·``.
+
+    Args:
+        feature: the new feature (its offset is set here).
+        J_imu: (d, 15) Jacobian of ``y`` w.r.t. the IMU error state (zeros: independent).
+        cov_new: (d, d) covariance of ``y`` from the measurement and the depth prior.
+    """
+    P = state.P
+    n, d = state.dim, feature.dim
+    cross = J_imu @ P[:IMU_DIM, :]  # (d, n)
+    P_new = np.zeros((n + d, n + d))
+    P_new[:n, :n] = P
+    P_new[n:, :n] = cross
+    P_new[:n, n:] = cross.T
+    P_new[n:, n:] = _symmetrise(cross[:, :IMU_DIM] @ J_imu.T + cov_new)
+    feature.offset = n
+    state.features.append(feature)
+    state.P = P_new
+
+
+def remove_features(state: State, ids: set[int]) -> None:
+    """Marginalise features out: drop their values and their rows and columns of ``P``."""
+    if not ids:
+        return
+    keep = np.ones(state.dim, dtype=bool)
+    for f in state.features:
+        if f.id in ids:
+            keep[f.slice] = False
+    state.P = state.P[np.ix_(keep, keep)]
+    state.features = [f for f in state.features if f.id not in ids]
+    state._reindex()
+
+
+def reparametrize(state: State, feature: Feature, kind: str, value: np.ndarray, J: np.ndarray) -> None:
+    """Replace a feature's parameters by ``value = g(old)`` of another kind: ``P ← T P Tᵀ``.
+
+    Args:
+        kind: the new kind.
+        value: the new parameters.
+        J: (new dim, old dim) Jacobian ``∂g/∂old``.
+    """
+    P = state.P
+    old = feature.slice
+    before = np.arange(0, old.start)
+    after = np.arange(old.stop, state.dim)
+    others = np.concatenate([before, after])
+    d = J.shape[0]
+    n_new = state.dim - feature.dim + d
+    new_idx = np.arange(old.start, old.start + d)
+    others_new = np.concatenate([before, after - feature.dim + d])
+    P_new = np.empty((n_new, n_new))
+    P_new[np.ix_(others_new, others_new)] = P[np.ix_(others, others)]
+    cross = J @ P[old, :][:, others]
+    P_new[np.ix_(new_idx, others_new)] = cross
+    P_new[np.ix_(others_new, new_idx)] = cross.T
+    P_new[np.ix_(new_idx, new_idx)] = _symmetrise(J @ P[old, old] @ J.T)
+    feature.kind, feature.value = kind, np.asarray(value, dtype=float)
+    state.P = P_new
+    state._reindex()

@@ -1,0 +1,220 @@
+"""The camera measurement: projection of map features (paper eq. 9–10), active search, 1-point RANSAC.
+
+Measurement model: the camera sits at the body origin with the fixed rotation ``R_BC``, so the
+ray to a feature in C is ``h_C = R_CW h_W`` with ``R_CW = (R_WB R_BC)ᵀ`` (eq. 9) and
+
+- XYZ feature ``p``: ``h_W = p − p_W``;
+- inverse-depth feature ``[a θ φ ρ]``: ``h_W = ρ (a − p_W) + m(θ, φ)``, which is eq. 12's
+  ``p − p_W`` times ρ: the same direction, and finite for a point at infinity (ρ = 0).
+
+The pixel is :func:`gcs.geometry.project` of ``h_C`` (eq. 10 with the lens's radial distortion).
+With ``R_WB = (I + [δθ]×) R̂_WB`` the Jacobians are ``∂h_C/∂δθ = R_CW [h_W]×``,
+``∂h_C/∂δp = −R_CW`` (XYZ) or ``−ρ R_CW`` (inverse depth), ``∂h_C/∂p = R_CW``,
+``∂h_C/∂a = ρ R_CW``, ``∂h_C/∂(θ, φ) = R_CW ∂m/∂(θ, φ)``, ``∂h_C/∂ρ = R_CW (a − p_W)``; chained with
+``∂uv/∂h_C = ∂uv/∂(x, y) · ∂(x, y)/∂h_C``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from gcs.config import CameraConfig, EkfConfig
+from gcs.geometry import R_BC, project, quat_to_rotation
+from gcs.slam.features import PATCH_HALF_PX, projection_jacobian_normalized, ray_direction, ray_direction_jacobian
+from gcs.slam.state import INVERSE_DEPTH, P_SLICE, THETA_SLICE, Feature, State
+
+MIN_DEPTH_COSINE = 0.1  # rays more than ~84° off the optical axis are not in view
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Predicted pixels of a list of features and their Jacobian.
+
+    Attributes:
+        uv: (N, 2) predicted pixels (0 where ``in_front`` is False).
+        H: (2N, dim) Jacobian of the stacked ``(u, v)`` w.r.t. the error state (rows of features
+            not in front are 0).
+        in_front: (N,) the feature is in front of the camera (projectable).
+    """
+
+    uv: np.ndarray
+    H: np.ndarray
+    in_front: np.ndarray
+
+
+def predict(state: State, features: list[Feature], camera: CameraConfig) -> Prediction:
+    """Project ``features`` (a subset of ``state.features``) with the state's pose (module docstring)."""
+    n = len(features)
+    R_WC = quat_to_rotation(state.q_WB) @ R_BC
+    h_W = np.empty((n, 3))
+    rho = np.ones(n)
+    idp = np.array([f.kind == INVERSE_DEPTH for f in features], dtype=bool)
+    values = [f.value for f in features]
+    if idp.any():
+        y = np.array([v for v, i in zip(values, idp, strict=True) if i])
+        rho[idp] = y[:, 5]
+        h_W[idp] = y[:, 5:6] * (y[:, 0:3] - state.p_W) + ray_direction(y[:, 3], y[:, 4])
+    if (~idp).any():
+        h_W[~idp] = np.array([v for v, i in zip(values, idp, strict=True) if not i]) - state.p_W
+    h_C = h_W @ R_WC  # rows: R_CW h_W
+    norm = np.linalg.norm(h_C, axis=1)
+    in_front = np.isfinite(norm) & (h_C[:, 2] > MIN_DEPTH_COSINE * np.maximum(norm, 1e-12))
+    uv = np.zeros((n, 2))
+    H = np.zeros((2 * n, state.dim))
+    if not in_front.any():
+        return Prediction(uv, H, in_front)
+    k = np.flatnonzero(in_front)
+    hc = h_C[k]
+    uv[k] = project(hc, camera)
+    xy = hc[:, :2] / hc[:, 2:3]
+    J_xy_h = np.zeros((len(k), 2, 3))
+    J_xy_h[:, 0, 0] = J_xy_h[:, 1, 1] = 1.0 / hc[:, 2]
+    J_xy_h[:, :, 2] = -xy / hc[:, 2:3]
+    J_uv_hC = projection_jacobian_normalized(xy, camera) @ J_xy_h  # (k, 2, 3)
+    J_uv_hW = J_uv_hC @ R_WC.T  # ∂uv/∂h_W = ∂uv/∂h_C R_CW
+    hw = h_W[k]
+    skew_hw = np.zeros((len(k), 3, 3))
+    skew_hw[:, 0, 1], skew_hw[:, 0, 2] = -hw[:, 2], hw[:, 1]
+    skew_hw[:, 1, 0], skew_hw[:, 1, 2] = hw[:, 2], -hw[:, 0]
+    skew_hw[:, 2, 0], skew_hw[:, 2, 1] = -hw[:, 1], hw[:, 0]
+    rows = 2 * k[:, None] + np.arange(2)  # (k, 2)
+    H[rows[:, :, None], np.arange(P_SLICE.start, P_SLICE.stop)[None, None, :]] = -J_uv_hW * rho[k, None, None]  # δp
+    H[rows[:, :, None], np.arange(THETA_SLICE.start, THETA_SLICE.stop)[None, None, :]] = J_uv_hW @ skew_hw  # δθ
+    offsets = np.array([features[i].offset for i in k])
+    front_idp = idp[k]
+    if (~front_idp).any():
+        sel = ~front_idp
+        H[rows[sel][:, :, None], offsets[sel, None, None] + np.arange(3)] = J_uv_hW[sel]
+    if front_idp.any():
+        sel = front_idp
+        y = np.array([features[i].value for i in k[sel]])
+        dm_dtheta, dm_dphi = ray_direction_jacobian(y[:, 3], y[:, 4])
+        J = J_uv_hW[sel]
+        block = np.concatenate([
+            y[:, 5, None, None] * J,
+            (J @ dm_dtheta[:, :, None]),
+            (J @ dm_dphi[:, :, None]),
+            (J @ (y[:, 0:3] - state.p_W)[:, :, None]),
+        ], axis=2)  # (k', 2, 6): ∂uv/∂[a θ φ ρ]
+        H[rows[sel][:, :, None], offsets[sel, None, None] + np.arange(6)] = block
+    return Prediction(uv, H, in_front)
+
+
+def in_image(uv: np.ndarray, camera: CameraConfig, margin_px: float) -> np.ndarray:
+    """(N,) pixels at least ``margin_px`` inside the image."""
+    return (
+        (uv[:, 0] >= margin_px) & (uv[:, 0] <= camera.width_px - 1 - margin_px)
+        & (uv[:, 1] >= margin_px) & (uv[:, 1] <= camera.height_px - 1 - margin_px)
+    )
+
+
+def innovation_covariances(H: np.ndarray, PHt: np.ndarray, pixel_var: float) -> np.ndarray:
+    """Per-feature 2×2 blocks ``S_i = H_i P H_iᵀ + σ² I`` (N, 2, 2) from ``H`` (2N, n) and ``P Hᵀ``."""
+    n = H.shape[0] // 2
+    Hb = H.reshape(n, 2, -1)
+    PHb = PHt.T.reshape(n, 2, -1)
+    S = np.einsum("iak,ibk->iab", Hb, PHb)
+    S[:, 0, 0] += pixel_var
+    S[:, 1, 1] += pixel_var
+    return S
+
+
+def search_patch(grey: np.ndarray, patch: np.ndarray, uv_pred: np.ndarray, S: np.ndarray,
+                 config: EkfConfig) -> tuple[np.ndarray | None, float]:
+    """Active search (paper §5): the best NCC match of ``patch`` inside the innovation ellipse.
+
+    The ellipse is ``dᵀ S⁻¹ d ≤ χ²`` round the predicted pixel (its bounding box capped at
+    ``max_search_half_px``); every candidate centre inside it is scored by normalised
+    cross-correlation (``cv2.TM_CCOEFF_NORMED``), and the peak is refined to sub-pixel by a
+    parabola through its neighbours.
+
+    Returns:
+        ``(uv, score)``: the matched pixel (2,) or None when the best score is below
+        ``ncc_threshold`` or the ellipse has left the image; the best score (−1 if none).
+    """
+    h_img, w_img = grey.shape
+    s_uu, s_uv, s_vv = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
+    u_pred, v_pred = float(uv_pred[0]), float(uv_pred[1])
+    cap = config.max_search_half_px
+    half_u = min(max(math.sqrt(config.chi2_gate * max(s_uu, 0.0)), 1.0), cap)
+    half_v = min(max(math.sqrt(config.chi2_gate * max(s_vv, 0.0)), 1.0), cap)
+    u0 = max(math.floor(u_pred - half_u), PATCH_HALF_PX)
+    u1 = min(math.ceil(u_pred + half_u), w_img - 1 - PATCH_HALF_PX)
+    v0 = max(math.floor(v_pred - half_v), PATCH_HALF_PX)
+    v1 = min(math.ceil(v_pred + half_v), h_img - 1 - PATCH_HALF_PX)
+    if u1 < u0 or v1 < v0:
+        return None, -1.0
+    region = grey[v0 - PATCH_HALF_PX : v1 + PATCH_HALF_PX + 1, u0 - PATCH_HALF_PX : u1 + PATCH_HALF_PX + 1]
+    score = cv2.matchTemplate(region, patch, cv2.TM_CCOEFF_NORMED)
+    du = np.arange(u0, u1 + 1) - u_pred
+    dv = (np.arange(v0, v1 + 1) - v_pred)[:, None]
+    det = s_uu * s_vv - s_uv * s_uv
+    m2 = (s_vv * du * du - 2.0 * s_uv * du * dv + s_uu * dv * dv) / det  # dᵀ S⁻¹ d
+    inside = m2 <= config.chi2_gate
+    if not inside.any():
+        inside[np.unravel_index(np.argmin(m2), m2.shape)] = True  # the ellipse is under a pixel
+    inside &= np.isfinite(score)  # a flat region has no defined correlation
+    score = np.where(inside, score, -1.0)
+    i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+    best = float(score[i, j])
+    if best < config.ncc_threshold:
+        return None, best
+    row, col = score[i].tolist(), score[:, j].tolist()
+    return np.array([u0 + j + _subpixel(row, j), v0 + i + _subpixel(col, i)]), best
+
+
+def _subpixel(line: list[float], k: int) -> float:
+    """Offset of the vertex of the parabola through ``line[k-1:k+2]`` (0 at an edge or no peak)."""
+    if k == 0 or k == len(line) - 1 or line[k - 1] < -0.5 or line[k + 1] < -0.5:
+        return 0.0
+    denom = line[k - 1] - 2.0 * line[k] + line[k + 1]
+    if denom >= -1e-9:
+        return 0.0
+    return min(0.5, max(-0.5, 0.5 * (line[k - 1] - line[k + 1]) / denom))
+
+
+def one_point_ransac(innovation: np.ndarray, H: np.ndarray, PHt: np.ndarray, S: np.ndarray,
+                     config: EkfConfig, rng: np.random.Generator) -> np.ndarray:
+    """1-point RANSAC (Civera, Grasa, Davison & Montiel 2010): the low-innovation inliers.
+
+    Each hypothesis is the EKF update with one match ``i`` alone,
+    ``δx_i = P H_iᵀ S_i⁻¹ ν_i``; every other match is predicted with it linearly,
+    ``ν_j − H_j δx_i``, and is an inlier when that residual is within ``ransac_threshold_px``.
+    The prior makes one point enough to fix the few degrees of freedom it does not already know.
+    Hypotheses: up to ``ransac_hypotheses`` distinct matches drawn at random, all evaluated at once.
+
+    Args:
+        innovation: (M, 2) measured minus predicted pixels.
+        H: (2M, n) Jacobian rows of the matches.
+        PHt: (n, 2M) ``P Hᵀ``.
+        S: (M, 2, 2) innovation covariances.
+
+    Returns:
+        (M,) bool mask of the best hypothesis's inliers (all True when M < 2).
+    """
+    m = len(innovation)
+    if m < 2:
+        return np.ones(m, dtype=bool)
+    picks = rng.choice(m, size=min(m, config.ransac_hypotheses), replace=False)
+    gains = np.linalg.solve(S[picks], innovation[picks][:, :, None])[:, :, 0]  # (k, 2): S_i⁻¹ ν_i
+    PHb = PHt.reshape(PHt.shape[0], m, 2)
+    dx = np.einsum("nka,ka->nk", PHb[:, picks, :], gains)  # (n, k)
+    residual = innovation.reshape(-1, 1) - H @ dx  # (2M, k)
+    err = np.hypot(residual[0::2], residual[1::2])  # (M, k)
+    inliers = err < config.ransac_threshold_px
+    best = int(np.argmax(inliers.sum(axis=0)))
+    return inliers[:, best]
+
+
+def measurement_fn(indices: np.ndarray, camera: CameraConfig):
+    """``state → (h, H)`` for the features at ``indices`` of ``state.features``, for :func:`ekf_update`."""
+
+    def measure(state: State) -> tuple[np.ndarray, np.ndarray]:
+        prediction = predict(state, [state.features[i] for i in indices], camera)
+        return prediction.uv.reshape(-1), prediction.H
+
+    return measure

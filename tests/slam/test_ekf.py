@@ -1,0 +1,189 @@
+"""The EKF manager under hostile input, and on a short simulated flight against dead reckoning."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gcs.config import Config
+from gcs.errors import GcsError
+from gcs.geometry import quat_conjugate, quat_multiply, quat_to_rotvec
+from gcs.inertial import GRAVITY_MPS2, DeadReckoning
+from gcs.messages import EkfSnapshot, Frame, Hover, ImuSample, Move, TakeOff
+from gcs.slam import Ekf
+
+AT_REST = np.array([0.0, 0.0, GRAVITY_MPS2])
+IMU_DT = 0.005
+
+
+def textured_image(seed: int = 0) -> np.ndarray:
+    """(360, 640, 3) uint8: random blocks, plenty of Shi–Tomasi corners."""
+    rng = np.random.default_rng(seed)
+    blocks = rng.integers(0, 256, size=(18, 32), dtype=np.uint8)
+    grey = np.kron(blocks, np.ones((20, 20), dtype=np.uint8))
+    return np.repeat(grey[:, :, None], 3, axis=2)
+
+
+def assert_finite(snapshot: EkfSnapshot) -> None:
+    for field in dataclasses.fields(snapshot):
+        value = getattr(snapshot, field.name)
+        if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+            assert np.all(np.isfinite(value)), field.name
+    assert abs(np.linalg.norm(snapshot.q_WB) - 1.0) < 1e-9
+    np.testing.assert_allclose(snapshot.pose_covariance, snapshot.pose_covariance.T, atol=1e-15)
+
+
+def run_static(ekf: Ekf, image: np.ndarray, seconds: float, gyro=np.zeros(3), t0: float = 0.0,
+               frame_every: int = 7) -> list[EkfSnapshot]:
+    """IMU at 200 Hz at rest (with ``gyro``), a frame of ``image`` every ``frame_every`` samples."""
+    snapshots = []
+    for k in range(1, int(round(seconds / IMU_DT)) + 1):
+        t = t0 + k * IMU_DT
+        ekf.feed_imu(ImuSample(t, AT_REST.copy(), np.asarray(gyro, dtype=float)))
+        if k % frame_every == 0:
+            snapshots.append(ekf.feed_frame(Frame(t, image, k)))
+    return snapshots
+
+
+def test_a_static_textured_view_is_tracked_and_holds_the_pose():
+    ekf = Ekf(Config())
+    snapshots = run_static(ekf, textured_image(), 2.0)
+    last = snapshots[-1]
+    assert last.vision_ok and last.status == "ok"
+    assert last.n_matched >= 10 and len(last.feature_ids) <= Config().ekf.max_features
+    assert np.linalg.norm(last.p_B_in_W_m) < 0.05
+    for snapshot in snapshots:
+        assert_finite(snapshot)
+
+
+def test_a_featureless_wall_degrades_to_propagation_and_the_covariance_grows():
+    ekf = Ekf(Config())
+    grey = np.full((360, 640, 3), 128, dtype=np.uint8)
+    snapshots = run_static(ekf, grey, 3.0)
+    assert all(not s.vision_ok and s.status == "lost" for s in snapshots)
+    assert all(len(s.feature_ids) == 0 for s in snapshots)
+    traces = [np.trace(s.pose_covariance[:3, :3]) for s in snapshots]
+    assert np.all(np.diff(traces) > 0)
+    for snapshot in snapshots:
+        assert_finite(snapshot)
+
+
+def test_features_are_lost_then_the_wall_goes_blank():
+    ekf = Ekf(Config())
+    before = run_static(ekf, textured_image(), 1.0)[-1]
+    after = run_static(ekf, np.zeros((360, 640, 3), np.uint8), 1.0, t0=1.0)
+    assert after[-1].status == "lost" and len(after[-1].feature_ids) == 0
+    assert sum(s.n_deleted for s in after) == len(before.feature_ids) > 0
+    confidence = [s.feature_confidence.max() for s in after if len(s.feature_ids)]
+    assert np.all(np.diff(confidence) < 0)  # down on every miss until deleted
+    for snapshot in after:
+        assert_finite(snapshot)
+
+
+def test_fast_rotation_stays_finite():
+    ekf = Ekf(Config())
+    snapshots = run_static(ekf, textured_image(), 0.5)
+    snapshots += run_static(ekf, textured_image(1), 1.0, gyro=[3.0, -20.0, 30.0], t0=0.5)
+    for snapshot in snapshots:
+        assert_finite(snapshot)
+
+
+def test_imu_gaps_lost_frames_and_corrupt_samples_are_survived_and_counted():
+    ekf = Ekf(Config())
+    run_static(ekf, textured_image(), 0.5)
+    sigma_before = np.trace(ekf.snapshot().pose_covariance)
+    bad = [
+        ImuSample(0.6, np.array([np.nan, 0.0, 9.8]), np.zeros(3)),
+        ImuSample(0.6, AT_REST, np.array([0.0, np.inf, 0.0])),
+        ImuSample(0.6, np.array([1e6, 0.0, 0.0]), np.zeros(3)),
+        ImuSample(0.1, AT_REST, np.zeros(3)),  # out of order
+        ImuSample(float("nan"), AT_REST, np.zeros(3)),
+        ImuSample(0.6, np.zeros(2), np.zeros(3)),
+    ]
+    for sample in bad:
+        ekf.feed_imu(sample)
+    # a 3 s gap in the IMU and no frames either, then a frame far in the future
+    snapshots = run_static(ekf, textured_image(), 0.5, t0=3.5)
+    late = ekf.feed_frame(Frame(60.0, textured_image(), 9999))
+    assert late.imu_dropped == len(bad)
+    assert np.trace(snapshots[0].pose_covariance) > sigma_before
+    for snapshot in [*snapshots, late]:
+        assert_finite(snapshot)
+
+
+def test_unusable_frames_are_reported_not_raised():
+    ekf = Ekf(Config())
+    run_static(ekf, textured_image(), 0.2)
+    for image in (np.zeros((10, 10, 3), np.uint8), np.zeros((360, 640, 3), np.float32), np.zeros((360, 640, 4), np.uint8)):
+        snapshot = ekf.feed_frame(Frame(0.3, image, 1))
+        assert snapshot.status == "bad_frame" and not snapshot.vision_ok
+        assert_finite(snapshot)
+    ekf.feed_frame(Frame(float("nan"), textured_image(), 2))
+    assert_finite(ekf.snapshot())
+
+
+def test_reset_starts_again_and_bad_targets_are_refused():
+    ekf = Ekf(Config())
+    run_static(ekf, textured_image(), 0.5)
+    ekf.reset()
+    assert ekf.snapshot() is None and ekf.state is None
+    with pytest.raises(GcsError):
+        ekf.init_target(np.zeros((4, 3)))
+    with pytest.raises(GcsError):
+        ekf.init_target(np.full((35, 3), np.nan))
+    ekf.init_target(np.zeros((35, 3)))
+    snapshot = run_static(ekf, textured_image(), 0.1)[-1]
+    assert snapshot.status == "waiting_for_target" and not snapshot.target_acquired
+
+
+def test_max_features_caps_the_map():
+    config = Config()
+    config = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, max_features=10, min_matched_features=7))
+    snapshots = run_static(Ekf(config), textured_image(), 1.0)
+    assert max(len(s.feature_ids) for s in snapshots) <= 10
+
+
+@pytest.mark.slow
+def test_short_flight_beats_dead_reckoning_with_a_plausible_nees():
+    """Take off facing the target, turn right to the corridor, fly down it ~2 m."""
+    from gcs.sim.firmware import Lockstep, SimDrone
+
+    config = Config()
+    drone = SimDrone(config, "corridor", 0)
+    lockstep = Lockstep(drone)
+    ekf, dead = Ekf(config), DeadReckoning()
+    ekf.init_target(drone.world.target_corners_W)
+    lockstep.send(TakeOff())
+    errors, nees, dead_errors, statuses = [], [], [], []
+    for seconds, command in [(3.0, None), (1.8, Move(yaw=-0.5)), (0.7, Hover()), (3.0, Move(pitch=0.4))]:
+        if command is not None:
+            lockstep.send(command)
+        for step in lockstep.run(seconds):
+            if step.imu is not None:
+                if not dead.started:
+                    dead.start(step.imu.t_s)
+                dead.feed(step.imu)
+                ekf.feed_imu(step.imu)
+            if step.frame is None:
+                continue
+            snapshot = ekf.feed_frame(step.frame)
+            assert_finite(snapshot)
+            truth = step.state.truth
+            error = np.r_[truth.p_B_in_W_m - snapshot.p_B_in_W_m,
+                          quat_to_rotvec(quat_multiply(truth.q_WB, quat_conjugate(snapshot.q_WB)))]
+            errors.append(np.linalg.norm(error[:3]))
+            nees.append(error @ np.linalg.solve(snapshot.pose_covariance, error))
+            dead_errors.append(np.linalg.norm(truth.p_B_in_W_m - dead.estimate().p_B_in_W_m))
+            statuses.append(snapshot.status)
+    travelled = np.linalg.norm(drone.truth().p_B_in_W_m[:2])
+    assert travelled > 1.5
+    summary = (f"final {errors[-1]:.3f} m (dead reckoning {dead_errors[-1]:.2f} m), "
+               f"rms {np.sqrt(np.mean(np.square(errors))):.3f} m, mean NEES {np.mean(nees):.1f}")
+    assert "target_acquired" in statuses
+    tracking = statuses[statuses.index("target_acquired"):]
+    assert sum(s == "ok" for s in tracking) >= 0.95 * len(tracking)
+    assert errors[-1] < 0.1 and errors[-1] < dead_errors[-1] / 20, summary
+    assert np.sqrt(np.mean(np.square(errors))) < 0.05, summary
+    assert 1.0 < np.mean(nees) < 20.0, summary  # 6 dof: 6 is perfect; 20 is σ off by < 2×

@@ -1,0 +1,160 @@
+"""Every Jacobian of the filter against central finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gcs.config import CameraConfig
+from gcs.geometry import (
+    R_BC, euler_zyx_to_quat, project, quat_conjugate, quat_from_rotvec, quat_multiply, quat_to_rotation,
+    quat_to_rotvec,
+)
+from gcs.inertial import strapdown_step
+from gcs.slam.features import (
+    inverse_depth_from_pixel, inverse_depth_to_xyz, projection_jacobian_normalized, ray_angles, ray_direction,
+)
+from gcs.slam.propagate import imu_transition, left_jacobian_so3
+from gcs.slam.state import IMU_DIM, INVERSE_DEPTH, XYZ, Feature, State
+from gcs.slam.update import predict
+
+EPS = 1e-6
+CAMERA = CameraConfig()
+
+
+def numeric_jacobian(fn, x0: np.ndarray, eps: float = EPS) -> np.ndarray:
+    """Central differences of ``fn`` at ``x0``: (len(fn(x0)), len(x0))."""
+    cols = []
+    for i in range(len(x0)):
+        dx = np.zeros_like(x0)
+        dx[i] = eps
+        cols.append((fn(x0 + dx) - fn(x0 - dx)) / (2 * eps))
+    return np.column_stack(cols)
+
+
+def rotation_error(q: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """World-frame rotation vector δθ with ``q = exp(δθ) ⊗ q_ref``."""
+    return quat_to_rotvec(quat_multiply(q, quat_conjugate(q_ref)))
+
+
+def test_left_jacobian_so3():
+    rng = np.random.default_rng(1)
+    for phi in (rng.normal(size=3), np.array([1e-8, 0.0, 2e-8]), np.array([0.0, 0.0, 2.5])):
+        base = quat_from_rotvec(phi)
+        numeric = numeric_jacobian(lambda d, phi=phi, base=base: rotation_error(quat_from_rotvec(phi + d), base),
+                                   np.zeros(3))
+        np.testing.assert_allclose(left_jacobian_so3(phi), numeric, atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_imu_transition_is_the_jacobian_of_the_strapdown_step(seed):
+    rng = np.random.default_rng(seed)
+    p, v = rng.normal(size=3), rng.normal(size=3)
+    q = euler_zyx_to_quat(*rng.uniform(-1.0, 1.0, 3))
+    b_a, b_g = 0.2 * rng.normal(size=3), 0.01 * rng.normal(size=3)
+    f_m = np.array([0.3, -0.5, 9.8]) + rng.normal(size=3)
+    w_m = rng.normal(size=3)
+    dt = 0.05  # long, so that second-order terms in dt would show
+
+    def step(dx):
+        q_true = quat_multiply(quat_from_rotvec(dx[3:6]), q)
+        p1, v1, q1 = strapdown_step(p + dx[0:3], v + dx[6:9], q_true, f_m - b_a - dx[9:12], w_m - b_g - dx[12:15], dt)
+        return np.concatenate([p1, rotation_error(q1, q_nominal), v1, dx[9:15]])
+
+    p_nominal, v_nominal, q_nominal = strapdown_step(p, v, q, f_m - b_a, w_m - b_g, dt)
+    numeric = numeric_jacobian(step, np.zeros(IMU_DIM))
+    Phi = imu_transition(q, f_m - b_a, w_m - b_g, dt)
+    np.testing.assert_allclose(Phi, numeric, atol=1e-7)
+
+
+def random_state(rng: np.random.Generator) -> State:
+    """A pose looking roughly along +x at features 1–4 m ahead, XYZ and inverse depth mixed."""
+    state = State(0.0, np.eye(IMU_DIM))
+    state.p_W = rng.normal(scale=0.3, size=3) + np.array([0.0, 0.0, 1.0])
+    state.q_WB = euler_zyx_to_quat(*rng.uniform(-0.2, 0.2, 3))
+    R_WC = quat_to_rotation(state.q_WB) @ R_BC
+    for i in range(6):
+        ray_C = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), 1.0])
+        point = state.p_W + R_WC @ ray_C * rng.uniform(1.0, 4.0)
+        if i % 2:
+            anchor = state.p_W + rng.normal(scale=0.2, size=3)
+            d = point - anchor
+            theta, phi, _ = ray_angles(d)
+            value = np.array([*anchor, theta, phi, 1.0 / np.linalg.norm(d)])
+            feature = Feature(i, INVERSE_DEPTH, value, np.zeros((15, 15), np.uint8), 0.5)
+        else:
+            feature = Feature(i, XYZ, point, np.zeros((15, 15), np.uint8), 0.5)
+        feature.offset = state.dim
+        state.features.append(feature)
+        state.P = np.eye(state.dim + feature.dim)
+    return state
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_measurement_jacobian(seed):
+    state = random_state(np.random.default_rng(seed))
+
+    def measure(dx):
+        trial = state.copy_nominal()
+        trial.inject(dx)
+        return predict(trial, trial.features, CAMERA).uv.reshape(-1)
+
+    prediction = predict(state, state.features, CAMERA)
+    assert prediction.in_front.all()
+    numeric = numeric_jacobian(measure, np.zeros(state.dim))
+    np.testing.assert_allclose(prediction.H, numeric, rtol=1e-5, atol=1e-4)
+
+
+def test_inverse_depth_measurement_is_the_point_projection():
+    state = random_state(np.random.default_rng(5))
+    prediction = predict(state, state.features, CAMERA)
+    R_CW = (quat_to_rotation(state.q_WB) @ R_BC).T
+    for i, f in enumerate(state.features):
+        point = inverse_depth_to_xyz(f.value)[0] if f.kind == INVERSE_DEPTH else f.value
+        np.testing.assert_allclose(prediction.uv[i], project(R_CW @ (point - state.p_W), CAMERA)[0], atol=1e-9)
+
+
+def test_projection_jacobian_normalized():
+    xy = np.array([[0.3, -0.2], [-0.6, 0.4], [0.0, 0.0]])
+    J = projection_jacobian_normalized(xy, CAMERA)
+    for i, point in enumerate(xy):
+        numeric = numeric_jacobian(lambda p: project(np.array([[p[0], p[1], 1.0]]), CAMERA)[0], point)
+        np.testing.assert_allclose(J[i], numeric, rtol=1e-6, atol=1e-5)
+
+
+def test_ray_angles_round_trip_and_jacobian():
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        d = rng.normal(size=3)
+        theta, phi, J = ray_angles(d)
+        np.testing.assert_allclose(ray_direction(np.array([theta]), np.array([phi]))[0], d / np.linalg.norm(d),
+                                   atol=1e-12)
+        numeric = numeric_jacobian(lambda x: np.array(ray_angles(x)[:2]), d)
+        np.testing.assert_allclose(J, numeric, rtol=1e-6, atol=1e-7)
+
+
+def test_inverse_depth_to_xyz_jacobian():
+    y = np.array([0.1, -0.2, 1.0, 0.3, -0.1, 0.7])
+    _, J = inverse_depth_to_xyz(y)
+    np.testing.assert_allclose(J, numeric_jacobian(lambda x: inverse_depth_to_xyz(x)[0], y), rtol=1e-6, atol=1e-6)
+
+
+def test_inverse_depth_from_pixel_jacobians_and_ray():
+    p_W = np.array([0.2, -0.1, 1.0])
+    q = euler_zyx_to_quat(0.05, -0.1, 0.4)
+    uv = np.array([410.0, 95.0])
+    y, J_imu, J_uv = inverse_depth_from_pixel(p_W, quat_to_rotation(q), uv, CAMERA, 0.5)
+    # the ray projects back onto the pixel
+    R_CW = (quat_to_rotation(q) @ R_BC).T
+    point = inverse_depth_to_xyz(y)[0]
+    np.testing.assert_allclose(project(R_CW @ (point - p_W), CAMERA)[0], uv, atol=1e-6)
+
+    def from_error(dx):
+        q_true = quat_multiply(quat_from_rotvec(dx[3:6]), q)
+        return inverse_depth_from_pixel(p_W + dx[0:3], quat_to_rotation(q_true), uv, CAMERA, 0.5)[0]
+
+    np.testing.assert_allclose(J_imu, numeric_jacobian(from_error, np.zeros(IMU_DIM)), rtol=1e-5, atol=1e-6)
+    numeric_uv = numeric_jacobian(
+        lambda z: inverse_depth_from_pixel(p_W, quat_to_rotation(q), z, CAMERA, 0.5)[0], uv, eps=1e-3
+    )
+    np.testing.assert_allclose(J_uv, numeric_uv, rtol=1e-4, atol=1e-7)

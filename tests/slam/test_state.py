@@ -1,0 +1,102 @@
+"""The covariance helpers: update against the textbook Kalman filter, augment, remove, reparametrise."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gcs.config import ImuConfig
+from gcs.slam.features import inverse_depth_to_xyz
+from gcs.slam.propagate import propagate
+from gcs.slam.state import (
+    IMU_DIM, INVERSE_DEPTH, XYZ, Feature, State, augment, ekf_update, remove_features, reparametrize,
+)
+
+
+def random_spd(rng: np.random.Generator, n: int) -> np.ndarray:
+    A = rng.normal(size=(n, n))
+    return A @ A.T / n + 0.1 * np.eye(n)
+
+
+def state_with_features(rng: np.random.Generator) -> State:
+    state = State(0.0, random_spd(rng, IMU_DIM))
+    for i, kind in enumerate([XYZ, INVERSE_DEPTH, XYZ]):
+        value = rng.normal(size=3) if kind == XYZ else np.array([0.0, 0.0, 1.0, 0.2, 0.1, 0.5])
+        J = rng.normal(size=(3 if kind == XYZ else 6, IMU_DIM)) * 0.1
+        cov = random_spd(rng, 3 if kind == XYZ else 6)
+        augment(state, Feature(i, kind, value, np.zeros((15, 15), np.uint8), 0.5), J, cov)
+    return state
+
+
+def test_linear_update_matches_the_textbook_kalman_filter():
+    rng = np.random.default_rng(0)
+    state = state_with_features(rng)
+    P0 = state.P.copy()
+    n = state.dim
+    H = rng.normal(size=(4, n))
+    z = rng.normal(size=4)
+    R = np.array([0.5, 1.0, 2.0, 0.3])
+
+    assert ekf_update(state, lambda s: (np.zeros(4), H), z, R)
+    S = H @ P0 @ H.T + np.diag(R)
+    K = P0 @ H.T @ np.linalg.inv(S)
+    np.testing.assert_allclose(state.P, (np.eye(n) - K @ H) @ P0, atol=1e-12)
+    dx = K @ z
+    np.testing.assert_allclose(state.p_W, dx[0:3], atol=1e-12)
+    np.testing.assert_allclose(state.P, state.P.T, atol=0)
+
+
+def test_update_refuses_non_finite_measurements_and_changes_nothing():
+    rng = np.random.default_rng(1)
+    state = state_with_features(rng)
+    P0, p0 = state.P.copy(), state.p_W.copy()
+    H = rng.normal(size=(2, state.dim))
+    assert not ekf_update(state, lambda s: (np.zeros(2), H), np.array([np.nan, 1.0]), np.ones(2))
+    assert not ekf_update(state, lambda s: (np.zeros(2), H * np.inf), np.ones(2), np.ones(2))
+    np.testing.assert_array_equal(state.P, P0)
+    np.testing.assert_array_equal(state.p_W, p0)
+
+
+def test_augment_then_remove_restores_the_covariance():
+    rng = np.random.default_rng(2)
+    state = state_with_features(rng)
+    P0 = state.P.copy()
+    J = rng.normal(size=(6, IMU_DIM))
+    augment(state, Feature(99, INVERSE_DEPTH, np.ones(6), np.zeros((15, 15), np.uint8), 0.5), J, np.eye(6))
+    assert state.dim == P0.shape[0] + 6
+    np.testing.assert_allclose(state.P[-6:, :IMU_DIM], J @ P0[:IMU_DIM, :IMU_DIM])
+    assert np.all(np.linalg.eigvalsh(state.P) > 0)
+    remove_features(state, {99})
+    np.testing.assert_array_equal(state.P, P0)
+    remove_features(state, {0})  # the first XYZ: the others move down
+    assert [f.offset for f in state.features] == [IMU_DIM, IMU_DIM + 6]
+    np.testing.assert_array_equal(state.P[IMU_DIM:IMU_DIM + 6, IMU_DIM:IMU_DIM + 6], P0[18:24, 18:24])
+
+
+def test_reparametrize_is_the_dense_transform():
+    rng = np.random.default_rng(3)
+    state = state_with_features(rng)
+    P0 = state.P.copy()
+    f = state.features[1]
+    xyz, J = inverse_depth_to_xyz(f.value)
+    old = f.slice
+    T = np.zeros((P0.shape[0] - 3, P0.shape[0]))
+    T[: old.start, : old.start] = np.eye(old.start)
+    T[old.start : old.start + 3, old] = J
+    T[old.start + 3 :, old.stop :] = np.eye(P0.shape[0] - old.stop)
+    reparametrize(state, f, XYZ, xyz, J)
+    np.testing.assert_allclose(state.P, T @ P0 @ T.T, atol=1e-12)
+    assert f.kind == XYZ and state.features[2].offset == old.start + 3
+
+
+def test_propagation_keeps_a_unit_quaternion_and_a_symmetric_growing_covariance():
+    state = State(0.0, np.eye(IMU_DIM) * 1e-4)
+    rng = np.random.default_rng(4)
+    augment(state, Feature(1, XYZ, np.ones(3), np.zeros((15, 15), np.uint8), 0.5), rng.normal(size=(3, IMU_DIM)),
+            np.eye(3))
+    trace0 = np.trace(state.P[:IMU_DIM, :IMU_DIM])
+    for _ in range(2000):
+        propagate(state, np.array([0.1, 0.0, 9.8]) + rng.normal(size=3), rng.normal(size=3) * 3, 0.005, ImuConfig())
+    assert abs(np.linalg.norm(state.q_WB) - 1.0) < 1e-12
+    np.testing.assert_array_equal(state.P, state.P.T)
+    assert np.trace(state.P[:IMU_DIM, :IMU_DIM]) > trace0
+    assert np.all(np.linalg.eigvalsh(state.P) > -1e-12)

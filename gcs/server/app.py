@@ -12,11 +12,15 @@ import contextlib
 import dataclasses
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
@@ -108,9 +112,12 @@ class StatusModel(BaseModel):
 
 # ------------------------------------------------------------------------------------------------
 # Routes
+#
+# Every endpoint is ``async``: the station and its link belong to the event loop (a plain ``def``
+# would run in the thread pool, beside the loop's own use of the AT socket and timers).
 
 
-def _station(request: Request) -> Station:
+async def _station(request: Request) -> Station:
     return request.app.state.station
 
 
@@ -132,7 +139,7 @@ stream_router = APIRouter(tags=["streams"])
 
 
 @status_router.get("/status", response_model=StatusModel)
-def get_status(station: StationDep) -> dict:
+async def get_status(station: StationDep) -> dict:
     """Link health per channel, flight state, battery, mode, fps, latency, counters."""
     return station.status()
 
@@ -141,7 +148,7 @@ _SIMPLE = {"takeoff": TakeOff, "land": Land, "emergency": Emergency, "hover": Ho
 
 
 def _simple_command(name: str):
-    def endpoint(station: StationDep) -> CommandResult:
+    async def endpoint(station: StationDep) -> CommandResult:
         return _send(station, _SIMPLE[name](), name)
 
     endpoint.__name__ = f"command_{name}"
@@ -161,13 +168,13 @@ for _name in _SIMPLE:
 
 
 @commands_router.post("/move", response_model=CommandResult, responses={409: {"description": "not flying"}})
-def command_move(body: MoveRequest, station: StationDep) -> CommandResult:
+async def command_move(body: MoveRequest, station: StationDep) -> CommandResult:
     """Fly with stick fractions (see the model); switches autonomous mode to manual."""
     return _send(station, Move(body.roll, body.pitch, body.gaz, body.yaw), "move", body.duration_s)
 
 
 @settings_router.post("/mode", responses={409: {"description": "mode not available"}})
-def set_mode(body: ModeRequest, station: StationDep) -> dict:
+async def set_mode(body: ModeRequest, station: StationDep) -> dict:
     """Manual (the operator flies) or autonomous (the autopilot flies, the operator may override)."""
     try:
         station.set_mode(body.mode)
@@ -177,7 +184,7 @@ def set_mode(body: ModeRequest, station: StationDep) -> dict:
 
 
 @settings_router.post("/camera", response_model=CommandResult, responses={409: {"description": "link down"}})
-def set_camera(body: CameraRequest, station: StationDep) -> CommandResult:
+async def set_camera(body: CameraRequest, station: StationDep) -> CommandResult:
     """Stream the front or the bottom camera."""
     try:
         station.select_camera(body.camera)
@@ -187,13 +194,13 @@ def set_camera(body: CameraRequest, station: StationDep) -> CommandResult:
 
 
 @settings_router.get("/config/laser", response_model=LaserCalibration)
-def get_laser(station: StationDep) -> dict:
+async def get_laser(station: StationDep) -> dict:
     """The laser range finder's calibration in use."""
     return dataclasses.asdict(station.pipeline.laser)
 
 
 @settings_router.put("/config/laser", response_model=LaserCalibration)
-def put_laser(body: LaserCalibration, station: StationDep) -> dict:
+async def put_laser(body: LaserCalibration, station: StationDep) -> dict:
     """Use a new calibration from the next frame on (not written to the config file)."""
     station.set_laser(LaserConfig(**body.model_dump()))
     return dataclasses.asdict(station.pipeline.laser)
@@ -201,7 +208,10 @@ def put_laser(body: LaserCalibration, station: StationDep) -> dict:
 
 def _parse_layers(text: str) -> frozenset[str]:
     """Layer names from a WebSocket message ``{"layers": [...]}``; ValueError when malformed."""
-    message = json.loads(text)
+    try:
+        message = json.loads(text)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
     layers = message.get("layers") if isinstance(message, dict) else None
     if not isinstance(layers, list) or not all(isinstance(name, str) for name in layers):
         raise ValueError('expected {"layers": [names]}')
@@ -222,8 +232,13 @@ async def _serve_client(ws: WebSocket, clients: set[Client], client: Client, sen
 
     async def reader() -> None:
         while True:
-            text = await ws.receive_text()
-            if len(text) > MAX_WS_MESSAGE:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            text = message.get("text")
+            if text is None:
+                await ws.send_text(json.dumps({"error": "expected a text message (JSON)"}))
+            elif len(text) > MAX_WS_MESSAGE:
                 await ws.send_text(json.dumps({"error": f"message over {MAX_WS_MESSAGE} bytes"}))
             elif on_message is not None:
                 await on_message(text)
@@ -259,7 +274,7 @@ async def ws_video(ws: WebSocket) -> None:
     async def on_message(text: str) -> None:
         try:
             client.layers = _parse_layers(text)
-        except (ValueError, json.JSONDecodeError) as exc:
+        except ValueError as exc:  # json.JSONDecodeError included
             await ws.send_text(json.dumps({"error": str(exc)}))
         else:
             await ws.send_text(json.dumps({"layers": sorted(client.layers)}))
@@ -278,6 +293,28 @@ async def ws_telemetry(ws: WebSocket) -> None:
 # The app
 
 
+async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    """422 naming the fields, like FastAPI's own, but JSON whatever came in.
+
+    FastAPI echoes the offending input, and NaN, ±Infinity (or a number beyond float range) and
+    lone surrogates cannot be written as JSON: its handler fails with a 500 on them.
+    """
+    return JSONResponse(status_code=422, content={"detail": _json_safe(jsonable_encoder(exc.errors()))})
+
+
+def _json_safe(value):
+    """``value`` with non-finite floats as their names and lone surrogates escaped."""
+    if isinstance(value, dict):
+        return {_json_safe(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, str):
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
+    return value
+
+
 def create_app(station: Station, *, token: str | None, loopback_only: bool) -> FastAPI:
     """The ASGI app around a station (started and stopped by the app's lifespan)."""
 
@@ -292,6 +329,7 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
     app = FastAPI(title="gcs", summary="Ground control station for one-camera indoor drones",
                   version="0.1.0", lifespan=lifespan)
     app.state.station = station
+    app.add_exception_handler(RequestValidationError, _validation_error)
     for router in (status_router, commands_router, settings_router, stream_router):
         app.include_router(router)
     if WEB_DIR.is_dir():

@@ -10,6 +10,8 @@
 - With a token (required when bound to a non-loopback address), every ``/api`` and ``/ws``
   request must carry it: ``Authorization: Bearer TOKEN`` or ``?token=TOKEN`` (browsers cannot
   set headers on a WebSocket). The dashboard's own files are served without it.
+- Request bodies over ``MAX_BODY_BYTES`` are answered 413 before the app reads them, so that no
+  one can make the station hold megabytes (the largest API body is a few hundred bytes).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from collections.abc import Awaitable, Callable
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 PROTECTED_PREFIXES = ("/api", "/ws")
 LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
+MAX_BODY_BYTES = 64 * 1024
 
 Scope = dict
 Receive = Callable[[], Awaitable[dict]]
@@ -54,6 +57,13 @@ def _split_host(value: str) -> tuple[str, str]:
         return "", ""
 
 
+async def _respond(send: Send, status: int, reason: str) -> None:
+    body = json.dumps({"detail": reason}).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
 class StationGuard:
     """The ASGI middleware.
 
@@ -73,17 +83,41 @@ class StationGuard:
             await self._app(scope, receive, send)
             return
         reason = self._refusal(scope)
-        if reason is None:
-            await self._app(scope, receive, send)
-        elif scope["type"] == "websocket":
+        if reason is not None and scope["type"] == "websocket":
             await send({"type": "websocket.close", "code": 1008, "reason": reason})
-        else:
+        elif reason is not None:
             status = 401 if reason.startswith("missing") or reason.startswith("wrong") else 403
-            body = json.dumps({"detail": reason}).encode()
-            await send({"type": "http.response.start", "status": status,
-                        "headers": [(b"content-type", b"application/json"),
-                                    (b"content-length", str(len(body)).encode())]})
-            await send({"type": "http.response.body", "body": body})
+            await _respond(send, status, reason)
+        elif scope["type"] == "http" and scope.get("method", "GET") not in SAFE_METHODS:
+            await self._with_body(scope, receive, send)
+        else:
+            await self._app(scope, receive, send)
+
+    async def _with_body(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Read the body (up to ``MAX_BODY_BYTES``), then hand the request on, body replayed."""
+        too_big = f"request body over {MAX_BODY_BYTES} bytes"
+        length = dict(scope.get("headers", [])).get(b"content-length", b"")  # none when chunked
+        if length.isdigit() and int(length) > MAX_BODY_BYTES:
+            await _respond(send, 413, too_big)
+            return
+        chunks, size = [], 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                return  # the client went away
+            chunks.append(message.get("body", b""))
+            size += len(chunks[-1])
+            if size > MAX_BODY_BYTES:
+                await _respond(send, 413, too_big)
+                return
+            if not message.get("more_body", False):
+                break
+        replay = [{"type": "http.request", "body": b"".join(chunks), "more_body": False}]
+
+        async def replayed() -> dict:
+            return replay.pop() if replay else await receive()
+
+        await self._app(scope, replayed, send)
 
     def _refusal(self, scope: Scope) -> str | None:
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}

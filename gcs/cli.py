@@ -24,6 +24,7 @@ HANDLERS = {
     "bench sim": "gcs.eval.bench_sim:main",
     "bench vision": "gcs.eval.bench_vision:main",
     "bench slam": "gcs.eval.bench_slam:main",
+    "bench serve": "gcs.eval.bench_serve:main",
     "eval": "gcs.eval.run:main",
     "laser calibrate": "gcs.vision.calibrate:main",
 }
@@ -106,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("sim", "simulator render + encode time per frame"),
         ("vision", "flow, laser and overlay time per frame against bare OpenCV LK"),
         ("slam", "EKF time per frame for 10, 25, 50 and 100 features, beside the vision steps"),
+        ("serve", "the station's frame rate and latency with 20 video viewers and REST polling"),
     ):
         target = targets.add_parser(name, help=text)
         target.add_argument("--runs", type=int, default=5, help="repetitions (default 5)")
@@ -114,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "slam":
             target.add_argument("--frames", type=int, default=150, metavar="N",
                                 help="frames of the recorded flight replayed per feature count (default 150)")
+        if name == "serve":
+            target.add_argument("--seconds", type=float, default=10.0, metavar="S",
+                                help="measurement window per run, after a 3 s warm-up (default 10)")
 
     # gcs eval
     evaluate = commands.add_parser(

@@ -110,12 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
         ("serve", "the station's frame rate and latency with 20 video viewers and REST polling"),
     ):
         target = targets.add_parser(name, help=text)
-        target.add_argument("--runs", type=int, default=5, help="repetitions (default 5)")
+        runs = 1 if name == "slam" else 5  # one EKF replay per feature count already takes minutes
+        target.add_argument("--runs", type=int, default=runs, help=f"repetitions (default {runs})")
         _add_json(target, "the figures")
         _add_config(target)
         if name == "slam":
-            target.add_argument("--frames", type=int, default=150, metavar="N",
-                                help="frames of the recorded flight replayed per feature count (default 150)")
+            target.add_argument("--frames", type=int, default=60, metavar="N",
+                                help="frames timed per feature count, after a 4.5 s lead-in (default 60)")
         if name == "serve":
             target.add_argument("--seconds", type=float, default=10.0, metavar="S",
                                 help="measurement window per run, after a 3 s warm-up (default 10)")

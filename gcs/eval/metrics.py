@@ -210,16 +210,27 @@ def attitude_errors_rad(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
     return (est - ref + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def rotation_errors_rad(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
-    """Attitude error as the rotation vector of ``q_ref⁻¹ ⊗ q_est`` (body frame), (N, 3) [rad].
+def pose_errors(p_est: np.ndarray, q_est: np.ndarray, p_ref: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """Pose errors ``[δp, δθ]`` in the convention of the EKF's covariance (truth minus estimate).
 
-    The small-angle error in B that a filter with a right-multiplied (local) attitude error
-    carries covariance for; used for attitude NEES.
+    ``δp = p_ref − p_est`` [m] and ``δθ = rotvec(q_ref ⊗ q_est⁻¹)`` [rad], the world-frame rotation
+    that takes the estimate to the truth (``q_true = exp(δθ) ⊗ q_est``), as
+    :class:`gcs.messages.EkfSnapshot` documents ``pose_covariance``. The sign matters for NEES
+    only through the position–attitude cross-covariance, so both parts use the same one.
+
+    Args:
+        p_est, p_ref: (N, 3) positions [m].
+        q_est, q_ref: (N, 4) wxyz ``q_WB``.
+
+    Returns:
+        (N, 6) ``[δp, δθ]``.
     """
+    p_est, p_ref = _pair(p_est, p_ref)
     q_est, q_ref = np.asarray(q_est, dtype=float), np.asarray(q_ref, dtype=float)
-    if q_est.shape != q_ref.shape:
-        raise ValueError(f"expected equal numbers of quaternions, got {q_est.shape} and {q_ref.shape}")
-    return np.array([quat_to_rotvec(quat_multiply(quat_conjugate(r), e)) for e, r in zip(q_est, q_ref)]).reshape(-1, 3)
+    if q_est.shape != (len(p_est), 4) or q_ref.shape != q_est.shape:
+        raise ValueError(f"expected ({len(p_est)}, 4) quaternions, got {q_est.shape} and {q_ref.shape}")
+    dtheta = [quat_to_rotvec(quat_multiply(r, quat_conjugate(e))) for e, r in zip(q_est, q_ref)]
+    return np.column_stack([p_ref - p_est, np.reshape(dtheta, (-1, 3))])
 
 
 def nees(errors: np.ndarray, covariances: np.ndarray) -> np.ndarray:

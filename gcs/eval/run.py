@@ -5,8 +5,15 @@ simulated AR.Drone through the real codecs; the drone takes off facing the known
 ``PilotConfig.hover_s`` (the EKF initialises from the target), turns clockwise towards the free
 path and follows the scenario's ``World.path_W`` out and back, again and again, until ``duration``
 seconds of simulated time have passed. Every IMU sample goes to IMU-only dead reckoning
-(:class:`gcs.inertial.DeadReckoning`, started at take-off: W is fixed there) and to the EKF when
-there is one; at every camera frame the truth and both estimates are recorded.
+(:class:`gcs.inertial.DeadReckoning`, started at the first sample, on the floor before take-off:
+W is fixed there, as the EKF fixes it) and to the EKF (:class:`gcs.slam.ekf.Ekf`, given the known
+target's corners in W); every frame goes to the EKF; at every frame the truth and both estimates
+are recorded.
+
+IMU-only dead reckoning has no covariance of its own; the one its NEES uses is that of a second
+:class:`~gcs.slam.ekf.Ekf` fed the same IMU samples and never a frame: the same strapdown
+integration (so the same nominal trajectory, a test checks it), the same prior and process noise,
+i.e. exactly what the EKF would believe without vision.
 
 The pilot (:class:`PathPilot`) flies on the simulator's *truth*: it is the evaluation harness, not
 an estimator, and flying the same path whatever the estimators do keeps runs comparable. It is a
@@ -26,7 +33,7 @@ import json
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +46,7 @@ from gcs.geometry import quat_to_euler_zyx, quat_to_rotation
 from gcs.inertial import GRAVITY_MPS2, DeadReckoning
 from gcs.messages import FlightState, Hover, Move, SimTruth, TakeOff
 from gcs.sim.firmware import Lockstep, SimDrone
+from gcs.slam.ekf import Ekf
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +55,8 @@ log = logging.getLogger(__name__)
 class PilotConfig:
     """The evaluation flight: how long to hover at the target, and how to follow the path."""
 
-    hover_s: float = 2.0  # hover facing the target after take-off before leaving [s]
+    hover_s: float = 2.0  # hover facing the target after take-off before leaving [s]...
+    hover_max_s: float = 8.0  # ...and until the EKF has the target, but never longer than this [s]
     cruise_mps: float = 0.7  # forward speed along the path
     look_ahead_m: float = 1.0  # pure pursuit: aim this far along the path
     end_tolerance_m: float = 0.4  # this close to an end of the path: turn round
@@ -143,15 +152,13 @@ class Track:
     Attributes:
         p_B_in_W_m: (N, 3) positions [m].
         q_WB: (N, 4) wxyz orientations.
-        position_cov_m2: (N, 3, 3) the estimator's position covariance, or ``None``.
-        attitude_cov_rad2: (N, 3, 3) covariance of the attitude error (small rotation in B), or
-            ``None``.
+        pose_cov: (N, 6, 6) the estimator's covariance of ``[δp, δθ]`` (position [m], world-frame
+            attitude error [rad], :func:`gcs.eval.metrics.pose_errors`), or ``None``.
     """
 
     p_B_in_W_m: np.ndarray
     q_WB: np.ndarray
-    position_cov_m2: np.ndarray | None = None
-    attitude_cov_rad2: np.ndarray | None = None
+    pose_cov: np.ndarray | None = None
 
     @property
     def valid(self) -> np.ndarray:
@@ -171,8 +178,13 @@ class EvalRun:
         imu: IMU-only dead reckoning.
         ekf: the EKF, or ``None`` when the run had none.
         collided: the drone touched a surface (the pilot failed; the numbers are still valid).
-        wall_s: CPU wall-clock time of the run [s].
+        wall_s: wall-clock time of the run [s].
         legs: how many times the pilot turned round at an end of the path.
+        ekf_in_view: (N,) features the EKF predicted in view per frame (empty without EKF).
+        ekf_vision_ok: (N,) bool: the frame's matches updated the EKF.
+        ekf_ms: (N,) the EKF's time per frame: ``feed_frame`` plus the ``feed_imu`` calls since
+            the previous frame [ms].
+        target_acquired_s: when the EKF acquired the known target [s], ``None`` if never.
     """
 
     scenario: str
@@ -185,17 +197,23 @@ class EvalRun:
     collided: bool
     wall_s: float
     legs: int = 0
+    ekf_in_view: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    ekf_vision_ok: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    ekf_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    target_acquired_s: float | None = None
 
 
-def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: PilotConfig | None = None) -> EvalRun:
+def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: PilotConfig | None = None,
+        with_ekf: bool = True) -> EvalRun:
     """Fly one evaluation run in lock-step (module doc).
 
     Args:
-        config: every option (camera, IMU noise, dynamics, ...).
+        config: every option (camera, IMU noise, dynamics, EKF, ...).
         scenario: one of :data:`gcs.sim.world.SCENARIOS`.
         seed: the world's, renderer's and IMU's seed.
         duration_s: simulated time from the take-off command [s], > 0.
         pilot: the flight; defaults when ``None``.
+        with_ekf: run the EKF (False: IMU-only, with its covariance, and the same flight).
 
     Raises:
         EvalError: a non-positive duration, or a run without a single frame.
@@ -209,46 +227,79 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     lockstep = Lockstep(drone, video=True)
     navigator = PathPilot(drone.world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s)
     dead_reckoning = DeadReckoning()
+    imu_only = Ekf(config)  # never sees a frame: the covariance of IMU-only navigation
+    ekf = Ekf(config) if with_ekf else None
+    if ekf is not None:
+        ekf.init_target(drone.world.target_corners_W)
     lockstep.send(TakeOff())
     hover_since: float | None = None
-    times, truth_p, truth_q, imu_p, imu_q = [], [], [], [], []
+    target_acquired_s: float | None = None
+    rows: dict[str, list] = {name: [] for name in (
+        "t", "truth_p", "truth_q", "imu_p", "imu_q", "imu_P", "ekf_p", "ekf_q", "ekf_P", "in_view", "vision_ok", "ms")}
     collided = False
+    imu_ms = 0.0
     for step in lockstep.run(duration_s):
         if step.imu is not None:
             if dead_reckoning.started:
                 dead_reckoning.feed(step.imu)
             elif step.state is not None:
                 dead_reckoning.start(step.imu.t_s, step.state.roll_rad, step.state.pitch_rad)
+            imu_only.feed_imu(step.imu)
+            if ekf is not None:
+                t0 = time.perf_counter()
+                ekf.feed_imu(step.imu)
+                imu_ms += 1e3 * (time.perf_counter() - t0)
         state = step.state
         if step.frame is None or state is None or state.truth is None:
             continue
         truth = state.truth
         collided = collided or truth.collided
-        times.append(step.t_s)
-        truth_p.append(truth.p_B_in_W_m)
-        truth_q.append(truth.q_WB)
+        rows["t"].append(step.t_s)
+        rows["truth_p"].append(truth.p_B_in_W_m)
+        rows["truth_q"].append(truth.q_WB)
         estimate = dead_reckoning.estimate()
-        imu_p.append(estimate.p_B_in_W_m if estimate else np.full(3, np.nan))
-        imu_q.append(estimate.q_WB if estimate else np.full(4, np.nan))
+        rows["imu_p"].append(estimate.p_B_in_W_m if estimate else np.full(3, np.nan))
+        rows["imu_q"].append(estimate.q_WB if estimate else np.full(4, np.nan))
+        rows["imu_P"].append(imu_only.state.P[:6, :6].copy() if imu_only.state is not None else np.full((6, 6), np.nan))
+        if ekf is not None:
+            t0 = time.perf_counter()
+            snapshot = ekf.feed_frame(step.frame)
+            rows["ms"].append(imu_ms + 1e3 * (time.perf_counter() - t0))
+            imu_ms = 0.0
+            rows["ekf_p"].append(snapshot.p_B_in_W_m)
+            rows["ekf_q"].append(snapshot.q_WB)
+            rows["ekf_P"].append(snapshot.pose_covariance)
+            rows["in_view"].append(snapshot.n_in_view)
+            rows["vision_ok"].append(snapshot.vision_ok)
+            if snapshot.target_acquired and target_acquired_s is None:
+                target_acquired_s = step.t_s
         if hover_since is None and state.flight_state == FlightState.HOVERING:
             hover_since = step.t_s
-        if hover_since is not None and step.t_s - hover_since >= pilot.hover_s and not collided:
-            lockstep.send(navigator.command(truth))
-        elif collided:
+        ready = ekf is None or target_acquired_s is not None
+        hovered = -1.0 if hover_since is None else step.t_s - hover_since
+        if collided:
             lockstep.send(Hover())
-    if not times:
+        elif hovered >= pilot.hover_max_s or (hovered >= pilot.hover_s and ready):
+            lockstep.send(navigator.command(truth))
+    if not rows["t"]:
         raise EvalError(f"{duration_s} s gave no camera frame with truth to evaluate")
+    if ekf is not None and target_acquired_s is None:
+        log.warning("%s seed %d: the EKF never acquired the known target", scenario, seed)
     return EvalRun(
         scenario=drone.scenario,
         seed=drone.seed,
         duration_s=float(duration_s),
-        t_s=np.array(times),
-        truth=Track(np.array(truth_p), np.array(truth_q)),
-        imu=Track(np.array(imu_p), np.array(imu_q)),
-        ekf=None,
+        t_s=np.array(rows["t"]),
+        truth=Track(np.array(rows["truth_p"]), np.array(rows["truth_q"])),
+        imu=Track(np.array(rows["imu_p"]), np.array(rows["imu_q"]), np.array(rows["imu_P"])),
+        ekf=None if ekf is None else Track(np.array(rows["ekf_p"]), np.array(rows["ekf_q"]), np.array(rows["ekf_P"])),
         collided=collided,
         wall_s=time.perf_counter() - started,
         legs=navigator.legs,
+        ekf_in_view=np.array(rows["in_view"], dtype=int),
+        ekf_vision_ok=np.array(rows["vision_ok"], dtype=bool),
+        ekf_ms=np.array(rows["ms"], dtype=float),
+        target_acquired_s=target_acquired_s,
     )
 
 
@@ -258,8 +309,10 @@ def score(run: EvalRun, track: Track, rpe_delta_s: float = 1.0) -> dict[str, flo
     Returns:
         ``ate_rmse_m`` (unaligned), ``ate_rmse_se3_m`` (after the SE(3) Umeyama alignment),
         ``rpe_m`` and ``rpe_deg`` (RMSE over ``rpe_delta_s``), ``drift_percent`` (final error over
-        the whole run's distance), ``final_error_m``, ``nees_mean`` (position NEES, ``None``
-        without a covariance), ``nees_dim``, ``nees_bounds95`` and ``samples``.
+        the whole run's distance), ``final_error_m``, ``nees_mean`` (6-DoF pose NEES of
+        ``[δp, δθ]``; its consistent value is 6), ``nees_position_mean`` and
+        ``nees_attitude_mean`` (3 each), ``nees_bounds95`` (χ² bounds of the 6-DoF mean) and
+        ``samples``; the NEES keys are ``None`` without a covariance.
     """
     valid = track.valid
     if not np.any(valid):
@@ -270,13 +323,18 @@ def score(run: EvalRun, track: Track, rpe_delta_s: float = 1.0) -> dict[str, flo
     R, t_align, _ = metrics.align_umeyama(p, p_ref) if len(p) >= 3 else (np.eye(3), np.zeros(3), 1.0)
     rpe = metrics.relative_pose_error(t, p, q, p_ref, q_ref, delta_s=rpe_delta_s)
     distance = metrics.path_length_m(run.truth.p_B_in_W_m)
-    nees_mean = nees_bounds = None
-    if track.position_cov_m2 is not None:
-        values = metrics.nees(metrics.position_errors_m(p, p_ref), track.position_cov_m2[valid])
-        finite = values[np.isfinite(values)]
-        if len(finite):
-            nees_mean = float(finite.mean())
-            nees_bounds = [round(b, 4) for b in metrics.nees_bounds(len(finite), 3)]
+    nees = {"nees_mean": None, "nees_position_mean": None, "nees_attitude_mean": None, "nees_bounds95": None}
+    if track.pose_cov is not None:
+        errors = metrics.pose_errors(p, q, p_ref, q_ref)
+        P = track.pose_cov[valid]
+        for key, part in (("nees_mean", slice(0, 6)), ("nees_position_mean", slice(0, 3)),
+                          ("nees_attitude_mean", slice(3, 6))):
+            values = metrics.nees(errors[:, part], P[:, part, part])
+            finite = values[np.isfinite(values)]
+            if len(finite):
+                nees[key] = _round(float(finite.mean()))
+                if key == "nees_mean":
+                    nees["nees_bounds95"] = [round(b, 4) for b in metrics.nees_bounds(len(finite), 6)]
     return {
         "ate_rmse_m": _round(metrics.ate_rmse_m(p, p_ref)),
         "ate_rmse_se3_m": _round(metrics.ate_rmse_m(metrics.apply_alignment(p, R, t_align), p_ref)),
@@ -284,9 +342,7 @@ def score(run: EvalRun, track: Track, rpe_delta_s: float = 1.0) -> dict[str, flo
         "rpe_deg": _round(rpe.rotation_rmse_deg),
         "drift_percent": _round(metrics.final_drift_percent(p, p_ref, distance)),
         "final_error_m": _round(float(np.linalg.norm(p[-1] - p_ref[-1]))),
-        "nees_mean": None if nees_mean is None else _round(nees_mean),
-        "nees_dim": 3,
-        "nees_bounds95": nees_bounds,
+        **nees,
         "samples": int(valid.sum()),
     }
 
@@ -296,7 +352,20 @@ def _round(x: float) -> float | None:
 
 
 def report(run: EvalRun, rpe_delta_s: float = 1.0) -> dict:
-    """The JSON of ``gcs eval``: the run, ``distance_m``, and the metrics under ``imu`` and ``ekf``."""
+    """The JSON of ``gcs eval``: the run, ``distance_m``, and the metrics under ``imu`` and ``ekf``.
+
+    ``ekf`` adds what the filter did: ``target_acquired_s``, ``features_in_view_median``,
+    ``vision_ok_fraction`` (frames whose matches updated it) and ``ms_per_frame_median``.
+    """
+    ekf = None
+    if run.ekf is not None:
+        ekf = score(run, run.ekf, rpe_delta_s)
+        ekf.update({
+            "target_acquired_s": run.target_acquired_s,
+            "features_in_view_median": float(np.median(run.ekf_in_view)),
+            "vision_ok_fraction": round(float(np.mean(run.ekf_vision_ok)), 4),
+            "ms_per_frame_median": round(float(np.median(run.ekf_ms)), 3),
+        })
     return {
         "scenario": run.scenario,
         "seed": run.seed,
@@ -309,7 +378,7 @@ def report(run: EvalRun, rpe_delta_s: float = 1.0) -> dict:
         "alignment": "none (W fixed at take-off); ate_rmse_se3_m after SE(3) Umeyama",
         "wall_s": round(run.wall_s, 3),
         "imu": score(run, run.imu, rpe_delta_s),
-        "ekf": None if run.ekf is None else score(run, run.ekf, rpe_delta_s),
+        "ekf": ekf,
     }
 
 

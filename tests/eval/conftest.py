@@ -10,12 +10,12 @@ import pytest
 
 from gcs.cli import main
 
-EVAL_SECONDS = 4.0
+EVAL_SECONDS = 3.0
 
 
 @pytest.fixture(scope="session")
 def eval_cli_run(tmp_path_factory):
-    """``gcs eval --json --plot DIR --tum FILE`` on a 4 s corridor run: (report, tum path, plot dir)."""
+    """``gcs eval --json --plot DIR --tum FILE`` on a 3 s corridor run: (report, tum path, plot dir)."""
     out = tmp_path_factory.mktemp("eval")
     tum, plots = out / "traj.tum", out / "plots"
     stdout = io.StringIO()

@@ -12,6 +12,10 @@ from gcs.errors import EvalError, SimError
 from gcs.eval.plots import ATTITUDE_FIGURES, POSITION_FIGURES
 from gcs.eval.run import PilotConfig, fly, report
 from gcs.geometry import quat_to_euler_zyx
+from gcs.inertial import DeadReckoning
+from gcs.messages import TakeOff
+from gcs.sim.firmware import Lockstep, SimDrone
+from gcs.slam.ekf import Ekf
 
 from .conftest import EVAL_SECONDS
 
@@ -34,9 +38,17 @@ def test_json_has_the_issue_keys_and_sane_values(eval_cli_run):
     # IMU-only integrates a biased accelerometer: wrong by decimetres within seconds, not kilometres
     assert 0.05 < imu["final_error_m"] < 10.0
     assert imu["ate_rmse_se3_m"] <= imu["ate_rmse_m"] + 1e-9
-    if result["ekf"] is not None:
-        for key in KEYS:
-            assert key in result["ekf"]
+    ekf = result["ekf"]
+    for key in KEYS:
+        assert ekf[key] is not None, key
+    assert ekf["samples"] == result["frames"]
+    assert ekf["target_acquired_s"] is not None and ekf["target_acquired_s"] < EVAL_SECONDS
+    assert ekf["features_in_view_median"] > 0 and ekf["ms_per_frame_median"] > 0
+    # the known target fixes the pose: the EKF must beat integrating the IMU alone
+    assert ekf["ate_rmse_m"] < imu["ate_rmse_m"]
+    assert ekf["final_error_m"] < imu["final_error_m"]
+    for name in ("imu", "ekf"):
+        assert result[name]["nees_mean"] > 0 and len(result[name]["nees_bounds95"]) == 2
 
 
 def test_plots_are_written(eval_cli_run):
@@ -51,7 +63,7 @@ def test_plots_are_written(eval_cli_run):
 
 @pytest.mark.slow
 def test_the_pilot_follows_the_free_path_out_of_the_start():
-    run = fly(Config(), "l_turn", 0, 6.0, PilotConfig(hover_s=0.0))
+    run = fly(Config(), "l_turn", 0, 6.0, PilotConfig(hover_s=0.0), with_ekf=False)
     p = run.truth.p_B_in_W_m
     assert not run.collided
     assert p[-1, 1] < -0.6  # it turned right (clockwise) and went down the corridor towards −y
@@ -61,6 +73,26 @@ def test_the_pilot_follows_the_free_path_out_of_the_start():
     result = report(run)
     assert result["distance_m"] > 1.8
     assert np.all(run.imu.valid)
+
+
+def test_imu_only_covariance_comes_from_an_ekf_with_the_same_nominal_trajectory():
+    """The IMU-only NEES uses a frame-less EKF's covariance: its pose must be dead reckoning's."""
+    drone = SimDrone(Config(), "corridor", 2)
+    lockstep = Lockstep(drone, video=False)
+    lockstep.send(TakeOff())
+    dead_reckoning, imu_only = DeadReckoning(), Ekf(Config())
+    for step in lockstep.run(3.0):
+        if step.imu is None:
+            continue
+        if dead_reckoning.started:
+            dead_reckoning.feed(step.imu)
+        else:
+            dead_reckoning.start(step.imu.t_s, step.state.roll_rad, step.state.pitch_rad)
+        imu_only.feed_imu(step.imu)
+    estimate = dead_reckoning.estimate()
+    np.testing.assert_allclose(imu_only.state.p_W, estimate.p_B_in_W_m, atol=1e-6)
+    np.testing.assert_allclose(imu_only.state.q_WB, estimate.q_WB, atol=1e-9)
+    assert 0.05 < np.linalg.norm(estimate.p_B_in_W_m - drone.truth().p_B_in_W_m)  # it did drift
 
 
 def test_bad_arguments_are_specific():

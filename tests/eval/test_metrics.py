@@ -107,11 +107,13 @@ def test_attitude_errors_wrap_around_pi():
     np.testing.assert_allclose(err, [2.0, -1.0, 2.0], atol=1e-9)
 
 
-def test_rotation_error_of_a_small_body_rotation():
-    q_ref = euler_zyx_to_quat(0.1, 0.2, 0.3)
+def test_pose_error_is_truth_minus_estimate_with_a_world_frame_rotation():
+    q_est = euler_zyx_to_quat(0.1, 0.2, 0.3)
     delta = np.array([0.01, -0.02, 0.03])
-    q_est = quat_multiply(q_ref, quat_from_rotvec(delta))
-    np.testing.assert_allclose(metrics.rotation_errors_rad([q_est], [q_ref])[0], delta, atol=1e-12)
+    q_ref = quat_multiply(quat_from_rotvec(delta), q_est)  # q_true = exp(δθ) ⊗ q_est
+    p_est = np.array([[1.0, 2.0, 3.0]])
+    e = metrics.pose_errors(p_est, [q_est], p_est + [0.1, 0.0, -0.2], [q_ref])
+    np.testing.assert_allclose(e[0], [0.1, 0.0, -0.2, *delta], atol=1e-12)
 
 
 def test_nees_by_hand():

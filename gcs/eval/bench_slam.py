@@ -1,0 +1,174 @@
+"""``gcs bench slam``: the EKF's time per frame against the number of features in view.
+
+A lock-step flight is recorded once (corridor, seed from the config: take-off facing the target,
+a short hover, the clockwise turn and down the corridor, as ``gcs eval`` flies it), keeping every
+decoded frame and the IMU samples before it. It is then replayed into a fresh
+:class:`gcs.slam.ekf.Ekf` per feature count N, with the EKF's own options set to keep N features
+(``EkfConfig.max_features`` = N, ``min_matched_features`` = N so that it re-seeds until it has
+them, and a seeding grid of at least 2N cells so that there is room for them). Only the last
+``--frames`` frames are timed, once the map has filled. A frame's time is its ``feed_imu`` calls
+plus ``feed_frame``. The vision steps (:class:`~gcs.vision.flow.FlowBalancer` and
+:class:`~gcs.vision.laser.RangeFinder`) are timed on the same frames. Single-threaded OpenCV, as
+the other benches. Goal: ≤ 10 ms per frame at 30 features.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import statistics
+import time
+
+import cv2
+import numpy as np
+
+from gcs.config import Config, load
+from gcs.eval.run import PathPilot, PilotConfig
+from gcs.messages import FlightState, Frame, ImuSample, TakeOff
+from gcs.sim.firmware import Lockstep, SimDrone
+from gcs.sim.world import World
+from gcs.slam.ekf import Ekf
+from gcs.vision.flow import FlowBalancer
+from gcs.vision.laser import RangeFinder
+
+FEATURE_COUNTS = (10, 25, 50, 100)
+LEAD_IN_S = 4.5  # take-off, hover and the start of the turn before the timed frames; the map fills meanwhile
+HOVER_S = 0.5
+GOAL_MS = 10.0
+GOAL_FEATURES = 30
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordedFrame:
+    """One frame of the recorded flight and the IMU samples since the previous one."""
+
+    imu: tuple[ImuSample, ...]
+    frame: Frame
+
+
+def record_flight(config: Config, frames: int, lead_in_s: float = LEAD_IN_S,
+                  scenario: str = "corridor") -> tuple[list[RecordedFrame], World]:
+    """Fly ``lead_in_s`` plus ``frames`` frames in lock-step; returns the frames and the world."""
+    drone = SimDrone(config, scenario, config.sim.seed)
+    lockstep = Lockstep(drone, video=True)
+    pilot = PathPilot(drone.world.path_W, PilotConfig(), config.drone.euler_angle_max_rad, config.dynamics.drag_per_s)
+    lockstep.send(TakeOff())
+    recorded: list[RecordedFrame] = []
+    pending: list[ImuSample] = []
+    hover_since: float | None = None
+    for step in lockstep.run(lead_in_s + frames / config.camera.fps + 0.1):
+        if step.imu is not None:
+            pending.append(step.imu)
+        if step.frame is None or step.state is None:
+            continue
+        recorded.append(RecordedFrame(tuple(pending), step.frame))
+        pending = []
+        if hover_since is None and step.state.flight_state == FlightState.HOVERING:
+            hover_since = step.t_s
+        if hover_since is not None and step.t_s - hover_since >= HOVER_S and step.state.truth is not None:
+            lockstep.send(pilot.command(step.state.truth))
+    return recorded, drone.world
+
+
+def ekf_config_for(config: Config, features: int) -> Config:
+    """``config`` with the EKF set to keep ``features`` features in view (module doc)."""
+    cells = 2 * features
+    cols = max(config.ekf.grid_cols, math.ceil(math.sqrt(cells * config.camera.width_px / config.camera.height_px)))
+    rows = max(config.ekf.grid_rows, math.ceil(cells / cols))
+    ekf = dataclasses.replace(config.ekf, max_features=features, min_matched_features=features,
+                              grid_cols=cols, grid_rows=rows)
+    return dataclasses.replace(config, ekf=ekf)
+
+
+def time_ekf(config: Config, recorded: list[RecordedFrame], target_corners_W: np.ndarray, timed: int) -> tuple[list[float], list[int]]:
+    """Replay into a fresh EKF; (ms per frame, features in view) of the last ``timed`` frames."""
+    ekf = Ekf(config)
+    ekf.init_target(target_corners_W)
+    ms, in_view = [], []
+    first_timed = len(recorded) - timed
+    for index, item in enumerate(recorded):
+        t0 = time.perf_counter()
+        for sample in item.imu:
+            ekf.feed_imu(sample)
+        snapshot = ekf.feed_frame(item.frame)
+        if index >= first_timed:
+            ms.append(1e3 * (time.perf_counter() - t0))
+            in_view.append(snapshot.n_in_view)
+    return ms, in_view
+
+
+def time_vision(config: Config, recorded: list[RecordedFrame], timed: int) -> list[float]:
+    """Flow + laser ms per frame on the last ``timed`` frames (the flow tracks from the one before)."""
+    flow = FlowBalancer(config.camera, config.flow)
+    laser = RangeFinder(config.camera, config.laser, config.laser_finder)
+    ms = []
+    first_timed = len(recorded) - timed
+    for index, item in enumerate(recorded[max(0, first_timed - 1):], start=max(0, first_timed - 1)):
+        t0 = time.perf_counter()
+        flow.step(item.frame.image, item.frame.t_s, item.imu)
+        laser.step(item.frame.image, item.frame.t_s)
+        if index >= first_timed:
+            ms.append(1e3 * (time.perf_counter() - t0))
+    return ms
+
+
+def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LEAD_IN_S,
+               counts: tuple[int, ...] = FEATURE_COUNTS) -> dict:
+    """Record, then replay ``runs`` times per feature count; per-frame medians [ms].
+
+    Args:
+        config: every option; the EKF's cap is varied over ``counts`` and its own
+            ``max_features``.
+        frames: frames timed per replay (after ``lead_in_s`` of take-off and hover).
+        runs: replays per feature count.
+
+    Returns:
+        ``ms_per_frame`` (feature count → median ms), ``features_in_view_median`` (feature count
+        → median of what the EKF actually had in view), ``vision_ms_median``, and ``frames``,
+        ``runs``, ``goal_ms``, ``goal_features``.
+    """
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        recorded, world = record_flight(config, frames, lead_in_s)
+        timed = min(frames, len(recorded))
+        ms_per_frame, in_view = {}, {}
+        vision: list[float] = []
+        for features in sorted({*counts, config.ekf.max_features}):
+            ms_all, view_all = [], []
+            for _ in range(runs):
+                ms, view = time_ekf(ekf_config_for(config, features), recorded, world.target_corners_W, timed)
+                ms_all += ms
+                view_all += view
+            ms_per_frame[str(features)] = round(statistics.median(ms_all), 3)
+            in_view[str(features)] = float(statistics.median(view_all))
+        for _ in range(runs):
+            vision += time_vision(config, recorded, timed)
+    finally:
+        cv2.setNumThreads(threads)
+    return {
+        "ms_per_frame": ms_per_frame,
+        "features_in_view_median": in_view,
+        "vision_ms_median": round(statistics.median(vision), 3),
+        "frames": timed,
+        "runs": runs,
+        "goal_ms": GOAL_MS,
+        "goal_features": GOAL_FEATURES,
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the bench and print its figures (one JSON object with ``--json``)."""
+    config = load(getattr(args, "config", None))
+    results = bench_slam(config, max(1, args.frames), max(1, args.runs))
+    if args.json:
+        print(json.dumps(results))
+    else:
+        print(f"EKF per frame (median over {results['frames']} frames × {results['runs']} runs; "
+              f"vision steps {results['vision_ms_median']:.2f} ms):")
+        for count, ms in results["ms_per_frame"].items():
+            print(f"  {count:>4} features (in view {results['features_in_view_median'][count]:.0f}): {ms:.2f} ms")
+        print(f"goal ≤ {GOAL_MS:.0f} ms at {GOAL_FEATURES} features")
+    return 0

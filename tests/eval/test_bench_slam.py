@@ -1,0 +1,36 @@
+"""``gcs bench slam`` reports its figures (no timing assertion: benches print numbers)."""
+
+from __future__ import annotations
+
+import math
+
+from gcs.cli import build_parser
+from gcs.config import Config
+from gcs.eval.bench_slam import bench_slam, ekf_config_for
+
+
+def test_feature_cap_and_seeding_grid_come_from_the_ekf_config():
+    config = Config()
+    for n in (10, 25, 50, 100):
+        ekf = ekf_config_for(config, n).ekf
+        assert ekf.max_features == n and ekf.min_matched_features == n
+        assert ekf.grid_cols * ekf.grid_rows >= 2 * n  # room to seed n features
+        assert ekf.grid_cols >= config.ekf.grid_cols and ekf.grid_rows >= config.ekf.grid_rows
+        assert ekf.ncc_threshold == config.ekf.ncc_threshold  # nothing else changes
+
+
+def test_cli_has_bench_slam():
+    args = build_parser().parse_args(["bench", "slam", "--json", "--frames", "7", "--runs", "1"])
+    assert (args.target, args.frames, args.runs, args.json) == ("slam", 7, 1, True)
+
+
+def test_bench_slam_reports_medians_per_feature_count():
+    # a short lead-in: the target is acquired during the climb; three timed frames
+    figures = bench_slam(Config(), frames=3, runs=1, lead_in_s=1.0, counts=(10, 25))
+    default = str(Config().ekf.max_features)
+    assert set(figures["ms_per_frame"]) == {"10", "25", default}
+    for count, ms in figures["ms_per_frame"].items():
+        assert ms > 0 and math.isfinite(ms), count
+        assert 0 < figures["features_in_view_median"][count] <= int(count) + 35  # + the target's corners
+    assert figures["vision_ms_median"] > 0
+    assert figures["frames"] == 3 and figures["runs"] == 1

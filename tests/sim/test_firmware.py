@@ -673,7 +673,8 @@ def test_each_video_client_starts_on_an_idr():
             assert first_b.header.frame_number > first_a.header.frame_number + 3
             # the first client's stream decodes on, frame after frame
             decoder = H264Decoder()
-            packets = [first_a, *rest_a, *splitter_a.feed(await asyncio.wait_for(reader_a.read(1 << 20), 2.0))]
+            more = await asyncio.wait_for(reader_a.read(1 << 20), 2.0)
+            packets = [first_a, *rest_a, *splitter_a.feed(more)]
             assert len(packets) >= 2
             for packet in packets:
                 assert len(decoder.decode(packet.payload, packet.header.display_size)) == 1

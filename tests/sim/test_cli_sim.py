@@ -1,0 +1,173 @@
+"""``gcs sim``: the ready line, the port layout, the defaults, and a clean stop after ``--duration``."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import os
+import random
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from gcs.cli import build_parser
+from gcs.config import Config
+from gcs.link.ardrone.navdata import DroneFlags, decode_navdata
+from gcs.sim.firmware import server_from_config
+
+STANDARD_PORTS = {"navdata": 5554, "video": 5555, "at": 5556, "control": 5559}
+PORT_OFFSETS = {"navdata": 0, "video": 1, "at": 2, "control": 5}  # from --port-base
+
+
+def _free(ports: list[int]) -> bool:
+    """Whether every port is free for both UDP and TCP on 127.0.0.1 (racy, as any such check)."""
+    for port in ports:
+        for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
+            with socket.socket(socket.AF_INET, kind) as probe:
+                if kind == socket.SOCK_STREAM:  # as asyncio's servers do: TIME_WAIT is no obstacle
+                    probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                try:
+                    probe.bind(("127.0.0.1", port))
+                except OSError:
+                    return False
+    return True
+
+
+def _free_port_base() -> int:
+    rng = random.Random()
+    for _ in range(50):
+        base = rng.randrange(20000, 60000)
+        if _free([base + offset for offset in PORT_OFFSETS.values()]):
+            return base
+    raise AssertionError("no free block of ports found")
+
+
+@pytest.fixture
+def empty_config(tmp_path: Path) -> Path:
+    """A config file with nothing in it: the built-in defaults, whatever the user's file says."""
+    path = tmp_path / "config.toml"
+    path.write_text("")
+    return path
+
+
+@contextlib.contextmanager
+def gcs_sim(*args: str) -> Iterator[tuple[subprocess.Popen, dict]]:
+    """``gcs sim ARGS`` as a child process, once it printed its ready line (parsed)."""
+    env = {k: v for k, v in os.environ.items() if k != "GCS_CONFIG"}
+    process = subprocess.Popen([sys.executable, "-m", "gcs.cli", "sim", *args], env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ready, _, _ = select.select([process.stdout], [], [], 30.0)
+        line = process.stdout.readline() if ready else ""
+        if not line:
+            _, err = process.communicate(timeout=10)
+            if "Address already in use" in err:
+                pytest.skip(f"a port was taken between the check and the bind: {err.splitlines()[-1]}")
+            raise AssertionError(f"gcs sim printed no ready line; stderr:\n{err}")
+        yield process, json.loads(line)
+    finally:
+        if process.returncode is None:
+            process.terminate()
+            process.communicate(timeout=10)
+
+
+def _bootstrap_navdata(navdata_port: int) -> tuple[bytes, tuple]:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as client:
+        client.settimeout(2.0)
+        client.bind(("127.0.0.1", 0))
+        client.sendto(b"\x01\x00\x00\x00", ("127.0.0.1", navdata_port))
+        return client.recvfrom(4096)
+
+
+def test_defaults_are_the_standard_ports_on_loopback():
+    args = build_parser().parse_args(["sim"])
+    assert (args.port_base, args.host, args.scenario, args.seed, args.duration) == (None,) * 5
+    sim = Config().sim
+    assert sim.host == "127.0.0.1"
+    defaults = {"navdata": sim.navdata_port, "video": sim.video_port, "at": sim.at_port,
+                "control": sim.control_port}
+    assert defaults == STANDARD_PORTS
+
+
+def test_server_from_config_binds_the_config_ports_or_the_port_base():
+    base = _free_port_base()
+    moved = {name: base + offset for name, offset in PORT_OFFSETS.items()}
+    # without a port base: the config's ports (moved here, so the test does not need 5554–5559)
+    config = Config()
+    config = dataclasses.replace(config, sim=dataclasses.replace(
+        config.sim, navdata_port=moved["navdata"], video_port=moved["video"], at_port=moved["at"],
+        control_port=moved["control"]))
+
+    async def bound(**kwargs) -> dict[str, int]:
+        server = server_from_config(config, **kwargs)
+        await server.start()
+        try:
+            return dict(server.ports)
+        finally:
+            await server.stop()
+
+    assert asyncio.run(bound()) == moved
+    other = _free_port_base()
+    assert asyncio.run(bound(port_base=other)) == {name: other + k for name, k in PORT_OFFSETS.items()}
+
+
+@pytest.mark.slow
+def test_gcs_sim_prints_its_ports_serves_them_and_stops_after_the_duration(empty_config: Path):
+    base = _free_port_base()
+    started_s = time.monotonic()
+    args = ("--port-base", str(base), "--duration", "2", "--config", str(empty_config))
+    with gcs_sim(*args) as (process, ready):
+        assert ready == {"scenario": "corridor", "seed": 0, "host": "127.0.0.1",
+                         "ports": {name: base + offset for name, offset in PORT_OFFSETS.items()}}
+        data, sender = _bootstrap_navdata(base)
+        assert sender == ("127.0.0.1", base)
+        assert decode_navdata(data).flags & DroneFlags.BOOTSTRAP
+        with socket.create_connection(("127.0.0.1", base + 5), timeout=2.0) as control:
+            assert b"general:navdata_demo = TRUE\n" in control.recv(4096)
+            # a video client still connected when the duration ends
+            with socket.create_connection(("127.0.0.1", base + 1), timeout=2.0) as video:
+                assert video.recv(4, socket.MSG_WAITALL) == b"PaVE"
+                _, err = process.communicate(timeout=15)
+    assert process.returncode == 0
+    assert time.monotonic() - started_s < 15.0
+    assert "Traceback" not in err and "ERROR" not in err, err
+
+
+@pytest.mark.slow
+def test_unmodified_pyardrone_reads_navdata_from_a_default_gcs_sim(empty_config: Path):
+    pyardrone = pytest.importorskip("pyardrone")
+    if not _free(list(STANDARD_PORTS.values())):
+        pytest.skip("the standard AR.Drone ports 5554-5559 are in use on this machine")
+    with gcs_sim("--duration", "20", "--config", str(empty_config)) as (_, ready):
+        assert ready["host"] == "127.0.0.1" and ready["ports"] == STANDARD_PORTS
+        client = pyardrone.ARDrone(host="127.0.0.1")  # every port at its default
+        try:
+            assert client.navdata_ready.wait(3.0), "no navdata on the default ports"
+            client.send(pyardrone.at.CONFIG("general:navdata_demo", "TRUE"))
+            deadline = time.monotonic() + 2.0
+            while not hasattr(client.navdata, "demo"):
+                assert time.monotonic() < deadline, "no demo option"
+                time.sleep(0.02)
+            assert client.navdata.demo.vbat_flying_percentage == 100
+            assert client.navdata.demo.ctrl_state >> 16 == 2  # landed
+            # video on the default port too; and only an opened cv2 capture can end cleanly
+            assert client.video_ready.wait(8.0), "no video on the default port"
+        finally:
+            closer = threading.Thread(target=client.close, daemon=True)
+            closer.start()
+            closer.join(10.0)
+            assert not closer.is_alive(), "pyardrone's close() hung"
+    # the simulator is gone: pyardrone's video threads end on the closed stream (daemons, but one
+    # still inside FFmpeg when the interpreter exits can abort it)
+    for thread in (client.video_client._video_client_thread, client.video_client._video_opencv_thread):
+        thread.join(10.0)
+        assert not thread.is_alive(), f"pyardrone's {thread.name} did not end"

@@ -206,6 +206,7 @@ class EkfConfig:
     target_cols: int = 7  # the known target's inner corners (checkerboard)
     target_rows: int = 5
     target_sigma_m: float = 0.002  # prior on the known target's corner positions
+    target_search_every_frames: int = 3  # while waiting for the target, look for it this seldom
     target_iterations: int = 5  # Gauss–Newton iterations of the update that acquires the target
     init_position_sigma_m: float = 0.01
     init_velocity_sigma_mps: float = 0.02

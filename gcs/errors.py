@@ -30,3 +30,7 @@ class VisionError(GcsError):
 
 class EvalError(GcsError):
     """An evaluation was given input it cannot compare (bad trajectory file, empty run)."""
+
+
+class SlamError(GcsError):
+    """The visual-inertial odometry was given input it cannot use."""

@@ -328,7 +328,8 @@ class Snapshot:
         flow: the optical-flow balance on this frame.
         laser: the laser range finder on this frame.
         dead_reckoning: IMU-only integration since take-off (``None`` while landed).
-        processing_ms: the pipeline's time for this frame, vision to snapshot [ms].
+        ekf: the EKF visual-inertial odometry after this frame (``None`` when it is off).
+        processing_ms: the pipeline's time for this frame, vision and EKF [ms].
     """
 
     t_s: float
@@ -337,6 +338,7 @@ class Snapshot:
     flow: FlowResult
     laser: LaserReading
     dead_reckoning: PoseEstimate | None = None
+    ekf: EkfSnapshot | None = None
     processing_ms: float = 0.0
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from gcs.config import Config
 from gcs.errors import VisionError
 from gcs.inertial import DeadReckoning
+from gcs.slam import Ekf
 from gcs.messages import DroneState, FlightState, FlowResult, Frame, ImuSample, LaserReading, Snapshot
 from gcs.vision.flow import FlowBalancer
 from gcs.vision.laser import RangeFinder
@@ -56,19 +57,27 @@ def _no_flow(t_s: float) -> FlowResult:
 
 
 class Pipeline:
-    """Runs the vision steps (and dead reckoning) on every frame it can keep up with.
+    """Runs the vision steps, IMU dead reckoning and the EKF on every frame it can keep up with.
 
     Args:
-        config: camera, laser and vision options.
+        config: camera, laser, vision and EKF options.
         sinks: called with each snapshot, on the worker thread.
+        target_corners_W: (N, 3) the known target's corners in W, which fix the EKF's scale
+            (paper §4.2); ``None`` runs the EKF as plain monocular VIO.
     """
 
-    def __init__(self, config: Config, sinks: Sequence[Sink] = ()) -> None:
+    def __init__(self, config: Config, sinks: Sequence[Sink] = (), *,
+                 target_corners_W: np.ndarray | None = None) -> None:
         self._config = config
         self._sinks = list(sinks)
         self._flow = FlowBalancer(config.camera, config.flow)
         self._laser = RangeFinder(config.camera, config.laser, config.laser_finder)
         self._dead_reckoning = DeadReckoning()
+        self._target_corners_W = target_corners_W
+        self._ekf = Ekf(config)
+        if target_corners_W is not None:
+            self._ekf.init_target(target_corners_W)
+        self._ekf_reset_wanted = False
         self._lock = threading.Condition()
         self._pending: Frame | None = None
         self._imu: collections.deque[ImuSample] = collections.deque()
@@ -109,6 +118,11 @@ class Pipeline:
             self._config = dataclasses.replace(self._config, laser=laser)
             self._laser = RangeFinder(self._config.camera, laser, self._config.laser_finder)
 
+    def reset_ekf(self) -> None:
+        """Restart the EKF (and dead reckoning) before the next frame; W is fixed anew there."""
+        with self._lock:
+            self._ekf_reset_wanted = True
+
     @property
     def laser(self):
         return self._config.laser
@@ -143,6 +157,9 @@ class Pipeline:
             if not self._running:
                 return None
             frame, self._pending = self._pending, None
+            if self._ekf_reset_wanted:
+                self._ekf_reset_wanted = False
+                self._reset_estimators()
             samples = []
             while self._imu and self._imu[0].t_s <= frame.t_s:
                 samples.append(self._imu.popleft())
@@ -179,11 +196,20 @@ class Pipeline:
             laser = self._laser.step(frame.image, frame.t_s)
         except VisionError as exc:
             laser = LaserReading(frame.t_s, valid=False, reason=str(exc))
+        for sample in samples:
+            self._ekf.feed_imu(sample)
+        ekf = self._ekf.feed_frame(frame)
         elapsed_ms = (time.perf_counter() - started) * 1000.0
         with self._lock:
             self._processed += 1
             self._times_ms.append(elapsed_ms)
-        return Snapshot(frame.t_s, frame, state, flow, laser, self._dead_reckoning.estimate(), elapsed_ms)
+        return Snapshot(frame.t_s, frame, state, flow, laser, self._dead_reckoning.estimate(), ekf, elapsed_ms)
+
+    def _reset_estimators(self) -> None:
+        self._ekf.reset()
+        if self._target_corners_W is not None:
+            self._ekf.init_target(self._target_corners_W)
+        self._dead_reckoning = DeadReckoning()
 
     def _update_dead_reckoning(self, samples: Sequence[ImuSample], state: DroneState | None) -> None:
         dr = self._dead_reckoning

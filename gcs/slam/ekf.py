@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from gcs.config import Config
-from gcs.errors import GcsError
+from gcs.errors import SlamError
 from gcs.geometry import quat_to_rotation
 from gcs.messages import EkfSnapshot, Frame, ImuSample
 from gcs.slam import features as feat
@@ -88,6 +88,7 @@ class Ekf:
         self._next_id = 0
         self._rng = np.random.default_rng(e.ransac_seed)
         self._target_acquired = False
+        self._frames_waiting = 0
         self._imu_since_frame = 0
         self._imu_dropped = 0
         self._last: EkfSnapshot | None = None
@@ -100,17 +101,17 @@ class Ekf:
         given, are taken as the detections in the next frame instead.
 
         Raises:
-            GcsError: the arrays have the wrong shape or are not finite.
+            SlamError: the arrays have the wrong shape or are not finite.
         """
         e = self._ekf
         n = e.target_cols * e.target_rows
         corners = np.asarray(target_corners_W, dtype=float)
         if corners.shape != (n, 3) or not np.all(np.isfinite(corners)):
-            raise GcsError(f"target corners: expected a finite ({n}, 3) array, got shape {corners.shape}")
+            raise SlamError(f"target corners: expected a finite ({n}, 3) array, got shape {corners.shape}")
         if corners_px is not None:
             corners_px = np.asarray(corners_px, dtype=float)
             if corners_px.shape != (n, 2) or not np.all(np.isfinite(corners_px)):
-                raise GcsError(f"target pixels: expected a finite ({n}, 2) array, got shape {corners_px.shape}")
+                raise SlamError(f"target pixels: expected a finite ({n}, 2) array, got shape {corners_px.shape}")
         self._target_W, self._target_px = corners, corners_px
         self._target_acquired = False
 
@@ -181,7 +182,10 @@ class Ekf:
         if grey is None:
             return self._snapshot(start, "bad_frame", stats=(0, 0, 0, 0), matched_ids=set())
         if self._target_W is not None and not self._target_acquired:
-            if self._acquire_target(grey):
+            self._frames_waiting += 1
+            # The chessboard search costs tens of ms on a frame without the board: not every frame.
+            due = self._target_px is not None or (self._frames_waiting - 1) % self._ekf.target_search_every_frames == 0
+            if due and self._acquire_target(grey):
                 return self._snapshot(start, "target_acquired", stats=(len(self._target_W),) * 3 + (0,),
                                       matched_ids={f.id for f in state.features})
             return self._snapshot(start, "waiting_for_target", stats=(0, 0, 0, 0), matched_ids=set())

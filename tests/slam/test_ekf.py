@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from gcs.config import Config
-from gcs.errors import GcsError
+from gcs.errors import SlamError
 from gcs.geometry import quat_conjugate, quat_multiply, quat_to_rotvec
 from gcs.inertial import GRAVITY_MPS2, DeadReckoning
 from gcs.messages import EkfSnapshot, Frame, Hover, ImuSample, Move, TakeOff
@@ -129,9 +129,9 @@ def test_reset_starts_again_and_bad_targets_are_refused():
     run_static(ekf, textured_image(), 0.5)
     ekf.reset()
     assert ekf.snapshot() is None and ekf.state is None
-    with pytest.raises(GcsError):
+    with pytest.raises(SlamError):
         ekf.init_target(np.zeros((4, 3)))
-    with pytest.raises(GcsError):
+    with pytest.raises(SlamError):
         ekf.init_target(np.full((35, 3), np.nan))
     ekf.init_target(np.zeros((35, 3)))
     snapshot = run_static(ekf, textured_image(), 0.1)[-1]

@@ -82,7 +82,9 @@ def ekf_config_for(config: Config, features: int) -> Config:
     return dataclasses.replace(config, ekf=ekf)
 
 
-def time_ekf(config: Config, recorded: list[RecordedFrame], target_corners_W: np.ndarray, timed: int) -> tuple[list[float], list[int]]:
+def time_ekf(
+    config: Config, recorded: list[RecordedFrame], target_corners_W: np.ndarray, timed: int
+) -> tuple[list[float], list[int]]:
     """Replay into a fresh EKF; (ms per frame, features in view) of the last ``timed`` frames."""
     ekf = Ekf(config)
     ekf.init_target(target_corners_W)

@@ -58,7 +58,9 @@ def path_length_m(p_W_m: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
 
 
-def align_umeyama(p_est: np.ndarray, p_ref: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+def align_umeyama(
+    p_est: np.ndarray, p_ref: np.ndarray, with_scale: bool = False
+) -> tuple[np.ndarray, np.ndarray, float]:
     """The least-squares similarity ``p_ref ≈ s R p_est + t`` (Umeyama 1991, eq. 40–42).
 
     With ``with_scale`` False, ``s = 1``: the rigid SE(3) alignment (Kabsch), right for a metric

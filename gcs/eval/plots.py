@@ -64,7 +64,9 @@ def write_figures(run: EvalRun, directory: str | Path) -> list[Path]:
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best")
         written.append(_save(figure, out / name))
-    errors = {legend: np.degrees(attitude_errors_rad(track.q_WB, run.truth.q_WB)) for legend, track, _ in _estimates(run)}
+    errors = {
+        legend: np.degrees(attitude_errors_rad(track.q_WB, run.truth.q_WB)) for legend, track, _ in _estimates(run)
+    }
     for name, axis, label in ATTITUDE_FIGURES:
         figure = Figure(figsize=(8, 4), layout="constrained")
         ax = figure.add_subplot()

@@ -42,6 +42,7 @@ from gcs import config as gcs_config
 from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval import metrics
+from gcs.eval.tum import write_tum
 from gcs.geometry import quat_to_euler_zyx, quat_to_rotation
 from gcs.inertial import GRAVITY_MPS2, DeadReckoning
 from gcs.messages import FlightState, Hover, Move, SimTruth, TakeOff
@@ -49,6 +50,8 @@ from gcs.sim.firmware import Lockstep, SimDrone
 from gcs.slam.ekf import Ekf
 
 log = logging.getLogger(__name__)
+
+RPE_DELTA_S = 1.0  # the RPE's time delta (gcs.eval.metrics explains why time, not distance)
 
 
 @dataclass(frozen=True)
@@ -67,7 +70,6 @@ class PilotConfig:
     speed_gain: float = 0.6  # pitch stick per m/s of forward speed error
     lateral_gain: float = 0.6  # roll stick per m/s of sideways speed
     stick_max: float = 0.4
-    rpe_delta_s: float = 1.0  # the RPE's time delta [s]
 
 
 def _wrap(angle: float) -> float:
@@ -80,7 +82,7 @@ class PathPilot:
     Args:
         path_W: (K, 3) path centre line in W [m]; only x and y are used (altitude is held).
         pilot: gains and speeds.
-        limits: the drone's stick scales (tilt for the speed feed-forward).
+        euler_angle_max_rad: the tilt of a full stick (for the speed feed-forward).
         drag_per_s: the airframe's linear drag: steady speed ``v`` needs a tilt ``atan(v·drag/g)``.
     """
 
@@ -303,7 +305,7 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     )
 
 
-def score(run: EvalRun, track: Track, rpe_delta_s: float = 1.0) -> dict[str, float | int | list | None]:
+def score(run: EvalRun, track: Track, rpe_delta_s: float = RPE_DELTA_S) -> dict[str, float | int | list | None]:
     """The metrics of one estimator's track against the run's truth, over its valid rows.
 
     Returns:
@@ -351,7 +353,7 @@ def _round(x: float) -> float | None:
     return round(float(x), 6) if math.isfinite(x) else None
 
 
-def report(run: EvalRun, rpe_delta_s: float = 1.0) -> dict:
+def report(run: EvalRun, rpe_delta_s: float = RPE_DELTA_S) -> dict:
     """The JSON of ``gcs eval``: the run, ``distance_m``, and the metrics under ``imu`` and ``ekf``.
 
     ``ekf`` adds what the filter did: ``target_acquired_s``, ``features_in_view_median``,
@@ -400,8 +402,6 @@ def tum_paths(path: str | Path) -> dict[str, Path]:
 
 def write_tum_files(run: EvalRun, path: str | Path) -> dict[str, Path]:
     """Write the run's trajectories (valid rows) as TUM files (:func:`tum_paths`); returns them."""
-    from gcs.eval.tum import write_tum
-
     written = {}
     tracks = {"truth": run.truth, "imu": run.imu, "ekf": run.ekf}
     for name, target in tum_paths(path).items():
@@ -421,11 +421,10 @@ def main(args: argparse.Namespace) -> int:
     config = gcs_config.load(getattr(args, "config", None))
     scenario = args.scenario or config.sim.scenario
     seed = config.sim.seed if args.seed is None else args.seed
-    pilot = PilotConfig()
-    run = fly(config, scenario, seed, args.duration, pilot)
-    result = report(run, pilot.rpe_delta_s)
+    run = fly(config, scenario, seed, args.duration)
+    result = report(run)
     if args.plot:
-        from gcs.eval.plots import write_figures
+        from gcs.eval.plots import write_figures  # matplotlib only when plotting
 
         result["plots"] = [str(p) for p in write_figures(run, args.plot)]
     if args.tum:
@@ -437,13 +436,14 @@ def main(args: argparse.Namespace) -> int:
               f"{result['distance_m']:.2f} m travelled")
         for name in ("ekf", "imu"):
             m = result[name]
-            if m is None:
-                print(f"  {name}: not run")
-                continue
-            nees = "n/a" if m["nees_mean"] is None else f"{m['nees_mean']:.2f}"
-            print(f"  {name}: ATE {m['ate_rmse_m']:.3f} m, RPE({pilot.rpe_delta_s:.0f} s) {m['rpe_m']:.3f} m, "
-                  f"drift {m['drift_percent']:.2f} %, NEES {nees}")
+            print(f"  {name}: ATE {_text(m['ate_rmse_m'], 3)} m, RPE({RPE_DELTA_S:.0f} s) {_text(m['rpe_m'], 3)} m, "
+                  f"drift {_text(m['drift_percent'], 2)} %, NEES {_text(m['nees_mean'], 2)} "
+                  f"(95 % bounds {m['nees_bounds95']})")
     return 0
+
+
+def _text(value: float | None, digits: int) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
 
 
 __all__ = ["EvalRun", "PathPilot", "PilotConfig", "Track", "fly", "main", "report", "score", "tum_paths",

@@ -33,7 +33,9 @@ def write_tum(path: str | Path, t_s: np.ndarray, p_B_in_W_m: np.ndarray, q_WB: n
     p = np.asarray(p_B_in_W_m, dtype=float).reshape(-1, 3)
     q = np.asarray(q_WB, dtype=float).reshape(-1, 4)
     if not len(t) == len(p) == len(q):
-        raise EvalError(f"TUM: expected equal numbers of times, positions and quaternions, got {len(t)}, {len(p)}, {len(q)}")
+        raise EvalError(
+            f"TUM: expected equal numbers of times, positions and quaternions, got {len(t)}, {len(p)}, {len(q)}"
+        )
     rows = np.column_stack([t, p, q[:, 1:], q[:, :1]])
     file = Path(path)
     file.parent.mkdir(parents=True, exist_ok=True)

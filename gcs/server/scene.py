@@ -17,15 +17,16 @@ Scene tree::
     /drone                         body frame B at the drone's pose
     /drone/camera                  camera frustum with the live image
     /<name>/line/<k>               chunk k of trajectory <name> (``TRAJECTORIES``)
+    /ekf/map/{precise,rough,vague} the EKF's map features, binned by σ, coloured by confidence
+    /ekf/covariance                ±3σ principal axes of the EKF's position covariance
 
 Each of ``/grid``, ``/target``, ``/drone/camera`` and ``/<name>`` is one layer with a checkbox;
-the EKF issue puts its map features under ``/ekf`` so that the EKF toggle hides them too.
+the map and covariance sit under ``/ekf``, so the EKF toggle hides them with its trajectory.
 """
 
 from __future__ import annotations
 
 import collections
-import ipaddress
 import logging
 import math
 import threading
@@ -42,7 +43,8 @@ from scipy.spatial import ConvexHull
 
 from gcs.config import CameraConfig
 from gcs.geometry import R_BC, euler_zyx_to_quat, rotation_to_quat
-from gcs.messages import Snapshot
+from gcs.messages import EkfSnapshot, Snapshot
+from gcs.server.security import is_loopback
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +53,8 @@ TRAJECTORY_MIN_STEP_M = 0.03  # a point closer than this to the previous one is 
 TRAJECTORY_MAX_POINTS = 5000  # past this, every other point is dropped
 TRAJECTORY_CHUNK_SEGMENTS = 250  # segments per line node: a push resends one chunk, not the path
 PENDING_MAX = 1024  # updates held for the publisher (34 s at 30 fps) before the oldest drop
+# EKF map features by positional σ [m]: (node name, upper bound, point size [m]).
+MAP_SIGMA_BINS = (("map/precise", 0.05, 0.03), ("map/rough", 0.5, 0.06), ("map/vague", math.inf, 0.12))
 
 
 # --------------------------------------------------------------------------------------------
@@ -87,8 +91,37 @@ def dead_reckoning_position_W_m(snapshot: Snapshot) -> np.ndarray | None:
 
 
 def ekf_position_W_m(snapshot: Snapshot) -> np.ndarray | None:
-    """The EKF's body position (3,) [m] in W: none yet, the EKF issue (6) fills this slot."""
-    return None
+    """The EKF's body position (3,) [m] in W, ``None`` when the EKF is off."""
+    return None if snapshot.ekf is None else snapshot.ekf.p_B_in_W_m
+
+
+def map_point_clouds(ekf: EkfSnapshot) -> list[tuple[str, np.ndarray, np.ndarray, float]]:
+    """The EKF's map as point clouds binned by uncertainty: ``(name, points, colours, size)``.
+
+    Viser draws one point size per cloud, so features are split into ``MAP_SIGMA_BINS`` by their
+    positional σ (the vaguer, the bigger); colours go from red (confidence 0) to green (1).
+    """
+    points = np.asarray(ekf.features_W_m, dtype=np.float32).reshape(-1, 3)
+    finite = np.all(np.isfinite(points), axis=1)
+    confidence = np.clip(np.nan_to_num(np.asarray(ekf.feature_confidence, dtype=float)), 0.0, 1.0)
+    colours = np.column_stack([255 * (1 - confidence), 60 + 170 * confidence, np.full(len(points), 40)])
+    sigma = np.nan_to_num(np.asarray(ekf.feature_sigma_m, dtype=float), nan=np.inf)
+    clouds = []
+    lower = 0.0
+    for name, upper, size in MAP_SIGMA_BINS:
+        chosen = finite & (sigma >= lower) & (sigma < upper)
+        clouds.append((name, points[chosen], colours[chosen].astype(np.uint8), size))
+        lower = upper
+    return clouds
+
+
+def covariance_axes_W(p_W_m: np.ndarray, P_position: np.ndarray, n_sigma: float = 3.0) -> np.ndarray:
+    """(3, 2, 3) line segments: the ±n σ principal axes of a position covariance at ``p_W_m``."""
+    P = 0.5 * (np.asarray(P_position, dtype=float) + np.asarray(P_position, dtype=float).T)
+    values, vectors = np.linalg.eigh(P)
+    half = vectors * (n_sigma * np.sqrt(np.clip(values, 0.0, None)))  # columns: scaled axes
+    p = np.asarray(p_W_m, dtype=float)
+    return np.stack([np.stack([p - half[:, k], p + half[:, k]]) for k in range(3)]).astype(np.float32)
 
 
 TRAJECTORIES: Mapping[str, TrajectorySpec] = MappingProxyType(
@@ -101,7 +134,8 @@ TRAJECTORIES: Mapping[str, TrajectorySpec] = MappingProxyType(
 
 
 def drone_pose_W(snapshot: Snapshot) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """The pose to draw the drone at: the truth, else dead reckoning, else the navdata attitude.
+    """The pose to draw the drone at: the truth, else the EKF, else dead reckoning, else the
+    navdata attitude.
 
     Returns:
         ``(p_B_in_W_m, q_WB)``: (3,) position [m] or ``None`` when no source gives one (keep the
@@ -110,6 +144,8 @@ def drone_pose_W(snapshot: Snapshot) -> tuple[np.ndarray | None, np.ndarray | No
     state = snapshot.state
     if state is not None and state.truth is not None:
         return state.truth.p_B_in_W_m, state.truth.q_WB
+    if snapshot.ekf is not None:
+        return snapshot.ekf.p_B_in_W_m, snapshot.ekf.q_WB
     if snapshot.dead_reckoning is not None:
         return snapshot.dead_reckoning.p_B_in_W_m, snapshot.dead_reckoning.q_WB
     if state is not None:
@@ -244,13 +280,6 @@ class _LocalViserServer(viser.ViserServer):
         return None
 
 
-def _is_loopback(host: str) -> bool:
-    try:
-        return host == "localhost" or ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 class _TrajectoryLayer:
     """One trajectory's buffer and the line nodes that draw it, under its layer node ``/<name>``."""
 
@@ -338,7 +367,7 @@ class Scene:
         """Start the viser server on host:port, build the scene and start the publisher."""
         if self._server is not None:
             raise RuntimeError("the scene is already started")
-        if not _is_loopback(self._host):
+        if not is_loopback(self._host):
             log.warning("3D view bound to %s: viser has no authentication, whoever reaches it sees "
                         "the camera and the trajectories", self._host)
         self._server = _LocalViserServer(host=self._host, port=self._requested_port,
@@ -456,6 +485,8 @@ class Scene:
                 layer.publish()
             if fresh:
                 self._publish_drone(snapshot)
+                if snapshot.ekf is not None:
+                    self._publish_ekf(snapshot.ekf)
         self._published = snapshot
         self.publishes += 1
         self.last_publish_ms = (time.perf_counter() - started_s) * 1e3
@@ -475,6 +506,18 @@ class Scene:
             for layer, p_W_m in zip(self._trajectories.values(), positions):
                 if p_W_m is not None:
                     layer.buffer.append(p_W_m)
+
+    def _publish_ekf(self, ekf: EkfSnapshot) -> None:
+        """The map and the pose covariance under ``/ekf`` (re-added: a few dozen points)."""
+        api = self._server.scene
+        for name, points, colours, size in map_point_clouds(ekf):
+            api.add_point_cloud(f"/ekf/{name}", points, colours, point_size=size, point_shape="circle",
+                                precision="float32")
+        p = np.asarray(ekf.p_B_in_W_m, dtype=float)
+        P = np.asarray(ekf.pose_covariance, dtype=float)[:3, :3]
+        if np.all(np.isfinite(p)) and np.all(np.isfinite(P)):
+            api.add_line_segments("/ekf/covariance", covariance_axes_W(p, P), (40, 90, 230),
+                                  thickness=2.0, thickness_units="screen")
 
     def _publish_drone(self, snapshot: Snapshot) -> None:
         p_B_in_W_m, q_WB = drone_pose_W(snapshot)

@@ -9,6 +9,7 @@ import numpy as np
 from gcs.geometry import euler_zyx_to_quat
 from gcs.messages import (
     DroneState,
+    EkfSnapshot,
     FlightState,
     FlowResult,
     Frame,
@@ -74,3 +75,16 @@ def flight(n: int) -> list[Snapshot]:
         drift_W_m = np.array([0.0, 0.01 * k, 0.0])
         snapshots.append(make_snapshot(k, p_B_in_W_m, q_WB, p_dead_reckoning_W_m=p_B_in_W_m + drift_W_m))
     return snapshots
+
+
+def ekf_snapshot(t_s: float, p_B_in_W_m: np.ndarray, q_WB: np.ndarray, features_W_m: np.ndarray,
+                 confidence: np.ndarray, sigma_m: np.ndarray, position_sigma_m: float = 0.05) -> EkfSnapshot:
+    """An EKF estimate at the given pose with the given map (ids 0..N-1, none matched)."""
+    n = len(features_W_m)
+    covariance = np.diag([position_sigma_m**2] * 3 + [1e-4] * 3)
+    return EkfSnapshot(
+        t_s, p_B_in_W_m, q_WB, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), covariance,
+        np.eye(3) * 1e-4, np.full(6, 1e-3), np.arange(n), np.asarray(features_W_m, float),
+        np.asarray(confidence, float), np.asarray(sigma_m, float), np.zeros(n, bool), np.zeros(n, bool),
+        np.zeros(n, bool), n, 0, 0, 0, True, "ok", True,
+    )

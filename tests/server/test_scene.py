@@ -364,3 +364,48 @@ def test_camera_thumbnail_keeps_aspect_and_converts_to_rgb() -> None:
     thumbnail = camera_thumbnail_rgb(image)
     assert thumbnail.shape == (90, 160, 3) and thumbnail.dtype == np.uint8
     np.testing.assert_array_equal(thumbnail[0, 0], [200, 0, 0])
+
+
+# --------------------------------------------------------------------------------------------
+# The EKF's trajectory, map and covariance
+
+
+def test_ekf_trajectory_map_and_covariance_are_drawn(scene: Scene) -> None:
+    import dataclasses
+
+    from gcs.server.scene import covariance_axes_W, map_point_clouds
+    from tests.server.snapshots import ekf_snapshot
+
+    features = np.array([[3.0, 1.0, 1.0], [3.0, -1.0, 1.5], [4.0, 0.0, 0.5], [5.0, 0.5, 2.0]])
+    confidence = np.array([1.0, 0.5, 0.0, 0.8])
+    sigma = np.array([0.01, 0.2, 2.0, 0.02])
+    snapshots = []
+    for k, snapshot in enumerate(flight(20)):
+        p = snapshot.state.truth.p_B_in_W_m + np.array([0.0, 0.0, 0.02])  # 2 cm off the truth
+        ekf = ekf_snapshot(snapshot.t_s, p, snapshot.state.truth.q_WB, features, confidence, sigma)
+        snapshots.append(dataclasses.replace(snapshot, ekf=ekf))
+    for snapshot in snapshots:
+        scene.update(snapshot)
+        time.sleep(0.01)
+    wait_drawn(scene, snapshots[-1])
+    expected = np.array([s.ekf.p_B_in_W_m for s in snapshots])
+    np.testing.assert_allclose(scene.trajectory_points_W_m("ekf"), expected, atol=1e-6)
+
+    precise, rough, vague = (handle(scene, f"/ekf/map/{name}") for name in ("precise", "rough", "vague"))
+    np.testing.assert_allclose(precise.points, features[[0, 3]], atol=1e-6)
+    np.testing.assert_allclose(rough.points, features[[1]], atol=1e-6)
+    np.testing.assert_allclose(vague.points, features[[2]], atol=1e-6)
+    assert precise.point_size < rough.point_size < vague.point_size  # vaguer features drawn bigger
+    assert vague.colors[0][0] > vague.colors[0][1]  # confidence 0: red
+    assert precise.colors[0][1] > precise.colors[0][0]  # confidence 1: green
+    axes = handle(scene, "/ekf/covariance").points
+    np.testing.assert_allclose(np.linalg.norm(axes[:, 1] - axes[:, 0], axis=1), 2 * 3 * 0.05, rtol=1e-5)
+
+    # Hiding the EKF layer hides the map with it (one checkbox for everything under /ekf).
+    scene.layers["ekf"].value = False
+    assert handle(scene, "/ekf").visible is False
+    # Pure helpers: every feature lands in exactly one bin; NaN positions in none.
+    bad = ekf_snapshot(0.0, np.zeros(3), np.array([1.0, 0, 0, 0]), np.array([[np.nan, 0, 0], [1, 1, 1]]),
+                       np.array([0.5, 0.5]), np.array([np.nan, 0.01]))
+    assert sum(len(points) for _, points, _, _ in map_point_clouds(bad)) == 1
+    assert covariance_axes_W(np.zeros(3), np.diag([4.0, 1.0, 0.0])).shape == (3, 2, 3)

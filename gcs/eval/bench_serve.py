@@ -10,6 +10,8 @@ from the station's own status:
 - ``latency_ms_median``: frame receipt to JPEG out of the server, the station's ``latency_ms``
   sampled at every poll (goal ≤ 15 ms);
 - ``pipeline_ms_median``: the pipeline's own time per frame (``processing_ms_median``);
+- ``input_ratio``: frames that reached the pipeline / the camera's rate: below 1 the simulated
+  drone (or the link) did not keep up, whatever the station did;
 - ``frames_dropped``, ``frames_in``, ``viewers`` and what the viewers received (``viewer_fps_median``).
 
 Every figure is the median over ``--runs`` windows of one station. The machine is shared: the
@@ -249,6 +251,7 @@ def _window(samples: list[dict], camera_fps: float, received: list[int], receive
              for k in ("frames_in", "frames_processed", "frames_dropped")}
     return {
         "fps_ratio": delta["frames_processed"] / dt_s / camera_fps,
+        "input_ratio": delta["frames_in"] / dt_s / camera_fps,
         "latency_ms_median": _median([s["status"]["latency_ms"] for s in samples]),
         "pipeline_ms_median": _median([s["status"]["counters"]["processing_ms_median"] for s in samples]),
         "rest_ms_median": _median([s["rest_ms"] for s in samples]),
@@ -286,7 +289,7 @@ def bench_serve(runs: int, seconds: float, camera_fps: float) -> dict:
     """Start a station, load it, measure ``runs`` windows of ``seconds``; the medians.
 
     Returns:
-        ``fps_ratio``, ``latency_ms_median``, ``pipeline_ms_median``, ``rest_ms_median``,
+        ``fps_ratio``, ``input_ratio``, ``latency_ms_median``, ``pipeline_ms_median``, ``rest_ms_median``,
         ``viewer_fps_median``, ``frames_in``, ``frames_processed``, ``frames_dropped`` (per window),
         and what was measured: ``viewers``, ``poll_hz``, ``window_s``, ``runs``, ``camera_fps``.
     """
@@ -297,6 +300,7 @@ def bench_serve(runs: int, seconds: float, camera_fps: float) -> dict:
         if result[key] is not None:
             result[key] = round(result[key], 2)
     result["fps_ratio"] = round(result["fps_ratio"], 4)
+    result["input_ratio"] = round(result["input_ratio"], 4)
     result["viewer_fps_median"] = round(result["viewer_fps_median"], 2)
     result.update(viewers=VIEWERS, poll_hz=POLL_HZ, window_s=seconds, runs=runs, camera_fps=camera_fps)
     return result
@@ -312,7 +316,8 @@ def main(args: argparse.Namespace) -> int:
         latency = result["latency_ms_median"]
         print(
             f"processed {result['fps_ratio']:.3f} of the camera's {result['camera_fps']:.0f} fps "
-            f"(goal ≥ {GOAL_FPS_RATIO}); dropped {result['frames_dropped']:.0f} of {result['frames_in']:.0f}\n"
+            f"(goal ≥ {GOAL_FPS_RATIO}); {result['input_ratio']:.3f} arrived; "
+            f"dropped {result['frames_dropped']:.0f} of {result['frames_in']:.0f}\n"
             f"frame to JPEG out: {latency if latency is None else f'{latency:.1f}'} ms median "
             f"(goal ≤ {GOAL_LATENCY_MS:.0f}); pipeline {result['pipeline_ms_median']} ms per frame\n"
             f"{result['viewers']} viewers got {result['viewer_fps_median']:.1f} fps each; "

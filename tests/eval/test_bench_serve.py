@@ -11,7 +11,7 @@ from gcs.eval.bench_serve import VIEWERS
 def test_bench_serve_json_has_the_figures(capsys):
     assert main(["bench", "serve", "--runs", "1", "--seconds", "3", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert 0 < result["fps_ratio"] <= 1.2
+    assert 0 < result["fps_ratio"] <= result["input_ratio"] + 0.1 <= 1.3  # processed ≤ arrived
     assert result["latency_ms_median"] > 0  # frame receipt to JPEG out: viewers got frames
     assert result["pipeline_ms_median"] > 0
     assert result["rest_ms_median"] > 0

@@ -10,6 +10,10 @@ them, and a seeding grid of at least 2N cells so that there is room for them). O
 plus ``feed_frame``. The vision steps (:class:`~gcs.vision.flow.FlowBalancer` and
 :class:`~gcs.vision.laser.RangeFinder`) are timed on the same frames. Single-threaded OpenCV, as
 the other benches. Goal: ≤ 10 ms per frame at 30 features.
+
+Every figure is given twice: wall-clock (``perf_counter``, what the issue asks for) and the
+process's CPU time (``process_time``, ``cpu_*`` keys), which stays meaningful on a machine whose
+cores are shared with other work, where wall-clock per frame includes the time spent waiting.
 """
 
 from __future__ import annotations
@@ -84,36 +88,38 @@ def ekf_config_for(config: Config, features: int) -> Config:
 
 def time_ekf(
     config: Config, recorded: list[RecordedFrame], target_corners_W: np.ndarray, timed: int
-) -> tuple[list[float], list[int]]:
-    """Replay into a fresh EKF; (ms per frame, features in view) of the last ``timed`` frames."""
+) -> tuple[list[float], list[float], list[int]]:
+    """Replay into a fresh EKF; (wall ms, CPU ms, features in view) of the last ``timed`` frames."""
     ekf = Ekf(config)
     ekf.init_target(target_corners_W)
-    ms, in_view = [], []
+    wall_ms, cpu_ms, in_view = [], [], []
     first_timed = len(recorded) - timed
     for index, item in enumerate(recorded):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for sample in item.imu:
             ekf.feed_imu(sample)
         snapshot = ekf.feed_frame(item.frame)
         if index >= first_timed:
-            ms.append(1e3 * (time.perf_counter() - t0))
+            wall_ms.append(1e3 * (time.perf_counter() - t0))
+            cpu_ms.append(1e3 * (time.process_time() - c0))
             in_view.append(snapshot.n_in_view)
-    return ms, in_view
+    return wall_ms, cpu_ms, in_view
 
 
-def time_vision(config: Config, recorded: list[RecordedFrame], timed: int) -> list[float]:
-    """Flow + laser ms per frame on the last ``timed`` frames (the flow tracks from the one before)."""
+def time_vision(config: Config, recorded: list[RecordedFrame], timed: int) -> tuple[list[float], list[float]]:
+    """Flow + laser (wall ms, CPU ms) per frame on the last ``timed`` frames (flow tracks from the one before)."""
     flow = FlowBalancer(config.camera, config.flow)
     laser = RangeFinder(config.camera, config.laser, config.laser_finder)
-    ms = []
+    wall_ms, cpu_ms = [], []
     first_timed = len(recorded) - timed
     for index, item in enumerate(recorded[max(0, first_timed - 1):], start=max(0, first_timed - 1)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         flow.step(item.frame.image, item.frame.t_s, item.imu)
         laser.step(item.frame.image, item.frame.t_s)
         if index >= first_timed:
-            ms.append(1e3 * (time.perf_counter() - t0))
-    return ms
+            wall_ms.append(1e3 * (time.perf_counter() - t0))
+            cpu_ms.append(1e3 * (time.process_time() - c0))
+    return wall_ms, cpu_ms
 
 
 def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LEAD_IN_S,
@@ -127,33 +133,41 @@ def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LE
         runs: replays per feature count.
 
     Returns:
-        ``ms_per_frame`` (feature count → median ms), ``features_in_view_median`` (feature count
-        → median of what the EKF actually had in view), ``vision_ms_median``, and ``frames``,
-        ``runs``, ``goal_ms``, ``goal_features``.
+        ``ms_per_frame`` (feature count → median wall ms), ``cpu_ms_per_frame`` (the same in
+        CPU ms), ``features_in_view_median`` (feature count → median of what the EKF actually
+        had in view), ``vision_ms_median``, ``vision_cpu_ms_median``, and ``frames``, ``runs``,
+        ``goal_ms``, ``goal_features``.
     """
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         recorded, world = record_flight(config, frames, lead_in_s)
         timed = min(frames, len(recorded))
-        ms_per_frame, in_view = {}, {}
-        vision: list[float] = []
+        ms_per_frame, cpu_per_frame, in_view = {}, {}, {}
+        vision_wall: list[float] = []
+        vision_cpu: list[float] = []
         for features in sorted({*counts, config.ekf.max_features}):
-            ms_all, view_all = [], []
+            wall_all, cpu_all, view_all = [], [], []
             for _ in range(runs):
-                ms, view = time_ekf(ekf_config_for(config, features), recorded, world.target_corners_W, timed)
-                ms_all += ms
+                wall, cpu, view = time_ekf(ekf_config_for(config, features), recorded, world.target_corners_W, timed)
+                wall_all += wall
+                cpu_all += cpu
                 view_all += view
-            ms_per_frame[str(features)] = round(statistics.median(ms_all), 3)
+            ms_per_frame[str(features)] = round(statistics.median(wall_all), 3)
+            cpu_per_frame[str(features)] = round(statistics.median(cpu_all), 3)
             in_view[str(features)] = float(statistics.median(view_all))
         for _ in range(runs):
-            vision += time_vision(config, recorded, timed)
+            wall, cpu = time_vision(config, recorded, timed)
+            vision_wall += wall
+            vision_cpu += cpu
     finally:
         cv2.setNumThreads(threads)
     return {
         "ms_per_frame": ms_per_frame,
+        "cpu_ms_per_frame": cpu_per_frame,
         "features_in_view_median": in_view,
-        "vision_ms_median": round(statistics.median(vision), 3),
+        "vision_ms_median": round(statistics.median(vision_wall), 3),
+        "vision_cpu_ms_median": round(statistics.median(vision_cpu), 3),
         "frames": timed,
         "runs": runs,
         "goal_ms": GOAL_MS,
@@ -169,8 +183,9 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(results))
     else:
         print(f"EKF per frame (median over {results['frames']} frames × {results['runs']} runs; "
-              f"vision steps {results['vision_ms_median']:.2f} ms):")
+              f"vision steps {results['vision_ms_median']:.2f} ms, CPU {results['vision_cpu_ms_median']:.2f} ms):")
         for count, ms in results["ms_per_frame"].items():
-            print(f"  {count:>4} features (in view {results['features_in_view_median'][count]:.0f}): {ms:.2f} ms")
+            print(f"  {count:>4} features (in view {results['features_in_view_median'][count]:.0f}): {ms:.2f} ms, "
+                  f"CPU {results['cpu_ms_per_frame'][count]:.2f} ms")
         print(f"goal ≤ {GOAL_MS:.0f} ms at {GOAL_FEATURES} features")
     return 0

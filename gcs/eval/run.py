@@ -18,8 +18,13 @@ i.e. exactly what the EKF would believe without vision.
 The pilot (:class:`PathPilot`) flies on the simulator's *truth*: it is the evaluation harness, not
 an estimator, and flying the same path whatever the estimators do keeps runs comparable. It is a
 pure-pursuit controller: aim at the point ``look_ahead_m`` further along the path, yaw towards it,
-fly forward at ``cruise_mps`` when facing it (slower the larger the heading error, turning on the
-spot at the ends of the path) and damp sideways drift with roll.
+fly forward at the cruise speed when facing it (slower the larger the heading error, turning on the
+spot at the ends of the path) and damp sideways drift with roll. The cruise speed is paced so that
+the path is flown once, one way, in the run's duration (:func:`cruise_speed_mps`, between
+``min_cruise_mps`` and ``max_cruise_mps``): an out-and-back flight would let a scale error cancel
+in the final drift (back at the start, a 20 % scale error leaves no final error). Paths too short
+for that (the office) are flown out and back; ``legs`` in the report says so, and ``max_error_m``
+is there for that case.
 
 The metrics (:mod:`gcs.eval.metrics`) are unaligned, since W is fixed at take-off; the report
 adds the SE(3)-aligned ATE for the shape alone. Distance travelled is the truth's path length from
@@ -60,7 +65,9 @@ class PilotConfig:
 
     hover_s: float = 2.0  # hover facing the target after take-off before leaving [s]...
     hover_max_s: float = 8.0  # ...and until the EKF has the target, but never longer than this [s]
-    cruise_mps: float = 0.7  # forward speed along the path
+    max_cruise_mps: float = 0.7  # forward speed along the path: paced to fly it once (module doc)...
+    min_cruise_mps: float = 0.3  # ...but not slower than this
+    lead_in_s: float = 6.0  # take-off, hover and the first turn take about this long [s]
     look_ahead_m: float = 1.0  # pure pursuit: aim this far along the path
     end_tolerance_m: float = 0.4  # this close to an end of the path: turn round
     yaw_gain: float = 1.0  # yaw stick per rad of heading error
@@ -70,6 +77,14 @@ class PilotConfig:
     speed_gain: float = 0.6  # pitch stick per m/s of forward speed error
     lateral_gain: float = 0.6  # roll stick per m/s of sideways speed
     stick_max: float = 0.4
+
+
+def cruise_speed_mps(path_length_m: float, duration_s: float, pilot: PilotConfig) -> float:
+    """The speed that flies the path once in what is left of the run after the lead-in."""
+    available_s = duration_s - pilot.lead_in_s
+    if available_s <= 0:
+        return pilot.max_cruise_mps
+    return float(np.clip(path_length_m / available_s, pilot.min_cruise_mps, pilot.max_cruise_mps))
 
 
 def _wrap(angle: float) -> float:
@@ -84,9 +99,11 @@ class PathPilot:
         pilot: gains and speeds.
         euler_angle_max_rad: the tilt of a full stick (for the speed feed-forward).
         drag_per_s: the airframe's linear drag: steady speed ``v`` needs a tilt ``atan(v·drag/g)``.
+        cruise_mps: forward speed [m/s]; ``pilot.max_cruise_mps`` when ``None``.
     """
 
-    def __init__(self, path_W: np.ndarray, pilot: PilotConfig, euler_angle_max_rad: float, drag_per_s: float) -> None:
+    def __init__(self, path_W: np.ndarray, pilot: PilotConfig, euler_angle_max_rad: float, drag_per_s: float,
+                 cruise_mps: float | None = None) -> None:
         xy = np.asarray(path_W, dtype=float)[:, :2]
         if len(xy) < 2:
             raise EvalError(f"the path needs at least two points, got {len(xy)}")
@@ -95,6 +112,7 @@ class PathPilot:
         self._pilot = pilot
         self._tilt_max = euler_angle_max_rad
         self._drag = drag_per_s
+        self.cruise_mps = pilot.max_cruise_mps if cruise_mps is None else float(cruise_mps)
         self.direction = +1  # +1 out along the path, −1 back
         self.legs = 0  # turn-rounds so far
 
@@ -132,7 +150,7 @@ class PathPilot:
         speed_fraction = float(np.clip((stop - abs(error)) / (stop - full), 0.0, 1.0))
         end_s = self.length_m if self.direction > 0 else 0.0
         speed_fraction *= float(np.clip(abs(end_s - s) / pilot.look_ahead_m, 0.3, 1.0))
-        v_target = pilot.cruise_mps * speed_fraction
+        v_target = self.cruise_mps * speed_fraction
         v_B = quat_to_rotation(truth.q_WB).T @ truth.v_B_in_W_mps
         feed_forward = math.atan(v_target * self._drag / GRAVITY_MPS2) / self._tilt_max
         pitch = feed_forward + pilot.speed_gain * (v_target - v_B[0])
@@ -182,10 +200,11 @@ class EvalRun:
         collided: the drone touched a surface (the pilot failed; the numbers are still valid).
         wall_s: wall-clock time of the run [s].
         legs: how many times the pilot turned round at an end of the path.
+        cruise_mps: the pilot's cruise speed [m/s].
         ekf_in_view: (N,) features the EKF predicted in view per frame (empty without EKF).
         ekf_vision_ok: (N,) bool: the frame's matches updated the EKF.
         ekf_ms: (N,) the EKF's time per frame: ``feed_frame`` plus the ``feed_imu`` calls since
-            the previous frame [ms].
+            the previous frame [ms], wall-clock; ``ekf_cpu_ms`` the same in process CPU time.
         target_acquired_s: when the EKF acquired the known target [s], ``None`` if never.
     """
 
@@ -199,9 +218,11 @@ class EvalRun:
     collided: bool
     wall_s: float
     legs: int = 0
+    cruise_mps: float = 0.0
     ekf_in_view: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     ekf_vision_ok: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     ekf_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ekf_cpu_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     target_acquired_s: float | None = None
 
 
@@ -227,7 +248,9 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     started = time.perf_counter()
     drone = SimDrone(config, scenario, seed)
     lockstep = Lockstep(drone, video=True)
-    navigator = PathPilot(drone.world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s)
+    path_length = metrics.path_length_m(drone.world.path_W)
+    navigator = PathPilot(drone.world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
+                          cruise_speed_mps(path_length, duration_s, pilot))
     dead_reckoning = DeadReckoning()
     imu_only = Ekf(config)  # never sees a frame: the covariance of IMU-only navigation
     ekf = Ekf(config) if with_ekf else None
@@ -237,9 +260,10 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     hover_since: float | None = None
     target_acquired_s: float | None = None
     rows: dict[str, list] = {name: [] for name in (
-        "t", "truth_p", "truth_q", "imu_p", "imu_q", "imu_P", "ekf_p", "ekf_q", "ekf_P", "in_view", "vision_ok", "ms")}
+        "t", "truth_p", "truth_q", "imu_p", "imu_q", "imu_P", "ekf_p", "ekf_q", "ekf_P", "in_view", "vision_ok", "ms",
+        "cpu_ms")}
     collided = False
-    imu_ms = 0.0
+    imu_ms = imu_cpu_ms = 0.0
     for step in lockstep.run(duration_s):
         if step.imu is not None:
             if dead_reckoning.started:
@@ -248,9 +272,10 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
                 dead_reckoning.start(step.imu.t_s, step.state.roll_rad, step.state.pitch_rad)
             imu_only.feed_imu(step.imu)
             if ekf is not None:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 ekf.feed_imu(step.imu)
                 imu_ms += 1e3 * (time.perf_counter() - t0)
+                imu_cpu_ms += 1e3 * (time.process_time() - c0)
         state = step.state
         if step.frame is None or state is None or state.truth is None:
             continue
@@ -264,10 +289,11 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         rows["imu_q"].append(estimate.q_WB if estimate else np.full(4, np.nan))
         rows["imu_P"].append(imu_only.state.P[:6, :6].copy() if imu_only.state is not None else np.full((6, 6), np.nan))
         if ekf is not None:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             snapshot = ekf.feed_frame(step.frame)
             rows["ms"].append(imu_ms + 1e3 * (time.perf_counter() - t0))
-            imu_ms = 0.0
+            rows["cpu_ms"].append(imu_cpu_ms + 1e3 * (time.process_time() - c0))
+            imu_ms = imu_cpu_ms = 0.0
             rows["ekf_p"].append(snapshot.p_B_in_W_m)
             rows["ekf_q"].append(snapshot.q_WB)
             rows["ekf_P"].append(snapshot.pose_covariance)
@@ -298,9 +324,11 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         collided=collided,
         wall_s=time.perf_counter() - started,
         legs=navigator.legs,
+        cruise_mps=navigator.cruise_mps,
         ekf_in_view=np.array(rows["in_view"], dtype=int),
         ekf_vision_ok=np.array(rows["vision_ok"], dtype=bool),
         ekf_ms=np.array(rows["ms"], dtype=float),
+        ekf_cpu_ms=np.array(rows["cpu_ms"], dtype=float),
         target_acquired_s=target_acquired_s,
     )
 
@@ -311,7 +339,7 @@ def score(run: EvalRun, track: Track, rpe_delta_s: float = RPE_DELTA_S) -> dict[
     Returns:
         ``ate_rmse_m`` (unaligned), ``ate_rmse_se3_m`` (after the SE(3) Umeyama alignment),
         ``rpe_m`` and ``rpe_deg`` (RMSE over ``rpe_delta_s``), ``drift_percent`` (final error over
-        the whole run's distance), ``final_error_m``, ``nees_mean`` (6-DoF pose NEES of
+        the whole run's distance), ``final_error_m``, ``max_error_m``, ``nees_mean`` (6-DoF pose NEES of
         ``[δp, δθ]``; its consistent value is 6), ``nees_position_mean`` and
         ``nees_attitude_mean`` (3 each), ``nees_bounds95`` (χ² bounds of the 6-DoF mean) and
         ``samples``; the NEES keys are ``None`` without a covariance.
@@ -344,6 +372,7 @@ def score(run: EvalRun, track: Track, rpe_delta_s: float = RPE_DELTA_S) -> dict[
         "rpe_deg": _round(rpe.rotation_rmse_deg),
         "drift_percent": _round(metrics.final_drift_percent(p, p_ref, distance)),
         "final_error_m": _round(float(np.linalg.norm(p[-1] - p_ref[-1]))),
+        "max_error_m": _round(float(np.max(np.linalg.norm(p - p_ref, axis=1)))),
         **nees,
         "samples": int(valid.sum()),
     }
@@ -357,7 +386,8 @@ def report(run: EvalRun, rpe_delta_s: float = RPE_DELTA_S) -> dict:
     """The JSON of ``gcs eval``: the run, ``distance_m``, and the metrics under ``imu`` and ``ekf``.
 
     ``ekf`` adds what the filter did: ``target_acquired_s``, ``features_in_view_median``,
-    ``vision_ok_fraction`` (frames whose matches updated it) and ``ms_per_frame_median``.
+    ``vision_ok_fraction`` (frames whose matches updated it), ``ms_per_frame_median`` (wall) and
+    ``cpu_ms_per_frame_median`` (process CPU time: meaningful on a loaded machine).
     """
     ekf = None
     if run.ekf is not None:
@@ -367,6 +397,7 @@ def report(run: EvalRun, rpe_delta_s: float = RPE_DELTA_S) -> dict:
             "features_in_view_median": float(np.median(run.ekf_in_view)),
             "vision_ok_fraction": round(float(np.mean(run.ekf_vision_ok)), 4),
             "ms_per_frame_median": round(float(np.median(run.ekf_ms)), 3),
+            "cpu_ms_per_frame_median": round(float(np.median(run.ekf_cpu_ms)), 3),
         })
     return {
         "scenario": run.scenario,
@@ -376,6 +407,7 @@ def report(run: EvalRun, rpe_delta_s: float = RPE_DELTA_S) -> dict:
         "distance_m": round(metrics.path_length_m(run.truth.p_B_in_W_m), 4),
         "collided": run.collided,
         "legs": run.legs,
+        "cruise_mps": round(run.cruise_mps, 3),
         "rpe_delta_s": rpe_delta_s,
         "alignment": "none (W fixed at take-off); ate_rmse_se3_m after SE(3) Umeyama",
         "wall_s": round(run.wall_s, 3),

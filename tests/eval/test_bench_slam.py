@@ -28,9 +28,10 @@ def test_bench_slam_reports_medians_per_feature_count():
     # a short lead-in: the target is acquired during the climb; three timed frames
     figures = bench_slam(Config(), frames=3, runs=1, lead_in_s=1.0, counts=(10, 25))
     default = str(Config().ekf.max_features)
-    assert set(figures["ms_per_frame"]) == {"10", "25", default}
+    assert set(figures["ms_per_frame"]) == set(figures["cpu_ms_per_frame"]) == {"10", "25", default}
     for count, ms in figures["ms_per_frame"].items():
         assert ms > 0 and math.isfinite(ms), count
+        assert figures["cpu_ms_per_frame"][count] > 0, count
         assert 0 < figures["features_in_view_median"][count] <= int(count) + 35  # + the target's corners
-    assert figures["vision_ms_median"] > 0
+    assert figures["vision_ms_median"] > 0 and figures["vision_cpu_ms_median"] > 0
     assert figures["frames"] == 3 and figures["runs"] == 1

@@ -10,7 +10,7 @@ import pytest
 from gcs.config import Config
 from gcs.errors import EvalError, SimError
 from gcs.eval.plots import ATTITUDE_FIGURES, POSITION_FIGURES
-from gcs.eval.run import PilotConfig, fly, report
+from gcs.eval.run import PilotConfig, cruise_speed_mps, fly, report
 from gcs.geometry import quat_to_euler_zyx
 from gcs.inertial import DeadReckoning
 from gcs.messages import TakeOff
@@ -43,7 +43,7 @@ def test_json_has_the_issue_keys_and_sane_values(eval_cli_run):
         assert ekf[key] is not None, key
     assert ekf["samples"] == result["frames"]
     assert ekf["target_acquired_s"] is not None and ekf["target_acquired_s"] < EVAL_SECONDS
-    assert ekf["features_in_view_median"] > 0 and ekf["ms_per_frame_median"] > 0
+    assert ekf["features_in_view_median"] > 0 and ekf["ms_per_frame_median"] > 0 and ekf["cpu_ms_per_frame_median"] > 0
     # the known target fixes the pose: the EKF must beat integrating the IMU alone
     assert ekf["ate_rmse_m"] < imu["ate_rmse_m"]
     assert ekf["final_error_m"] < imu["final_error_m"]
@@ -93,6 +93,15 @@ def test_imu_only_covariance_comes_from_an_ekf_with_the_same_nominal_trajectory(
     np.testing.assert_allclose(imu_only.state.p_W, estimate.p_B_in_W_m, atol=1e-6)
     np.testing.assert_allclose(imu_only.state.q_WB, estimate.q_WB, atol=1e-9)
     assert 0.05 < np.linalg.norm(estimate.p_B_in_W_m - drone.truth().p_B_in_W_m)  # it did drift
+
+
+def test_cruise_speed_flies_the_path_once_within_limits():
+    pilot = PilotConfig()
+    # 60 s minus the 6 s lead-in for 18 m: 1/3 m/s, one way
+    assert cruise_speed_mps(18.0, 60.0, pilot) == pytest.approx(1.0 / 3.0)
+    assert cruise_speed_mps(100.0, 60.0, pilot) == pilot.max_cruise_mps
+    assert cruise_speed_mps(3.0, 60.0, pilot) == pilot.min_cruise_mps  # short path: out and back
+    assert cruise_speed_mps(18.0, 3.0, pilot) == pilot.max_cruise_mps  # all lead-in
 
 
 def test_bad_arguments_are_specific():

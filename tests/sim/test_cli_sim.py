@@ -12,7 +12,6 @@ import select
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,7 +27,7 @@ STANDARD_PORTS = {"navdata": 5554, "video": 5555, "at": 5556, "control": 5559}
 PORT_OFFSETS = {"navdata": 0, "video": 1, "at": 2, "control": 5}  # from --port-base
 
 
-def _free(ports: list[int]) -> bool:
+def ports_free(ports: list[int]) -> bool:
     """Whether every port is free for both UDP and TCP on 127.0.0.1 (racy, as any such check)."""
     for port in ports:
         for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
@@ -46,7 +45,7 @@ def _free_port_base() -> int:
     rng = random.Random()
     for _ in range(50):
         base = rng.randrange(20000, 60000)
-        if _free([base + offset for offset in PORT_OFFSETS.values()]):
+        if ports_free([base + offset for offset in PORT_OFFSETS.values()]):
             return base
     raise AssertionError("no free block of ports found")
 
@@ -140,34 +139,3 @@ def test_gcs_sim_prints_its_ports_serves_them_and_stops_after_the_duration(empty
     assert process.returncode == 0
     assert time.monotonic() - started_s < 15.0
     assert "Traceback" not in err and "ERROR" not in err, err
-
-
-@pytest.mark.slow
-def test_unmodified_pyardrone_reads_navdata_from_a_default_gcs_sim(empty_config: Path):
-    pyardrone = pytest.importorskip("pyardrone")
-    if not _free(list(STANDARD_PORTS.values())):
-        pytest.skip("the standard AR.Drone ports 5554-5559 are in use on this machine")
-    with gcs_sim("--duration", "20", "--config", str(empty_config)) as (_, ready):
-        assert ready["host"] == "127.0.0.1" and ready["ports"] == STANDARD_PORTS
-        client = pyardrone.ARDrone(host="127.0.0.1")  # every port at its default
-        try:
-            assert client.navdata_ready.wait(3.0), "no navdata on the default ports"
-            client.send(pyardrone.at.CONFIG("general:navdata_demo", "TRUE"))
-            deadline = time.monotonic() + 2.0
-            while not hasattr(client.navdata, "demo"):
-                assert time.monotonic() < deadline, "no demo option"
-                time.sleep(0.02)
-            assert client.navdata.demo.vbat_flying_percentage == 100
-            assert client.navdata.demo.ctrl_state >> 16 == 2  # landed
-            # video on the default port too; and only an opened cv2 capture can end cleanly
-            assert client.video_ready.wait(8.0), "no video on the default port"
-        finally:
-            closer = threading.Thread(target=client.close, daemon=True)
-            closer.start()
-            closer.join(10.0)
-            assert not closer.is_alive(), "pyardrone's close() hung"
-    # the simulator is gone: pyardrone's video threads end on the closed stream (daemons, but one
-    # still inside FFmpeg when the interpreter exits can abort it)
-    for thread in (client.video_client._video_client_thread, client.video_client._video_opencv_thread):
-        thread.join(10.0)
-        assert not thread.is_alive(), f"pyardrone's {thread.name} did not end"

@@ -15,6 +15,9 @@ What works, client by client:
   any standard PaVE stream, the real drone's included: see
   :func:`test_ardrone_sdk_video_decoder_rejects_every_standard_pave_packet`. Its network
   process still connects to the video port and reads the stream without losing sync.
+
+And pyardrone constructed with nothing but ``host='127.0.0.1'`` reads navdata and video from a
+``gcs sim`` started without port options (skipped when the standard ports are taken).
 """
 
 from __future__ import annotations
@@ -22,18 +25,21 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import multiprocessing
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from gcs.config import Config
-from gcs.link.ardrone.pave import decode_pave_header
+from gcs.link.ardrone.pave import PaveSplitter, decode_pave_header
 from gcs.messages import FlightState
 from gcs.sim.firmware import SimDrone, SimServer, VideoEncoder
 from gcs.sim.render import Renderer
+from tests.sim.test_cli_sim import STANDARD_PORTS, gcs_sim, ports_free
 
 pyardrone = pytest.importorskip("pyardrone")
 ardrone = pytest.importorskip("ardrone")
@@ -117,14 +123,31 @@ def pyardrone_on_sim() -> Iterator[tuple[SimServer, pyardrone.ARDrone]]:
         try:
             yield server, client
         finally:
-            run_with_timeout(client.close, "pyardrone close")
-    # close() does not stop the video threads; they end once the server has closed the TCP
-    # stream (the relay then forwards an empty datagram and cv2's read returns). Wait for them: a
-    # thread still inside FFmpeg when the interpreter exits can abort it.
+            close_pyardrone(client, server.ports["video"])
+
+
+def close_pyardrone(client: pyardrone.ARDrone, video_port: int) -> None:
+    """Close a pyardrone client, and end the video threads its ``close()`` leaves running.
+
+    Its relay thread ends at its next ``recv`` (the drone still streams), but its cv2 thread
+    leaves its loop only when a read returns after ``close()``, which the relay's last chunk
+    need not allow. So feed the capture the drone's video from a connection of our own (it
+    starts on an IDR) until the thread is gone: one left inside FFmpeg when the interpreter
+    exits can abort the process ("terminate called without an active exception").
+    """
+    run_with_timeout(client.close, "pyardrone close")
     video = client.video_client
-    for thread in (video._video_client_thread, video._video_opencv_thread):
-        thread.join(SHUTDOWN_TIMEOUT_S)
-        assert not thread.is_alive(), f"pyardrone's {thread.name} did not end"
+    deadline = time.monotonic() + SHUTDOWN_TIMEOUT_S
+    with (socket.create_connection(("127.0.0.1", video_port), timeout=2.0) as stream,
+          socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as relay):
+        splitter = PaveSplitter()
+        while video._video_opencv_thread.is_alive():
+            assert time.monotonic() < deadline, "pyardrone's cv2 thread did not end"
+            for packet in splitter.feed(stream.recv(65536)):
+                for start in range(0, len(packet.payload), 4096):  # pyardrone's chunk size
+                    relay.sendto(packet.payload[start:start + 4096], ("localhost", video.redirect_port))
+    video._video_client_thread.join(SHUTDOWN_TIMEOUT_S)
+    assert not video._video_client_thread.is_alive(), "pyardrone's video relay did not end"
 
 
 @pytest.mark.slow
@@ -319,3 +342,28 @@ def test_ardrone_sdk_video_decoder_rejects_every_standard_pave_packet(ardrone_ca
             payload = packet[decode_pave_header(packet).header_size:]
             sizes += [(frame.width, frame.height) for frame in codec.decode(av.Packet(payload))]
         assert sizes and set(sizes) == {(640, 360)}
+
+
+# ---------------------------------------------------------------------------------------------
+# An unmodified client on the default ports
+
+
+@pytest.mark.slow
+def test_unmodified_pyardrone_reads_a_default_gcs_sim(tmp_path: Path):
+    if not ports_free(list(STANDARD_PORTS.values())):
+        pytest.skip("the standard AR.Drone ports 5554-5559 are in use on this machine")
+    empty_config = tmp_path / "config.toml"
+    empty_config.write_text("")  # the built-in defaults, whatever the user's file says
+    with gcs_sim("--duration", "20", "--config", str(empty_config)) as (_, ready):
+        assert ready["host"] == "127.0.0.1" and ready["ports"] == STANDARD_PORTS
+        client = pyardrone.ARDrone(host="127.0.0.1")  # every port at its default
+        try:
+            assert client.navdata_ready.wait(3.0), "no navdata on the default ports"
+            client.send(pyardrone_at.CONFIG("general:navdata_demo", "TRUE"))
+            wait_for(lambda: hasattr(client.navdata, "demo"), 2.0, "the demo option")
+            assert client.navdata.demo.vbat_flying_percentage == 100
+            assert client.navdata.demo.ctrl_state >> 16 == 2  # landed
+            wait_for(lambda: getattr(client.video_client, "frame", None) is not None, 8.0,
+                     "a video frame from the default port")
+        finally:
+            close_pyardrone(client, STANDARD_PORTS["video"])

@@ -206,6 +206,17 @@ async def put_laser(body: LaserCalibration, station: StationDep) -> dict:
     return dataclasses.asdict(station.pipeline.laser)
 
 
+ekf_router = APIRouter(prefix="/api/ekf", tags=["ekf"])
+
+
+@ekf_router.post("/reset", response_model=CommandResult)
+async def reset_ekf(station: StationDep) -> CommandResult:
+    """Restart the EKF (and dead reckoning) from the next frame: W is fixed anew where the drone
+    is, and the known target is looked for again."""
+    station.reset_ekf()
+    return CommandResult(command="ekf reset")
+
+
 def _parse_layers(text: str) -> frozenset[str]:
     """Layer names from a WebSocket message ``{"layers": [...]}``; ValueError when malformed."""
     try:
@@ -330,7 +341,7 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
                   version="0.1.0", lifespan=lifespan)
     app.state.station = station
     app.add_exception_handler(RequestValidationError, _validation_error)
-    for router in (status_router, commands_router, settings_router, stream_router):
+    for router in (status_router, commands_router, settings_router, ekf_router, stream_router):
         app.include_router(router)
     if WEB_DIR.is_dir():
         app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="dashboard")

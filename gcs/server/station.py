@@ -17,13 +17,15 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+
+import numpy as np
 
 from gcs.config import ArDroneLinkConfig, Config, LaserConfig
 from gcs.errors import GcsError
 from gcs.link.ardrone.client import ArDroneLink
 from gcs.messages import (
     Command,
+    EkfSnapshot,
     DroneState,
     Emergency,
     FlatTrim,
@@ -130,7 +132,8 @@ class Station:
         self.scene = Scene(self.config.camera, host=self.settings.viser_host, port=self.settings.viser_port,
                            target_corners_W=target)
         self.scene.start()
-        self.pipeline = Pipeline(self.config, sinks=[self.hub.on_snapshot, self.scene.update, self._count_frame])
+        self.pipeline = Pipeline(self.config, sinks=[self.hub.on_snapshot, self.scene.update, self._count_frame],
+                                 target_corners_W=target)
         self.pipeline.start()
         self.link = ArDroneLink(self.link_config, sim_truth=self.simulated)
         await self.link.start()
@@ -230,6 +233,8 @@ class Station:
         if isinstance(command, Move):
             if flight in ON_THE_GROUND:
                 raise CommandRefused(f"the drone is {flight.value}: take off first")
+            if flight in (FlightState.TAKING_OFF, FlightState.LANDING):
+                raise CommandRefused(f"the drone is {flight.value}: it takes sticks once hovering")
             if self.mode == "autonomous":
                 self.mode = "manual"  # the operator's hand on the sticks overrides the autopilot
             self._arm_move_timer(duration_s if duration_s is not None else self.settings.move_timeout_s)
@@ -249,6 +254,11 @@ class Station:
 
     def set_laser(self, laser: LaserConfig) -> None:
         self.pipeline.set_laser(laser)
+
+    def reset_ekf(self) -> None:
+        """Restart the EKF, dead reckoning and the drawn trajectories; W is fixed anew."""
+        self.pipeline.reset_ekf()
+        self.scene.reset()
 
     def _arm_move_timer(self, seconds: float) -> None:
         self._cancel_move_timer()
@@ -289,6 +299,7 @@ class Station:
             "t_s": state.t_s if state else None,
             "flight_state": state.flight_state.value if state else FlightState.UNKNOWN.value,
             "mode": self.mode,
+            "camera": self.link.camera,
             "battery_percent": state.battery_percent if state else None,
             "attitude": None if state is None else {
                 "roll_rad": state.roll_rad, "pitch_rad": state.pitch_rad, "yaw_rad": state.yaw_rad},
@@ -319,7 +330,24 @@ class Station:
             if snap.dead_reckoning is not None:
                 message["pose"]["imu"] = {"p_m": snap.dead_reckoning.p_B_in_W_m,
                                           "q_wxyz": snap.dead_reckoning.q_WB}
+            if snap.ekf is not None:
+                message["pose"]["ekf"] = _ekf_telemetry(snap.ekf)
         return _finite(message)
+
+
+def _ekf_telemetry(ekf: EkfSnapshot) -> dict:
+    """The EKF's pose, its uncertainty and the state of its map, for the browsers."""
+    P = np.asarray(ekf.pose_covariance, dtype=float)
+    return {
+        "p_m": ekf.p_B_in_W_m, "q_wxyz": ekf.q_WB, "v_mps": ekf.v_B_in_W_mps,
+        "position_sigma_m": np.sqrt(np.clip(np.diag(P)[:3], 0.0, None)),
+        "attitude_sigma_rad": np.sqrt(np.clip(np.diag(P)[3:6], 0.0, None)),
+        "position_covariance": P[:3, :3],
+        "accel_bias_mps2": ekf.accel_bias_mps2, "gyro_bias_rad_s": ekf.gyro_bias_rad_s,
+        "status": ekf.status, "vision_ok": ekf.vision_ok, "target_acquired": ekf.target_acquired,
+        "features": len(ekf.feature_ids), "in_view": ekf.n_in_view, "matched": ekf.n_matched,
+        "processing_ms": ekf.processing_ms,
+    }
 
 
 def _finite(value):

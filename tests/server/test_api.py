@@ -352,3 +352,29 @@ def test_telemetry_arrives_at_20_hz_or_more(station):
     assert last["pose"]["truth"] is not None  # the simulated drone tells its truth
     times = [m["t_s"] for m in messages]
     assert times == sorted(times) and times[-1] > times[0]
+    ekf = last["pose"]["ekf"]  # the EKF runs in the pipeline: its pose, uncertainty and map state
+    assert ekf is not None
+    assert len(ekf["p_m"]) == 3 and len(ekf["position_sigma_m"]) == 3
+    assert np.array(ekf["position_covariance"]).shape == (3, 3)
+    assert ekf["status"] in {"ok", "lost", "waiting_for_target", "target_acquired", "bad_frame"}
+    assert isinstance(ekf["vision_ok"], bool)
+    assert last["camera"] in ("front", "bottom")
+
+
+def test_ekf_reset_restarts_the_filter(api, station):
+    async def ekf_statuses(seconds: float) -> list[dict]:
+        async with websockets.connect(f"{station.ws_url}/ws/telemetry") as ws:
+            seen, end = [], time.monotonic() + seconds
+            while time.monotonic() < end:
+                message = json.loads(await asyncio.wait_for(ws.recv(), 5.0))
+                if message["pose"]["ekf"] is not None:
+                    seen.append(message["pose"]["ekf"])
+            return seen
+
+    response = post(api, "/api/ekf/reset")
+    assert response.status_code == 200 and response.json()["command"] == "ekf reset"
+    seen = asyncio.run(ekf_statuses(3.0))
+    # Restarted: the map is rebuilt from nothing, starting with the search for the known target.
+    assert seen, "no EKF telemetry after the reset"
+    assert any(e["status"] in ("waiting_for_target", "target_acquired") or e["features"] < 10 for e in seen), \
+        [e["status"] for e in seen]

@@ -155,10 +155,29 @@ function onTelemetry(event) {
   $("ro-omega").textContent = fixed(flow?.omega, 2);
   $("ro-conf").textContent = fixed(flow?.confidence, 2);
   $("ro-features").textContent = flow ? String(flow.features) : "—";
+  showEkf(m.pose?.ekf);
 
   plots.flow.push(tS, [flow?.sum_left, flow?.sum_right, flow?.omega]);
   plots.range.push(tS, [laser?.valid ? laser.range_m : null]);
   plots.alt.push(tS, [m.altitude_m]);
+}
+
+// The EKF's state: "vision lost" means it is flying on the IMU alone and its uncertainty grows.
+const EKF_LEVEL = { ok: "ok", target_acquired: "ok", waiting_for_target: "warn", lost: "bad", bad_frame: "bad" };
+const EKF_TEXT = { ok: "tracking", target_acquired: "target acquired", waiting_for_target: "looking for target",
+  lost: "VISION LOST", bad_frame: "bad frame" };
+
+function showEkf(ekf) {
+  document.body.dataset.ekf = ekf ? ekf.status : "off";
+  if (!ekf) {
+    setPill($("ro-ekf"), "off", "");
+    return;
+  }
+  setPill($("ro-ekf"), EKF_TEXT[ekf.status] ?? ekf.status, EKF_LEVEL[ekf.status] ?? "");
+  const p = ekf.p_m, sigma = ekf.position_sigma_m;
+  $("ro-ekf-pos").textContent = p.map((v) => fixed(v, 2)).join(" ") + " m";
+  $("ro-ekf-sigma").textContent = sigma.map((v) => fixed(v, 2)).join(" ") + " m";
+  $("ro-ekf-map").textContent = `${ekf.matched}/${ekf.in_view} matched, ${ekf.features} mapped`;
 }
 
 /** Whether the operator has a live drone, and if not, why. Checked 4 times a second. */
@@ -258,6 +277,10 @@ function bindButtons() {
   document.querySelectorAll('input[name="layer"]').forEach((el) => el.addEventListener("change", sendLayers));
   document.querySelectorAll('input[name="camera"]').forEach((el) => el.addEventListener("change", setCamera));
   $("autonomous").addEventListener("change", setMode);
+  $("btn-ekf-reset").addEventListener("click", async (e) => {
+    e.currentTarget.blur();
+    report(await api("POST", "/api/ekf/reset"), "EKF reset");
+  });
   $("gain").addEventListener("input", () => { $("gain-value").textContent = Number($("gain").value).toFixed(2); });
 }
 

@@ -204,6 +204,9 @@ def test_dashboard_loads_offline_and_video_keeps_arriving(dashboard: Dashboard, 
     assert page.inner_text("#st-flight") == "landed"
     assert page.inner_text("#ro-alt").endswith(" m")
     assert page.inner_text("#ro-features").isdigit()
+    # the EKF's state is shown, and says when vision is lost
+    assert page.get_attribute("body", "data-ekf") in {"ok", "lost", "waiting_for_target", "target_acquired"}
+    assert page.inner_text("#ro-ekf") not in ("—", "off")
     # no CDN, no fonts from elsewhere: every request went to the station (or its 3D view)
     hosts = {url.split("/")[2].split(":")[0] for url in dashboard.urls if not url.startswith("data:")}
     assert hosts == {"127.0.0.1"}, dashboard.urls

@@ -55,7 +55,7 @@ def write_figures(run: EvalRun, directory: str | Path) -> list[Path]:
         low, high = truth.min() - CLIP_MARGIN_M, truth.max() + CLIP_MARGIN_M
         for legend, track, colour in _estimates(run):
             values = track.p_B_in_W_m[:, axis]
-            clipped = np.nanmax(np.abs(values - truth), initial=0.0) > CLIP_MARGIN_M
+            clipped = bool(np.any((values < low) | (values > high)))
             ax.plot(t, values, color=colour, label=legend + (" (clipped)" if clipped else ""))
         ax.set_ylim(low, high)
         ax.set_xlabel("time [s]")

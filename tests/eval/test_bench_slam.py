@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from gcs.cli import build_parser
 from gcs.config import Config
 from gcs.eval.bench_slam import bench_slam, ekf_config_for
@@ -24,6 +26,7 @@ def test_cli_has_bench_slam():
     assert (args.target, args.frames, args.runs, args.json) == ("slam", 7, 1, True)
 
 
+@pytest.mark.slow
 def test_bench_slam_reports_medians_per_feature_count():
     # a short lead-in: the target is acquired during the climb; three timed frames
     figures = bench_slam(Config(), frames=3, runs=1, lead_in_s=1.0, counts=(10, 25))

@@ -22,6 +22,7 @@ from .conftest import EVAL_SECONDS
 KEYS = ("ate_rmse_m", "rpe_m", "drift_percent", "nees_mean")
 
 
+@pytest.mark.slow
 def test_json_has_the_issue_keys_and_sane_values(eval_cli_run):
     result, _, _ = eval_cli_run
     assert result["scenario"] == "corridor" and result["seed"] == 1
@@ -51,6 +52,7 @@ def test_json_has_the_issue_keys_and_sane_values(eval_cli_run):
         assert result[name]["nees_mean"] > 0 and len(result[name]["nees_bounds95"]) == 2
 
 
+@pytest.mark.slow
 def test_plots_are_written(eval_cli_run):
     result, _, plots = eval_cli_run
     names = [name for name, _, _ in POSITION_FIGURES + ATTITUDE_FIGURES]
@@ -75,6 +77,7 @@ def test_the_pilot_follows_the_free_path_out_of_the_start():
     assert np.all(run.imu.valid)
 
 
+@pytest.mark.slow
 def test_imu_only_covariance_comes_from_an_ekf_with_the_same_nominal_trajectory():
     """The IMU-only NEES uses a frame-less EKF's covariance: its pose must be dead reckoning's."""
     drone = SimDrone(Config(), "corridor", 2)

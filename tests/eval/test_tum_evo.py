@@ -72,6 +72,7 @@ def _evo(ref_path, est_path):
     return ref, est
 
 
+@pytest.mark.slow
 def test_evo_reads_our_files_and_agrees_on_ate_and_rpe(eval_cli_run):
     report, tum, _ = eval_cli_run
     paths = tum_paths(tum)
@@ -90,6 +91,7 @@ def test_evo_reads_our_files_and_agrees_on_ate_and_rpe(eval_cli_run):
         assert rpe.get_statistic(evo_metrics.StatisticsType.rmse) == pytest.approx(report[name]["rpe_m"], rel=0.01)
 
 
+@pytest.mark.slow
 def test_our_metrics_on_the_files_equal_the_report(eval_cli_run):
     report, tum, _ = eval_cli_run
     paths = tum_paths(tum)

@@ -464,7 +464,7 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"{scenario} seed {seed}: {result['duration_s']:.0f} s, {result['frames']} frames, "
+        print(f"{scenario} seed {seed}: {result['duration_s']:g} s, {result['frames']} frames, "
               f"{result['distance_m']:.2f} m travelled")
         for name in ("ekf", "imu"):
             m = result[name]

@@ -176,6 +176,10 @@ class Ekf:
             self._state = State(float(frame.t_s), self._P0.copy())
         state = self._state
         t = float(frame.t_s) if math.isfinite(frame.t_s) else state.t_s
+        if self._last_u is not None and t - state.t_s > self._ekf.max_imu_gap_s:
+            # Far ahead of the IMU: a frame on another clock, or the IMU has stopped. Moving the
+            # filter's clock there would make every later IMU sample look old and be dropped.
+            return self._snapshot(start, "bad_frame", stats=(0, 0, 0, 0), matched_ids=set())
         if t > state.t_s:
             self._bridge_to(t)
         grey = self._grey(frame.image)

@@ -208,3 +208,25 @@ def test_reconnects_after_the_drone_goes_away():
             await server.stop()
 
     run(scenario())
+
+
+def test_frames_wait_for_the_navdata_clock():
+    """Frames decoded before the first navdata are not published: their clock is not yet known."""
+
+    async def scenario():
+        server = _server()
+        await server.start()
+        link = _link(server)
+        got = _Collector(link)
+        await link.start()
+        try:
+            await _wait_for(lambda: len(got.frames) >= 10 and len(got.imu) >= 10, 10, "frames and IMU")
+        finally:
+            await got.close()
+            await link.stop()
+            await server.stop()
+        # Every frame is on the IMU's clock: none ahead of the navdata by more than a frame.
+        assert all(abs(f.t_s - got.imu[-1].t_s) < 5.0 for f in got.frames)
+        assert got.frames[0].t_s >= got.imu[0].t_s - 0.1
+
+    run(scenario())

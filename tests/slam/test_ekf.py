@@ -187,3 +187,22 @@ def test_short_flight_beats_dead_reckoning_with_a_plausible_nees():
     assert errors[-1] < 0.1 and errors[-1] < dead_errors[-1] / 20, summary
     assert np.sqrt(np.mean(np.square(errors))) < 0.05, summary
     assert 1.0 < np.mean(nees) < 20.0, summary  # 6 dof: 6 is perfect; 20 is σ off by < 2×
+
+
+def test_a_frame_far_ahead_of_the_imu_does_not_move_the_filter_clock():
+    """A frame on another clock (or after the IMU stopped) must not make later samples look old."""
+    from gcs.config import Config
+    from gcs.messages import Frame, ImuSample
+    from gcs.slam import Ekf
+
+    ekf = Ekf(Config())
+    at_rest = (np.array([0.0, 0.0, 9.80665]), np.zeros(3))
+    for k in range(1, 41):
+        ekf.feed_imu(ImuSample(k * 0.005, *at_rest))
+    image = np.full((360, 640, 3), 128, np.uint8)
+    assert ekf.feed_frame(Frame(1000.0, image, 0)).status == "bad_frame"
+    for k in range(41, 81):
+        ekf.feed_imu(ImuSample(k * 0.005, *at_rest))
+    assert ekf.state.t_s == pytest.approx(0.4)
+    after = ekf.feed_frame(Frame(0.4, image, 1))
+    assert after.status != "bad_frame" and after.imu_dropped == 0

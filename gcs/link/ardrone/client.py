@@ -137,6 +137,8 @@ class ArDroneLink:
         self._nav_clock = ClockMap()
         self._video_clock = ClockMap()
         self._latest_nav_t: float | None = None
+        self._nav_has_time = False
+        self._early_frames = 0  # decoded before the first navdata: not published
         # What the operator asked for; REF and PCMD repeat it every tick.
         self._flying_wanted = False
         self._emergency_wanted = False
@@ -389,7 +391,8 @@ class ArDroneLink:
 
     def _on_valid_navdata(self, navdata: Navdata, now: float) -> None:
         self._flags = navdata.flags
-        if navdata.time is not None:
+        self._nav_has_time = navdata.time is not None
+        if self._nav_has_time:
             t_s = self._nav_time(navdata.time.t_s)
             self._nav_clock.observe(t_s, now)
         else:
@@ -405,14 +408,21 @@ class ArDroneLink:
     # ---------------------------------------------------------------------------------------
     # Video
 
-    def _video_time(self, pave_t_s: float, now: float) -> float:
-        """A PaVE timestamp on the navdata clock (the simulator shares it; a real drone may not)."""
+    def _video_time(self, pave_t_s: float, now: float) -> float | None:
+        """A PaVE timestamp on the clock of the navdata, and so of the IMU samples.
+
+        ``None`` until navdata says which clock that is (with full navdata: until its time
+        option arrives, not in the bootstrap packets before it): a frame on the wrong clock would
+        poison whatever fuses frames with IMU samples.
+        """
         self._video_clock.observe(pave_t_s, now)
         nav_t = self._latest_nav_t
-        if nav_t is None:
-            return now
+        if nav_t is None or (self._config.full_navdata and not self._nav_has_time):
+            return None
+        if not self._nav_has_time:
+            return self._video_clock.to_local(pave_t_s)  # demo navdata: all on the receive clock
         if abs(pave_t_s - nav_t) < SAME_CLOCK_S:
-            return pave_t_s
+            return pave_t_s  # one clock: the simulator's, or a drone whose clocks agree
         return self._nav_clock.to_remote(self._video_clock.to_local(pave_t_s))
 
     async def _video_loop(self) -> None:
@@ -432,7 +442,7 @@ class ArDroneLink:
                 log.debug("video connect failed: %s", exc)
                 continue
             splitter, decoder = PaveSplitter(), H264Decoder()
-            drops_before = self._video.drops
+            drops_before, self._early_frames = self._video.drops, 0
             try:
                 while True:
                     data = await asyncio.wait_for(reader.read(1 << 16), timeout=VIDEO_SILENCE_S)
@@ -447,10 +457,13 @@ class ArDroneLink:
                         self._video.packets += 1
                         self._video.last_s = now
                         t_s = self._video_time(packet.header.t_s, now)
+                        if t_s is None:
+                            self._early_frames += len(images)
+                            continue
                         for image in images:
                             self._frames.publish(Frame(t_s, image, packet.header.frame_number, self._camera, now))
                     split, decoded = splitter.stats, decoder.stats
-                    self._video.drops = drops_before + (
+                    self._video.drops = drops_before + self._early_frames + (
                         split.oversized + split.bad_headers + decoded.errors + decoded.skipped_after_error
                     )
             except (OSError, asyncio.TimeoutError, asyncio.IncompleteReadError) as exc:

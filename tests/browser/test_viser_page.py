@@ -83,6 +83,8 @@ def test_viser_page_renders_the_scene(flown_scene: Scene, browser_page: Page,
     # and only those.
     flown_scene.layers["truth"].value = False
     image = wait_until(page, lambda im: colour_pixels(im, truth_rgb) < 20, "the truth trajectory hidden")
-    assert colour_pixels(image, imu_rgb) > imu_pixels - 50
+    # The IMU line is still drawn (its count moves a little: transient viser notices share its orange).
+    still = colour_pixels(image, imu_rgb)
+    assert still > 200, still
     flown_scene.layers["imu"].value = False
-    wait_until(page, lambda im: colour_pixels(im, imu_rgb) < imu_pixels - 200, "the IMU trajectory hidden")
+    wait_until(page, lambda im: colour_pixels(im, imu_rgb) < min(imu_pixels, still) - 200, "the IMU trajectory hidden")

@@ -62,14 +62,18 @@ class Pipeline:
     Args:
         config: camera, laser, vision and EKF options.
         sinks: called with each snapshot, on the worker thread.
+        video_sinks: called earlier, as soon as the vision steps are done and before the EKF, with
+            a snapshot whose ``ekf`` is ``None``: the operator's video need not wait for the
+            filter.
         target_corners_W: (N, 3) the known target's corners in W, which fix the EKF's scale
             (paper §4.2); ``None`` runs the EKF as plain monocular VIO.
     """
 
-    def __init__(self, config: Config, sinks: Sequence[Sink] = (), *,
+    def __init__(self, config: Config, sinks: Sequence[Sink] = (), *, video_sinks: Sequence[Sink] = (),
                  target_corners_W: np.ndarray | None = None) -> None:
         self._config = config
         self._sinks = list(sinks)
+        self._video_sinks = list(video_sinks)
         self._flow = FlowBalancer(config.camera, config.flow)
         self._laser = RangeFinder(config.camera, config.laser, config.laser_finder)
         self._dead_reckoning = DeadReckoning()
@@ -169,7 +173,9 @@ class Pipeline:
         while (work := self._take()) is not None:
             frame, samples, state = work
             try:
-                snapshot = self.process(frame, samples, state)
+                seen = self.see(frame, samples, state)
+                self._emit(self._video_sinks, seen)
+                snapshot = self.estimate(seen, samples)
             except Exception:  # a bad frame must never stop the station
                 log.exception("pipeline failed on frame %d", frame.frame_number)
                 with self._lock:
@@ -177,14 +183,22 @@ class Pipeline:
                     self._dropped += 1
                 continue
             self.latest = snapshot
-            for sink in self._sinks:
-                try:
-                    sink(snapshot)
-                except Exception:
-                    log.exception("snapshot sink %r failed", sink)
+            self._emit(self._sinks, snapshot)
+
+    @staticmethod
+    def _emit(sinks: Sequence[Sink], snapshot: Snapshot) -> None:
+        for sink in sinks:
+            try:
+                sink(snapshot)
+            except Exception:
+                log.exception("snapshot sink %r failed", sink)
 
     def process(self, frame: Frame, samples: Sequence[ImuSample], state: DroneState | None) -> Snapshot:
         """One frame through every step; the IMU ``samples`` are those since the last frame."""
+        return self.estimate(self.see(frame, samples, state), samples)
+
+    def see(self, frame: Frame, samples: Sequence[ImuSample], state: DroneState | None) -> Snapshot:
+        """The vision steps and dead reckoning: everything the video overlay needs (no EKF yet)."""
         started = time.perf_counter()
         self._update_dead_reckoning(samples, state)
         try:
@@ -196,14 +210,21 @@ class Pipeline:
             laser = self._laser.step(frame.image, frame.t_s)
         except VisionError as exc:
             laser = LaserReading(frame.t_s, valid=False, reason=str(exc))
+        elapsed_ms = (time.perf_counter() - started) * 1000.0
+        return Snapshot(frame.t_s, frame, state, flow, laser, self._dead_reckoning.estimate(),
+                        processing_ms=elapsed_ms)
+
+    def estimate(self, seen: Snapshot, samples: Sequence[ImuSample]) -> Snapshot:
+        """The EKF step on a frame that :meth:`see` has processed."""
+        started = time.perf_counter()
         for sample in samples:
             self._ekf.feed_imu(sample)
-        ekf = self._ekf.feed_frame(frame)
-        elapsed_ms = (time.perf_counter() - started) * 1000.0
+        ekf = self._ekf.feed_frame(seen.frame)
+        elapsed_ms = seen.processing_ms + (time.perf_counter() - started) * 1000.0
         with self._lock:
             self._processed += 1
             self._times_ms.append(elapsed_ms)
-        return Snapshot(frame.t_s, frame, state, flow, laser, self._dead_reckoning.estimate(), ekf, elapsed_ms)
+        return dataclasses.replace(seen, ekf=ekf, processing_ms=elapsed_ms)
 
     def _reset_estimators(self) -> None:
         self._ekf.reset()

@@ -132,8 +132,8 @@ class Station:
         self.scene = Scene(self.config.camera, host=self.settings.viser_host, port=self.settings.viser_port,
                            target_corners_W=target)
         self.scene.start()
-        self.pipeline = Pipeline(self.config, sinks=[self.hub.on_snapshot, self.scene.update, self._count_frame],
-                                 target_corners_W=target)
+        self.pipeline = Pipeline(self.config, sinks=[self.scene.update, self._count_frame],
+                                 video_sinks=[self.hub.on_snapshot], target_corners_W=target)
         self.pipeline.start()
         self.link = ArDroneLink(self.link_config, sim_truth=self.simulated)
         await self.link.start()

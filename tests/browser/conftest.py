@@ -3,7 +3,9 @@
 ``playwright install`` cannot download browsers here, so the tests drive the system Chromium
 (``apt-get install chromium``). Fixtures:
 
-- ``chromium_browser`` (session): the launched browser. Playwright gives each launch a fresh
+- ``chromium_browser`` (package): the launched browser. Package-scoped, not session-scoped:
+  Playwright's sync API keeps an asyncio loop running in the main thread while it is started,
+  and every later test that calls ``asyncio.run`` would fail. Playwright gives each launch a fresh
   temporary profile (``--user-data-dir=/tmp/playwright_chromiumdev_profile-*``) and deletes it on
   close; pages get software WebGL (SwiftShader), slow but complete.
 - ``browser_page``: a page in a new context (own cookies and storage) at 1280×800; when the test
@@ -37,7 +39,7 @@ VIEWPORT = {"width": 1280, "height": 800}
 _CALL_FAILED = pytest.StashKey[bool]()  # set by the report hook, read by browser_page
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def chromium_browser() -> Iterator[Browser]:
     if not CHROMIUM.exists():
         pytest.fail(f"{CHROMIUM} is missing: apt-get install -y chromium")

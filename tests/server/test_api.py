@@ -76,6 +76,13 @@ def test_flight_take_off_move_hover_land(api):
 
     assert post(api, "/api/commands/takeoff").json() == {"accepted": True, "command": "takeoff"}
     wait_until(lambda: flight_state(api) in IN_THE_AIR, 10.0, "taking off after take-off")
+    if flight_state(api) == "taking_off":
+        early = post(api, "/api/commands/move", {"roll": 0.1})
+        if early.status_code == 409:  # sticks only once hovering
+            assert "taking_off" in early.json()["detail"]
+        else:  # it reached its hover between the two requests
+            assert early.status_code == 200 and flight_state(api) in {"hovering", "flying"}
+    wait_until(lambda: flight_state(api) in {"hovering", "flying"}, 10.0, "hovering after take-off")
 
     moved = post(api, "/api/commands/move", {"roll": 0.1, "pitch": -0.1, "gaz": 0.0, "yaw": 0.2, "duration_s": 0.3})
     assert moved.status_code == 200, moved.text

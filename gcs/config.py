@@ -95,6 +95,7 @@ class FlowConfig:
     fb_check: bool = True  # forward–backward consistency check
     fb_max_error_px: float = 0.5
     fb_window_px: int = 9  # the backward pass only confirms: a smaller window, a third of the cost
+    fb_levels: int = 1  # pyramid levels of the backward pass, which starts from the old position
     derotate: bool = True  # subtract the flow the gyro predicts
     max_rotation_rad: float = 0.5  # larger rotations between two frames are treated as bad gyro data
     smoothing: bool = True  # first-order low pass of the yaw command

@@ -94,7 +94,7 @@ class FlowConfig:
     nearness_floor_px: float = 4.0  # nearness: the balance's floor, a few times the cue's noise
     fb_check: bool = True  # forward–backward consistency check
     fb_max_error_px: float = 0.5
-    fb_window_px: int = 9  # the backward pass only confirms: a smaller window, a third of the cost
+    fb_window_px: int = 9  # the backward pass only confirms: a smaller window will do
     fb_levels: int = 1  # pyramid levels of the backward pass, which starts from the old position
     derotate: bool = True  # subtract the flow the gyro predicts
     max_rotation_rad: float = 0.5  # larger rotations between two frames are treated as bad gyro data

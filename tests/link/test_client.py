@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 
 import numpy as np
@@ -68,20 +69,27 @@ class _Collector:
         await asyncio.gather(*self._tasks, return_exceptions=True)
 
 
+@contextlib.asynccontextmanager
+async def _connected():
+    """A simulated drone on free ports and a link to it, with collected streams; all stopped after."""
+    server = _server()
+    await server.start()
+    link = _link(server)
+    got = _Collector(link)
+    await link.start()
+    try:
+        yield server, link, got
+    finally:
+        await got.close()
+        await link.stop()
+        await server.stop()
+
+
 def test_full_navdata_imu_and_video_arrive():
     async def scenario():
-        server = _server()
-        await server.start()
-        link = _link(server)
-        await link.start()
-        got = _Collector(link)
-        try:
+        async with _connected() as (server, link, got):
             await _wait_for(lambda: len(got.frames) >= 30 and len(got.imu) >= 400, 10, "1 s of data")
             health = link.health()
-        finally:
-            await got.close()
-            await link.stop()
-            await server.stop()
         # Full navdata at 200 Hz on the drone's clock, every sample in order.
         t = np.array([s.t_s for s in got.imu])
         assert np.all(np.diff(t) > 0)
@@ -106,12 +114,8 @@ def test_full_navdata_imu_and_video_arrive():
 
 def test_take_off_move_land_and_emergency():
     async def scenario():
-        server = _server()
-        await server.start()
-        link = _link(server)
-        await link.start()
-        dyn = server.drone.dynamics
-        try:
+        async with _connected() as (server, link, _):
+            dyn = server.drone.dynamics
             await _wait_for(lambda: link.state is not None, 5, "navdata")
             link.send(TakeOff())
             await _wait_for(lambda: link.state.flight_state == FlightState.HOVERING, 6, "hover after take-off")
@@ -132,38 +136,24 @@ def test_take_off_move_land_and_emergency():
             link.send(Land())
             await _wait_for(lambda: link.state.flight_state == FlightState.LANDED, 6, "landed")
             assert dyn.p_W_m[2] == pytest.approx(0.0, abs=0.01)
-        finally:
-            await link.stop()
-            await server.stop()
 
     run(scenario())
 
 
 def test_camera_switch_is_acknowledged():
     async def scenario():
-        server = _server()
-        await server.start()
-        link = _link(server)
-        await link.start()
-        try:
+        async with _connected() as (server, link, _):
             await _wait_for(lambda: link.state is not None and link.state.truth is not None, 5, "truth")
             link.send(SelectCamera("bottom"))
             await _wait_for(lambda: link.camera == "bottom", 3, "camera switch")
             assert server.drone.camera == "bottom"
-        finally:
-            await link.stop()
-            await server.stop()
 
     run(scenario())
 
 
 def test_hostile_datagrams_are_counted_and_the_link_keeps_running():
     async def scenario():
-        server = _server()
-        await server.start()
-        link = _link(server)
-        await link.start()
-        try:
+        async with _connected() as (_, link, _):
             await _wait_for(lambda: link.state is not None, 5, "navdata")
             # Someone else on the network sends to our navdata socket: garbage and a copy of
             # real-looking bytes; neither comes from the drone's address:port.
@@ -175,9 +165,6 @@ def test_hostile_datagrams_are_counted_and_the_link_keeps_running():
             await asyncio.sleep(0.3)
             assert link.health().navdata.packets > packets + 20
             assert link.health().connected
-        finally:
-            await link.stop()
-            await server.stop()
 
     run(scenario())
 
@@ -214,17 +201,8 @@ def test_frames_wait_for_the_navdata_clock():
     """Frames decoded before the first navdata are not published: their clock is not yet known."""
 
     async def scenario():
-        server = _server()
-        await server.start()
-        link = _link(server)
-        got = _Collector(link)
-        await link.start()
-        try:
+        async with _connected() as (_, _, got):
             await _wait_for(lambda: len(got.frames) >= 10 and len(got.imu) >= 10, 10, "frames and IMU")
-        finally:
-            await got.close()
-            await link.stop()
-            await server.stop()
         # Every frame is on the IMU's clock: none ahead of the navdata by more than a frame.
         assert all(abs(f.t_s - got.imu[-1].t_s) < 5.0 for f in got.frames)
         assert got.frames[0].t_s >= got.imu[0].t_s - 0.1

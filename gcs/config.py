@@ -197,6 +197,7 @@ class EkfConfig:
     rho_init_per_m: float = 1.0  # new inverse depth: ρ ± 2σ = [0, 2] covers 0.5 m to infinity
     rho_sigma_per_m: float = 0.5
     linearity_threshold: float = 0.1  # Civera 2008: switch inverse depth to XYZ below this
+    mature_depth_ratio: float = 0.5  # σ_ρ ≤ this × ρ: a feature's matches may correct the body state (ekf._update)
     confidence_init: float = 0.5
     confidence_up: float = 0.1
     confidence_down: float = 0.2

@@ -325,8 +325,7 @@ class Ekf:
         ids = [f.id for f in state.features]
         accepted: set[int] = set()
         first = idx[inlier]
-        if len(first) and ekf_update(state, measurement_fn(first, cam), z_arr[inlier].reshape(-1),
-                                     np.full(2 * len(first), pixel_var)):
+        if len(first) and self._update(first, z_arr[inlier]):
             accepted.update(ids[i] for i in first)
         rest = idx[~inlier] if accepted else idx
         z_rest = z_arr[~inlier] if accepted else z_arr
@@ -336,10 +335,37 @@ class Ekf:
             nu = z_rest - again.uv
             m2 = np.einsum("ia,iab,ib->i", nu, np.linalg.inv(S_rest), nu)
             ok = again.in_front & (m2 <= e.chi2_gate)
-            if ok.any() and ekf_update(state, measurement_fn(rest[ok], cam), z_rest[ok].reshape(-1),
-                                       np.full(2 * int(ok.sum()), pixel_var)):
+            if ok.any() and self._update(rest[ok], z_rest[ok]):
                 accepted.update(ids[i] for i in rest[ok])
         return accepted
+
+    def _update(self, indices: np.ndarray, z: np.ndarray) -> bool:
+        """The EKF update with the matches ``z`` (K, 2) of the features at ``indices``.
+
+        A feature whose depth is still mostly its prior (:meth:`_is_mature`) corrects only itself:
+        the prior's guess of depth would otherwise pass itself off as a measurement of the motion's
+        scale (each new feature adds another such guess). Its gain on every other state is 0
+        (a Schmidt "consider" update: its uncertainty still counts, the Joseph form keeps ``P``
+        exact), until parallax has made its depth a measurement.
+        """
+        state, cam = self._state, self._config.camera
+        mask = None
+        immature = [k for k, i in enumerate(indices) if not self._is_mature(state.features[i])]
+        if immature:
+            mask = np.ones((state.dim, 2 * len(indices)), dtype=bool)
+            for k in immature:
+                own = state.features[indices[k]].slice
+                mask[:, 2 * k : 2 * k + 2] = False
+                mask[own, 2 * k : 2 * k + 2] = True
+        return ekf_update(state, measurement_fn(indices, cam), z.reshape(-1),
+                          np.full(2 * len(indices), self._ekf.pixel_sigma_px**2), gain_mask=mask)
+
+    def _is_mature(self, f: Feature) -> bool:
+        """XYZ, or an inverse depth known to ``mature_depth_ratio`` of itself (σ_ρ ≤ r·ρ)."""
+        if f.kind != INVERSE_DEPTH:
+            return True
+        rho = float(f.value[5])
+        return rho > 0.0 and self._state.P[f.offset + 5, f.offset + 5] <= (self._ekf.mature_depth_ratio * rho) ** 2
 
     def _convert_linear_features(self) -> None:
         state, e = self._state, self._ekf

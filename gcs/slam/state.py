@@ -158,7 +158,8 @@ def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
 MeasureFn = Callable[[State], tuple[np.ndarray, np.ndarray]]
 
 
-def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarray, iterations: int = 1) -> bool:
+def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarray, iterations: int = 1,
+               gain_mask: np.ndarray | None = None) -> bool:
     """(Iterated) EKF update with a Joseph-form covariance; ``iterations=1`` is the plain EKF.
 
     Each iterate ``x_i = x₀ ⊞ δx_i`` relinearises ``h``:
@@ -174,6 +175,9 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         z: (m,) measurements.
         R_diag: (m,) measurement noise variances.
         iterations: Gauss–Newton iterations (≥ 1).
+        gain_mask: (dim, m) bool or ``None``: where False the gain is forced to 0, so that a
+            measurement corrects only some states (a Schmidt "consider" update). The Joseph form
+            keeps ``P`` exact for such a sub-optimal gain.
 
     Returns:
         False (and nothing changed) when the update is not finite or ``S`` is not positive
@@ -195,6 +199,8 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         except np.linalg.LinAlgError:
             return False
         K = cho_solve(factor, PHt.T).T
+        if gain_mask is not None:
+            K = K * gain_mask
         dx = K @ (z - h + H @ dx)
         if not np.all(np.isfinite(dx)):
             return False

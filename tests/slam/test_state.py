@@ -45,6 +45,29 @@ def test_linear_update_matches_the_textbook_kalman_filter():
     np.testing.assert_allclose(state.P, state.P.T, atol=0)
 
 
+def test_masked_update_corrects_only_the_unmasked_states_with_the_joseph_covariance():
+    """A Schmidt update (gain forced to 0 off one feature): the rest keeps its value, P is exact."""
+    rng = np.random.default_rng(2)
+    state = state_with_features(rng)
+    P0, p0 = state.P.copy(), state.p_W.copy()
+    n = state.dim
+    H = rng.normal(size=(2, n))
+    z = rng.normal(size=2)
+    R = np.array([0.5, 1.0])
+    own = state.features[1].slice
+    mask = np.zeros((n, 2), dtype=bool)
+    mask[own] = True
+
+    assert ekf_update(state, lambda s: (np.zeros(2), H), z, R, gain_mask=mask)
+    K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + np.diag(R)) * mask
+    I_KH = np.eye(n) - K @ H
+    np.testing.assert_allclose(state.P, I_KH @ P0 @ I_KH.T + K @ np.diag(R) @ K.T, atol=1e-12)
+    np.testing.assert_array_equal(state.p_W, p0)
+    np.testing.assert_allclose(state.features[1].value, np.array([0.0, 0.0, 1.0, 0.2, 0.1, 0.5]) + (K @ z)[own])
+    assert np.all(np.linalg.eigvalsh(state.P) > 0)
+    assert np.all(np.diag(state.P) <= np.diag(P0) + 1e-12)
+
+
 def test_update_refuses_non_finite_measurements_and_changes_nothing():
     rng = np.random.default_rng(1)
     state = state_with_features(rng)

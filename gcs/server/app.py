@@ -368,5 +368,8 @@ def main(args) -> int:
     app = create_app(station, token=token, loopback_only=loopback)
     print(f"gcs: dashboard on http://{args.host}:{args.port}/  3D view on http://127.0.0.1:{args.viser_port}/",
           file=sys.stderr, flush=True)
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning" if args.verbose == 0 else "info")
+    # No per-message deflate: JPEGs do not compress, and zlib on every frame for every viewer
+    # was most of the cost of 20 viewers (latency 34 ms against 9 ms for one).
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning" if args.verbose == 0 else "info",
+                ws_per_message_deflate=False)
     return 0

@@ -219,7 +219,8 @@ class Pipeline:
         started = time.perf_counter()
         for sample in samples:
             self._ekf.feed_imu(sample)
-        ekf = self._ekf.feed_frame(seen.frame)
+        # The filter's camera model is the front camera's: bottom-camera frames only propagate.
+        ekf = self._ekf.feed_frame(seen.frame) if seen.frame.camera == "front" else self._ekf.snapshot()
         elapsed_ms = seen.processing_ms + (time.perf_counter() - started) * 1000.0
         with self._lock:
             self._processed += 1

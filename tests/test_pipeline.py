@@ -110,3 +110,15 @@ def test_a_sink_that_raises_does_not_stop_the_pipeline(flight):
     finally:
         pipeline.stop()
     assert pipeline.counters().errors == 0
+
+
+def test_bottom_camera_frames_do_not_reach_the_ekf(flight):
+    import dataclasses
+
+    drone, events = flight
+    pipeline = Pipeline(Config(), target_corners_W=drone.world.target_corners_W)
+    frames = [item for kind, item in events if kind == "frame"][:3]
+    front = pipeline.process(frames[0], [], None)
+    bottom = pipeline.process(dataclasses.replace(frames[1], camera="bottom"), [], None)
+    assert bottom.ekf is front.ekf  # the filter kept its last estimate: its model is the front camera's
+    assert pipeline.process(frames[2], [], None).ekf is not front.ekf

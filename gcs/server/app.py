@@ -363,7 +363,8 @@ def main(args) -> int:
         print(f"gcs: bound to {args.host}: every /api and /ws request needs the token {token}\n"
               f"     open http://{args.host}:{args.port}/?token={token}", file=sys.stderr, flush=True)
     # viser has no authentication of its own: the 3D view stays on loopback whatever --host says.
-    settings = StationSettings(source=args.source, viser_port=args.viser_port, sim_port_base=args.sim_port_base)
+    settings = StationSettings(source=args.source, viser_port=args.viser_port, sim_port_base=args.sim_port_base,
+                               config_path=args.config)
     station = Station(config, settings)
     app = create_app(station, token=token, loopback_only=loopback)
     print(f"gcs: dashboard on http://{args.host}:{args.port}/  3D view on http://127.0.0.1:{args.viser_port}/",

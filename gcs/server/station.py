@@ -13,7 +13,6 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import subprocess
 import sys
 import time
@@ -64,6 +63,7 @@ class StationSettings:
             ``None`` means the standard AR.Drone ports.
         move_timeout_s: a move without a duration ends (hover) after this long unless repeated:
             a browser that dies with a key held must not fly the drone into a wall.
+        config_path: the config file the station loaded, handed on to the simulated drone.
     """
 
     source: str = "sim"
@@ -71,6 +71,7 @@ class StationSettings:
     viser_port: int = 8080
     sim_port_base: int | None = None
     move_timeout_s: float = 1.0
+    config_path: str | None = None
 
 
 def _link_config(config: Config, settings: StationSettings) -> tuple[ArDroneLinkConfig, bool]:
@@ -169,8 +170,9 @@ class Station:
         args = [sys.executable, "-m", "gcs", "sim", "--scenario", sim.scenario, "--seed", str(sim.seed)]
         if self.settings.sim_port_base is not None:
             args += ["--port-base", str(self.settings.sim_port_base)]
-        env = dict(os.environ)
-        self._sim_process = subprocess.Popen(args, stdout=subprocess.PIPE, env=env, text=True)
+        if self.settings.config_path is not None:
+            args += ["--config", str(self.settings.config_path)]  # the same camera, laser, IMU
+        self._sim_process = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
         try:
             line = await asyncio.wait_for(asyncio.to_thread(self._sim_process.stdout.readline),
                                           SIM_START_TIMEOUT_S)

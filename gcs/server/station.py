@@ -8,7 +8,6 @@ process (its own core, and the link really crosses sockets, DESIGN §5).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import dataclasses
 import json
 import logging

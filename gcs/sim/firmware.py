@@ -46,7 +46,7 @@ import numpy as np
 
 from gcs import config as gcs_config
 from gcs.config import Config
-from gcs.geometry import euler_zyx_to_quat, quat_multiply, quat_to_euler_zyx, quat_to_rotation
+from gcs.geometry import euler_zyx_to_quat, quat_multiply, quat_to_euler_zyx
 from gcs.inertial import GRAVITY_MPS2
 from gcs.link.ardrone import at
 from gcs.link.ardrone.navdata import (

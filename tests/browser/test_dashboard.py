@@ -11,11 +11,8 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import signal
-import socket
 import subprocess
-import sys
 import time
 import urllib.error
 import urllib.request
@@ -27,9 +24,8 @@ import pytest
 from playwright.sync_api import Page
 from websockets.sync.client import connect
 
-REPO = Path(__file__).resolve().parents[2]
-START_TIMEOUT_S = 40.0  # the sim child and viser start on a loaded 2-core machine
-STOP_TIMEOUT_S = 10.0
+from gcs.eval.bench_serve import ServeProcess
+
 WAIT_MS = 8000  # any state the page should reach
 TOKEN = "browser-test-token"
 
@@ -57,86 +53,17 @@ class Station:
         return f"http://127.0.0.1:{self.port}/?token={TOKEN}"
 
 
-def _port_free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def _free_tcp_ports(n: int) -> list[int]:
-    """``n`` distinct free TCP ports (all held open until all are chosen)."""
-    sockets = [socket.socket() for _ in range(n)]
-    try:
-        for s in sockets:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in sockets]
-    finally:
-        for s in sockets:
-            s.close()
-
-
-def _free_sim_base() -> int:
-    """A base B with navdata B (UDP), video B+1 (TCP), AT B+2 (UDP), control B+5 (TCP) free."""
-    rng = random.Random()
-    for _ in range(100):
-        base = rng.randrange(20000, 60000)
-        if all(_port_free(p, k) for p, k in ((base, socket.SOCK_DGRAM), (base + 1, socket.SOCK_STREAM),
-                                             (base + 2, socket.SOCK_DGRAM), (base + 5, socket.SOCK_STREAM))):
-            return base
-    raise RuntimeError("no free port base for the simulated drone")
-
-
 def _get_json(url: str) -> dict:
     request = urllib.request.Request(url, headers={"Authorization": f"Bearer {TOKEN}"})
     with urllib.request.urlopen(request, timeout=2.0) as response:
         return json.load(response)
 
 
-def _children(pid: int) -> list[int]:
-    try:
-        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
-
-
 @pytest.fixture(scope="module")
-def station(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Station]:
-    (port, viser_port), base = _free_tcp_ports(2), _free_sim_base()
-    log_path = tmp_path_factory.mktemp("station") / "serve.log"  # a file: a full pipe would stall it
-    with log_path.open("w") as log:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "gcs", "serve", "--port", str(port), "--viser-port", str(viser_port),
-             "--sim-port-base", str(base), "--token", TOKEN],
-            cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + START_TIMEOUT_S
-    status = None
-    while status is None:
-        if process.poll() is not None:
-            pytest.fail(f"gcs serve exited with {process.returncode}: {log_path.read_text()[-2000:]}")
-        if time.monotonic() > deadline:
-            process.kill()
-            pytest.fail(f"gcs serve did not answer /api/status within {START_TIMEOUT_S} s")
-        try:
-            status = _get_json(f"http://127.0.0.1:{port}/api/status")
-        except (urllib.error.URLError, ConnectionError, TimeoutError):
-            time.sleep(0.25)
-    sims = _children(process.pid)
-    assert len(sims) == 1, f"expected the simulated drone as the one child of gcs serve, got {sims}"
-    yield Station(port, status["viser_port"], process, sims[0])
-    process.send_signal(signal.SIGINT)
-    try:
-        process.wait(STOP_TIMEOUT_S)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait(STOP_TIMEOUT_S)
-    for pid in sims:  # a sim the station could not stop (it was killed with it)
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
+def station() -> Iterator[Station]:
+    with ServeProcess(token=TOKEN) as serve:
+        assert serve.sim_pid is not None, "expected the simulated drone as the child of gcs serve"
+        yield Station(serve.port, serve.viser_port, serve.process, serve.sim_pid)
 
 
 @dataclass

@@ -16,7 +16,6 @@ from gcs.geometry import euler_zyx_to_quat, quat_to_rotation
 from gcs.link.ardrone.navdata import (
     NAVDATA_MAGIC,
     SIM_TRUTH_TAG,
-    AltitudeOption,
     BadMagicError,
     DemoOption,
     DroneFlags,
@@ -27,8 +26,6 @@ from gcs.link.ardrone.navdata import (
     OptionBlocks,
     OptionOverrunError,
     OptionSizeError,
-    PhysMeasuresOption,
-    RawMeasuresOption,
     SimTruthOption,
     TimeOption,
     TrailingDataError,

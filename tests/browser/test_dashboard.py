@@ -209,7 +209,8 @@ def test_3d_view_is_embedded(browser_page: Page, station: Station) -> None:
     src = f"http://127.0.0.1:{station.viser_port}/"
     page.wait_for_function(f"() => document.getElementById('scene').src === '{src}'", timeout=WAIT_MS)
     frame = page.frame_locator("#scene")
-    frame.locator("canvas").first.wait_for(state="attached", timeout=20000)
+    frame.locator("canvas").first.wait_for(state="attached", timeout=20000)  # raises when it never comes
+    assert frame.locator("canvas").count() >= 1
 
 
 def test_space_bar_is_emergency(dashboard: Dashboard, save_screenshot: Callable[[Page, str], Path]) -> None:

@@ -66,4 +66,5 @@ def test_empty_nan_and_invalid_inputs_draw_without_error():
     for image in (np.zeros((360, 640, 3), np.uint8), np.zeros((7, 9, 3), np.uint8), np.zeros((721, 1281, 3), np.uint8)):
         for f in (None, flow, nan_points):
             for laser in (None, invalid, LASER):
-                draw_overlay(image, f, laser)
+                out = draw_overlay(image, f, laser)
+                assert out.shape == image.shape and out.dtype == np.uint8 and out is not image

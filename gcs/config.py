@@ -180,8 +180,8 @@ class EkfConfig:
     priors are its turn-on biases.
     """
 
-    max_features: int = 30  # map size cap (features in view); the paper's speed/accuracy knob
-    min_matched_features: int = 20  # fewer matches in a frame: seed new features in empty cells
+    max_features: int = 30  # map size cap (natural features in view; the known target's corners come on top)
+    min_matched_features: int = 20  # fewer natural features matched in a frame: seed new ones in empty cells
     min_vision_matches: int = 3  # fewer accepted matches: the snapshot says vision is lost
     grid_cols: int = 8  # seeding grid: at most one new feature per empty cell
     grid_rows: int = 5
@@ -208,6 +208,7 @@ class EkfConfig:
     target_cols: int = 7  # the known target's inner corners (checkerboard)
     target_rows: int = 5
     target_sigma_m: float = 0.002  # prior on the known target's corner positions
+    target_seed_margin: float = 2.0  # × corner spacing: no seeds this near the target (its outline is a depth edge)
     target_search_every_frames: int = 3  # while waiting for the target, look for it this seldom
     target_iterations: int = 5  # Gauss–Newton iterations of the update that acquires the target
     init_position_sigma_m: float = 0.01

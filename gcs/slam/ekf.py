@@ -13,8 +13,9 @@ Per frame (the filter loop of §5, with Civera 2010's 1-point RANSAC):
    accepted by a χ² gate in a second update;
 6. confidence up for the accepted, down for the others; deletion below the threshold;
 7. inverse-depth features whose linearity index is small become XYZ;
-8. when fewer than ``min_matched_features`` were accepted: Shi–Tomasi corners in empty image
-   cells become new inverse-depth features, up to ``max_features``.
+8. when fewer than ``min_matched_features`` natural features (the known target's corners do not
+   count) were accepted: Shi–Tomasi corners in empty image cells, away from the known target's
+   outline, become new inverse-depth features, up to ``max_features`` natural ones.
 
 Whatever comes in (no texture, lost frames, IMU gaps, corrupt samples), nothing non-finite enters
 the state: updates that would are refused, and the filter degrades to propagation.
@@ -31,7 +32,7 @@ import numpy as np
 
 from gcs.config import Config
 from gcs.errors import SlamError
-from gcs.geometry import quat_to_rotation
+from gcs.geometry import project, quat_to_rotation
 from gcs.messages import EkfSnapshot, Frame, ImuSample
 from gcs.slam import features as feat
 from gcs.slam.propagate import propagate
@@ -294,9 +295,13 @@ class Ekf:
             remove_features(state, low)
             n_deleted += len(low)
             self._convert_linear_features()
+        # The known target's corners do not count: they leave the view together, and natural
+        # features seeded only then would have nothing but their depth prior to keep the scale.
+        natural = [f for f in state.features if not f.is_target]
+        n_natural_accepted = sum(f.id in accepted for f in natural)
         n_new = 0
-        if len(accepted) < e.min_matched_features and len(state.features) < e.max_features:
-            n_new = self._seed(grey, e.max_features - len(state.features))
+        if n_natural_accepted < e.min_matched_features and len(natural) < e.max_features:
+            n_new = self._seed(grey, e.max_features - len(natural))
         vision_ok = len(accepted) >= e.min_vision_matches
         return self._snapshot(start, "ok" if vision_ok else "lost",
                               stats=(n_in_view, len(accepted), n_new, n_deleted), matched_ids=accepted)
@@ -384,7 +389,19 @@ class Ekf:
         if state.features:
             prediction = predict(state, state.features, cam)
             occupied = prediction.uv[prediction.in_front]
-        corners = feat.detect_new_corners(grey, occupied, count, e)
+        mask = feat.empty_cells_mask(grey.shape, occupied, e)
+        if self._target_W is not None:
+            # The board's outline is a depth edge: corners there have no one depth. The known
+            # corners say where it is, whether or not they are in the map (back at the board).
+            R_CW = (quat_to_rotation(state.q_WB) @ feat.R_BC).T
+            p_C = (self._target_W - state.p_W) @ R_CW.T
+            if np.all(p_C[:, 2] > 0):
+                uv = project(p_C, cam)
+                spacing = np.median(np.linalg.norm(np.diff(uv, axis=0), axis=1))
+                lo = np.floor(uv.min(axis=0) - e.target_seed_margin * spacing).astype(int).clip(0)
+                hi = np.ceil(uv.max(axis=0) + e.target_seed_margin * spacing).astype(int).clip(0)
+                mask[lo[1]:hi[1], lo[0]:hi[0]] = 0
+        corners = feat.detect_new_corners(grey, mask, count, e)
         R_WB = quat_to_rotation(state.q_WB)
         pixel_cov = np.eye(2) * e.pixel_sigma_px**2
         added = 0

@@ -160,15 +160,15 @@ def empty_cells_mask(shape: tuple[int, int], occupied_uv: np.ndarray, config: Ek
     return mask
 
 
-def detect_new_corners(grey: np.ndarray, occupied_uv: np.ndarray, count: int, config: EkfConfig) -> np.ndarray:
-    """Up to ``count`` Shi–Tomasi corners, at most one per empty grid cell, strongest first.
+def detect_new_corners(grey: np.ndarray, mask: np.ndarray, count: int, config: EkfConfig) -> np.ndarray:
+    """Up to ``count`` Shi–Tomasi corners inside ``mask`` (uint8, H×W; :func:`empty_cells_mask`),
+    at most one per grid cell, strongest first.
 
     Returns:
         (K, 2) float pixel positions, K ≤ count.
     """
     if count <= 0:
         return np.zeros((0, 2))
-    mask = empty_cells_mask(grey.shape, occupied_uv, config)
     if not mask.any():
         return np.zeros((0, 2))
     corners = cv2.goodFeaturesToTrack(

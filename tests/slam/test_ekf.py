@@ -146,6 +146,28 @@ def test_max_features_caps_the_map():
 
 
 @pytest.mark.slow
+def test_natural_features_are_seeded_while_the_target_is_in_view():
+    """The target's corners leave the view together: matured natural ones must be there by then."""
+    from gcs.sim.firmware import Lockstep, SimDrone
+
+    config = Config()
+    drone = SimDrone(config, "corridor", 0)
+    lockstep = Lockstep(drone)
+    ekf = Ekf(config)
+    ekf.init_target(drone.world.target_corners_W)
+    lockstep.send(TakeOff())
+    snapshot = None
+    for step in lockstep.run(3.0):
+        if step.imu is not None:
+            ekf.feed_imu(step.imu)
+        if step.frame is not None:
+            snapshot = ekf.feed_frame(step.frame)
+    n_target = int(snapshot.feature_is_target.sum())
+    assert n_target == len(drone.world.target_corners_W)
+    assert len(snapshot.feature_is_target) - n_target >= config.ekf.min_matched_features
+
+
+@pytest.mark.slow
 def test_short_flight_beats_dead_reckoning_with_a_plausible_nees():
     """Take off facing the target, turn right to the corridor, fly down it ~2 m."""
     from gcs.sim.firmware import Lockstep, SimDrone

@@ -373,14 +373,15 @@ class Ekf:
         return rho > 0.0 and self._state.P[f.offset + 5, f.offset + 5] <= (self._ekf.mature_depth_ratio * rho) ** 2
 
     def _convert_linear_features(self) -> None:
-        state, e = self._state, self._ekf
-        for f in list(state.features):
-            if f.kind != INVERSE_DEPTH:
-                continue
-            sigma_rho = math.sqrt(max(state.P[f.offset + 5, f.offset + 5], 0.0))
-            if feat.linearity_index(f.value, sigma_rho, state.p_W) < e.linearity_threshold:
-                xyz, J = feat.inverse_depth_to_xyz(f.value)
-                reparametrize(state, f, XYZ, xyz, J)
+        state = self._state
+        idp = [f for f in state.features if f.kind == INVERSE_DEPTH]
+        if not idp:
+            return
+        sigma_rho = np.sqrt(np.clip(state.P[[f.offset + 5 for f in idp], [f.offset + 5 for f in idp]], 0.0, None))
+        index = feat.linearity_index(np.array([f.value for f in idp]), sigma_rho, state.p_W)
+        for f in (f for f, linear in zip(idp, index < self._ekf.linearity_threshold, strict=True) if linear):
+            xyz, J = feat.inverse_depth_to_xyz(f.value)
+            reparametrize(state, f, XYZ, xyz, J)
 
     def _seed(self, grey: np.ndarray, count: int) -> int:
         """New inverse-depth features at corners in empty cells (paper §5); how many were added."""

@@ -114,24 +114,33 @@ def inverse_depth_to_xyz(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return y[0:3] + m / rho, J
 
 
-def linearity_index(y: np.ndarray, sigma_rho: float, p_camera_W: np.ndarray) -> float:
+def linearity_index(y: np.ndarray, sigma_rho: np.ndarray, p_camera_W: np.ndarray) -> np.ndarray:
     """Civera et al.'s linearity index of the inverse-depth → XYZ map: small means XYZ is safe.
 
     ``L = 4 σ_d / d₁ · |cos α|``: ``σ_d = σ_ρ / ρ²`` the depth's standard deviation along the ray
     from the anchor, ``d₁`` the distance from the current camera to the point, ``α`` the angle
     between the anchor's ray and the current camera's ray (Civera 2008, §VI).
+
+    Args:
+        y: (N, 6) inverse-depth features.
+        sigma_rho: (N,) their inverse depth's standard deviation [1/m].
+        p_camera_W: (3,) the current camera centre in W [m].
+
+    Returns:
+        (N,) indices; ``inf`` where ρ ≤ 0 (at or beyond infinity) or the camera is at the point.
     """
-    rho = float(y[5])
-    if rho <= 1e-6:
-        return float("inf")
-    m = ray_direction(y[3:4], y[4:5])[0]
-    p = y[0:3] + m / rho
-    h = p - p_camera_W
-    d1 = float(np.linalg.norm(h))
-    if d1 < 1e-6:
-        return float("inf")
-    cos_alpha = float(m @ h) / d1
-    return 4.0 * sigma_rho / (rho * rho) / d1 * abs(cos_alpha)
+    y = np.atleast_2d(y)
+    rho = y[:, 5]
+    ok = rho > 1e-6
+    safe_rho = np.where(ok, rho, 1.0)
+    m = ray_direction(y[:, 3], y[:, 4])
+    h = y[:, 0:3] + m / safe_rho[:, None] - p_camera_W
+    d1 = np.linalg.norm(h, axis=1)
+    ok &= d1 > 1e-6
+    d1 = np.where(ok, d1, 1.0)
+    cos_alpha = np.einsum("ij,ij->i", m, h) / d1
+    index = 4.0 * np.asarray(sigma_rho) / (safe_rho * safe_rho) / d1 * np.abs(cos_alpha)
+    return np.where(ok, index, np.inf)
 
 
 def extract_patch(grey: np.ndarray, uv: np.ndarray) -> np.ndarray | None:

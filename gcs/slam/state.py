@@ -166,8 +166,9 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
     ``δx_{i+1} = K_i (z − h(x_i) + H_i δx_i)``, ``K_i = P H_iᵀ (H_i P H_iᵀ + R)⁻¹`` (Gauss–Newton on
     the prior and the measurements). The covariance uses the Joseph form
     ``(I − KH) P (I − KH)ᵀ + K R Kᵀ`` because it stays symmetric positive semi-definite under
-    rounding and for any gain, where ``(I − KH) P`` does not; it is evaluated in factored order
-    (``M = P − K(HP)``, ``M − (M Hᵀ) Kᵀ + K R Kᵀ``) so that it costs O(n² m), not O(n³).
+    rounding and for any gain, where ``(I − KH) P`` does not. It is evaluated expanded,
+    ``P − K(HP) − (K(HP))ᵀ + K S Kᵀ`` with ``S = H P Hᵀ + R`` (the same matrix for any K), which
+    costs two n×m×n products, not O(n³).
 
     Args:
         measure: ``state → (h (m,), H (m, dim))``, the predicted measurements and their Jacobian
@@ -204,8 +205,8 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         dx = K @ (z - h + H @ dx)
         if not np.all(np.isfinite(dx)):
             return False
-    M = P - K @ PHt.T
-    P_new = M - (M @ H.T) @ K.T + (K * R_diag) @ K.T
+    KHP = K @ PHt.T
+    P_new = P - KHP - KHP.T + (K @ S) @ K.T
     if not np.all(np.isfinite(P_new)):
         return False
     state.inject(dx)

@@ -151,16 +151,16 @@ def search_patch(grey: np.ndarray, patch: np.ndarray, uv_pred: np.ndarray, S: np
     region = grey[v0 - PATCH_HALF_PX : v1 + PATCH_HALF_PX + 1, u0 - PATCH_HALF_PX : u1 + PATCH_HALF_PX + 1]
     score = cv2.matchTemplate(region, patch, cv2.TM_CCOEFF_NORMED)
     du = np.arange(u0, u1 + 1) - u_pred
-    dv = (np.arange(v0, v1 + 1) - v_pred)[:, None]
+    dv = np.arange(v0, v1 + 1) - v_pred
     det = s_uu * s_vv - s_uv * s_uv
-    m2 = (s_vv * du * du - 2.0 * s_uv * du * dv + s_uu * dv * dv) / det  # dᵀ S⁻¹ d
-    inside = m2 <= config.chi2_gate
-    if not inside.any():
-        inside[np.unravel_index(np.argmin(m2), m2.shape)] = True  # the ellipse is under a pixel
-    inside &= np.isfinite(score)  # a flat region has no defined correlation
-    score = np.where(inside, score, -1.0)
-    i, j = np.unravel_index(int(np.argmax(score)), score.shape)
-    best = float(score[i, j])
+    # dᵀ S⁻¹ d on the grid, as separable terms plus the cross term
+    m2 = (s_vv / det * du * du)[None, :] + (s_uu / det * dv * dv)[:, None] - np.outer(2.0 * s_uv / det * dv, du)
+    outside = ~(m2 <= config.chi2_gate)  # NaN (a flat region: no defined correlation) counts as outside too
+    if outside.all():
+        outside.flat[int(np.argmin(m2))] = False  # the ellipse is under a pixel
+    outside |= np.isnan(score)
+    score[outside] = -1.0
+    _, best, _, (j, i) = cv2.minMaxLoc(score)
     if best < config.ncc_threshold:
         return None, best
     row, col = score[i].tolist(), score[:, j].tolist()

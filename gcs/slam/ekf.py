@@ -8,7 +8,9 @@ Per frame (the filter loop of §5, with Civera 2010's 1-point RANSAC):
    positions and the detected pixels update the state (iterated, since the pose may have drifted
    while only the IMU was integrated), which fixes position, attitude and scale (§4.2);
 3. predict every feature; those out of view are deleted (only visible features are kept);
-4. active search of each one's patch inside its innovation ellipse (NCC ≥ 0.80);
+4. active search of each one's patch inside its innovation ellipse (NCC ≥ 0.80), the patch first
+   warped from the view it was cut in to the predicted view (MonoSLAM; without it, patches stop
+   matching once the view has changed by a few tens of % and features live ~1.6 s);
 5. 1-point RANSAC on the matches, the EKF update with its inliers, then the rest re-predicted and
    accepted by a χ² gate in a second update;
 6. confidence up for the accepted, down for the others; deletion below the threshold;
@@ -38,7 +40,7 @@ from gcs.slam import features as feat
 from gcs.slam.propagate import propagate
 from gcs.slam.state import (
     BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, V_SLICE, XYZ,
-    Feature, State, augment, ekf_update, remove_features, reparametrize,
+    Feature, PatchView, State, augment, ekf_update, remove_features, reparametrize,
 )
 from gcs.slam.update import (
     in_image, innovation_covariances, measurement_fn, one_point_ransac, predict, search_patch,
@@ -252,6 +254,9 @@ class Ekf:
         if not ekf_update(state, measurement_fn(indices, cam), px.reshape(-1), R, e.target_iterations):
             remove_features(state, {state.features[i].id for i in indices})
             return False
+        view_p, view_R = state.p_W.copy(), quat_to_rotation(state.q_WB) @ feat.R_BC
+        for i, uv in zip(indices, px, strict=True):
+            state.features[i].view = PatchView(view_p, view_R, uv.copy())
         self._target_acquired = True
         log.info("known target acquired at t=%.2f s: p_W=%s", state.t_s, np.round(state.p_W, 3))
         return True
@@ -313,10 +318,15 @@ class Ekf:
         prediction = predict(state, state.features, cam)
         PHt = state.P @ prediction.H.T
         S = innovation_covariances(prediction.H, PHt, pixel_var)
+        warps = feat.warp_templates(self._points_W(state), [f.view for f in state.features], state.p_W,
+                                    quat_to_rotation(state.q_WB) @ feat.R_BC, cam)
         matches: list[int] = []
         z: list[np.ndarray] = []
         for i, f in enumerate(state.features):
-            uv, _ = search_patch(grey, f.patch, prediction.uv[i], S[i], e)
+            template = feat.warped_template(f.patch, warps[i])
+            if template is None:
+                continue
+            uv, _ = search_patch(grey, template, prediction.uv[i], S[i], e)
             if uv is not None:
                 matches.append(i)
                 z.append(uv)
@@ -405,6 +415,7 @@ class Ekf:
         corners = feat.detect_new_corners(grey, mask, count, e)
         R_WB = quat_to_rotation(state.q_WB)
         pixel_cov = np.eye(2) * e.pixel_sigma_px**2
+        view_p, view_R = state.p_W.copy(), R_WB @ feat.R_BC
         added = 0
         for uv in corners:
             patch = feat.extract_patch(grey, uv)
@@ -413,7 +424,9 @@ class Ekf:
             y, J_imu, J_uv = feat.inverse_depth_from_pixel(state.p_W, R_WB, uv, cam, e.rho_init_per_m)
             cov = J_uv @ pixel_cov @ J_uv.T
             cov[5, 5] += e.rho_sigma_per_m**2
-            augment(state, Feature(self._new_id(), INVERSE_DEPTH, y, patch, e.confidence_init), J_imu, cov)
+            feature = Feature(self._new_id(), INVERSE_DEPTH, y, patch, e.confidence_init,
+                              view=PatchView(view_p, view_R, uv.copy()))
+            augment(state, feature, J_imu, cov)
             added += 1
         return added
 
@@ -425,15 +438,28 @@ class Ekf:
     # Output
 
     @staticmethod
+    def _points_W(state: State) -> np.ndarray:
+        """(N, 3) the features' points in W (inverse-depth ones nearer infinity at 1/RHO_MIN_PER_M)."""
+        points = np.zeros((len(state.features), 3))
+        idp = [i for i, f in enumerate(state.features) if f.kind == INVERSE_DEPTH]
+        for i, f in enumerate(state.features):
+            if f.kind == XYZ:
+                points[i] = f.value
+        if idp:
+            y = np.array([state.features[i].value for i in idp])
+            points[idp] = y[:, 0:3] + feat.ray_direction(y[:, 3], y[:, 4]) / np.maximum(y[:, 5], RHO_MIN_PER_M)[:, None]
+        return points
+
+    @staticmethod
     def _feature_points(state: State) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) positions in W and (N,) σ [m] (largest axis of the position covariance)."""
         n = len(state.features)
-        points = np.zeros((n, 3))
+        points = Ekf._points_W(state)
         cov = np.zeros((n, 3, 3))
         idp = [i for i, f in enumerate(state.features) if f.kind == INVERSE_DEPTH]
         for i, f in enumerate(state.features):
             if f.kind == XYZ:
-                points[i], cov[i] = f.value, state.P[f.slice, f.slice]
+                cov[i] = state.P[f.slice, f.slice]
         if idp:
             y = np.array([state.features[i].value for i in idp])
             blocks = np.array([state.P[state.features[i].slice, state.features[i].slice] for i in idp])
@@ -445,7 +471,6 @@ class Ekf:
             J[:, :, 3] = dm_dtheta / rho[:, None]
             J[:, :, 4] = dm_dphi / rho[:, None]
             J[:, :, 5] = -m / (rho * rho)[:, None]
-            points[idp] = y[:, 0:3] + m / rho[:, None]
             cov[idp] = J @ blocks @ J.transpose(0, 2, 1)
         if n == 0:
             return points, np.zeros(0)

@@ -1,5 +1,9 @@
 """Map features: Shi–Tomasi corners and 15×15 patches, inverse depth (paper eq. 11–13), confidence.
 
+Each feature keeps a 31 × 31 reference patch and the camera it was cut from; every frame its
+15 × 15 template is that patch warped to the predicted view (:func:`warp_templates`), as
+MonoSLAM does, so that it still correlates after the view has grown, shrunk or rolled.
+
 Inverse depth (Civera, Davison & Montiel 2008): ``y = [x y z θ φ ρ]``, the point
 ``p = [x y z] + m(θ, φ) / ρ`` (eq. 12) with the anchor ``[x y z]`` the camera centre in W where the
 feature was first seen and ``m`` the unit ray (eq. 13)::
@@ -18,10 +22,14 @@ import cv2
 import numpy as np
 
 from gcs.config import CameraConfig, EkfConfig
-from gcs.geometry import R_BC, skew, undistort_normalized
+from gcs.geometry import R_BC, project, skew, undistort_normalized
 from gcs.slam.state import IMU_DIM, P_SLICE, THETA_SLICE
 
-PATCH_HALF_PX = 7  # 15 × 15 patches (paper §4.6)
+PATCH_HALF_PX = 7  # 15 × 15 templates (paper §4.6)...
+REFERENCE_HALF_PX = 15  # ...warped from a 31 × 31 reference patch (room for a 2× smaller view)
+WARP_STEP_PX = 4.0  # the warp's local affine map from this offset either way of the centre
+MAX_WARP_SCALE = 3.0  # a view more than this much larger or smaller than the reference: no match
+RHO_FLOOR_PER_M = 0.01  # the warp puts inverse-depth points nearer infinity at 100 m
 
 
 def ray_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
@@ -144,12 +152,90 @@ def linearity_index(y: np.ndarray, sigma_rho: np.ndarray, p_camera_W: np.ndarray
 
 
 def extract_patch(grey: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
-    """The 15×15 patch centred on the nearest pixel to ``uv``, or None too close to the border."""
-    u, v = int(round(float(uv[0]))), int(round(float(uv[1])))
+    """The reference patch (31 × 31) centred on ``uv`` (sub-pixel, bilinear), or None when its
+    central 15 × 15 template would leave the image (beyond that the border is replicated)."""
+    u, v = float(uv[0]), float(uv[1])
     h, w = grey.shape
-    if not (PATCH_HALF_PX <= u < w - PATCH_HALF_PX and PATCH_HALF_PX <= v < h - PATCH_HALF_PX):
+    if not (PATCH_HALF_PX <= u <= w - 1 - PATCH_HALF_PX and PATCH_HALF_PX <= v <= h - 1 - PATCH_HALF_PX):
         return None
-    return grey[v - PATCH_HALF_PX : v + PATCH_HALF_PX + 1, u - PATCH_HALF_PX : u + PATCH_HALF_PX + 1].copy()
+    size = 2 * REFERENCE_HALF_PX + 1
+    return cv2.getRectSubPix(grey, (size, size), (u, v))
+
+
+def central_template(patch: np.ndarray) -> np.ndarray:
+    """The 15 × 15 centre of a reference patch (the template of a view like the reference's)."""
+    c = patch.shape[0] // 2
+    return patch[c - PATCH_HALF_PX : c + PATCH_HALF_PX + 1, c - PATCH_HALF_PX : c + PATCH_HALF_PX + 1]
+
+
+def warp_templates(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndarray,
+                   camera: CameraConfig) -> np.ndarray:
+    """Each feature's local affine map from its reference view to the current view (MonoSLAM's
+    patch warping: the patch taken as a plane through the point, facing the reference camera).
+
+    Two pixels ``WARP_STEP_PX`` from the reference centre are back-projected onto that plane and
+    projected with the current camera; their offsets from the centre's projection give
+    ``A = ∂uv_now/∂uv_ref``.
+
+    Args:
+        points_W: (N, 3) the features' current points in W [m].
+        views: N :class:`gcs.slam.state.PatchView` (``None``: the identity map).
+        p_W, R_WC: the current camera centre in W and camera-to-world rotation.
+
+    Returns:
+        (N, 2, 2) maps; NaN where the plane or a point is behind a camera, or the scale is beyond
+        ``MAX_WARP_SCALE``.
+    """
+    known = [i for i, v in enumerate(views) if v is not None]
+    maps = np.tile(np.eye(2), (len(views), 1, 1))
+    if known:
+        maps[known] = _warp_maps(points_W[known], [views[i] for i in known], p_W, R_WC, camera)
+    return maps
+
+
+def _warp_maps(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndarray,
+               camera: CameraConfig) -> np.ndarray:
+    n = len(views)
+    ref_p = np.array([v.p_W for v in views])
+    ref_R = np.array([v.R_WC for v in views])
+    ref_uv = np.array([v.uv for v in views])
+    offsets = np.array([[0.0, 0.0], [WARP_STEP_PX, 0.0], [0.0, WARP_STEP_PX]])
+    uv3 = (ref_uv[:, None, :] + offsets[None]).reshape(-1, 2)
+    xy = undistort_normalized(uv3, camera).reshape(n, 3, 2)
+    rays_C = np.concatenate([xy, np.ones((n, 3, 1))], axis=2)
+    rays_W = np.einsum("nij,nkj->nki", ref_R, rays_C)  # (n, 3 points, 3)
+    to_point = points_W - ref_p
+    dist = np.linalg.norm(to_point, axis=1)
+    normal = to_point / np.maximum(dist, 1e-9)[:, None]
+    along = np.einsum("nkj,nj->nk", rays_W, normal)
+    lam = dist[:, None] / np.where(along > 1e-6, along, np.nan)
+    on_plane = ref_p[:, None, :] + lam[:, :, None] * rays_W
+    h_C = (on_plane - p_W) @ R_WC  # rows: R_CW (x − p)
+    z = h_C[:, :, 2]
+    front = np.all(z > 1e-6, axis=1) & np.all(np.isfinite(lam), axis=1)
+    uv_now = np.full((n, 3, 2), np.nan)
+    if front.any():
+        uv_now[front] = project(h_C[front].reshape(-1, 3), camera).reshape(-1, 3, 2)
+    A = np.stack([uv_now[:, 1] - uv_now[:, 0], uv_now[:, 2] - uv_now[:, 0]], axis=2) / WARP_STEP_PX
+    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+    ok = np.isfinite(det) & (det > MAX_WARP_SCALE**-2) & (det < MAX_WARP_SCALE**2)
+    A[~ok] = np.nan
+    return A
+
+
+def warped_template(patch: np.ndarray, A: np.ndarray) -> np.ndarray | None:
+    """The 15 × 15 template of the current view: the reference patch resampled through ``A``
+    (:func:`warp_templates`), or None when ``A`` is NaN."""
+    if not np.all(np.isfinite(A)):
+        return None
+    A_inv = np.linalg.inv(A)
+    c_ref = patch.shape[0] // 2
+    size = 2 * PATCH_HALF_PX + 1
+    M = np.empty((2, 3))
+    M[:, :2] = A_inv
+    M[:, 2] = c_ref - A_inv @ np.array([PATCH_HALF_PX, PATCH_HALF_PX], dtype=float)
+    return cv2.warpAffine(patch, M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
 
 
 def empty_cells_mask(shape: tuple[int, int], occupied_uv: np.ndarray, config: EkfConfig) -> np.ndarray:
@@ -196,7 +282,7 @@ def detect_new_corners(grey: np.ndarray, mask: np.ndarray, count: int, config: E
 
 def patch_is_textured(patch: np.ndarray, config: EkfConfig) -> bool:
     """Enough contrast for a stable correlation peak (a flat patch correlates with anything)."""
-    return float(patch.std()) >= config.min_patch_std
+    return float(central_template(patch).std()) >= config.min_patch_std
 
 
 def update_confidence(confidence: float, matched: bool, config: EkfConfig) -> float:

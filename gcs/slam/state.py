@@ -45,6 +45,21 @@ XYZ = "xyz"
 FEATURE_DIM = {INVERSE_DEPTH: 6, XYZ: 3}
 
 
+@dataclass(frozen=True)
+class PatchView:
+    """The camera a feature's patch was cut from.
+
+    Attributes:
+        p_W: (3,) camera centre in W [m].
+        R_WC: (3, 3) camera-to-world rotation.
+        uv: (2,) the patch centre's pixel in that image.
+    """
+
+    p_W: np.ndarray
+    R_WC: np.ndarray
+    uv: np.ndarray
+
+
 @dataclass
 class Feature:
     """One map feature: its parameters, its appearance and its bookkeeping.
@@ -54,10 +69,13 @@ class Feature:
         kind: :data:`INVERSE_DEPTH` (``[x y z θ φ ρ]``: anchor in W [m], azimuth, elevation [rad],
             inverse depth [1/m]) or :data:`XYZ` (``[X Y Z]`` in W [m]).
         value: (6,) or (3,) parameters.
-        patch: (15, 15) uint8 grey template cut round the corner where it was first seen.
+        patch: uint8 grey reference patch (odd size, at least 15 × 15) centred on the corner
+            where it was first seen.
         confidence: in [0, 1]; up on a match, down on a miss (paper §5).
         is_target: a corner of the known target (known position, fixes the scale, §4.2).
         offset: first index of the feature's error in ``P`` (kept up to date by :class:`State`).
+        view: where the patch was seen from, to warp it to the current view
+            (:func:`gcs.slam.features.warp_templates`); ``None``: matched unwarped.
     """
 
     id: int
@@ -67,6 +85,7 @@ class Feature:
     confidence: float
     is_target: bool = False
     offset: int = 0
+    view: PatchView | None = None
 
     @property
     def dim(self) -> int:
@@ -114,7 +133,8 @@ class State:
         other.p_W, other.q_WB, other.v_W = self.p_W.copy(), self.q_WB.copy(), self.v_W.copy()
         other.b_a, other.b_g, other.omega_B = self.b_a.copy(), self.b_g.copy(), self.omega_B.copy()
         other.features = [
-            Feature(f.id, f.kind, f.value.copy(), f.patch, f.confidence, f.is_target, f.offset) for f in self.features
+            Feature(f.id, f.kind, f.value.copy(), f.patch, f.confidence, f.is_target, f.offset, f.view)
+            for f in self.features
         ]
         other.P = self.P
         return other

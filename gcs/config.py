@@ -197,11 +197,14 @@ class EkfConfig:
     rho_init_per_m: float = 1.0  # new inverse depth: ρ ± 2σ = [0, 2] covers 0.5 m to infinity
     rho_sigma_per_m: float = 0.5
     linearity_threshold: float = 0.1  # Civera 2008: switch inverse depth to XYZ below this
-    mature_depth_ratio: float = 0.5  # σ_ρ ≤ this × ρ: a feature's matches may correct the body state (ekf._update)
+    mature_depth_ratio: float = 0.5  # σ_ρ ≤ this × ρ and...
+    mature_prior_ratio: float = 0.5  # ...σ_ρ ≤ this × rho_sigma_per_m: the depth prior is taken out, matches correct the body
     confidence_init: float = 0.5
     confidence_up: float = 0.1
     confidence_down: float = 0.2
     confidence_delete: float = 0.15  # a feature whose confidence falls below this is deleted
+    residual_weight: float = 0.2  # weight of the newest residual in a feature's running mean
+    max_mean_residual_px: float = 1.0  # a feature whose mean residual exceeds this is deleted (it disagrees with the map)
     ransac_hypotheses: int = 30  # 1-point RANSAC hypotheses per frame (at most one per match)
     ransac_threshold_px: float = 2.0
     ransac_seed: int = 0

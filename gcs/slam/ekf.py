@@ -13,8 +13,12 @@ Per frame (the filter loop of §5, with Civera 2010's 1-point RANSAC):
    matching once the view has changed by a few tens of % and features live ~1.6 s);
 5. 1-point RANSAC on the matches, the EKF update with its inliers, then the rest re-predicted and
    accepted by a χ² gate in a second update;
-6. confidence up for the accepted, down for the others; deletion below the threshold;
-7. inverse-depth features whose linearity index is small become XYZ;
+6. confidence up for the accepted, down for the others; deletion below the threshold, and of
+   features whose running mean residual after the updates exceeds ``max_mean_residual_px`` (they
+   match, but disagree with the map: a corner on a depth edge slides as the view changes);
+7. inverse-depth features whose depth measurements have come to outweigh their prior become
+   mature: the prior is taken back out of them (it is a bias once it is no longer needed), and
+   from then on they correct the body state; those whose linearity index is small become XYZ;
 8. when fewer than ``min_matched_features`` natural features (the known target's corners do not
    count) were accepted: Shi–Tomasi corners in empty image cells, away from the known target's
    outline, become new inverse-depth features, up to ``max_features`` natural ones.
@@ -40,7 +44,7 @@ from gcs.slam import features as feat
 from gcs.slam.propagate import propagate
 from gcs.slam.state import (
     BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, V_SLICE, XYZ,
-    Feature, PatchView, State, augment, ekf_update, remove_features, reparametrize,
+    Feature, PatchView, State, augment, ekf_update, remove_features, remove_prior, reparametrize,
 )
 from gcs.slam.update import (
     in_image, innovation_covariances, measurement_fn, one_point_ransac, predict, search_patch,
@@ -283,7 +287,7 @@ class Ekf:
         e, cam, state = self._ekf, self._config.camera, self._state
         n_deleted = 0
         if state.features:
-            prediction = predict(state, state.features, cam)
+            prediction = predict(state, state.features, cam, jacobian=False)
             visible = prediction.in_front & in_image(prediction.uv, cam, feat.PATCH_HALF_PX)
             gone = {f.id for f, v in zip(state.features, visible, strict=True) if not v}
             remove_features(state, gone)
@@ -295,10 +299,13 @@ class Ekf:
             low = set()
             for f in state.features:
                 f.confidence = feat.update_confidence(f.confidence, f.id in accepted, e)
-                if f.confidence < e.confidence_delete:
+                disagrees = (f.matches * e.residual_weight >= 1.0
+                             and float(np.hypot(*f.residual_px)) > e.max_mean_residual_px)
+                if f.confidence < e.confidence_delete or disagrees:
                     low.add(f.id)
             remove_features(state, low)
             n_deleted += len(low)
+            self._mature_features()
             self._convert_linear_features()
         # The known target's corners do not count: they leave the view together, and natural
         # features seeded only then would have nothing but their depth prior to keep the scale.
@@ -334,28 +341,38 @@ class Ekf:
             return set()
         idx = np.array(matches)
         z_arr = np.array(z)
-        rows = np.column_stack([2 * idx, 2 * idx + 1]).reshape(-1)
+        rows = _rows(idx)
         innovation = z_arr - prediction.uv[idx]
         inlier = one_point_ransac(innovation, prediction.H[rows], PHt[:, rows], S[idx], e, self._rng)
-        ids = [f.id for f in state.features]
-        accepted: set[int] = set()
+        used: list[tuple[np.ndarray, np.ndarray]] = []  # (indices, pixels) of the updates made
         first = idx[inlier]
-        if len(first) and self._update(first, z_arr[inlier]):
-            accepted.update(ids[i] for i in first)
-        rest = idx[~inlier] if accepted else idx
-        z_rest = z_arr[~inlier] if accepted else z_arr
+        if len(first) and self._update(first, z_arr[inlier], (prediction.uv[first].reshape(-1), prediction.H[_rows(first)])):
+            used.append((first, z_arr[inlier]))
+        rest = idx[~inlier] if used else idx
+        z_rest = z_arr[~inlier] if used else z_arr
         if len(rest):
             again = predict(state, [state.features[i] for i in rest], cam)
             S_rest = innovation_covariances(again.H, state.P @ again.H.T, pixel_var)
             nu = z_rest - again.uv
             m2 = np.einsum("ia,iab,ib->i", nu, np.linalg.inv(S_rest), nu)
             ok = again.in_front & (m2 <= e.chi2_gate)
-            if ok.any() and self._update(rest[ok], z_rest[ok]):
-                accepted.update(ids[i] for i in rest[ok])
-        return accepted
+            if ok.any() and self._update(rest[ok], z_rest[ok], (again.uv[ok].reshape(-1), again.H[_rows(np.flatnonzero(ok))])):
+                used.append((rest[ok], z_rest[ok]))
+        if not used:
+            return set()
+        indices = np.concatenate([u[0] for u in used])
+        pixels = np.concatenate([u[1] for u in used])
+        after = predict(state, [state.features[i] for i in indices], cam, jacobian=False)
+        w = e.residual_weight
+        for i, residual in zip(indices, pixels - after.uv, strict=True):
+            f = state.features[i]
+            f.residual_px = (1.0 - w) * f.residual_px + w * residual
+            f.matches += 1
+        return {state.features[i].id for i in indices}
 
-    def _update(self, indices: np.ndarray, z: np.ndarray) -> bool:
-        """The EKF update with the matches ``z`` (K, 2) of the features at ``indices``.
+    def _update(self, indices: np.ndarray, z: np.ndarray, linearization: tuple[np.ndarray, np.ndarray]) -> bool:
+        """The EKF update with the matches ``z`` (K, 2) of the features at ``indices``, whose
+        prediction ``(h (2K,), H (2K, dim))`` at the current state is ``linearization``.
 
         A feature whose depth is still mostly its prior (:meth:`_is_mature`) corrects only itself:
         the prior's guess of depth would otherwise pass itself off as a measurement of the motion's
@@ -373,14 +390,25 @@ class Ekf:
                 mask[:, 2 * k : 2 * k + 2] = False
                 mask[own, 2 * k : 2 * k + 2] = True
         return ekf_update(state, measurement_fn(indices, cam), z.reshape(-1),
-                          np.full(2 * len(indices), self._ekf.pixel_sigma_px**2), gain_mask=mask)
+                          np.full(2 * len(indices), self._ekf.pixel_sigma_px**2), gain_mask=mask,
+                          linearization=linearization)
 
     def _is_mature(self, f: Feature) -> bool:
-        """XYZ, or an inverse depth known to ``mature_depth_ratio`` of itself (σ_ρ ≤ r·ρ)."""
-        if f.kind != INVERSE_DEPTH:
-            return True
-        rho = float(f.value[5])
-        return rho > 0.0 and self._state.P[f.offset + 5, f.offset + 5] <= (self._ekf.mature_depth_ratio * rho) ** 2
+        """XYZ, or an inverse depth whose prior has been taken out (:meth:`_mature_features`)."""
+        return f.kind != INVERSE_DEPTH or (f.mature and f.value[5] > 0.0)
+
+    def _mature_features(self) -> None:
+        """Inverse depths that measurements now know (σ_ρ ≤ ``mature_depth_ratio``·ρ and
+        ≤ ``mature_prior_ratio``·σ_ρ₀) become mature: their depth prior is taken out of them
+        (:func:`gcs.slam.state.remove_prior`), and from now on they correct the body state."""
+        e, state = self._ekf, self._state
+        var0 = e.rho_sigma_per_m**2
+        for f in state.features:
+            if f.kind != INVERSE_DEPTH or f.mature:
+                continue
+            rho, var = float(f.value[5]), state.P[f.offset + 5, f.offset + 5]
+            if rho > 0.0 and var <= (e.mature_depth_ratio * rho) ** 2 and var <= e.mature_prior_ratio**2 * var0:
+                f.mature = remove_prior(state, f, 5, e.rho_init_per_m, var0)
 
     def _convert_linear_features(self) -> None:
         state = self._state
@@ -398,7 +426,7 @@ class Ekf:
         e, cam, state = self._ekf, self._config.camera, self._state
         occupied = np.zeros((0, 2))
         if state.features:
-            prediction = predict(state, state.features, cam)
+            prediction = predict(state, state.features, cam, jacobian=False)
             occupied = prediction.uv[prediction.in_front]
         mask = feat.empty_cells_mask(grey.shape, occupied, e)
         if self._target_W is not None:
@@ -517,3 +545,7 @@ class Ekf:
         self._last = snapshot
         return snapshot
 
+
+def _rows(indices: np.ndarray) -> np.ndarray:
+    """The rows ``(2i, 2i + 1)`` of stacked ``(u, v)`` measurements of the features at ``indices``."""
+    return np.column_stack([2 * indices, 2 * indices + 1]).reshape(-1)

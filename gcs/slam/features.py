@@ -18,6 +18,8 @@ parametrisation's singularity (φ = ±90°) is straight up or down, where the fr
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -226,14 +228,14 @@ def _warp_maps(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndar
 def warped_template(patch: np.ndarray, A: np.ndarray) -> np.ndarray | None:
     """The 15 × 15 template of the current view: the reference patch resampled through ``A``
     (:func:`warp_templates`), or None when ``A`` is NaN."""
-    if not np.all(np.isfinite(A)):
+    a, b, c, d = (float(x) for x in A.ravel())
+    det = a * d - b * c
+    if not (math.isfinite(det) and det != 0.0):
         return None
-    A_inv = np.linalg.inv(A)
     c_ref = patch.shape[0] // 2
     size = 2 * PATCH_HALF_PX + 1
-    M = np.empty((2, 3))
-    M[:, :2] = A_inv
-    M[:, 2] = c_ref - A_inv @ np.array([PATCH_HALF_PX, PATCH_HALF_PX], dtype=float)
+    M = np.array([[d, -b, 0.0], [-c, a, 0.0]]) / det  # [A⁻¹ | offset]
+    M[:, 2] = c_ref - M[:, :2].sum(axis=1) * PATCH_HALF_PX
     return cv2.warpAffine(patch, M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_REPLICATE)
 

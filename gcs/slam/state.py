@@ -19,13 +19,14 @@ the body rate is the gyro reading minus the gyro bias, so ``State.omega_B`` is t
 uncertainty is the gyro bias's plus the gyro's white noise.
 
 Only the functions of this module write ``P`` (OpenVINS' StateHelper): :func:`propagate_covariance`,
-:func:`ekf_update`, :func:`augment`, :func:`remove_features`, :func:`reparametrize`.
+:func:`ekf_update`, :func:`augment`, :func:`remove_features`, :func:`reparametrize`,
+:func:`remove_prior`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
@@ -76,6 +77,9 @@ class Feature:
         offset: first index of the feature's error in ``P`` (kept up to date by :class:`State`).
         view: where the patch was seen from, to warp it to the current view
             (:func:`gcs.slam.features.warp_templates`); ``None``: matched unwarped.
+        mature: its depth is a measurement, no longer its prior (``gcs.slam.ekf``).
+        residual_px: (2,) running mean of the feature's residual after each update that used it
+            (measured minus re-predicted pixel) [px]; ``matches``: how many updates used it.
     """
 
     id: int
@@ -86,6 +90,9 @@ class Feature:
     is_target: bool = False
     offset: int = 0
     view: PatchView | None = None
+    residual_px: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    matches: int = 0
+    mature: bool = False
 
     @property
     def dim(self) -> int:
@@ -133,7 +140,7 @@ class State:
         other.p_W, other.q_WB, other.v_W = self.p_W.copy(), self.q_WB.copy(), self.v_W.copy()
         other.b_a, other.b_g, other.omega_B = self.b_a.copy(), self.b_g.copy(), self.omega_B.copy()
         other.features = [
-            Feature(f.id, f.kind, f.value.copy(), f.patch, f.confidence, f.is_target, f.offset, f.view)
+            Feature(f.id, f.kind, f.value.copy(), f.patch, f.confidence, f.is_target, f.offset, f.view, mature=f.mature)
             for f in self.features
         ]
         other.P = self.P
@@ -179,7 +186,8 @@ MeasureFn = Callable[[State], tuple[np.ndarray, np.ndarray]]
 
 
 def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarray, iterations: int = 1,
-               gain_mask: np.ndarray | None = None) -> bool:
+               gain_mask: np.ndarray | None = None,
+               linearization: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
     """(Iterated) EKF update with a Joseph-form covariance; ``iterations=1`` is the plain EKF.
 
     Each iterate ``x_i = x₀ ⊞ δx_i`` relinearises ``h``:
@@ -199,6 +207,8 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         gain_mask: (dim, m) bool or ``None``: where False the gain is forced to 0, so that a
             measurement corrects only some states (a Schmidt "consider" update). The Joseph form
             keeps ``P`` exact for such a sub-optimal gain.
+        linearization: ``measure(state)`` when the caller already has it: the first iterate's
+            ``(h, H)`` at the current state, which is then not evaluated again.
 
     Returns:
         False (and nothing changed) when the update is not finite or ``S`` is not positive
@@ -206,10 +216,13 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
     """
     P = state.P
     dx = np.zeros(state.dim)
-    for _ in range(max(1, iterations)):
-        trial = state.copy_nominal()
-        trial.inject(dx)
-        h, H = measure(trial)
+    for iteration in range(max(1, iterations)):
+        if iteration == 0 and linearization is not None:
+            h, H = linearization
+        else:
+            trial = state.copy_nominal()
+            trial.inject(dx)
+            h, H = measure(trial)
         if not (np.all(np.isfinite(h)) and np.all(np.isfinite(H)) and np.all(np.isfinite(z))):
             return False
         PHt = P @ H.T
@@ -296,3 +309,35 @@ def reparametrize(state: State, feature: Feature, kind: str, value: np.ndarray, 
     feature.kind, feature.value = kind, np.asarray(value, dtype=float)
     state.P = P_new
     state._reindex()
+
+
+def remove_prior(state: State, feature: Feature, component: int, prior_mean: float, prior_var: float) -> bool:
+    """Take an independent Gaussian prior on one of a feature's parameters back out of its estimate.
+
+    The prior ``N(prior_mean, prior_var)`` was added when the feature was created and has been
+    part of every update since; once measurements carry most of the information it is only a bias
+    (a new feature's inverse-depth guess pulls every depth towards itself). With ``i`` the
+    parameter's index, ``p = P_ii`` and ``u = P[:, i]``, subtracting its information ``1/prior_var``
+    (Sherman–Morrison) gives ``y ← y + u (y_i − prior_mean) / (prior_var − p)`` and
+    ``P ← P + u uᵀ / (prior_var − p)``. Only the feature's own parameters and block are changed
+    (the body state never took this feature's depth prior in, see ``gcs.slam.ekf``), which adds a
+    positive semi-definite term: ``P`` stays a covariance, a little conservative.
+
+    Returns:
+        False (nothing changed) unless the measurements already know the parameter better than
+        the prior did (``p < prior_var``) and the result is finite.
+    """
+    P = state.P
+    i = feature.offset + component
+    c = prior_var - P[i, i]
+    if not (c > 1e-12 * prior_var):
+        return False
+    own = feature.slice
+    u = P[own, i].copy()
+    dy = u * (feature.value[component] - prior_mean) / c
+    block = P[own, own] + np.outer(u, u) / c
+    if not (np.all(np.isfinite(dy)) and np.all(np.isfinite(block))):
+        return False
+    feature.value = feature.value + dy
+    P[own, own] = _symmetrise(block)
+    return True

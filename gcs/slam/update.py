@@ -46,8 +46,11 @@ class Prediction:
     in_front: np.ndarray
 
 
-def predict(state: State, features: list[Feature], camera: CameraConfig) -> Prediction:
-    """Project ``features`` (a subset of ``state.features``) with the state's pose (module docstring)."""
+def predict(state: State, features: list[Feature], camera: CameraConfig, jacobian: bool = True) -> Prediction:
+    """Project ``features`` (a subset of ``state.features``) with the state's pose (module docstring).
+
+    ``jacobian=False`` leaves ``H`` empty (0 × dim): only the pixels are wanted.
+    """
     n = len(features)
     R_WC = quat_to_rotation(state.q_WB) @ R_BC
     h_W = np.empty((n, 3))
@@ -64,12 +67,14 @@ def predict(state: State, features: list[Feature], camera: CameraConfig) -> Pred
     norm = np.linalg.norm(h_C, axis=1)
     in_front = np.isfinite(norm) & (h_C[:, 2] > MIN_DEPTH_COSINE * np.maximum(norm, 1e-12))
     uv = np.zeros((n, 2))
-    H = np.zeros((2 * n, state.dim))
+    H = np.zeros((2 * n if jacobian else 0, state.dim))
     if not in_front.any():
         return Prediction(uv, H, in_front)
     k = np.flatnonzero(in_front)
     hc = h_C[k]
     uv[k] = project(hc, camera)
+    if not jacobian:
+        return Prediction(uv, H, in_front)
     xy = hc[:, :2] / hc[:, 2:3]
     J_xy_h = np.zeros((len(k), 2, 3))
     J_xy_h[:, 0, 0] = J_xy_h[:, 1, 1] = 1.0 / hc[:, 2]
@@ -150,19 +155,25 @@ def search_patch(grey: np.ndarray, patch: np.ndarray, uv_pred: np.ndarray, S: np
         return None, -1.0
     region = grey[v0 - PATCH_HALF_PX : v1 + PATCH_HALF_PX + 1, u0 - PATCH_HALF_PX : u1 + PATCH_HALF_PX + 1]
     score = cv2.matchTemplate(region, patch, cv2.TM_CCOEFF_NORMED)
-    du = np.arange(u0, u1 + 1) - u_pred
-    dv = np.arange(v0, v1 + 1) - v_pred
     det = s_uu * s_vv - s_uv * s_uv
-    # dᵀ S⁻¹ d on the grid, as separable terms plus the cross term
-    m2 = (s_vv / det * du * du)[None, :] + (s_uu / det * dv * dv)[:, None] - np.outer(2.0 * s_uv / det * dv, du)
-    outside = ~(m2 <= config.chi2_gate)  # NaN (a flat region: no defined correlation) counts as outside too
-    if outside.all():
-        outside.flat[int(np.argmin(m2))] = False  # the ellipse is under a pixel
-    outside |= np.isnan(score)
-    score[outside] = -1.0
     _, best, _, (j, i) = cv2.minMaxLoc(score)
-    if best < config.ncc_threshold:
-        return None, best
+    if math.isfinite(best) and best < config.ncc_threshold:
+        return None, best  # nothing in the box reaches the threshold, so nothing in the ellipse
+    du, dv = u0 + j - u_pred, v0 + i - v_pred
+    if not (math.isfinite(best) and (s_vv * du * du - 2.0 * s_uv * du * dv + s_uu * dv * dv) / det <= config.chi2_gate):
+        # The box's best is outside the ellipse: mask the box with dᵀ S⁻¹ d, as separable terms
+        # plus the cross term.
+        du = np.arange(u0, u1 + 1) - u_pred
+        dv = np.arange(v0, v1 + 1) - v_pred
+        m2 = (s_vv / det * du * du)[None, :] + (s_uu / det * dv * dv)[:, None] - np.outer(2.0 * s_uv / det * dv, du)
+        outside = ~(m2 <= config.chi2_gate)
+        if outside.all():
+            outside.flat[int(np.argmin(m2))] = False  # the ellipse is under a pixel
+        outside |= np.isnan(score)  # no defined correlation
+        score[outside] = -1.0
+        _, best, _, (j, i) = cv2.minMaxLoc(score)
+        if best < config.ncc_threshold:
+            return None, best
     row, col = score[i].tolist(), score[:, j].tolist()
     return np.array([u0 + j + _subpixel(row, j), v0 + i + _subpixel(col, i)]), best
 

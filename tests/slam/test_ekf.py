@@ -208,7 +208,10 @@ def test_short_flight_beats_dead_reckoning_with_a_plausible_nees():
     assert sum(s == "ok" for s in tracking) >= 0.95 * len(tracking)
     assert errors[-1] < 0.1 and errors[-1] < dead_errors[-1] / 20, summary
     assert np.sqrt(np.mean(np.square(errors))) < 0.05, summary
-    assert 1.0 < np.mean(nees) < 20.0, summary  # 6 dof: 6 is perfect; 20 is σ off by < 2×
+    # 6 dof: 6 is consistent; 0.5 and 20 are σ off by 3.5× and 1.8×. The filter is conservative
+    # on purpose (EkfConfig.pixel_sigma_px also covers match errors that persist from frame to
+    # frame); gcs eval's 20 runs measure how much.
+    assert 0.5 < np.mean(nees) < 20.0, summary
 
 
 def test_a_frame_far_ahead_of_the_imu_does_not_move_the_filter_clock():
@@ -228,3 +231,48 @@ def test_a_frame_far_ahead_of_the_imu_does_not_move_the_filter_clock():
     assert ekf.state.t_s == pytest.approx(0.4)
     after = ekf.feed_frame(Frame(0.4, image, 1))
     assert after.status != "bad_frame" and after.imu_dropped == 0
+
+
+def track_with_a_moving_square(max_mean_residual_px: float, speed_px: float = 0.15,
+                               seconds: float = 2.5) -> tuple[set[int], set[int], Ekf]:
+    """A static camera over a static texture, with a textured square sliding right across it.
+
+    Returns the ids of the features first seen on the square, those alive at the end, the filter.
+    """
+    import cv2
+
+    config = Config()
+    config = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, max_mean_residual_px=max_mean_residual_px))
+    ekf = Ekf(config)
+    background, square = textured_image(1), textured_image(2)[60:220, 60:220]
+    on_square: set[int] = set()
+    known: set[int] = set()
+    for k in range(1, int(round(seconds / IMU_DT)) + 1):
+        t = k * IMU_DT
+        ekf.feed_imu(ImuSample(t, AT_REST.copy(), np.zeros(3)))
+        if k % 7:
+            continue
+        x0 = 200.0 + speed_px * (k // 7)
+        M = np.float32([[1, 0, x0], [0, 1, 100]])
+        image = background.copy()
+        inside = cv2.warpAffine(np.full(square.shape[:2], 255, np.uint8), M, (640, 360)) == 255
+        image[inside] = cv2.warpAffine(square, M, (640, 360), flags=cv2.INTER_LINEAR)[inside]
+        snapshot = ekf.feed_frame(Frame(t, image, k))
+        assert_finite(snapshot)
+        for f in ekf.state.features:
+            if f.id not in known and f.view is not None:
+                known.add(f.id)
+                if x0 + 8 < f.view.uv[0] < x0 + 152 and 108 < f.view.uv[1] < 252:
+                    on_square.add(f.id)
+    return on_square, {f.id for f in ekf.state.features}, ekf
+
+
+def test_a_feature_that_disagrees_with_the_map_is_deleted():
+    """Features on a moving object match well (NCC) but keep a residual the static map cannot
+    explain: their running mean residual deletes them; without that rule they stay and pull."""
+    on_square, alive, ekf = track_with_a_moving_square(Config().ekf.max_mean_residual_px)
+    assert len(on_square) >= 2
+    assert not on_square & alive
+    assert len(alive) >= 15 and np.linalg.norm(ekf.state.p_W) < 0.01
+    on_square, alive, _ = track_with_a_moving_square(float("inf"))
+    assert on_square & alive  # the rule is what deleted them

@@ -8,7 +8,7 @@ from gcs.config import ImuConfig
 from gcs.slam.features import inverse_depth_to_xyz
 from gcs.slam.propagate import propagate
 from gcs.slam.state import (
-    IMU_DIM, INVERSE_DEPTH, XYZ, Feature, State, augment, ekf_update, remove_features, reparametrize,
+    IMU_DIM, INVERSE_DEPTH, XYZ, Feature, State, augment, ekf_update, remove_features, remove_prior, reparametrize,
 )
 
 
@@ -123,3 +123,40 @@ def test_propagation_keeps_a_unit_quaternion_and_a_symmetric_growing_covariance(
     np.testing.assert_array_equal(state.P, state.P.T)
     assert np.trace(state.P[:IMU_DIM, :IMU_DIM]) > trace0
     assert np.all(np.linalg.eigvalsh(state.P) > -1e-12)
+
+
+def test_remove_prior_leaves_what_the_measurements_alone_say():
+    """A feature with an independent prior on ρ, measured linearly: taking the prior out gives the
+    measurement-only estimate and variance for ρ (the linear-Gaussian case is exact)."""
+    rng = np.random.default_rng(4)
+    state = State(0.0, np.eye(IMU_DIM) * 1e-4)
+    rho0, var0 = 1.0, 0.25
+    J = np.zeros((6, IMU_DIM))
+    cov = np.diag([1e-4, 1e-4, 1e-4, 1e-3, 1e-3, var0])
+    feature = Feature(1, INVERSE_DEPTH, np.array([0.0, 0.0, 0.0, 0.1, 0.0, rho0]), np.zeros((15, 15), np.uint8), 0.5)
+    augment(state, feature, J, cov)
+    i = feature.offset + 5
+    H = np.zeros((1, state.dim))
+    H[0, i] = 1.0
+    rho_true, var_z = 0.2, 0.1
+    z = rho_true + rng.normal(0.0, np.sqrt(var_z), 4)
+    for zk in z:
+        assert ekf_update(state, lambda s: (np.array([s.features[0].value[5]]), H), np.array([zk]), np.array([var_z]))
+    biased = state.features[0].value[5]
+    assert biased > z.mean() + 0.03  # the prior (9 % of the information) pulls ρ towards 1
+    cross_before = state.P[:feature.offset, feature.offset:].copy()
+    assert remove_prior(state, state.features[0], 5, rho0, var0)
+    np.testing.assert_allclose(state.features[0].value[5], z.mean(), atol=1e-9)
+    np.testing.assert_allclose(state.P[i, i], var_z / len(z), rtol=1e-9)
+    np.testing.assert_array_equal(state.P[:feature.offset, feature.offset:], cross_before)  # the body is not touched
+    assert np.all(np.linalg.eigvalsh(state.P) > -1e-12)
+
+
+def test_remove_prior_refuses_when_the_measurements_know_less_than_the_prior():
+    state = State(0.0, np.eye(IMU_DIM))
+    feature = Feature(1, INVERSE_DEPTH, np.array([0.0, 0.0, 0.0, 0.1, 0.0, 1.0]), np.zeros((15, 15), np.uint8), 0.5)
+    augment(state, feature, np.zeros((6, IMU_DIM)), np.eye(6) * 0.25)
+    before = state.P.copy()
+    assert not remove_prior(state, state.features[0], 5, 1.0, 0.25)
+    np.testing.assert_array_equal(state.P, before)
+    assert state.features[0].value[5] == 1.0

@@ -29,9 +29,8 @@ from gcs.slam.state import IMU_DIM, P_SLICE, THETA_SLICE
 
 PATCH_HALF_PX = 7  # 15 × 15 templates (paper §4.6)...
 REFERENCE_HALF_PX = 15  # ...warped from a 31 × 31 reference patch (room for a 2× smaller view)
-WARP_STEP_PX = 4.0  # the warp's local affine map from this offset either way of the centre
+WARP_STEP_PX = 4.0  # the warp's local affine map from pixels this far right of and below the centre
 MAX_WARP_SCALE = 3.0  # a view more than this much larger or smaller than the reference: no match
-RHO_FLOOR_PER_M = 0.01  # the warp puts inverse-depth points nearer infinity at 100 m
 
 
 def ray_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:

@@ -4,8 +4,11 @@ A lock-step flight is recorded once (corridor, seed from the config: take-off fa
 a short hover, the clockwise turn and down the corridor, as ``gcs eval`` flies it), keeping every
 decoded frame and the IMU samples before it. It is then replayed into a fresh
 :class:`gcs.slam.ekf.Ekf` per feature count N, with the EKF's own options set to keep N features
-(``EkfConfig.max_features`` = N, ``min_matched_features`` = N so that it re-seeds until it has
-them, and a seeding grid of at least 2N cells so that there is room for them). Only the last
+(``EkfConfig.max_features`` = N, ``min_matched_features`` the same fraction of N as in the
+configuration given, so that it re-seeds as often as it does in operation, and a seeding grid of
+at least 2N cells so that there is room for them; ``features_in_view_median`` says how many it
+had). Forcing ``min_matched_features`` = N instead would seed in most frames (a ~5 ms corner
+search over the image) where operation seeds in ~3 % of them (``gcs eval``). Only the last
 ``--frames`` frames are timed, once the map has filled. A frame's time is its ``feed_imu`` calls
 plus ``feed_frame``. The vision steps (:class:`~gcs.vision.flow.FlowBalancer` and
 :class:`~gcs.vision.laser.RangeFinder`) are timed on the same frames. Single-threaded OpenCV, as
@@ -81,8 +84,9 @@ def ekf_config_for(config: Config, features: int) -> Config:
     cells = 2 * features
     cols = max(config.ekf.grid_cols, math.ceil(math.sqrt(cells * config.camera.width_px / config.camera.height_px)))
     rows = max(config.ekf.grid_rows, math.ceil(cells / cols))
-    ekf = dataclasses.replace(config.ekf, max_features=features, min_matched_features=features,
-                              grid_cols=cols, grid_rows=rows)
+    ratio = config.ekf.min_matched_features / max(config.ekf.max_features, 1)
+    ekf = dataclasses.replace(config.ekf, max_features=features,
+                              min_matched_features=max(1, round(ratio * features)), grid_cols=cols, grid_rows=rows)
     return dataclasses.replace(config, ekf=ekf)
 
 

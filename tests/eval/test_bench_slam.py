@@ -15,7 +15,9 @@ def test_feature_cap_and_seeding_grid_come_from_the_ekf_config():
     config = Config()
     for n in (10, 25, 50, 100):
         ekf = ekf_config_for(config, n).ekf
-        assert ekf.max_features == n and ekf.min_matched_features == n
+        assert ekf.max_features == n
+        # re-seeds at the configured fraction of the cap (20 of 30 by default), as in operation
+        assert ekf.min_matched_features == round(n * config.ekf.min_matched_features / config.ekf.max_features)
         assert ekf.grid_cols * ekf.grid_rows >= 2 * n  # room to seed n features
         assert ekf.grid_cols >= config.ekf.grid_cols and ekf.grid_rows >= config.ekf.grid_rows
         assert ekf.ncc_threshold == config.ekf.ncc_threshold  # nothing else changes

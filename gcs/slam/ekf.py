@@ -47,7 +47,7 @@ from gcs.slam.state import (
     Feature, PatchView, State, augment, ekf_update, remove_features, remove_prior, reparametrize,
 )
 from gcs.slam.update import (
-    in_image, innovation_covariances, measurement_fn, one_point_ransac, predict, search_patch,
+    camera_rotation, in_image, innovation_covariances, measurement_fn, one_point_ransac, predict, search_patch,
 )
 
 log = logging.getLogger(__name__)
@@ -258,7 +258,7 @@ class Ekf:
         if not ekf_update(state, measurement_fn(indices, cam), px.reshape(-1), R, e.target_iterations):
             remove_features(state, {state.features[i].id for i in indices})
             return False
-        view_p, view_R = state.p_W.copy(), quat_to_rotation(state.q_WB) @ feat.R_BC
+        view_p, view_R = state.p_W.copy(), camera_rotation(state)
         for i, uv in zip(indices, px, strict=True):
             state.features[i].view = PatchView(view_p, view_R, uv.copy())
         self._target_acquired = True
@@ -271,14 +271,17 @@ class Ekf:
         The attitude is what the IMU knows best, so compare the board's direction in the image
         (first corner → last corner) with the direction the predicted projections have.
         """
-        state = self._state
-        R_CW = (quat_to_rotation(state.q_WB) @ feat.R_BC).T
-        ends = (self._target_W[[0, -1]] - state.p_W) @ R_CW.T
+        ends = self._target_in_camera()[[0, -1]]
         if np.all(ends[:, 2] > 0):
             predicted = ends[1, :2] / ends[1, 2] - ends[0, :2] / ends[0, 2]
             if predicted @ (px[-1] - px[0]) < 0:
                 return px[::-1].copy()
         return px
+
+    def _target_in_camera(self) -> np.ndarray:
+        """(N, 3) the known target's corners in the camera frame of the current pose."""
+        state = self._state
+        return (self._target_W - state.p_W) @ camera_rotation(state)  # rows: R_CW (x − p)
 
     # -------------------------------------------------------------------------------------------
     # Tracking
@@ -299,9 +302,7 @@ class Ekf:
             low = set()
             for f in state.features:
                 f.confidence = feat.update_confidence(f.confidence, f.id in accepted, e)
-                disagrees = (f.matches * e.residual_weight >= 1.0
-                             and float(np.hypot(*f.residual_px)) > e.max_mean_residual_px)
-                if f.confidence < e.confidence_delete or disagrees:
+                if f.confidence < e.confidence_delete or self._disagrees(f):
                     low.add(f.id)
             remove_features(state, low)
             n_deleted += len(low)
@@ -325,8 +326,8 @@ class Ekf:
         prediction = predict(state, state.features, cam)
         PHt = state.P @ prediction.H.T
         S = innovation_covariances(prediction.H, PHt, pixel_var)
-        warps = feat.warp_templates(self._points_W(state), [f.view for f in state.features], state.p_W,
-                                    quat_to_rotation(state.q_WB) @ feat.R_BC, cam)
+        warps = feat.warp_templates(feat.feature_points_W(state.features, RHO_MIN_PER_M),
+                                    [f.view for f in state.features], state.p_W, camera_rotation(state), cam)
         matches: list[int] = []
         z: list[np.ndarray] = []
         for i, f in enumerate(state.features):
@@ -369,6 +370,12 @@ class Ekf:
             f.residual_px = (1.0 - w) * f.residual_px + w * residual
             f.matches += 1
         return {state.features[i].id for i in indices}
+
+    def _disagrees(self, f: Feature) -> bool:
+        """The feature's mean residual exceeds ``max_mean_residual_px``, once it has averaged over
+        enough updates (1 / ``residual_weight``) to be a mean."""
+        e = self._ekf
+        return f.matches * e.residual_weight >= 1.0 and float(np.hypot(*f.residual_px)) > e.max_mean_residual_px
 
     def _update(self, indices: np.ndarray, z: np.ndarray, linearization: tuple[np.ndarray, np.ndarray]) -> bool:
         """The EKF update with the matches ``z`` (K, 2) of the features at ``indices``, whose
@@ -415,7 +422,8 @@ class Ekf:
         idp = [f for f in state.features if f.kind == INVERSE_DEPTH]
         if not idp:
             return
-        sigma_rho = np.sqrt(np.clip(state.P[[f.offset + 5 for f in idp], [f.offset + 5 for f in idp]], 0.0, None))
+        rho_index = [f.offset + 5 for f in idp]
+        sigma_rho = np.sqrt(np.clip(state.P[rho_index, rho_index], 0.0, None))
         index = feat.linearity_index(np.array([f.value for f in idp]), sigma_rho, state.p_W)
         for f in (f for f, linear in zip(idp, index < self._ekf.linearity_threshold, strict=True) if linear):
             xyz, J = feat.inverse_depth_to_xyz(f.value)
@@ -432,8 +440,7 @@ class Ekf:
         if self._target_W is not None:
             # The board's outline is a depth edge: corners there have no one depth. The known
             # corners say where it is, whether or not they are in the map (back at the board).
-            R_CW = (quat_to_rotation(state.q_WB) @ feat.R_BC).T
-            p_C = (self._target_W - state.p_W) @ R_CW.T
+            p_C = self._target_in_camera()
             if np.all(p_C[:, 2] > 0):
                 uv = project(p_C, cam)
                 spacing = np.median(np.linalg.norm(np.diff(uv, axis=0), axis=1))
@@ -443,7 +450,7 @@ class Ekf:
         corners = feat.detect_new_corners(grey, mask, count, e)
         R_WB = quat_to_rotation(state.q_WB)
         pixel_cov = np.eye(2) * e.pixel_sigma_px**2
-        view_p, view_R = state.p_W.copy(), R_WB @ feat.R_BC
+        view_p, view_R = state.p_W.copy(), camera_rotation(state)
         added = 0
         for uv in corners:
             patch = feat.extract_patch(grey, uv)
@@ -466,23 +473,10 @@ class Ekf:
     # Output
 
     @staticmethod
-    def _points_W(state: State) -> np.ndarray:
-        """(N, 3) the features' points in W (inverse-depth ones nearer infinity at 1/RHO_MIN_PER_M)."""
-        points = np.zeros((len(state.features), 3))
-        idp = [i for i, f in enumerate(state.features) if f.kind == INVERSE_DEPTH]
-        for i, f in enumerate(state.features):
-            if f.kind == XYZ:
-                points[i] = f.value
-        if idp:
-            y = np.array([state.features[i].value for i in idp])
-            points[idp] = y[:, 0:3] + feat.ray_direction(y[:, 3], y[:, 4]) / np.maximum(y[:, 5], RHO_MIN_PER_M)[:, None]
-        return points
-
-    @staticmethod
     def _feature_points(state: State) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) positions in W and (N,) σ [m] (largest axis of the position covariance)."""
         n = len(state.features)
-        points = Ekf._points_W(state)
+        points = feat.feature_points_W(state.features, RHO_MIN_PER_M)
         cov = np.zeros((n, 3, 3))
         idp = [i for i, f in enumerate(state.features) if f.kind == INVERSE_DEPTH]
         for i, f in enumerate(state.features):

@@ -25,7 +25,7 @@ import numpy as np
 
 from gcs.config import CameraConfig, EkfConfig
 from gcs.geometry import R_BC, project, skew, undistort_normalized
-from gcs.slam.state import IMU_DIM, P_SLICE, THETA_SLICE
+from gcs.slam.state import IMU_DIM, INVERSE_DEPTH, P_SLICE, THETA_SLICE
 
 PATCH_HALF_PX = 7  # 15 × 15 templates (paper §4.6)...
 REFERENCE_HALF_PX = 15  # ...warped from a 31 × 31 reference patch (room for a 2× smaller view)
@@ -121,6 +121,20 @@ def inverse_depth_to_xyz(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     J[:, 4] = dm_dphi[0] / rho
     J[:, 5] = -m / (rho * rho)
     return y[0:3] + m / rho, J
+
+
+def feature_points_W(features: list, rho_min_per_m: float) -> np.ndarray:
+    """(N, 3) the features' points in W: XYZ as they are, inverse depth by eq. 12 with ρ at least
+    ``rho_min_per_m`` (points nearer infinity are put at ``1/rho_min_per_m``)."""
+    points = np.zeros((len(features), 3))
+    idp = [i for i, f in enumerate(features) if f.kind == INVERSE_DEPTH]
+    xyz = [i for i, f in enumerate(features) if f.kind != INVERSE_DEPTH]
+    if xyz:
+        points[xyz] = np.array([features[i].value for i in xyz])
+    if idp:
+        y = np.array([features[i].value for i in idp])
+        points[idp] = y[:, 0:3] + ray_direction(y[:, 3], y[:, 4]) / np.maximum(y[:, 5], rho_min_per_m)[:, None]
+    return points
 
 
 def linearity_index(y: np.ndarray, sigma_rho: np.ndarray, p_camera_W: np.ndarray) -> np.ndarray:

@@ -46,13 +46,19 @@ class Prediction:
     in_front: np.ndarray
 
 
+def camera_rotation(state: State) -> np.ndarray:
+    """``R_WC = R_WB R_BC``: the camera-to-world rotation of the state's pose (the camera centre is
+    the body origin, ``state.p_W``)."""
+    return quat_to_rotation(state.q_WB) @ R_BC
+
+
 def predict(state: State, features: list[Feature], camera: CameraConfig, jacobian: bool = True) -> Prediction:
     """Project ``features`` (a subset of ``state.features``) with the state's pose (module docstring).
 
     ``jacobian=False`` leaves ``H`` empty (0 × dim): only the pixels are wanted.
     """
     n = len(features)
-    R_WC = quat_to_rotation(state.q_WB) @ R_BC
+    R_WC = camera_rotation(state)
     h_W = np.empty((n, 3))
     rho = np.ones(n)
     idp = np.array([f.kind == INVERSE_DEPTH for f in features], dtype=bool)

@@ -44,7 +44,7 @@ from gcs.slam import features as feat
 from gcs.slam.propagate import propagate
 from gcs.slam.state import (
     BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, V_SLICE, XYZ,
-    Feature, PatchView, State, augment, ekf_update, remove_features, remove_prior, reparametrize,
+    Feature, State, augment, ekf_update, remove_features, remove_prior, reparametrize,
 )
 from gcs.slam.update import (
     camera_rotation, in_image, innovation_covariances, measurement_fn, one_point_ransac, predict, search_patch,
@@ -260,7 +260,7 @@ class Ekf:
             return False
         view_p, view_R = state.p_W.copy(), camera_rotation(state)
         for i, uv in zip(indices, px, strict=True):
-            state.features[i].view = PatchView(view_p, view_R, uv.copy())
+            state.features[i].view = feat.patch_view(view_p, view_R, uv, cam)
         self._target_acquired = True
         log.info("known target acquired at t=%.2f s: p_W=%s", state.t_s, np.round(state.p_W, 3))
         return True
@@ -328,10 +328,10 @@ class Ekf:
         S = innovation_covariances(prediction.H, PHt, pixel_var)
         warps = feat.warp_templates(feat.feature_points_W(state.features, RHO_MIN_PER_M),
                                     [f.view for f in state.features], state.p_W, camera_rotation(state), cam)
+        templates = feat.warped_templates([f.patch for f in state.features], warps)
         matches: list[int] = []
         z: list[np.ndarray] = []
-        for i, f in enumerate(state.features):
-            template = feat.warped_template(f.patch, warps[i])
+        for i, template in enumerate(templates):
             if template is None:
                 continue
             uv, _ = search_patch(grey, template, prediction.uv[i], S[i], e)
@@ -460,7 +460,7 @@ class Ekf:
             cov = J_uv @ pixel_cov @ J_uv.T
             cov[5, 5] += e.rho_sigma_per_m**2
             feature = Feature(self._new_id(), INVERSE_DEPTH, y, patch, e.confidence_init,
-                              view=PatchView(view_p, view_R, uv.copy()))
+                              view=feat.patch_view(view_p, view_R, uv, cam))
             augment(state, feature, J_imu, cov)
             added += 1
         return added
@@ -477,25 +477,27 @@ class Ekf:
         """(N, 3) positions in W and (N,) σ [m] (largest axis of the position covariance)."""
         n = len(state.features)
         points = feat.feature_points_W(state.features, RHO_MIN_PER_M)
+        if n == 0:
+            return points, np.zeros(0)
         cov = np.zeros((n, 3, 3))
-        idp = [i for i, f in enumerate(state.features) if f.kind == INVERSE_DEPTH]
-        for i, f in enumerate(state.features):
-            if f.kind == XYZ:
-                cov[i] = state.P[f.slice, f.slice]
-        if idp:
-            y = np.array([state.features[i].value for i in idp])
-            blocks = np.array([state.P[state.features[i].slice, state.features[i].slice] for i in idp])
+        offsets = np.array([f.offset for f in state.features])
+        idp = np.array([f.kind == INVERSE_DEPTH for f in state.features], dtype=bool)
+        if (~idp).any():
+            index = offsets[~idp, None] + np.arange(3)
+            cov[~idp] = state.P[index[:, :, None], index[:, None, :]]
+        if idp.any():
+            y = np.array([f.value for f, i in zip(state.features, idp, strict=True) if i])
+            index = offsets[idp, None] + np.arange(6)
+            blocks = state.P[index[:, :, None], index[:, None, :]]
             rho = np.maximum(y[:, 5], RHO_MIN_PER_M)
             m = feat.ray_direction(y[:, 3], y[:, 4])
             dm_dtheta, dm_dphi = feat.ray_direction_jacobian(y[:, 3], y[:, 4])
-            J = np.zeros((len(idp), 3, 6))
+            J = np.zeros((len(y), 3, 6))
             J[:, :, 0:3] = np.eye(3)
             J[:, :, 3] = dm_dtheta / rho[:, None]
             J[:, :, 4] = dm_dphi / rho[:, None]
             J[:, :, 5] = -m / (rho * rho)[:, None]
             cov[idp] = J @ blocks @ J.transpose(0, 2, 1)
-        if n == 0:
-            return points, np.zeros(0)
         cov = np.nan_to_num(0.5 * (cov + cov.transpose(0, 2, 1)), nan=SIGMA_CAP_M**2, posinf=SIGMA_CAP_M**2)
         eig = np.linalg.eigvalsh(cov)[:, -1]
         return points, np.minimum(np.sqrt(np.clip(eig, 0.0, None)), SIGMA_CAP_M)

@@ -1,8 +1,9 @@
 """Map features: Shi–Tomasi corners and 15×15 patches, inverse depth (paper eq. 11–13), confidence.
 
 Each feature keeps a 31 × 31 reference patch and the camera it was cut from; every frame its
-15 × 15 template is that patch warped to the predicted view (:func:`warp_templates`), as
-MonoSLAM does, so that it still correlates after the view has grown, shrunk or rolled.
+15 × 15 template is that patch warped to the predicted view (:func:`warp_templates`,
+:func:`warped_templates`), as MonoSLAM does, so that it still correlates after the view has grown,
+shrunk or rolled.
 
 Inverse depth (Civera, Davison & Montiel 2008): ``y = [x y z θ φ ρ]``, the point
 ``p = [x y z] + m(θ, φ) / ρ`` (eq. 12) with the anchor ``[x y z]`` the camera centre in W where the
@@ -18,19 +19,19 @@ parametrisation's singularity (φ = ±90°) is straight up or down, where the fr
 
 from __future__ import annotations
 
-import math
-
 import cv2
 import numpy as np
 
 from gcs.config import CameraConfig, EkfConfig
 from gcs.geometry import R_BC, project, skew, undistort_normalized
-from gcs.slam.state import IMU_DIM, INVERSE_DEPTH, P_SLICE, THETA_SLICE
+from gcs.slam.state import IMU_DIM, INVERSE_DEPTH, P_SLICE, THETA_SLICE, PatchView
 
 PATCH_HALF_PX = 7  # 15 × 15 templates (paper §4.6)...
 REFERENCE_HALF_PX = 15  # ...warped from a 31 × 31 reference patch (room for a 2× smaller view)
 WARP_STEP_PX = 4.0  # the warp's local affine map from pixels this far right of and below the centre
 MAX_WARP_SCALE = 3.0  # a view more than this much larger or smaller than the reference: no match
+REFINE_HALF_PX = 6  # a seed corner found at half resolution is refined within this of its place (the coarse
+# maximum of blurred texture can sit a few pixels off the fine one)
 
 
 def ray_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
@@ -183,6 +184,16 @@ def central_template(patch: np.ndarray) -> np.ndarray:
     return patch[c - PATCH_HALF_PX : c + PATCH_HALF_PX + 1, c - PATCH_HALF_PX : c + PATCH_HALF_PX + 1]
 
 
+def patch_view(p_W: np.ndarray, R_WC: np.ndarray, uv: np.ndarray, camera: CameraConfig) -> PatchView:
+    """The :class:`~gcs.slam.state.PatchView` of a patch cut at pixel ``uv`` by the camera at
+    ``(p_W, R_WC)``, with the rays :func:`warp_templates` needs."""
+    uv = np.array(uv, dtype=float)
+    offsets = np.array([[0.0, 0.0], [WARP_STEP_PX, 0.0], [0.0, WARP_STEP_PX]])
+    xy = undistort_normalized(uv[None, :] + offsets, camera)
+    rays_W = np.column_stack([xy, np.ones(3)]) @ R_WC.T
+    return PatchView(np.array(p_W, dtype=float), np.array(R_WC, dtype=float), uv, rays_W)
+
+
 def warp_templates(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndarray,
                    camera: CameraConfig) -> np.ndarray:
     """Each feature's local affine map from its reference view to the current view (MonoSLAM's
@@ -212,13 +223,7 @@ def _warp_maps(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndar
                camera: CameraConfig) -> np.ndarray:
     n = len(views)
     ref_p = np.array([v.p_W for v in views])
-    ref_R = np.array([v.R_WC for v in views])
-    ref_uv = np.array([v.uv for v in views])
-    offsets = np.array([[0.0, 0.0], [WARP_STEP_PX, 0.0], [0.0, WARP_STEP_PX]])
-    uv3 = (ref_uv[:, None, :] + offsets[None]).reshape(-1, 2)
-    xy = undistort_normalized(uv3, camera).reshape(n, 3, 2)
-    rays_C = np.concatenate([xy, np.ones((n, 3, 1))], axis=2)
-    rays_W = np.einsum("nij,nkj->nki", ref_R, rays_C)  # (n, 3 points, 3)
+    rays_W = np.array([v.rays_W for v in views])  # (n, 3 points, 3)
     to_point = points_W - ref_p
     dist = np.linalg.norm(to_point, axis=1)
     normal = to_point / np.maximum(dist, 1e-9)[:, None]
@@ -238,19 +243,37 @@ def _warp_maps(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndar
     return A
 
 
-def warped_template(patch: np.ndarray, A: np.ndarray) -> np.ndarray | None:
-    """The 15 × 15 template of the current view: the reference patch resampled through ``A``
-    (:func:`warp_templates`), or None when ``A`` is NaN."""
-    a, b, c, d = (float(x) for x in A.ravel())
+def warped_templates(patches: list[np.ndarray], maps: np.ndarray) -> list[np.ndarray | None]:
+    """The 15 × 15 templates of the current view: each reference patch resampled through its map
+    ``A`` (:func:`warp_templates`, (N, 2, 2)); None where ``A`` is NaN.
+
+    The template pixel at offset ``d`` from the centre is the patch's at ``A⁻¹ d``: the inverse
+    maps are formed for all patches at once, the resampling is ``cv2.warpAffine`` per patch.
+    """
+    maps = np.asarray(maps, dtype=float).reshape(-1, 2, 2)
+    a, b, c, d = maps[:, 0, 0], maps[:, 0, 1], maps[:, 1, 0], maps[:, 1, 1]
     det = a * d - b * c
-    if not (math.isfinite(det) and det != 0.0):
-        return None
-    c_ref = patch.shape[0] // 2
+    usable = np.isfinite(det) & (det != 0.0)
+    det = np.where(usable, det, 1.0)
+    M = np.empty((len(maps), 2, 3))
+    M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1] = d / det, -b / det, -c / det, a / det  # A⁻¹
     size = 2 * PATCH_HALF_PX + 1
-    M = np.array([[d, -b, 0.0], [-c, a, 0.0]]) / det  # [A⁻¹ | offset]
-    M[:, 2] = c_ref - M[:, :2].sum(axis=1) * PATCH_HALF_PX
-    return cv2.warpAffine(patch, M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_REPLICATE)
+    templates: list[np.ndarray | None] = []
+    for patch, M_i, ok in zip(patches, M, usable, strict=True):
+        if not ok:
+            templates.append(None)
+            continue
+        M_i[:, 2] = patch.shape[0] // 2 - M_i[:, :2].sum(axis=1) * PATCH_HALF_PX
+        templates.append(cv2.warpAffine(patch, M_i, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                        borderMode=cv2.BORDER_REPLICATE))
+    return templates
+
+
+def _cell_edges(length: int, cells: int) -> np.ndarray:
+    """Pixel edges of ``cells`` equal grid cells along a side of ``length`` pixels (the last one
+    may be shorter)."""
+    size = -(-length // cells)
+    return np.minimum(np.arange(cells + 1) * size, length)
 
 
 def empty_cells_mask(shape: tuple[int, int], occupied_uv: np.ndarray, config: EkfConfig) -> np.ndarray:
@@ -262,8 +285,10 @@ def empty_cells_mask(shape: tuple[int, int], occupied_uv: np.ndarray, config: Ek
         c = np.clip((occupied_uv[:, 0] * cols / w).astype(int), 0, cols - 1)
         r = np.clip((occupied_uv[:, 1] * rows / h).astype(int), 0, rows - 1)
         free[r, c] = False
-    cell = np.repeat(np.repeat(free, -(-h // rows), axis=0), -(-w // cols), axis=1)[:h, :w]
-    mask = np.where(cell, 255, 0).astype(np.uint8)
+    mask = np.zeros((h, w), dtype=np.uint8)
+    row_edges, col_edges = _cell_edges(h, rows), _cell_edges(w, cols)
+    for r, c in zip(*np.nonzero(free), strict=True):
+        mask[row_edges[r] : row_edges[r + 1], col_edges[c] : col_edges[c + 1]] = 255
     border = PATCH_HALF_PX + config.seed_border_px
     mask[:border, :] = mask[-border:, :] = 0
     mask[:, :border] = mask[:, -border:] = 0
@@ -274,25 +299,59 @@ def detect_new_corners(grey: np.ndarray, mask: np.ndarray, count: int, config: E
     """Up to ``count`` Shi–Tomasi corners inside ``mask`` (uint8, H×W; :func:`empty_cells_mask`),
     at most one per grid cell, strongest first.
 
+    Corners are scored as ``cv2.goodFeaturesToTrack`` scores them (the minimum eigenvalue of the
+    gradients' structure tensor, ``cv2.cornerMinEigenVal``), coarse to fine: each open cell's
+    best is found on the image at half resolution (a quarter of the work; the 15 × 15 patches
+    are tracked at a larger scale than a pixel anyway), and only the corners kept are refined at
+    full resolution, within ``REFINE_HALF_PX`` of where the coarse level put them. As in
+    ``goodFeaturesToTrack``, a corner must score at least ``corner_quality`` times the best one in
+    the mask, and corners closer than ``corner_min_distance_px`` to a stronger one are dropped.
+
     Returns:
         (K, 2) float pixel positions, K ≤ count.
     """
-    if count <= 0:
+    if count <= 0 or not mask.any():
         return np.zeros((0, 2))
-    if not mask.any():
-        return np.zeros((0, 2))
-    corners = cv2.goodFeaturesToTrack(
-        grey, maxCorners=4 * config.grid_rows * config.grid_cols, qualityLevel=config.corner_quality,
-        minDistance=config.corner_min_distance_px, mask=mask, blockSize=config.corner_block_size_px,
-    )
-    if corners is None:
-        return np.zeros((0, 2))
-    corners = corners.reshape(-1, 2).astype(float)  # sorted strongest first
     h, w = grey.shape
-    cells = (np.clip((corners[:, 1] * config.grid_rows / h).astype(int), 0, config.grid_rows - 1) * config.grid_cols
-             + np.clip((corners[:, 0] * config.grid_cols / w).astype(int), 0, config.grid_cols - 1))
-    _, first = np.unique(cells, return_index=True)
-    return corners[np.sort(first)][:count]
+    block = config.corner_block_size_px
+    coarse = cv2.cornerMinEigenVal(cv2.pyrDown(grey), block, ksize=3)
+    coarse_mask = np.ascontiguousarray(mask[::2, ::2][: coarse.shape[0], : coarse.shape[1]])
+    row_edges, col_edges = _cell_edges(h, config.grid_rows), _cell_edges(w, config.grid_cols)
+    candidates: list[tuple[float, int, int, int]] = []  # (coarse score, u, v, cell)
+    for r in range(config.grid_rows):
+        for c in range(config.grid_cols):
+            y0, y1 = (row_edges[r] + 1) // 2, (row_edges[r + 1] + 1) // 2
+            x0, x1 = (col_edges[c] + 1) // 2, (col_edges[c + 1] + 1) // 2
+            cell_mask = coarse_mask[y0:y1, x0:x1]
+            if y1 <= y0 or x1 <= x0 or not cell_mask.any():
+                continue
+            _, best, _, (j, i) = cv2.minMaxLoc(coarse[y0:y1, x0:x1], cell_mask)
+            if best > 0.0:
+                candidates.append((best, 2 * (x0 + j), 2 * (y0 + i), r * config.grid_cols + c))
+    if not candidates:
+        return np.zeros((0, 2))
+    candidates.sort(reverse=True)
+    floor = config.corner_quality * candidates[0][0]
+    min_d2 = float(config.corner_min_distance_px) ** 2
+    pad = REFINE_HALF_PX + block // 2 + 2  # the eigenvalue's support round a pixel (3×3 Sobel)
+    kept: list[tuple[float, float]] = []
+    for score, u, v, cell in candidates:
+        if score < floor or len(kept) == count:
+            break
+        r, c = divmod(cell, config.grid_cols)
+        # the refinement window, inside the cell and the mask
+        x0, x1 = max(u - REFINE_HALF_PX, col_edges[c]), min(u + REFINE_HALF_PX + 1, col_edges[c + 1])
+        y0, y1 = max(v - REFINE_HALF_PX, row_edges[r]), min(v + REFINE_HALF_PX + 1, row_edges[r + 1])
+        window_mask = mask[y0:y1, x0:x1]
+        if not window_mask.any():
+            continue
+        ya, yb, xa, xb = max(y0 - pad, 0), min(y1 + pad, h), max(x0 - pad, 0), min(x1 + pad, w)
+        fine = cv2.cornerMinEigenVal(grey[ya:yb, xa:xb], block, ksize=3)[y0 - ya : y1 - ya, x0 - xa : x1 - xa]
+        _, _, _, (j, i) = cv2.minMaxLoc(fine, window_mask)
+        uf, vf = float(x0 + j), float(y0 + i)
+        if all((uf - ku) ** 2 + (vf - kv) ** 2 >= min_d2 for ku, kv in kept):
+            kept.append((uf, vf))
+    return np.array(kept, dtype=float).reshape(-1, 2)
 
 
 def patch_is_textured(patch: np.ndarray, config: EkfConfig) -> bool:

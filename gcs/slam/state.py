@@ -48,17 +48,20 @@ FEATURE_DIM = {INVERSE_DEPTH: 6, XYZ: 3}
 
 @dataclass(frozen=True)
 class PatchView:
-    """The camera a feature's patch was cut from.
+    """The camera a feature's patch was cut from (made by :func:`gcs.slam.features.patch_view`).
 
     Attributes:
         p_W: (3,) camera centre in W [m].
         R_WC: (3, 3) camera-to-world rotation.
         uv: (2,) the patch centre's pixel in that image.
+        rays_W: (3, 3) rows: the rays in W (z_C = 1) through the patch centre and the two pixels
+            the warp is taken from (fixed for the feature's life, so computed once).
     """
 
     p_W: np.ndarray
     R_WC: np.ndarray
     uv: np.ndarray
+    rays_W: np.ndarray
 
 
 @dataclass

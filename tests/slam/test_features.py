@@ -5,10 +5,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from gcs.config import CameraConfig
+from gcs.config import CameraConfig, EkfConfig
 from gcs.geometry import R_BC, project
 from gcs.slam import features as feat
-from gcs.slam.state import PatchView
 
 CAMERA = CameraConfig()
 
@@ -37,7 +36,7 @@ def point_seen_at(uv: np.ndarray, depth_m: float, p_W: np.ndarray, R_WC: np.ndar
 
 def test_the_reference_view_maps_by_the_identity():
     uv = np.array([200.0, 150.0])
-    view = PatchView(np.zeros(3), R_BC.copy(), uv)
+    view = feat.patch_view(np.zeros(3), R_BC, uv, CAMERA)
     point = point_seen_at(uv, 3.0, view.p_W, view.R_WC)
     A = feat.warp_templates(point[None], [view], view.p_W, view.R_WC, CAMERA)[0]
     np.testing.assert_allclose(A, np.eye(2), atol=1e-6)
@@ -45,7 +44,7 @@ def test_the_reference_view_maps_by_the_identity():
 
 def test_halfway_to_the_point_the_patch_is_twice_as_large():
     uv = np.array([CAMERA.cx_px, CAMERA.cy_px])
-    view = PatchView(np.zeros(3), R_BC.copy(), uv)
+    view = feat.patch_view(np.zeros(3), R_BC, uv, CAMERA)
     point = point_seen_at(uv, 4.0, view.p_W, view.R_WC)
     A = feat.warp_templates(point[None], [view], 0.5 * point, view.R_WC, CAMERA)[0]
     np.testing.assert_allclose(A, 2.0 * np.eye(2), rtol=0.02, atol=0.02)
@@ -53,7 +52,7 @@ def test_halfway_to_the_point_the_patch_is_twice_as_large():
 
 def test_a_camera_rolled_about_its_axis_sees_the_patch_rotated():
     uv = np.array([CAMERA.cx_px, CAMERA.cy_px])
-    view = PatchView(np.zeros(3), R_BC.copy(), uv)
+    view = feat.patch_view(np.zeros(3), R_BC, uv, CAMERA)
     point = point_seen_at(uv, 2.0, view.p_W, view.R_WC)
     angle = np.radians(30.0)
     A = feat.warp_templates(point[None], [view], view.p_W, view.R_WC @ rotation_about_optical_axis(angle), CAMERA)[0]
@@ -63,7 +62,7 @@ def test_a_camera_rolled_about_its_axis_sees_the_patch_rotated():
 
 def test_views_beyond_the_scale_limit_or_behind_the_plane_give_no_map_and_none_is_the_identity():
     uv = np.array([CAMERA.cx_px, CAMERA.cy_px])
-    view = PatchView(np.zeros(3), R_BC.copy(), uv)
+    view = feat.patch_view(np.zeros(3), R_BC, uv, CAMERA)
     point = point_seen_at(uv, 4.0, view.p_W, view.R_WC)
     maps = feat.warp_templates(
         np.array([point, point, point]), [view, view, None],
@@ -73,7 +72,7 @@ def test_views_beyond_the_scale_limit_or_behind_the_plane_give_no_map_and_none_i
     np.testing.assert_array_equal(maps[2], np.eye(2))
     behind = feat.warp_templates(point[None], [view], 2.0 * point, view.R_WC, CAMERA)[0]
     assert np.all(np.isnan(behind))
-    assert feat.warped_template(np.zeros((31, 31), np.uint8), behind) is None
+    assert feat.warped_templates([np.zeros((31, 31), np.uint8)], behind[None]) == [None]
 
 
 def test_extract_patch_is_centred_on_a_sub_pixel_corner():
@@ -97,17 +96,17 @@ def test_the_warped_template_matches_a_zoomed_view_the_unwarped_one_does_not():
     seen = feat.extract_patch(zoom, np.array(centre))
     target = feat.central_template(seen)
     M = cv2.getRotationMatrix2D((0.0, 0.0), 20.0, 1.8)[:, :2]  # the same map, on offsets
-    warped = feat.warped_template(reference, M)
+    warped = feat.warped_templates([reference], M[None])[0]
     assert warped.shape == target.shape
     assert ncc(warped, target) > 0.95
     assert ncc(feat.central_template(reference), target) < 0.5
-    np.testing.assert_array_equal(feat.warped_template(target.copy(), np.eye(2)), target)
+    np.testing.assert_array_equal(feat.warped_templates([target.copy()], np.eye(2)[None])[0], target)
 
 
 def test_warp_maps_agree_with_projecting_a_plane_patch():
     """A: the derivative of the current pixel w.r.t. the reference pixel, on the fronto-parallel plane."""
     uv = np.array([180.0, 120.0])
-    view = PatchView(np.array([0.1, -0.2, 1.0]), R_BC.copy(), uv)
+    view = feat.patch_view(np.array([0.1, -0.2, 1.0]), R_BC, uv, CAMERA)
     depth = 2.5
     point = point_seen_at(uv, depth, view.p_W, view.R_WC)
     p_now = view.p_W + np.array([0.6, 0.3, -0.1])
@@ -129,3 +128,52 @@ def test_warp_maps_agree_with_projecting_a_plane_patch():
     numeric = np.column_stack([(now_pixel(np.array([step, 0])) - now_pixel(np.array([-step, 0]))) / (2 * step),
                                (now_pixel(np.array([0, step])) - now_pixel(np.array([0, -step]))) / (2 * step)])
     np.testing.assert_allclose(A, numeric, rtol=0.02, atol=0.01)
+
+
+# -------------------------------------------------------------------------------------------------
+# Seeding: one Shi–Tomasi corner per empty grid cell
+
+EKF = EkfConfig()
+
+
+def test_seed_corners_one_per_empty_cell_are_full_resolution_corner_maxima_goodfeaturestotrack_finds():
+    image = textured(seed=5, cell_px=6)
+    mask = feat.empty_cells_mask(image.shape, np.array([[100.0, 100.0], [300.0, 200.0], [500.0, 300.0]]), EKF)
+    corners = feat.detect_new_corners(image, mask, 100, EKF)
+    assert len(corners) >= 30  # 37 empty cells of 40, a corner in nearly every one
+    cells = (corners[:, 1] // 72).astype(int) * EKF.grid_cols + (corners[:, 0] // 80).astype(int)
+    assert len(np.unique(cells)) == len(corners)
+    u, v = corners[:, 0].astype(int), corners[:, 1].astype(int)
+    assert np.all(mask[v, u] == 255)
+    pairwise = np.linalg.norm(corners[:, None] - corners[None], axis=2) + np.eye(len(corners)) * 1e9
+    assert pairwise.min() >= EKF.corner_min_distance_px
+    # Refined at full resolution: local maxima of the corner score there (bar the few that the
+    # refinement window's edge cut off)...
+    eig = cv2.cornerMinEigenVal(image, EKF.corner_block_size_px, ksize=3)
+    local_max = [eig[b, a] >= eig[b - 1 : b + 2, a - 1 : a + 2].max() for a, b in zip(u, v, strict=True)]
+    assert np.mean(local_max) >= 0.9, np.mean(local_max)
+    # ...and they are corners goodFeaturesToTrack finds too (where its own spacing rule keeps them).
+    reference = cv2.goodFeaturesToTrack(image, 1000, EKF.corner_quality, EKF.corner_min_distance_px, mask=mask,
+                                        blockSize=EKF.corner_block_size_px).reshape(-1, 2)
+    near = np.linalg.norm(corners[:, None] - reference[None], axis=2).min(axis=1) <= 1.0
+    assert near.mean() >= 0.8, near.mean()
+
+
+def test_seed_corners_stay_in_the_mask_respect_the_count_and_find_none_on_a_flat_image():
+    image = textured(seed=6)
+    mask = np.zeros(image.shape, np.uint8)
+    mask[100:140, 200:260] = 255  # part of two cells
+    corners = feat.detect_new_corners(image, mask, 10, EKF)
+    assert 1 <= len(corners) <= 2
+    assert np.all((corners >= [200, 100]) & (corners < [260, 140]))
+    assert len(feat.detect_new_corners(image, feat.empty_cells_mask(image.shape, np.zeros((0, 2)), EKF), 3, EKF)) == 3
+    assert len(feat.detect_new_corners(image, np.zeros_like(mask), 10, EKF)) == 0
+    assert len(feat.detect_new_corners(np.full_like(image, 128), mask, 10, EKF)) == 0
+
+
+def test_empty_cells_mask_opens_only_unoccupied_cells_inside_the_border():
+    mask = feat.empty_cells_mask((360, 640), np.array([[40.0, 40.0], [639.0, 359.0]]), EKF)
+    border = feat.PATCH_HALF_PX + EKF.seed_border_px
+    assert not mask[:72, :80].any() and not mask[288:, 560:].any()  # the two occupied cells
+    assert mask[100, 100] == 255 and mask[200, 400] == 255
+    assert not mask[:border].any() and not mask[:, -border:].any()

@@ -218,7 +218,7 @@ class EkfConfig:
     init_velocity_sigma_mps: float = 0.02
     init_tilt_sigma_rad: float = 0.02  # roll and pitch at start
     init_yaw_sigma_rad: float = 0.005  # W's heading is the start heading
-    imu_noise_scale: float = 1.5  # × ImuConfig densities: covers what the model leaves out
+    imu_noise_scale: float = 1.0  # × ImuConfig densities (> 1: an IMU noisier in flight than its ImuConfig says)
     max_imu_gap_s: float = 0.5  # longer gaps are integrated only up to this (held last sample)
     gap_noise_scale: float = 10.0  # process noise std × this across an IMU gap
     max_accel_mps2: float = 160.0  # samples beyond these (16 g, 2000 °/s) are dropped as corrupt

@@ -4,13 +4,15 @@ A lock-step flight is recorded once (corridor, seed from the config: take-off fa
 a short hover, the clockwise turn and down the corridor, as ``gcs eval`` flies it), keeping every
 decoded frame and the IMU samples before it. It is then replayed into a fresh
 :class:`gcs.slam.ekf.Ekf` per feature count N, with the EKF's own options set to keep N features
-(``EkfConfig.max_features`` = N, ``min_matched_features`` the same fraction of N as in the
-configuration given, so that it re-seeds as often as it does in operation, and a seeding grid of
-at least 2N cells so that there is room for them; ``features_in_view_median`` says how many it
-had). Forcing ``min_matched_features`` = N instead would seed in most frames (a ~5 ms corner
-search over the image) where operation seeds in ~3 % of them (``gcs eval``). Only the last
-``--frames`` frames are timed, once the map has filled. A frame's time is its ``feed_imu`` calls
-plus ``feed_frame``. The vision steps (:class:`~gcs.vision.flow.FlowBalancer` and
+in view: ``EkfConfig.max_features`` (the cap) = N, ``min_matched_features`` the same fraction of
+the cap as in the configuration given, so that it re-seeds as often as it does in operation, and a
+seeding grid of at least 2 × cap cells so that there is room for them. Features leave the view
+between re-seedings, so a cap of N keeps fewer than N in view (~80 %); when the median in view
+falls short, the replay is run once more with the cap raised by that ratio
+(``features_in_view_median`` and ``max_features`` say what it had and which cap). Forcing
+``min_matched_features`` = N instead would seed in most frames, where operation seeds in ~3 % of
+them (``gcs eval``). Only the last ``--frames`` frames are timed, once the map has filled. A
+frame's time is its ``feed_imu`` calls plus ``feed_frame``. The vision steps (:class:`~gcs.vision.flow.FlowBalancer` and
 :class:`~gcs.vision.laser.RangeFinder`) are timed on the same frames. Single-threaded OpenCV, as
 the other benches. Goal: ≤ 10 ms per frame at 30 features.
 
@@ -139,7 +141,7 @@ def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LE
     Returns:
         ``ms_per_frame`` (feature count → median wall ms), ``cpu_ms_per_frame`` (the same in
         CPU ms), ``features_in_view_median`` (feature count → median of what the EKF actually
-        had in view), ``vision_ms_median``, ``vision_cpu_ms_median``, and ``frames``, ``runs``,
+        had in view), ``max_features`` (feature count → the cap that gave it), ``vision_ms_median``, ``vision_cpu_ms_median``, and ``frames``, ``runs``,
         ``goal_ms``, ``goal_features``.
     """
     threads = cv2.getNumThreads()
@@ -147,19 +149,29 @@ def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LE
     try:
         recorded, world = record_flight(config, frames, lead_in_s)
         timed = min(frames, len(recorded))
-        ms_per_frame, cpu_per_frame, in_view = {}, {}, {}
+        ms_per_frame, cpu_per_frame, in_view, caps = {}, {}, {}, {}
         vision_wall: list[float] = []
         vision_cpu: list[float] = []
-        for features in sorted({*counts, config.ekf.max_features}):
+
+        def replay(cap: int) -> tuple[list[float], list[float], float]:
             wall_all, cpu_all, view_all = [], [], []
             for _ in range(runs):
-                wall, cpu, view = time_ekf(ekf_config_for(config, features), recorded, world.target_corners_W, timed)
+                wall, cpu, view = time_ekf(ekf_config_for(config, cap), recorded, world.target_corners_W, timed)
                 wall_all += wall
                 cpu_all += cpu
                 view_all += view
-            ms_per_frame[str(features)] = round(statistics.median(wall_all), 3)
-            cpu_per_frame[str(features)] = round(statistics.median(cpu_all), 3)
-            in_view[str(features)] = float(statistics.median(view_all))
+            return wall_all, cpu_all, float(statistics.median(view_all))
+
+        for features in sorted({*counts, GOAL_FEATURES}):
+            cap = features
+            wall, cpu, view = replay(cap)
+            if 0 < view < features:  # features leave the view between re-seedings: raise the cap once
+                cap = math.ceil(cap * features / view)
+                wall, cpu, view = replay(cap)
+            ms_per_frame[str(features)] = round(statistics.median(wall), 3)
+            cpu_per_frame[str(features)] = round(statistics.median(cpu), 3)
+            in_view[str(features)] = view
+            caps[str(features)] = cap
         for _ in range(runs):
             wall, cpu = time_vision(config, recorded, timed)
             vision_wall += wall
@@ -170,6 +182,7 @@ def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LE
         "ms_per_frame": ms_per_frame,
         "cpu_ms_per_frame": cpu_per_frame,
         "features_in_view_median": in_view,
+        "max_features": caps,
         "vision_ms_median": round(statistics.median(vision_wall), 3),
         "vision_cpu_ms_median": round(statistics.median(vision_cpu), 3),
         "frames": timed,
@@ -189,7 +202,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"EKF per frame (median over {results['frames']} frames × {results['runs']} runs; "
               f"vision steps {results['vision_ms_median']:.2f} ms, CPU {results['vision_cpu_ms_median']:.2f} ms):")
         for count, ms in results["ms_per_frame"].items():
-            print(f"  {count:>4} features (in view {results['features_in_view_median'][count]:.0f}): {ms:.2f} ms, "
-                  f"CPU {results['cpu_ms_per_frame'][count]:.2f} ms")
+            print(f"  {count:>4} features in view (median {results['features_in_view_median'][count]:.0f}, "
+                  f"cap {results['max_features'][count]}): {ms:.2f} ms, CPU {results['cpu_ms_per_frame'][count]:.2f} ms")
         print(f"goal ≤ {GOAL_MS:.0f} ms at {GOAL_FEATURES} features")
     return 0

@@ -32,11 +32,13 @@ def test_cli_has_bench_slam():
 def test_bench_slam_reports_medians_per_feature_count():
     # a short lead-in: the target is acquired during the climb; three timed frames
     figures = bench_slam(Config(), frames=3, runs=1, lead_in_s=1.0, counts=(10, 25))
-    default = str(Config().ekf.max_features)
-    assert set(figures["ms_per_frame"]) == set(figures["cpu_ms_per_frame"]) == {"10", "25", default}
+    goal = str(figures["goal_features"])
+    assert set(figures["ms_per_frame"]) == set(figures["cpu_ms_per_frame"]) == set(figures["max_features"]) == {"10", "25", goal}
     for count, ms in figures["ms_per_frame"].items():
         assert ms > 0 and math.isfinite(ms), count
         assert figures["cpu_ms_per_frame"][count] > 0, count
-        assert 0 < figures["features_in_view_median"][count] <= int(count) + 35  # + the target's corners
+        in_view, cap = figures["features_in_view_median"][count], figures["max_features"][count]
+        assert 0 < in_view <= cap + 35  # + the target's corners
+        assert cap == int(count) if in_view >= int(count) else cap > int(count)  # raised when short
     assert figures["vision_ms_median"] > 0 and figures["vision_cpu_ms_median"] > 0
     assert figures["frames"] == 3 and figures["runs"] == 1

@@ -1,20 +1,21 @@
 """``gcs bench slam``: the EKF's time per frame against the number of features in view.
 
-A lock-step flight is recorded once (corridor, seed from the config: take-off facing the target,
-a short hover, the clockwise turn and down the corridor, as ``gcs eval`` flies it), keeping every
+A lock-step flight is recorded once (corridor, seed from the config: take-off facing the target, a
+short hover, the clockwise turn and down the corridor, as ``gcs eval`` flies it), keeping every
 decoded frame and the IMU samples before it. It is then replayed into a fresh
-:class:`gcs.slam.ekf.Ekf` per feature count N, with the EKF's own options set to keep N features
-in view: ``EkfConfig.max_features`` (the cap) = N, ``min_matched_features`` the same fraction of
-the cap as in the configuration given, so that it re-seeds as often as it does in operation, and a
+:class:`gcs.slam.ekf.Ekf` per feature count N, with the EKF's own options set to keep N features in
+view: ``EkfConfig.max_features`` (the cap) = N, ``min_matched_features`` the same fraction of the
+cap as in the configuration given, so that it re-seeds as often as it does in operation, and a
 seeding grid of at least 2 × cap cells so that there is room for them. Features leave the view
-between re-seedings, so a cap of N keeps fewer than N in view (~80 %); when the median in view
-falls short, the replay is run once more with the cap raised by that ratio
-(``features_in_view_median`` and ``max_features`` say what it had and which cap). Forcing
-``min_matched_features`` = N instead would seed in most frames, where operation seeds in ~3 % of
-them (``gcs eval``). Only the last ``--frames`` frames are timed, once the map has filled. A
-frame's time is its ``feed_imu`` calls plus ``feed_frame``. The vision steps (:class:`~gcs.vision.flow.FlowBalancer` and
-:class:`~gcs.vision.laser.RangeFinder`) are timed on the same frames. Single-threaded OpenCV, as
-the other benches. Goal: ≤ 10 ms per frame at 30 features.
+between re-seedings, so a cap of N keeps fewer than N in view (~80 %); when the median in view is
+off, the cap is searched (secant steps, at most ``CAP_TRIES`` replays) and the replay nearest N in
+view is reported (``features_in_view_median`` and ``max_features`` say what it had and which cap).
+Forcing ``min_matched_features`` = N instead would seed in most frames, where operation seeds in
+~3 % of them (``gcs eval``). Only the last ``--frames`` frames are timed, once the map has filled. A
+frame's time is its ``feed_imu`` calls plus ``feed_frame``. The vision steps
+(:class:`~gcs.vision.flow.FlowBalancer` and :class:`~gcs.vision.laser.RangeFinder`) are timed on
+the same frames. Single-threaded OpenCV, as the other benches. Goal: ≤ 10 ms per frame at 30
+features.
 
 Every figure is given twice: wall-clock (``perf_counter``, what the issue asks for) and the
 process's CPU time (``process_time``, ``cpu_*`` keys), which stays meaningful on a machine whose
@@ -47,6 +48,7 @@ LEAD_IN_S = 4.5  # take-off, hover and the start of the turn before the timed fr
 HOVER_S = 0.5
 GOAL_MS = 10.0
 GOAL_FEATURES = 30
+CAP_TRIES = 3  # replays per feature count, to find the cap that keeps that many in view
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,11 +165,26 @@ def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LE
             return wall_all, cpu_all, float(statistics.median(view_all))
 
         for features in sorted({*counts, GOAL_FEATURES}):
+            tried = {features: replay(features)}
             cap = features
-            wall, cpu, view = replay(cap)
-            if 0 < view < features:  # features leave the view between re-seedings: raise the cap once
-                cap = math.ceil(cap * features / view)
-                wall, cpu, view = replay(cap)
+            for _ in range(CAP_TRIES - 1):  # secant steps on (cap, median in view) towards `features`
+                view = tried[cap][2]
+                if abs(view - features) <= max(1.0, 0.05 * features) or view <= 0:
+                    break
+                below = [c for c in tried if tried[c][2] < features]
+                above = [c for c in tried if tried[c][2] > features]
+                if below and above:
+                    lo, hi = max(below), min(above)
+                    v_lo, v_hi = tried[lo][2], tried[hi][2]
+                    step = lo + (features - v_lo) * (hi - lo) / (v_hi - v_lo)
+                    cap = min(max(round(step), lo + 1), hi - 1) if hi - lo > 1 else cap
+                else:
+                    cap = max(1, round(cap * features / view))
+                if cap in tried:
+                    break
+                tried[cap] = replay(cap)
+            cap = min(tried, key=lambda c: (abs(tried[c][2] - features), c))
+            wall, cpu, view = tried[cap]
             ms_per_frame[str(features)] = round(statistics.median(wall), 3)
             cpu_per_frame[str(features)] = round(statistics.median(cpu), 3)
             in_view[str(features)] = view

@@ -17,7 +17,9 @@ def test_bench_serve_json_has_the_figures(capsys):
     assert result["rest_ms_median"] > 0
     assert result["viewer_fps_median"] > 0
     assert result["viewers"] == VIEWERS and result["viewers_seen"] == VIEWERS
-    assert result["frames_in"] >= result["frames_processed"] > 0
+    # a window's counter deltas: a frame that arrived before it opened (one pending, one in the
+    # worker: latest frame wins) can be processed inside it
+    assert 0 < result["frames_processed"] <= result["frames_in"] + 2
     assert 0 <= result["frames_dropped"] <= result["frames_in"]
     assert result["polls"] >= 10  # 10 Hz over 3 s, give or take a slow machine
     assert (result["runs"], result["window_s"], result["camera_fps"]) == (1, 3.0, 30.0)

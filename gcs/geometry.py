@@ -16,8 +16,8 @@ R_BC = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 def quat_multiply(q: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Hamilton product ``q ⊗ r`` of two wxyz quaternions."""
-    w0, x0, y0, z0 = q
-    w1, x1, y1, z1 = r
+    w0, x0, y0, z0 = np.asarray(q, dtype=float).tolist()  # Python floats: the same IEEE arithmetic, faster
+    w1, x1, y1, z1 = np.asarray(r, dtype=float).tolist()
     return np.array(
         [
             w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
@@ -42,7 +42,7 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:
     """3×3 rotation matrix of a unit wxyz quaternion."""
-    w, x, y, z = q
+    w, x, y, z = np.asarray(q, dtype=float).tolist()
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -117,7 +117,8 @@ def quat_to_euler_zyx(q: np.ndarray) -> np.ndarray:
 
 def skew(v: np.ndarray) -> np.ndarray:
     """3×3 matrix ``[v]×`` with ``[v]× u = v × u``."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    x, y, z = np.asarray(v, dtype=float).tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def camera_matrix(camera: CameraConfig) -> np.ndarray:

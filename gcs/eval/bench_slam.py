@@ -130,6 +130,39 @@ def time_vision(config: Config, recorded: list[RecordedFrame], timed: int) -> tu
     return wall_ms, cpu_ms
 
 
+def search_cap(features: int, replay) -> tuple[int, tuple]:
+    """The cap that keeps ``features`` in view: secant steps on (cap, median in view), at most
+    ``CAP_TRIES`` replays, starting at a cap of ``features``.
+
+    Args:
+        replay: ``cap → (..., median in view)``, one timed replay at that cap.
+
+    Returns:
+        ``(cap, replay(cap))`` of the replay whose median in view came nearest ``features``.
+    """
+    tried = {features: replay(features)}
+    cap = features
+    for _ in range(CAP_TRIES - 1):
+        view = tried[cap][-1]
+        if view <= 0 or abs(view - features) <= max(1.0, 0.05 * features):
+            break
+        below = [c for c in tried if tried[c][-1] < features]
+        above = [c for c in tried if tried[c][-1] > features]
+        if below and above:  # bracketed: interpolate between the nearest caps either side
+            lo, hi = max(below), min(above)
+            if hi - lo <= 1:
+                break
+            step = lo + (features - tried[lo][-1]) * (hi - lo) / (tried[hi][-1] - tried[lo][-1])
+            cap = min(max(round(step), lo + 1), hi - 1)
+        else:  # scale by the shortfall (or excess)
+            cap = max(1, round(cap * features / view))
+        if cap in tried:
+            break
+        tried[cap] = replay(cap)
+    best = min(tried, key=lambda c: (abs(tried[c][-1] - features), c))
+    return best, tried[best]
+
+
 def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LEAD_IN_S,
                counts: tuple[int, ...] = FEATURE_COUNTS) -> dict:
     """Record, then replay ``runs`` times per feature count; per-frame medians [ms].
@@ -143,8 +176,9 @@ def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LE
     Returns:
         ``ms_per_frame`` (feature count → median wall ms), ``cpu_ms_per_frame`` (the same in
         CPU ms), ``features_in_view_median`` (feature count → median of what the EKF actually
-        had in view), ``max_features`` (feature count → the cap that gave it), ``vision_ms_median``, ``vision_cpu_ms_median``, and ``frames``, ``runs``,
-        ``goal_ms``, ``goal_features``.
+        had in view), ``max_features`` (feature count → the cap that gave it),
+        ``vision_ms_median``, ``vision_cpu_ms_median``, and ``frames``, ``runs``, ``goal_ms``,
+        ``goal_features``.
     """
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
@@ -165,26 +199,7 @@ def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LE
             return wall_all, cpu_all, float(statistics.median(view_all))
 
         for features in sorted({*counts, GOAL_FEATURES}):
-            tried = {features: replay(features)}
-            cap = features
-            for _ in range(CAP_TRIES - 1):  # secant steps on (cap, median in view) towards `features`
-                view = tried[cap][2]
-                if abs(view - features) <= max(1.0, 0.05 * features) or view <= 0:
-                    break
-                below = [c for c in tried if tried[c][2] < features]
-                above = [c for c in tried if tried[c][2] > features]
-                if below and above:
-                    lo, hi = max(below), min(above)
-                    v_lo, v_hi = tried[lo][2], tried[hi][2]
-                    step = lo + (features - v_lo) * (hi - lo) / (v_hi - v_lo)
-                    cap = min(max(round(step), lo + 1), hi - 1) if hi - lo > 1 else cap
-                else:
-                    cap = max(1, round(cap * features / view))
-                if cap in tried:
-                    break
-                tried[cap] = replay(cap)
-            cap = min(tried, key=lambda c: (abs(tried[c][2] - features), c))
-            wall, cpu, view = tried[cap]
+            cap, (wall, cpu, view) = search_cap(features, replay)
             ms_per_frame[str(features)] = round(statistics.median(wall), 3)
             cpu_per_frame[str(features)] = round(statistics.median(cpu), 3)
             in_view[str(features)] = view

@@ -8,7 +8,7 @@ import pytest
 
 from gcs.cli import build_parser
 from gcs.config import Config
-from gcs.eval.bench_slam import bench_slam, ekf_config_for
+from gcs.eval.bench_slam import CAP_TRIES, bench_slam, ekf_config_for, search_cap
 
 
 def test_feature_cap_and_seeding_grid_come_from_the_ekf_config():
@@ -41,3 +41,22 @@ def test_bench_slam_reports_medians_per_feature_count():
         assert cap >= 1 and 0 < in_view <= cap + 35  # + the target's corners (in view in this short flight)
     assert figures["vision_ms_median"] > 0 and figures["vision_cpu_ms_median"] > 0
     assert figures["frames"] == 3 and figures["runs"] == 1
+
+
+def test_search_cap_finds_the_cap_that_keeps_n_in_view_within_its_replays():
+    calls = []
+
+    def replay(cap):  # in view ≈ 80 % of the cap, as in operation
+        calls.append(cap)
+        return "timings", float(int(0.8 * cap))
+
+    cap, (_, view) = search_cap(30, replay)
+    assert abs(view - 30) <= 1.5 and len(calls) <= CAP_TRIES and calls[0] == 30
+    calls.clear()
+    cap, (_, view) = search_cap(10, lambda c: (calls.append(c), float(c + 4)))  # too many in view: lowered
+    assert cap < 10 and view < 14 and len(calls) <= CAP_TRIES
+    calls.clear()
+    cap, (_, view) = search_cap(25, lambda c: (calls.append(c), 0.0))  # nothing in view: no search
+    assert (cap, view, calls) == (25, 0.0, [25])
+    cap, _ = search_cap(20, lambda c: ("t", 20.0))  # already there
+    assert cap == 20

@@ -489,14 +489,7 @@ class Ekf:
             y = np.array([f.value for f, i in zip(state.features, idp, strict=True) if i])
             index = offsets[idp, None] + np.arange(6)
             blocks = state.P[index[:, :, None], index[:, None, :]]
-            rho = np.maximum(y[:, 5], RHO_MIN_PER_M)
-            m = feat.ray_direction(y[:, 3], y[:, 4])
-            dm_dtheta, dm_dphi = feat.ray_direction_jacobian(y[:, 3], y[:, 4])
-            J = np.zeros((len(y), 3, 6))
-            J[:, :, 0:3] = np.eye(3)
-            J[:, :, 3] = dm_dtheta / rho[:, None]
-            J[:, :, 4] = dm_dphi / rho[:, None]
-            J[:, :, 5] = -m / (rho * rho)[:, None]
+            J = feat.inverse_depth_jacobians(y, np.maximum(y[:, 5], RHO_MIN_PER_M))
             cov[idp] = J @ blocks @ J.transpose(0, 2, 1)
         cov = np.nan_to_num(0.5 * (cov + cov.transpose(0, 2, 1)), nan=SIGMA_CAP_M**2, posinf=SIGMA_CAP_M**2)
         eig = np.linalg.eigvalsh(cov)[:, -1]

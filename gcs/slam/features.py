@@ -113,15 +113,22 @@ def inverse_depth_from_pixel(
 
 def inverse_depth_to_xyz(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The Euclidean point of an inverse-depth feature (eq. 12) and its Jacobian (3, 6)."""
-    theta, phi, rho = y[3:4], y[4:5], float(y[5])
-    m = ray_direction(theta, phi)[0]
-    dm_dtheta, dm_dphi = ray_direction_jacobian(theta, phi)
-    J = np.zeros((3, 6))
-    J[:, 0:3] = np.eye(3)
-    J[:, 3] = dm_dtheta[0] / rho
-    J[:, 4] = dm_dphi[0] / rho
-    J[:, 5] = -m / (rho * rho)
-    return y[0:3] + m / rho, J
+    y = np.asarray(y, dtype=float)
+    J = inverse_depth_jacobians(y[None, :], y[5:6])[0]
+    return y[0:3] + ray_direction(y[3:4], y[4:5])[0] / float(y[5]), J
+
+
+def inverse_depth_jacobians(y: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """``∂p/∂[x y z θ φ ρ]`` (N, 3, 6) of eq. 12 for inverse-depth features ``y`` (N, 6), evaluated
+    at the inverse depths ``rho`` (N,) (the features' own, or clamped by the caller)."""
+    m = ray_direction(y[:, 3], y[:, 4])
+    dm_dtheta, dm_dphi = ray_direction_jacobian(y[:, 3], y[:, 4])
+    J = np.zeros((len(y), 3, 6))
+    J[:, :, 0:3] = np.eye(3)
+    J[:, :, 3] = dm_dtheta / rho[:, None]
+    J[:, :, 4] = dm_dphi / rho[:, None]
+    J[:, :, 5] = -m / (rho * rho)[:, None]
+    return J
 
 
 def feature_points_W(features: list, rho_min_per_m: float) -> np.ndarray:

@@ -26,7 +26,7 @@ Only the functions of this module write ``P`` (OpenVINS' StateHelper): :func:`pr
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
@@ -142,10 +142,7 @@ class State:
         other.t_s = self.t_s
         other.p_W, other.q_WB, other.v_W = self.p_W.copy(), self.q_WB.copy(), self.v_W.copy()
         other.b_a, other.b_g, other.omega_B = self.b_a.copy(), self.b_g.copy(), self.omega_B.copy()
-        other.features = [
-            Feature(f.id, f.kind, f.value.copy(), f.patch, f.confidence, f.is_target, f.offset, f.view, mature=f.mature)
-            for f in self.features
-        ]
+        other.features = [replace(f, value=f.value.copy(), residual_px=f.residual_px.copy()) for f in self.features]
         other.P = self.P
         return other
 

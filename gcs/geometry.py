@@ -6,6 +6,8 @@ frame A: ``v_A = R(q_AB) v_B``. Pure functions on numpy arrays.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from gcs.config import CameraConfig
@@ -35,9 +37,11 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternion with non-negative w (the same rotation, one representative)."""
-    q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q)
-    return -q if q[0] < 0 else q
+    w, x, y, z = np.asarray(q, dtype=float).tolist()
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0:
+        norm = -norm
+    return np.array([w / norm, x / norm, y / norm, z / norm])
 
 
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:
@@ -74,12 +78,12 @@ def rotation_to_quat(R: np.ndarray) -> np.ndarray:
 
 def quat_from_rotvec(theta: np.ndarray) -> np.ndarray:
     """Quaternion of the rotation vector ``theta`` (axis × angle [rad]); exact for small angles."""
-    theta = np.asarray(theta, dtype=float)
-    angle = float(np.linalg.norm(theta))
+    x, y, z = np.asarray(theta, dtype=float).tolist()
+    angle = math.sqrt(x * x + y * y + z * z)
     if angle < 1e-12:
-        return quat_normalize(np.array([1.0, *(0.5 * theta)]))
-    half = 0.5 * angle
-    return np.array([np.cos(half), *(np.sin(half) / angle * theta)])
+        return quat_normalize(np.array([1.0, 0.5 * x, 0.5 * y, 0.5 * z]))
+    s = math.sin(0.5 * angle) / angle
+    return np.array([math.cos(0.5 * angle), s * x, s * y, s * z])
 
 
 def quat_to_rotvec(q: np.ndarray) -> np.ndarray:

@@ -8,12 +8,13 @@ discretised noise densities of :class:`gcs.config.ImuConfig` (:func:`imu_process
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
 from gcs.config import ImuConfig
-from gcs.geometry import quat_to_rotation, skew
+from gcs.geometry import quat_to_rotation
 from gcs.inertial import strapdown_step
 from gcs.slam.state import BA_SLICE, BG_SLICE, IMU_DIM, P_SLICE, THETA_SLICE, V_SLICE, State, propagate_covariance
 
@@ -23,15 +24,19 @@ def left_jacobian_so3(phi: np.ndarray) -> np.ndarray:
 
     ``J_l = I + (1 − cos θ)/θ² [φ]× + (θ − sin θ)/θ³ [φ]×²``, θ = |φ| (series below 1e-6).
     """
-    theta = float(np.linalg.norm(phi))
-    Phi = skew(phi)
+    x, y, z = np.asarray(phi, dtype=float).tolist()
+    theta2 = x * x + y * y + z * z
+    theta = math.sqrt(theta2)
     if theta < 1e-6:
-        return np.eye(3) + 0.5 * Phi + Phi @ Phi / 6.0
-    return (
-        np.eye(3)
-        + (1.0 - math.cos(theta)) / theta**2 * Phi
-        + (theta - math.sin(theta)) / theta**3 * Phi @ Phi
-    )
+        a, b = 0.5, 1.0 / 6.0
+    else:
+        a, b = (1.0 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
+    c = 1.0 - b * theta2  # [φ]×² = φφᵀ − θ² I
+    return np.array([
+        [c + b * x * x, b * x * y - a * z, b * x * z + a * y],
+        [b * x * y + a * z, c + b * y * y, b * y * z - a * x],
+        [b * x * z - a * y, b * y * z + a * x, c + b * z * z],
+    ])
 
 
 def imu_transition(q_WB: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: float) -> np.ndarray:
@@ -52,15 +57,24 @@ def imu_transition(q_WB: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: f
         dt: step [s].
     """
     R = quat_to_rotation(q_WB)
-    da_dtheta = -skew(R @ f_B)
+    Ra = R.tolist()
+    ax, ay, az = (R @ f_B).tolist()
+    h = 0.5 * dt * dt
+    # Rows δp and δv, columns δθ, δv, δb_a: [½dt² ∂a/∂δθ, dt I, −½dt² R] and [dt ∂a/∂δθ, I, −dt R],
+    # with ∂a/∂δθ = −[a]× = [[0, az, −ay], [−az, 0, ax], [ay, −ax, 0]]. Python floats: 15 × 15 is
+    # small enough that numpy's per-call cost would dominate.
+    da = ((0.0, az, -ay), (-az, 0.0, ax), (ay, -ax, 0.0))
+    block = [
+        [k * d for d in da[i]] + [identity if j == i else 0.0 for j in range(3)] + [-k * r for r in Ra[i]]
+        for k, identity in ((h, dt), (dt, 1.0)) for i in range(3)
+    ]
     Phi = np.eye(IMU_DIM)
-    Phi[P_SLICE, V_SLICE] = np.eye(3) * dt
-    Phi[P_SLICE, THETA_SLICE] = 0.5 * da_dtheta * dt * dt
-    Phi[P_SLICE, BA_SLICE] = -0.5 * R * dt * dt
-    Phi[V_SLICE, THETA_SLICE] = da_dtheta * dt
-    Phi[V_SLICE, BA_SLICE] = -R * dt
-    Phi[THETA_SLICE, BG_SLICE] = -R @ left_jacobian_so3(omega_B * dt) * dt
+    Phi[_P_AND_V_ROWS, THETA_SLICE.start : BA_SLICE.stop] = block
+    Phi[THETA_SLICE, BG_SLICE] = -dt * (R @ left_jacobian_so3(omega_B * dt))
     return Phi
+
+
+_P_AND_V_ROWS = np.r_[P_SLICE, V_SLICE]
 
 
 def imu_process_noise(imu: ImuConfig, dt: float, scale: float = 1.0) -> np.ndarray:
@@ -74,17 +88,25 @@ def imu_process_noise(imu: ImuConfig, dt: float, scale: float = 1.0) -> np.ndarr
     Args:
         scale: multiplies every standard deviation (gaps, tuning).
     """
-    var_a = (scale * imu.accel_noise_density) ** 2 * dt
-    var_g = (scale * imu.gyro_noise_density) ** 2 * dt
-    Q = np.zeros((IMU_DIM, IMU_DIM))
+    A, B, C = _noise_terms(imu, scale)
+    return dt * (A + dt * (B + dt * C))
+
+
+@functools.lru_cache(maxsize=16)
+def _noise_terms(imu: ImuConfig, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(A, B, C)`` with ``Q(dt) = A dt + B dt² + C dt³`` (:func:`imu_process_noise`), read-only."""
+    var_a = (scale * imu.accel_noise_density) ** 2
     eye = np.eye(3)
-    Q[V_SLICE, V_SLICE] = var_a * eye
-    Q[P_SLICE, P_SLICE] = 0.25 * var_a * dt * dt * eye
-    Q[P_SLICE, V_SLICE] = Q[V_SLICE, P_SLICE] = 0.5 * var_a * dt * eye
-    Q[THETA_SLICE, THETA_SLICE] = var_g * eye
-    Q[BA_SLICE, BA_SLICE] = (scale * imu.accel_bias_walk) ** 2 * dt * eye
-    Q[BG_SLICE, BG_SLICE] = (scale * imu.gyro_bias_walk) ** 2 * dt * eye
-    return Q
+    A, B, C = (np.zeros((IMU_DIM, IMU_DIM)) for _ in range(3))
+    A[V_SLICE, V_SLICE] = var_a * eye
+    A[THETA_SLICE, THETA_SLICE] = (scale * imu.gyro_noise_density) ** 2 * eye
+    A[BA_SLICE, BA_SLICE] = (scale * imu.accel_bias_walk) ** 2 * eye
+    A[BG_SLICE, BG_SLICE] = (scale * imu.gyro_bias_walk) ** 2 * eye
+    B[P_SLICE, V_SLICE] = B[V_SLICE, P_SLICE] = 0.5 * var_a * eye
+    C[P_SLICE, P_SLICE] = 0.25 * var_a * eye
+    for term in (A, B, C):
+        term.setflags(write=False)
+    return A, B, C
 
 
 def propagate(state: State, accel_mps2: np.ndarray, gyro_rad_s: np.ndarray, dt: float, imu: ImuConfig,

@@ -47,7 +47,8 @@ from gcs.slam.state import (
     Feature, State, augment, ekf_update, remove_features, remove_prior, reparametrize,
 )
 from gcs.slam.update import (
-    camera_rotation, in_image, innovation_covariances, measurement_fn, one_point_ransac, predict, search_patch,
+    Prediction, camera_rotation, in_image, innovation_covariances, measurement_fn, one_point_ransac, predict,
+    search_patch,
 )
 
 log = logging.getLogger(__name__)
@@ -141,9 +142,9 @@ class Ekf:
         a = np.asarray(sample.accel_mps2, dtype=float)
         w = np.asarray(sample.gyro_rad_s, dtype=float)
         t = float(sample.t_s)
-        if (a.shape != (3,) or w.shape != (3,) or not math.isfinite(t) or not np.all(np.isfinite(a))
-                or not np.all(np.isfinite(w)) or np.abs(a).max() > e.max_accel_mps2
-                or np.abs(w).max() > e.max_gyro_rad_s):
+        if (a.shape != (3,) or w.shape != (3,) or not math.isfinite(t)
+                or not all(abs(x) <= e.max_accel_mps2 for x in a.tolist())  # False for NaN and ±inf too
+                or not all(abs(x) <= e.max_gyro_rad_s for x in w.tolist())):
             self._imu_dropped += 1
             return
         if self._state is None:
@@ -290,15 +291,16 @@ class Ekf:
         e, cam, state = self._ekf, self._config.camera, self._state
         n_deleted = 0
         if state.features:
-            prediction = predict(state, state.features, cam, jacobian=False)
+            prediction = predict(state, state.features, cam)
             visible = prediction.in_front & in_image(prediction.uv, cam, feat.PATCH_HALF_PX)
             gone = {f.id for f, v in zip(state.features, visible, strict=True) if not v}
-            remove_features(state, gone)
+            if gone:
+                prediction = prediction.subset(visible, remove_features(state, gone))
             n_deleted += len(gone)
         n_in_view = len(state.features)
         accepted: set[int] = set()
         if state.features:
-            accepted = self._measure(grey)
+            accepted = self._measure(grey, prediction)
             low = set()
             for f in state.features:
                 f.confidence = feat.update_confidence(f.confidence, f.id in accepted, e)
@@ -319,11 +321,11 @@ class Ekf:
         return self._snapshot(start, "ok" if vision_ok else "lost",
                               stats=(n_in_view, len(accepted), n_new, n_deleted), matched_ids=accepted)
 
-    def _measure(self, grey: np.ndarray) -> set[int]:
-        """Search, RANSAC and update; the ids of the features whose match updated the state."""
+    def _measure(self, grey: np.ndarray, prediction: Prediction) -> set[int]:
+        """Search, RANSAC and update with the features' ``prediction`` at the current state; the
+        ids of the features whose match updated the state."""
         e, cam, state = self._ekf, self._config.camera, self._state
         pixel_var = e.pixel_sigma_px**2
-        prediction = predict(state, state.features, cam)
         PHt = state.P @ prediction.H.T
         S = innovation_covariances(prediction.H, PHt, pixel_var)
         warps = feat.warp_templates(feat.feature_points_W(state.features, RHO_MIN_PER_M),
@@ -347,17 +349,20 @@ class Ekf:
         inlier = one_point_ransac(innovation, prediction.H[rows], PHt[:, rows], S[idx], e, self._rng)
         used: list[tuple[np.ndarray, np.ndarray]] = []  # (indices, pixels) of the updates made
         first = idx[inlier]
-        if len(first) and self._update(first, z_arr[inlier], (prediction.uv[first].reshape(-1), prediction.H[_rows(first)])):
+        r = _rows(first)
+        if len(first) and self._update(first, z_arr[inlier], (prediction.uv[first].reshape(-1), prediction.H[r], PHt[:, r])):
             used.append((first, z_arr[inlier]))
         rest = idx[~inlier] if used else idx
         z_rest = z_arr[~inlier] if used else z_arr
         if len(rest):
             again = predict(state, [state.features[i] for i in rest], cam)
-            S_rest = innovation_covariances(again.H, state.P @ again.H.T, pixel_var)
+            PHt_rest = state.P @ again.H.T
+            S_rest = innovation_covariances(again.H, PHt_rest, pixel_var)
             nu = z_rest - again.uv
             m2 = np.einsum("ia,iab,ib->i", nu, np.linalg.inv(S_rest), nu)
             ok = again.in_front & (m2 <= e.chi2_gate)
-            if ok.any() and self._update(rest[ok], z_rest[ok], (again.uv[ok].reshape(-1), again.H[_rows(np.flatnonzero(ok))])):
+            r = _rows(np.flatnonzero(ok))
+            if ok.any() and self._update(rest[ok], z_rest[ok], (again.uv[ok].reshape(-1), again.H[r], PHt_rest[:, r])):
                 used.append((rest[ok], z_rest[ok]))
         if not used:
             return set()
@@ -377,9 +382,11 @@ class Ekf:
         e = self._ekf
         return f.matches * e.residual_weight >= 1.0 and float(np.hypot(*f.residual_px)) > e.max_mean_residual_px
 
-    def _update(self, indices: np.ndarray, z: np.ndarray, linearization: tuple[np.ndarray, np.ndarray]) -> bool:
+    def _update(self, indices: np.ndarray, z: np.ndarray,
+                linearization: tuple[np.ndarray, np.ndarray, np.ndarray]) -> bool:
         """The EKF update with the matches ``z`` (K, 2) of the features at ``indices``, whose
-        prediction ``(h (2K,), H (2K, dim))`` at the current state is ``linearization``.
+        prediction ``(h (2K,), H (2K, dim))`` at the current state and ``P Hᵀ`` are
+        ``linearization``.
 
         A feature whose depth is still mostly its prior (:meth:`_is_mature`) corrects only itself:
         the prior's guess of depth would otherwise pass itself off as a measurement of the motion's

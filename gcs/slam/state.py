@@ -187,7 +187,7 @@ MeasureFn = Callable[[State], tuple[np.ndarray, np.ndarray]]
 
 def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarray, iterations: int = 1,
                gain_mask: np.ndarray | None = None,
-               linearization: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
+               linearization: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> bool:
     """(Iterated) EKF update with a Joseph-form covariance; ``iterations=1`` is the plain EKF.
 
     Each iterate ``x_i = x₀ ⊞ δx_i`` relinearises ``h``:
@@ -195,8 +195,8 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
     the prior and the measurements). The covariance uses the Joseph form
     ``(I − KH) P (I − KH)ᵀ + K R Kᵀ`` because it stays symmetric positive semi-definite under
     rounding and for any gain, where ``(I − KH) P`` does not. It is evaluated expanded,
-    ``P − K(HP) − (K(HP))ᵀ + K S Kᵀ`` with ``S = H P Hᵀ + R`` (the same matrix for any K), which
-    costs two n×m×n products, not O(n³).
+    ``P − K(HP) − (K(HP))ᵀ + K S Kᵀ`` with ``S = H P Hᵀ + R`` (the same matrix for any K), and
+    that is ``P + X + Xᵀ`` with ``X = K Wᵀ``, ``W = ½ K S − P Hᵀ``: one n×m×n product, not O(n³).
 
     Args:
         measure: ``state → (h (m,), H (m, dim))``, the predicted measurements and their Jacobian
@@ -207,8 +207,9 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         gain_mask: (dim, m) bool or ``None``: where False the gain is forced to 0, so that a
             measurement corrects only some states (a Schmidt "consider" update). The Joseph form
             keeps ``P`` exact for such a sub-optimal gain.
-        linearization: ``measure(state)`` when the caller already has it: the first iterate's
-            ``(h, H)`` at the current state, which is then not evaluated again.
+        linearization: ``(h, H, P Hᵀ)`` when the caller already has them: the first iterate's
+            ``measure(state)`` at the current state and ``P`` times its ``Hᵀ``, which are then not
+            evaluated again.
 
     Returns:
         False (and nothing changed) when the update is not finite or ``S`` is not positive
@@ -218,14 +219,16 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
     dx = np.zeros(state.dim)
     for iteration in range(max(1, iterations)):
         if iteration == 0 and linearization is not None:
-            h, H = linearization
+            h, H, PHt = linearization
         else:
             trial = state.copy_nominal()
             trial.inject(dx)
             h, H = measure(trial)
+            PHt = None
         if not (np.all(np.isfinite(h)) and np.all(np.isfinite(H)) and np.all(np.isfinite(z))):
             return False
-        PHt = P @ H.T
+        if PHt is None:
+            PHt = P @ H.T
         S = H @ PHt
         S[np.diag_indices_from(S)] += R_diag
         try:
@@ -238,8 +241,8 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         dx = K @ (z - h + H @ dx)
         if not np.all(np.isfinite(dx)):
             return False
-    KHP = K @ PHt.T
-    P_new = P - KHP - KHP.T + (K @ S) @ K.T
+    X = K @ (0.5 * (K @ S) - PHt).T
+    P_new = P + X + X.T
     if not np.all(np.isfinite(P_new)):
         return False
     state.inject(dx)
@@ -270,17 +273,22 @@ def augment(state: State, feature: Feature, J_imu: np.ndarray, cov_new: np.ndarr
     state.P = P_new
 
 
-def remove_features(state: State, ids: set[int]) -> None:
-    """Marginalise features out: drop their values and their rows and columns of ``P``."""
-    if not ids:
-        return
+def remove_features(state: State, ids: set[int]) -> np.ndarray:
+    """Marginalise features out: drop their values and their rows and columns of ``P``.
+
+    Returns:
+        (old dim,) bool: the error-state indices kept (True everywhere when ``ids`` is empty).
+    """
     keep = np.ones(state.dim, dtype=bool)
+    if not ids:
+        return keep
     for f in state.features:
         if f.id in ids:
             keep[f.slice] = False
     state.P = state.P[np.ix_(keep, keep)]
     state.features = [f for f in state.features if f.id not in ids]
     state._reindex()
+    return keep
 
 
 def reparametrize(state: State, feature: Feature, kind: str, value: np.ndarray, J: np.ndarray) -> None:

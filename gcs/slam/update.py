@@ -45,6 +45,12 @@ class Prediction:
     H: np.ndarray
     in_front: np.ndarray
 
+    def subset(self, keep: np.ndarray, columns: np.ndarray) -> Prediction:
+        """The prediction of the features where ``keep`` (N,) is True, ``H`` cut to the error-state
+        indices where ``columns`` is True (what :func:`gcs.slam.state.remove_features` keeps)."""
+        rows = np.repeat(keep, 2)
+        return Prediction(self.uv[keep], self.H[np.ix_(rows, columns)], self.in_front[keep])
+
 
 def camera_rotation(state: State) -> np.ndarray:
     """``R_WC = R_WB R_BC``: the camera-to-world rotation of the state's pose (the camera centre is

@@ -14,8 +14,11 @@ from gcs.inertial import strapdown_step
 from gcs.slam.features import (
     inverse_depth_from_pixel, inverse_depth_to_xyz, projection_jacobian_normalized, ray_angles, ray_direction,
 )
-from gcs.slam.propagate import imu_transition, left_jacobian_so3
-from gcs.slam.state import IMU_DIM, INVERSE_DEPTH, XYZ, Feature, State
+from gcs.config import ImuConfig
+from gcs.slam.propagate import imu_process_noise, imu_transition, left_jacobian_so3
+from gcs.slam.state import (
+    BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, P_SLICE, THETA_SLICE, V_SLICE, XYZ, Feature, State, remove_features,
+)
 from gcs.slam.update import predict
 
 EPS = 1e-6
@@ -67,6 +70,25 @@ def test_imu_transition_is_the_jacobian_of_the_strapdown_step(seed):
     np.testing.assert_allclose(Phi, numeric, atol=1e-7)
 
 
+@pytest.mark.parametrize(("dt", "scale"), [(0.005, 1.0), (0.0123, 2.5)])
+def test_imu_process_noise_is_the_discretised_densities(dt, scale):
+    """Block by block, as :func:`imu_process_noise`'s docstring derives them."""
+    imu = ImuConfig()
+    var_a, var_g = (scale * imu.accel_noise_density) ** 2 * dt, (scale * imu.gyro_noise_density) ** 2 * dt
+    expected = np.zeros((IMU_DIM, IMU_DIM))
+    I3 = np.eye(3)
+    expected[V_SLICE, V_SLICE] = var_a * I3
+    expected[P_SLICE, P_SLICE] = 0.25 * var_a * dt**2 * I3
+    expected[P_SLICE, V_SLICE] = expected[V_SLICE, P_SLICE] = 0.5 * var_a * dt * I3
+    expected[THETA_SLICE, THETA_SLICE] = var_g * I3
+    expected[BA_SLICE, BA_SLICE] = (scale * imu.accel_bias_walk) ** 2 * dt * I3
+    expected[BG_SLICE, BG_SLICE] = (scale * imu.gyro_bias_walk) ** 2 * dt * I3
+    Q = imu_process_noise(imu, dt, scale)
+    np.testing.assert_allclose(Q, expected, rtol=1e-12, atol=0)
+    Q[0, 0] = -1.0  # the caller's copy: the next call is not changed by it
+    np.testing.assert_allclose(imu_process_noise(imu, dt, scale), expected, rtol=1e-12, atol=0)
+
+
 def random_state(rng: np.random.Generator) -> State:
     """A pose looking roughly along +x at features 1–4 m ahead, XYZ and inverse depth mixed."""
     state = State(0.0, np.eye(IMU_DIM))
@@ -103,6 +125,19 @@ def test_measurement_jacobian(seed):
     assert prediction.in_front.all()
     numeric = numeric_jacobian(measure, np.zeros(state.dim))
     np.testing.assert_allclose(prediction.H, numeric, rtol=1e-5, atol=1e-4)
+
+
+def test_a_prediction_cut_to_the_features_kept_is_the_prediction_of_the_reduced_state():
+    state = random_state(np.random.default_rng(7))
+    prediction = predict(state, state.features, CAMERA)
+    keep = np.array([True, False, True, True, False, True])
+    columns = remove_features(state, {f.id for f, k in zip(state.features, keep, strict=True) if not k})
+    assert columns.shape == (IMU_DIM + 27,) and columns.sum() == state.dim
+    cut = prediction.subset(keep, columns)
+    again = predict(state, state.features, CAMERA)
+    np.testing.assert_array_equal(cut.uv, again.uv)
+    np.testing.assert_array_equal(cut.H, again.H)
+    np.testing.assert_array_equal(cut.in_front, again.in_front)
 
 
 def test_inverse_depth_measurement_is_the_point_projection():

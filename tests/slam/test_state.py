@@ -68,6 +68,17 @@ def test_masked_update_corrects_only_the_unmasked_states_with_the_joseph_covaria
     assert np.all(np.diag(state.P) <= np.diag(P0) + 1e-12)
 
 
+def test_a_given_linearization_updates_as_the_measurement_function_would():
+    rng = np.random.default_rng(3)
+    a, b = state_with_features(rng), state_with_features(np.random.default_rng(3))
+    H = rng.normal(size=(4, a.dim))
+    h, z, R = rng.normal(size=4), rng.normal(size=4), np.array([0.5, 1.0, 2.0, 0.3])
+    assert ekf_update(a, lambda s: (h, H), z, R)
+    assert ekf_update(b, lambda s: (h * np.nan, H), z, R, linearization=(h, H, b.P @ H.T))  # not called
+    np.testing.assert_allclose(b.P, a.P, atol=1e-12)
+    np.testing.assert_allclose(b.p_W, a.p_W, atol=1e-12)
+
+
 def test_update_refuses_non_finite_measurements_and_changes_nothing():
     rng = np.random.default_rng(1)
     state = state_with_features(rng)

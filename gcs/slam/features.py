@@ -264,16 +264,14 @@ def warped_templates(patches: list[np.ndarray], maps: np.ndarray) -> list[np.nda
     det = np.where(usable, det, 1.0)
     M = np.empty((len(maps), 2, 3))
     M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1] = d / det, -b / det, -c / det, a / det  # A⁻¹
+    centres = np.array([patch.shape[0] // 2 for patch in patches])
+    M[:, :, 2] = centres[:, None] - M[:, :, :2].sum(axis=2) * PATCH_HALF_PX  # template centre → patch centre
     size = 2 * PATCH_HALF_PX + 1
-    templates: list[np.ndarray | None] = []
-    for patch, M_i, ok in zip(patches, M, usable, strict=True):
-        if not ok:
-            templates.append(None)
-            continue
-        M_i[:, 2] = patch.shape[0] // 2 - M_i[:, :2].sum(axis=1) * PATCH_HALF_PX
-        templates.append(cv2.warpAffine(patch, M_i, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                        borderMode=cv2.BORDER_REPLICATE))
-    return templates
+    return [
+        cv2.warpAffine(patch, M_i, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_REPLICATE) if ok else None
+        for patch, M_i, ok in zip(patches, M, usable, strict=True)
+    ]
 
 
 def _cell_edges(length: int, cells: int) -> np.ndarray:

@@ -38,7 +38,7 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternion with non-negative w (the same rotation, one representative)."""
     w, x, y, z = np.asarray(q, dtype=float).tolist()
-    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    norm = math.sqrt(w * w + x * x + y * y + z * z) or math.nan  # no rotation to scale to: NaN, not a raise
     if w < 0:
         norm = -norm
     return np.array([w / norm, x / norm, y / norm, z / norm])

@@ -56,6 +56,17 @@ def test_rotvec_round_trip(v):
     np.testing.assert_allclose(g.quat_to_rotvec(g.quat_from_rotvec(v)), v, atol=1e-9)
 
 
+@given(unit)
+def test_normalize_is_unit_with_non_negative_w_and_the_same_rotation(a):
+    q = g.quat_normalize(np.array(a))
+    assert abs(np.linalg.norm(q) - 1.0) < 1e-12 and q[0] >= 0.0
+    np.testing.assert_allclose(g.quat_to_rotation(q), g.quat_to_rotation(np.array(a) / np.linalg.norm(a)), atol=1e-12)
+
+
+def test_normalize_of_no_rotation_is_nan_not_an_exception():
+    assert np.all(np.isnan(g.quat_normalize(np.zeros(4))))
+
+
 def test_camera_looks_along_body_x():
     # A point ahead of the drone is on the optical axis; one to its left is left in the image.
     ahead_B, left_B, up_B = np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0])

@@ -39,6 +39,9 @@ def left_jacobian_so3(phi: np.ndarray) -> np.ndarray:
     ])
 
 
+_P_AND_V_ROWS = np.r_[P_SLICE, V_SLICE]  # the rows of Φ that depend on the attitude and the specific force
+
+
 def imu_transition(q_WB: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: float) -> np.ndarray:
     """Error-state transition Φ (15 × 15) of one :func:`strapdown_step` with bias-corrected inputs.
 
@@ -72,9 +75,6 @@ def imu_transition(q_WB: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: f
     Phi[_P_AND_V_ROWS, THETA_SLICE.start : BA_SLICE.stop] = block
     Phi[THETA_SLICE, BG_SLICE] = -dt * (R @ left_jacobian_so3(omega_B * dt))
     return Phi
-
-
-_P_AND_V_ROWS = np.r_[P_SLICE, V_SLICE]
 
 
 def imu_process_noise(imu: ImuConfig, dt: float, scale: float = 1.0) -> np.ndarray:

@@ -127,10 +127,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="fly a scenario in lock-step and score the EKF and IMU-only against the truth",
         description="Run the simulated drone in lock-step through a scenario (take off facing the "
         "target, hover, follow the free path out and back) and report ATE, RPE, drift and NEES of "
-        "the EKF and of IMU-only dead reckoning.",
+        "the EKF and of IMU-only dead reckoning. Several scenarios or seeds: one run each, the "
+        "table of them and its summary (median drift, IMU-only ratio, NEES, Monte Carlo NEES).",
     )
-    evaluate.add_argument("--scenario", help="scenario name (default from config: corridor)")
-    evaluate.add_argument("--seed", type=int, help="random seed (default from config: 0)")
+    evaluate.add_argument("--scenario", help="scenario name, or a comma list: one run per scenario and seed "
+                          "(default from config: corridor)")
+    evaluate.add_argument("--seed", help="random seed, a range 0-4 or a comma list (default from config: 0)")
+    evaluate.add_argument("--jobs", type=int, metavar="N", help="several runs: how many fly at once, in worker "
+                          "processes (default: one per CPU)")
     evaluate.add_argument("--duration", type=float, default=60.0, metavar="S",
                           help="simulated seconds from take-off (default 60)")
     evaluate.add_argument("--plot", metavar="DIR", help="write the paper's Figs 6-11 as PNG files into DIR")

@@ -21,7 +21,8 @@ Choices, and why:
 - **NEES** ``eᵀ P⁻¹ e`` per sample (Bar-Shalom); for a consistent estimator its mean is the
   error's dimension and ``N·mean`` is χ²(N·d). Successive samples of a filter are correlated, so
   the χ² bounds of :func:`nees_bounds` are tighter than the truth would deserve: read them as the
-  usual sanity band, not as a test at exactly 95 %.
+  usual sanity band, not as a test at exactly 95 %. The test that does not need independent
+  samples is across independent runs (:func:`monte_carlo_nees`).
 """
 
 from __future__ import annotations
@@ -270,3 +271,44 @@ def nees_bounds(samples: int, dim: int, confidence: float = 0.95) -> tuple[float
     dof = samples * dim
     tail = 0.5 * (1.0 - confidence)
     return float(chi2.ppf(tail, dof) / samples), float(chi2.ppf(1.0 - tail, dof) / samples)
+
+
+def monte_carlo_nees(per_run: list[np.ndarray], dim: int, confidence: float = 0.95) -> dict[str, float | int | list]:
+    """Bar-Shalom's Monte Carlo consistency test: the mean NEES across independent runs, frame by frame.
+
+    ``ANEES(k)`` is the mean over the M runs of their NEES at frame ``k``; for a consistent
+    estimator ``M · ANEES(k)`` is χ²(M · dim) at every frame (the runs are independent even though
+    a run's frames are not), so ANEES should lie inside :func:`nees_bounds` ``(M, dim)`` in about
+    ``confidence`` of the frames. Runs are compared frame by frame, so they should share the frame
+    times (same rate and duration); frames beyond the shortest run, or where any run has no NEES,
+    are left out.
+
+    Args:
+        per_run: M arrays (N_r,) of per-frame NEES (NaN where there is none).
+        dim: the error's dimension (6 for the pose).
+
+    Returns:
+        ``runs``, ``frames`` (used), ``anees_mean``, ``anees_median``, ``bounds95`` (the band),
+        ``inside_fraction``, ``above_fraction`` (over-confident), ``below_fraction`` (conservative).
+    """
+    if not per_run:
+        raise ValueError("no runs")
+    length = min(len(r) for r in per_run)
+    A = np.array([np.asarray(r, dtype=float)[:length] for r in per_run])
+    A = A[:, np.all(np.isfinite(A), axis=0)]
+    lo, hi = nees_bounds(len(per_run), dim, confidence)
+    if A.shape[1] == 0:
+        nan = float("nan")
+        return {"runs": len(per_run), "frames": 0, "anees_mean": nan, "anees_median": nan, "bounds95": [lo, hi],
+                "inside_fraction": nan, "above_fraction": nan, "below_fraction": nan}
+    anees = A.mean(axis=0)
+    return {
+        "runs": len(per_run),
+        "frames": int(A.shape[1]),
+        "anees_mean": float(anees.mean()),
+        "anees_median": float(np.median(anees)),
+        "bounds95": [lo, hi],
+        "inside_fraction": float(np.mean((anees >= lo) & (anees <= hi))),
+        "above_fraction": float(np.mean(anees > hi)),
+        "below_fraction": float(np.mean(anees < lo)),
+    }

@@ -37,6 +37,8 @@ import argparse
 import json
 import logging
 import math
+import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +54,7 @@ from gcs.geometry import quat_to_euler_zyx, quat_to_rotation
 from gcs.inertial import GRAVITY_MPS2, DeadReckoning
 from gcs.messages import FlightState, Hover, Move, SimTruth, TakeOff
 from gcs.sim.firmware import Lockstep, SimDrone
+from gcs.sim.world import SCENARIOS
 from gcs.slam.ekf import Ekf
 
 log = logging.getLogger(__name__)
@@ -355,11 +358,9 @@ def score(run: EvalRun, track: Track, rpe_delta_s: float = RPE_DELTA_S) -> dict[
     distance = metrics.path_length_m(run.truth.p_B_in_W_m)
     nees = {"nees_mean": None, "nees_position_mean": None, "nees_attitude_mean": None, "nees_bounds95": None}
     if track.pose_cov is not None:
-        errors = metrics.pose_errors(p, q, p_ref, q_ref)
-        P = track.pose_cov[valid]
         for key, part in (("nees_mean", slice(0, 6)), ("nees_position_mean", slice(0, 3)),
                           ("nees_attitude_mean", slice(3, 6))):
-            values = metrics.nees(errors[:, part], P[:, part, part])
+            values = frame_nees(run, track, part)
             finite = values[np.isfinite(values)]
             if len(finite):
                 nees[key] = _round(float(finite.mean()))
@@ -376,6 +377,19 @@ def score(run: EvalRun, track: Track, rpe_delta_s: float = RPE_DELTA_S) -> dict[
         **nees,
         "samples": int(valid.sum()),
     }
+
+
+def frame_nees(run: EvalRun, track: Track, part: slice = slice(0, 6)) -> np.ndarray:
+    """(frames,) NEES of the ``part`` of the pose error ``[δp, δθ]`` of ``track`` at every frame of
+    the run: NaN where the track has no estimate, and everywhere when it has no covariance."""
+    out = np.full(len(run.t_s), np.nan)
+    if track.pose_cov is None:
+        return out
+    valid = track.valid
+    errors = metrics.pose_errors(track.p_B_in_W_m[valid], track.q_WB[valid], run.truth.p_B_in_W_m[valid],
+                                 run.truth.q_WB[valid])
+    out[valid] = metrics.nees(errors[:, part], track.pose_cov[valid][:, part, part])
+    return out
 
 
 def _round(x: float) -> float | None:
@@ -448,11 +462,151 @@ def write_tum_files(run: EvalRun, path: str | Path) -> dict[str, Path]:
     return written
 
 
+def parse_seeds(text: str) -> list[int]:
+    """Seeds from ``N``, ``N-M`` (inclusive) or a comma list of those: ``"0-2,7"`` → [0, 1, 2, 7].
+
+    Raises:
+        EvalError: anything else, or a range that runs backwards.
+    """
+    seeds: list[int] = []
+    for item in str(text).split(","):
+        first, dash, last = item.strip().partition("-")
+        try:
+            lo = int(first)
+            hi = int(last) if dash else lo
+        except ValueError:
+            raise EvalError(f"--seed: expected N, N-M or a comma list of them, got {text!r}") from None
+        if hi < lo:
+            raise EvalError(f"--seed: the range {item.strip()!r} runs backwards")
+        seeds.extend(range(lo, hi + 1))
+    return seeds
+
+
+def parse_scenarios(text: str) -> list[str]:
+    """Scenario names from a comma list (``"corridor,office"``), each one of
+    :data:`gcs.sim.world.SCENARIOS` (checked before anything flies)."""
+    names = [name.strip() for name in str(text).split(",")]
+    if not all(names):
+        raise EvalError(f"--scenario: expected a name or a comma list of names, got {text!r}")
+    unknown = [name for name in names if name not in SCENARIOS]
+    if unknown:
+        raise EvalError(f"--scenario: unknown {', '.join(map(repr, unknown))}; expected one of {', '.join(SCENARIOS)}")
+    return names
+
+
+def _fly_and_report(config: Config, scenario: str, seed: int, duration_s: float) -> tuple[dict, np.ndarray]:
+    """One run of a table (module level, so that a worker process can run it): its report and
+    the EKF's per-frame pose NEES."""
+    run = fly(config, scenario, seed, duration_s)
+    return report(run), frame_nees(run, run.ekf) if run.ekf is not None else np.full(len(run.t_s), np.nan)
+
+
+def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s: float, jobs: int = 1,
+              progress=None) -> dict:
+    """Every scenario × seed (:func:`fly` and :func:`report` each), ``jobs`` at a time in worker
+    processes, and their summary (:func:`summarize`): ``{"runs": [...], "summary": {...}}``.
+
+    Args:
+        progress: called with ``(done, total, report)`` as each run finishes.
+    """
+    work = [(scenario, seed) for scenario in scenarios for seed in seeds]
+    results: list[tuple[dict, np.ndarray] | None] = [None] * len(work)
+    if jobs <= 1:
+        for i, (scenario, seed) in enumerate(work):
+            results[i] = _fly_and_report(config, scenario, seed, duration_s)
+            if progress:
+                progress(i + 1, len(work), results[i][0])
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # spawn, not fork: a forked child of a process with threads (OpenCV's, a server's) can hang
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s): i
+                       for i, (scenario, seed) in enumerate(work)}
+            for done, future in enumerate(as_completed(futures), start=1):
+                results[futures[future]] = future.result()
+                if progress:
+                    progress(done, len(work), results[futures[future]][0])
+    reports = [r[0] for r in results]
+    return {"runs": reports, "summary": summarize(reports, [r[1] for r in results])}
+
+
+def summarize(reports: list[dict], ekf_nees: list[np.ndarray]) -> dict:
+    """The figures of issue 6 over a table of runs: the EKF's drift (median, mean, range, how many
+    runs ≤ 1 %), IMU-only's median drift and its ratio to the EKF's, the runs' mean NEES, and the
+    Monte Carlo NEES across runs (:func:`gcs.eval.metrics.monte_carlo_nees`; ``ekf_nees``: each
+    run's per-frame NEES)."""
+
+    def stats(values: list[float]) -> dict[str, float]:
+        v = np.array([np.nan if x is None else x for x in values], dtype=float)
+        return {"median": _round(np.nanmedian(v)), "mean": _round(np.nanmean(v)), "min": _round(np.nanmin(v)),
+                "max": _round(np.nanmax(v))}
+
+    ekf = [r["ekf"] for r in reports]
+    drift = stats([e["drift_percent"] for e in ekf])
+    imu_median = stats([r["imu"]["drift_percent"] for r in reports])["median"]
+    mc = metrics.monte_carlo_nees(ekf_nees, 6)
+    return {
+        "runs": len(reports),
+        "ekf_drift_percent": {**drift, "at_most_1_percent": sum(e["drift_percent"] <= 1.0 for e in ekf)},
+        "imu_drift_percent_median": imu_median,
+        "imu_to_ekf_drift_ratio": _round(imu_median / drift["median"]) if drift["median"] else None,
+        "ekf_nees_mean": stats([e["nees_mean"] for e in ekf]),
+        "ekf_monte_carlo_nees": {key: (_round(v) if isinstance(v, float) else v) for key, v in mc.items()},
+        "ekf_cpu_ms_per_frame_median": _round(float(np.median([e["cpu_ms_per_frame_median"] for e in ekf]))),
+    }
+
+
+def _print_table(result: dict) -> None:
+    """The README's table (one row per run) and the summary, as Markdown."""
+    print("| scenario | seed | distance [m] | EKF ATE [m] | EKF RPE [m] | EKF drift [%] | EKF NEES "
+          "| IMU-only ATE [m] | IMU-only drift [%] |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in result["runs"]:
+        e, i = r["ekf"], r["imu"]
+        print(f"| {r['scenario']} | {r['seed']} | {r['distance_m']:.1f} | {_text(e['ate_rmse_m'], 3)} "
+              f"| {_text(e['rpe_m'], 3)} | {_text(e['drift_percent'], 2)} | {_text(e['nees_mean'], 1)} "
+              f"| {_text(i['ate_rmse_m'], _digits(i['ate_rmse_m']))} | {_text(i['drift_percent'], 0)} |")
+    s = result["summary"]
+    d, n, mc = s["ekf_drift_percent"], s["ekf_nees_mean"], s["ekf_monte_carlo_nees"]
+    print(f"\n{s['runs']} runs. EKF drift median {_text(d['median'], 2)} % ({_text(d['min'], 2)}–"
+          f"{_text(d['max'], 2)} %, mean {_text(d['mean'], 2)} %, {d['at_most_1_percent']} runs ≤ 1 %); "
+          f"IMU-only median {_text(s['imu_drift_percent_median'], 0)} %, "
+          f"{_text(s['imu_to_ekf_drift_ratio'], 0)}× the EKF's.")
+    print(f"EKF NEES, runs' means: median {_text(n['median'], 2)} ({_text(n['min'], 2)}–{_text(n['max'], 2)}), "
+          f"mean {_text(n['mean'], 2)}. Monte Carlo (mean across runs per frame, {mc['frames']} frames): "
+          f"median {_text(mc['anees_median'], 2)}, inside [{mc['bounds95'][0]:.2f}, {mc['bounds95'][1]:.2f}] "
+          f"in {_text(100 * mc['inside_fraction'], 0)} % of frames ({_text(100 * mc['above_fraction'], 0)} % "
+          f"above, {_text(100 * mc['below_fraction'], 0)} % below). EKF CPU median "
+          f"{_text(s['ekf_cpu_ms_per_frame_median'], 1)} ms/frame.")
+
+
 def main(args: argparse.Namespace) -> int:
-    """``gcs eval``: fly, score, and print (one JSON object with ``--json``)."""
+    """``gcs eval``: fly, score, and print (one JSON object with ``--json``); several scenarios or
+    seeds: the table of runs and its summary (:func:`fly_table`)."""
     config = gcs_config.load(getattr(args, "config", None))
-    scenario = args.scenario or config.sim.scenario
-    seed = config.sim.seed if args.seed is None else args.seed
+    scenarios = parse_scenarios(args.scenario) if args.scenario else [config.sim.scenario]
+    seeds = parse_seeds(args.seed) if args.seed is not None else [config.sim.seed]
+    if len(scenarios) * len(seeds) > 1:
+        if args.plot or args.tum:
+            raise EvalError("--plot and --tum write one run: give one scenario and one seed")
+        jobs = args.jobs if args.jobs is not None else min(len(scenarios) * len(seeds), os.cpu_count() or 1)
+        if jobs < 1:
+            raise EvalError(f"--jobs: expected at least 1, got {jobs}")
+
+        def progress(done: int, total: int, r: dict) -> None:
+            e = r["ekf"]
+            print(f"[{done}/{total}] {r['scenario']} seed {r['seed']}: EKF drift {_text(e['drift_percent'], 2)} %, "
+                  f"NEES {_text(e['nees_mean'], 1)} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+
+        result = fly_table(config, scenarios, seeds, args.duration, jobs, progress)
+        if args.json:
+            print(json.dumps(result))
+        else:
+            _print_table(result)
+        return 0
+    scenario, seed = scenarios[0], seeds[0]
     run = fly(config, scenario, seed, args.duration)
     result = report(run)
     if args.plot:
@@ -478,5 +632,10 @@ def _text(value: float | None, digits: int) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
 
 
-__all__ = ["EvalRun", "PathPilot", "PilotConfig", "Track", "fly", "main", "report", "score", "tum_paths",
-           "write_tum_files"]
+def _digits(value: float | None) -> int:
+    """Decimals for a length that may be millimetres or kilometres."""
+    return 0 if value is not None and abs(value) >= 10 else 3
+
+
+__all__ = ["EvalRun", "PathPilot", "PilotConfig", "Track", "fly", "fly_table", "frame_nees", "main", "parse_seeds",
+           "parse_scenarios", "report", "score", "summarize", "tum_paths", "write_tum_files"]

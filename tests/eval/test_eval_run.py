@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -10,7 +11,9 @@ import pytest
 from gcs.config import Config
 from gcs.errors import EvalError, SimError
 from gcs.eval.plots import ATTITUDE_FIGURES, POSITION_FIGURES
-from gcs.eval.run import PilotConfig, cruise_speed_mps, fly, report
+from gcs.cli import main
+from gcs.eval import metrics
+from gcs.eval.run import PilotConfig, cruise_speed_mps, fly, parse_scenarios, parse_seeds, report
 from gcs.geometry import quat_to_euler_zyx
 from gcs.inertial import DeadReckoning
 from gcs.messages import TakeOff
@@ -112,3 +115,46 @@ def test_bad_arguments_are_specific():
         fly(Config(), "corridor", 0, 0.0)
     with pytest.raises(SimError, match="unknown scenario"):
         fly(Config(), "moon", 0, 1.0)
+
+
+@pytest.mark.slow
+def test_a_table_of_runs_is_the_single_runs_and_their_summary(eval_cli_run, capsys):
+    single, _, _ = eval_cli_run  # corridor seed 1, the same seconds
+    code = main(["eval", "--scenario", "corridor,office", "--seed", "1", "--duration", str(EVAL_SECONDS),
+                 "--json", "--jobs", "2"])
+    assert code == 0
+    out = capsys.readouterr()
+    table = json.loads(out.out)
+    assert "[2/2]" in out.err  # progress, one line per finished run
+    assert [(r["scenario"], r["seed"]) for r in table["runs"]] == [("corridor", 1), ("office", 1)]
+    corridor = table["runs"][0]
+    for key in ("drift_percent", "ate_rmse_m", "nees_mean", "nees_position_mean"):
+        assert corridor["ekf"][key] == single["ekf"][key]  # the flights are deterministic
+        assert corridor["imu"][key] == single["imu"][key]
+    summary = table["summary"]
+    drifts = [r["ekf"]["drift_percent"] for r in table["runs"]]
+    assert summary["runs"] == 2
+    assert summary["ekf_drift_percent"]["median"] == pytest.approx(np.median(drifts), abs=1e-6)
+    assert summary["ekf_drift_percent"]["at_most_1_percent"] == sum(d <= 1.0 for d in drifts)
+    mc = summary["ekf_monte_carlo_nees"]
+    assert mc["runs"] == 2 and abs(mc["frames"] - single["frames"]) <= 2
+    assert mc["bounds95"] == pytest.approx(list(metrics.nees_bounds(2, 6)), abs=1e-6)
+    # the mean across runs of their per-frame NEES averages to the mean of the runs' means
+    assert mc["anees_mean"] == pytest.approx(np.mean([r["ekf"]["nees_mean"] for r in table["runs"]]), rel=0.05)
+
+
+def test_seed_lists_and_bad_table_arguments(capsys):
+    assert parse_seeds("0-2,7") == [0, 1, 2, 7]
+    assert parse_seeds(" 4 ") == [4]
+    assert parse_scenarios("corridor, office") == ["corridor", "office"]
+    for bad in ("x", "1-", "3-1", "1,,2"):
+        with pytest.raises(EvalError, match="--seed"):
+            parse_seeds(bad)
+    with pytest.raises(EvalError, match="--scenario"):
+        parse_scenarios("corridor,")
+    with pytest.raises(EvalError, match="unknown 'moon'"):
+        parse_scenarios("corridor,moon")
+    assert main(["eval", "--seed", "0-1", "--duration", "1", "--plot", "/tmp/never"]) == 2
+    assert "one scenario and one seed" in capsys.readouterr().err
+    assert main(["eval", "--seed", "0-1", "--duration", "1", "--jobs", "0"]) == 2
+    assert "--jobs" in capsys.readouterr().err

@@ -147,6 +147,40 @@ def test_nees_bounds_shrink_with_samples():
     assert np.isnan(metrics.nees_bounds(0, 3)[0])
 
 
+def test_monte_carlo_nees_of_honest_runs_is_inside_its_band_at_95_percent_of_frames():
+    """Each run's errors correlated in time (AR(1), 0.9 from frame to frame, unit variance), runs
+    independent: the mean across runs is χ²(M·d)/M frame by frame, where one run's time average
+    would be far outside its (independent-sample) bounds half the time."""
+    rng = np.random.default_rng(3)
+    runs, frames, d, rho = 20, 4000, 6, 0.9
+    per_run = []
+    for _ in range(runs):
+        e = np.empty((frames, d))
+        e[0] = rng.normal(size=d)
+        for k in range(1, frames):
+            e[k] = rho * e[k - 1] + np.sqrt(1.0 - rho**2) * rng.normal(size=d)
+        per_run.append(metrics.nees(e, np.broadcast_to(np.eye(d), (frames, d, d))))
+    result = metrics.monte_carlo_nees(per_run, d)
+    assert result["runs"] == runs and result["frames"] == frames
+    assert result["bounds95"] == list(metrics.nees_bounds(runs, d))
+    assert 0.92 < result["inside_fraction"] < 0.98
+    low, high = metrics.nees_bounds(frames, d)
+    outside = sum(not low <= r.mean() <= high for r in per_run)
+    assert 5 <= outside <= 15  # expected ~53 %: the time average's spread is 3.1× the band's
+    assert result["inside_fraction"] + result["above_fraction"] + result["below_fraction"] == pytest.approx(1.0)
+    over = metrics.monte_carlo_nees([2.25 * r for r in per_run], d)  # σ 1.5× too small
+    assert over["above_fraction"] > 0.95 and over["anees_median"] == pytest.approx(2.25 * result["anees_median"])
+
+
+def test_monte_carlo_nees_drops_frames_without_nees_and_beyond_the_shortest_run():
+    a, b = np.array([6.0, np.nan, 6.0, 6.0]), np.array([6.0, 6.0, 6.0])
+    result = metrics.monte_carlo_nees([a, b], 6)
+    assert result["frames"] == 2 and result["anees_mean"] == 6.0
+    assert metrics.monte_carlo_nees([np.full(3, np.nan)], 6)["frames"] == 0
+    with pytest.raises(ValueError, match="no runs"):
+        metrics.monte_carlo_nees([], 6)
+
+
 def test_shape_errors_are_specific():
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         metrics.ate_rmse_m(np.zeros((3, 2)), np.zeros((3, 2)))

@@ -358,9 +358,7 @@ def score(run: EvalRun, track: Track, rpe_delta_s: float = RPE_DELTA_S) -> dict[
     distance = metrics.path_length_m(run.truth.p_B_in_W_m)
     nees = {"nees_mean": None, "nees_position_mean": None, "nees_attitude_mean": None, "nees_bounds95": None}
     if track.pose_cov is not None:
-        for key, part in (("nees_mean", slice(0, 6)), ("nees_position_mean", slice(0, 3)),
-                          ("nees_attitude_mean", slice(3, 6))):
-            values = frame_nees(run, track, part)
+        for key, values in frame_nees(run, track).items():
             finite = values[np.isfinite(values)]
             if len(finite):
                 nees[key] = _round(float(finite.mean()))
@@ -379,16 +377,22 @@ def score(run: EvalRun, track: Track, rpe_delta_s: float = RPE_DELTA_S) -> dict[
     }
 
 
-def frame_nees(run: EvalRun, track: Track, part: slice = slice(0, 6)) -> np.ndarray:
-    """(frames,) NEES of the ``part`` of the pose error ``[δp, δθ]`` of ``track`` at every frame of
-    the run: NaN where the track has no estimate, and everywhere when it has no covariance."""
-    out = np.full(len(run.t_s), np.nan)
+NEES_PARTS = {"nees_mean": slice(0, 6), "nees_position_mean": slice(0, 3), "nees_attitude_mean": slice(3, 6)}
+
+
+def frame_nees(run: EvalRun, track: Track) -> dict[str, np.ndarray]:
+    """(frames,) NEES of ``track`` at every frame of the run, for each part of the pose error
+    ``[δp, δθ]`` in :data:`NEES_PARTS` (whole pose, position, attitude): NaN where the track has no
+    estimate, and everywhere when it has no covariance. The errors are computed once for all parts."""
+    out = {key: np.full(len(run.t_s), np.nan) for key in NEES_PARTS}
     if track.pose_cov is None:
         return out
     valid = track.valid
     errors = metrics.pose_errors(track.p_B_in_W_m[valid], track.q_WB[valid], run.truth.p_B_in_W_m[valid],
                                  run.truth.q_WB[valid])
-    out[valid] = metrics.nees(errors[:, part], track.pose_cov[valid][:, part, part])
+    P = track.pose_cov[valid]
+    for key, part in NEES_PARTS.items():
+        out[key][valid] = metrics.nees(errors[:, part], P[:, part, part])
     return out
 
 
@@ -498,7 +502,7 @@ def _fly_and_report(config: Config, scenario: str, seed: int, duration_s: float)
     """One run of a table (module level, so that a worker process can run it): its report and
     the EKF's per-frame pose NEES."""
     run = fly(config, scenario, seed, duration_s)
-    return report(run), frame_nees(run, run.ekf) if run.ekf is not None else np.full(len(run.t_s), np.nan)
+    return report(run), frame_nees(run, run.ekf)["nees_mean"]
 
 
 def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s: float, jobs: int = 1,
@@ -545,7 +549,7 @@ def summarize(reports: list[dict], ekf_nees: list[np.ndarray]) -> dict:
 
     ekf = [r["ekf"] for r in reports]
     drift = stats([e["drift_percent"] for e in ekf])
-    imu_median = stats([r["imu"]["drift_percent"] for r in reports])["median"]
+    imu_median = _round(float(np.median([r["imu"]["drift_percent"] for r in reports])))
     mc = metrics.monte_carlo_nees(ekf_nees, 6)
     return {
         "runs": len(reports),

@@ -198,7 +198,7 @@ class EkfConfig:
     rho_sigma_per_m: float = 0.5
     linearity_threshold: float = 0.1  # Civera 2008: switch inverse depth to XYZ below this
     mature_depth_ratio: float = 0.5  # σ_ρ ≤ this × ρ and...
-    mature_prior_ratio: float = 0.5  # ...σ_ρ ≤ this × rho_sigma_per_m: the depth prior is taken out, matches correct the body
+    mature_prior_ratio: float = 0.5  # ...σ_ρ ≤ this × rho_sigma_per_m: the depth prior is taken back out of every estimate
     confidence_init: float = 0.5
     confidence_up: float = 0.1
     confidence_down: float = 0.2

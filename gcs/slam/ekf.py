@@ -17,8 +17,9 @@ Per frame (the filter loop of §5, with Civera 2010's 1-point RANSAC):
    features whose running mean residual after the updates exceeds ``max_mean_residual_px`` (they
    match, but disagree with the map: a corner on a depth edge slides as the view changes);
 7. inverse-depth features whose depth measurements have come to outweigh their prior become
-   mature: the prior is taken back out of them (it is a bias once it is no longer needed), and
-   from then on they correct the body state; those whose linearity index is small become XYZ;
+   mature: the prior is taken back out of every estimate it has reached (it is a bias once it is
+   no longer needed; :func:`gcs.slam.state.remove_prior`); those whose linearity index is small
+   become XYZ;
 8. when fewer than ``min_matched_features`` natural features (the known target's corners do not
    count) were accepted: Shi–Tomasi corners in empty image cells, away from the known target's
    outline, become new inverse-depth features, up to ``max_features`` natural ones.
@@ -386,35 +387,17 @@ class Ekf:
                 linearization: tuple[np.ndarray, np.ndarray, np.ndarray]) -> bool:
         """The EKF update with the matches ``z`` (K, 2) of the features at ``indices``, whose
         prediction ``(h (2K,), H (2K, dim))`` at the current state and ``P Hᵀ`` are
-        ``linearization``.
-
-        A feature whose depth is still mostly its prior (:meth:`_is_mature`) corrects only itself:
-        the prior's guess of depth would otherwise pass itself off as a measurement of the motion's
-        scale (each new feature adds another such guess). Its gain on every other state is 0
-        (a Schmidt "consider" update: its uncertainty still counts, the Joseph form keeps ``P``
-        exact), until parallax has made its depth a measurement.
+        ``linearization``. Every match corrects the whole state, a new feature's too: its depth
+        prior's share is tracked and taken out again when it matures (:meth:`_mature_features`).
         """
         state, cam = self._state, self._config.camera
-        mask = None
-        immature = [k for k, i in enumerate(indices) if not self._is_mature(state.features[i])]
-        if immature:
-            mask = np.ones((state.dim, 2 * len(indices)), dtype=bool)
-            for k in immature:
-                own = state.features[indices[k]].slice
-                mask[:, 2 * k : 2 * k + 2] = False
-                mask[own, 2 * k : 2 * k + 2] = True
         return ekf_update(state, measurement_fn(indices, cam), z.reshape(-1),
-                          np.full(2 * len(indices), self._ekf.pixel_sigma_px**2), gain_mask=mask,
-                          linearization=linearization)
-
-    def _is_mature(self, f: Feature) -> bool:
-        """XYZ, or an inverse depth whose prior has been taken out (:meth:`_mature_features`)."""
-        return f.kind != INVERSE_DEPTH or (f.mature and f.value[5] > 0.0)
+                          np.full(2 * len(indices), self._ekf.pixel_sigma_px**2), linearization=linearization)
 
     def _mature_features(self) -> None:
         """Inverse depths that measurements now know (σ_ρ ≤ ``mature_depth_ratio``·ρ and
-        ≤ ``mature_prior_ratio``·σ_ρ₀) become mature: their depth prior is taken out of them
-        (:func:`gcs.slam.state.remove_prior`), and from now on they correct the body state."""
+        ≤ ``mature_prior_ratio``·σ_ρ₀) become mature: their depth prior is taken out of every
+        estimate (:func:`gcs.slam.state.remove_prior`)."""
         e, state = self._ekf, self._state
         var0 = e.rho_sigma_per_m**2
         for f in state.features:
@@ -468,7 +451,7 @@ class Ekf:
             cov[5, 5] += e.rho_sigma_per_m**2
             feature = Feature(self._new_id(), INVERSE_DEPTH, y, patch, e.confidence_init,
                               view=feat.patch_view(view_p, view_R, uv, cam))
-            augment(state, feature, J_imu, cov)
+            augment(state, feature, J_imu, cov, prior_component=5)
             added += 1
         return added
 

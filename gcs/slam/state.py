@@ -21,6 +21,14 @@ uncertainty is the gyro bias's plus the gyro's white noise.
 Only the functions of this module write ``P`` (OpenVINS' StateHelper): :func:`propagate_covariance`,
 :func:`ekf_update`, :func:`augment`, :func:`remove_features`, :func:`reparametrize`,
 :func:`remove_prior`.
+
+A new inverse-depth feature starts from a depth prior ``N(m, v)`` that is a guess, not a
+measurement. It is needed (a ray has no depth until parallax gives it one) and every feature
+corrects the whole state from its first match, so the guess spreads into every estimate. The same
+functions therefore keep ``State.S``: column ``j`` is ``∂x̂/∂m_j``, how the estimate depends on
+feature ``j``'s prior mean, exact for the linearised filter (``(I − KH)`` per update, ``Φ`` per
+IMU step). :func:`remove_prior` uses it to take a prior out of every estimate once measurements
+know the depth, with the covariance that then holds.
 """
 
 from __future__ import annotations
@@ -119,6 +127,8 @@ class State:
         omega_B: (3,) last bias-corrected body rate [rad/s] (not a filter variable, see module).
         features: the map, in the order of their blocks in ``P``.
         P: error-state covariance.
+        S: (dim, k) sensitivities ``∂x̂/∂m`` to the depth priors still in (module docstring), one
+            column per feature in ``S_ids``.
     """
 
     def __init__(self, t_s: float, P_imu: np.ndarray) -> None:
@@ -131,6 +141,8 @@ class State:
         self.omega_B = np.zeros(3)
         self.features: list[Feature] = []
         self.P = np.array(P_imu, dtype=float)
+        self.S = np.zeros((self.dim, 0))
+        self.S_ids: list[int] = []
 
     @property
     def dim(self) -> int:
@@ -176,6 +188,8 @@ def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
     """
     P = state.P
     P[:IMU_DIM, :IMU_DIM] = _symmetrise(Phi @ P[:IMU_DIM, :IMU_DIM] @ Phi.T + Q)
+    if state.S_ids:
+        state.S[:IMU_DIM] = Phi @ state.S[:IMU_DIM]
     if state.dim > IMU_DIM:
         cross = Phi @ P[:IMU_DIM, IMU_DIM:]
         P[:IMU_DIM, IMU_DIM:] = cross
@@ -186,7 +200,6 @@ MeasureFn = Callable[[State], tuple[np.ndarray, np.ndarray]]
 
 
 def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarray, iterations: int = 1,
-               gain_mask: np.ndarray | None = None,
                linearization: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> bool:
     """(Iterated) EKF update with a Joseph-form covariance; ``iterations=1`` is the plain EKF.
 
@@ -204,9 +217,6 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         z: (m,) measurements.
         R_diag: (m,) measurement noise variances.
         iterations: Gauss–Newton iterations (≥ 1).
-        gain_mask: (dim, m) bool or ``None``: where False the gain is forced to 0, so that a
-            measurement corrects only some states (a Schmidt "consider" update). The Joseph form
-            keeps ``P`` exact for such a sub-optimal gain.
         linearization: ``(h, H, P Hᵀ)`` when the caller already has them: the first iterate's
             ``measure(state)`` at the current state and ``P`` times its ``Hᵀ``, which are then not
             evaluated again.
@@ -236,8 +246,6 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         except np.linalg.LinAlgError:
             return False
         K = cho_solve(factor, PHt.T).T
-        if gain_mask is not None:
-            K = K * gain_mask
         dx = K @ (z - h + H @ dx)
         if not np.all(np.isfinite(dx)):
             return False
@@ -247,18 +255,23 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         return False
     state.inject(dx)
     state.P = _symmetrise(P_new)
+    if state.S_ids:  # x⁺ = x + K (z − h(x)): ∂x⁺/∂m = (I − K H) ∂x/∂m (the last iterate's K and H)
+        state.S = state.S - K @ (H @ state.S)
     return True
 
 
-def augment(state: State, feature: Feature, J_imu: np.ndarray, cov_new: np.ndarray) -> None:
+def augment(state: State, feature: Feature, J_imu: np.ndarray, cov_new: np.ndarray,
+            prior_component: int | None = None) -> None:
     """Append a feature whose initial value depends on the IMU block and on fresh noise.
 
-    ``y = g(x_imu, n)``: ``P_yy = J P_II Jᵀ + cov_new``, ``P_yx = J P_I·``.
+    ``y = g(x_imu, n)``: ``P_yy = J P_II Jᵀ + cov_new``, ``P_yx = J P_I·``, ``∂y/∂m = J ∂x_imu/∂m``.
 
     Args:
         feature: the new feature (its offset is set here).
         J_imu: (d, 15) Jacobian of ``y`` w.r.t. the IMU error state (zeros: independent).
         cov_new: (d, d) covariance of ``y`` from the measurement and the depth prior.
+        prior_component: the parameter that is the prior's mean (its variance is in ``cov_new``),
+            to be taken out later by :func:`remove_prior`; ``None``: no such prior.
     """
     P = state.P
     n, d = state.dim, feature.dim
@@ -271,6 +284,13 @@ def augment(state: State, feature: Feature, J_imu: np.ndarray, cov_new: np.ndarr
     feature.offset = n
     state.features.append(feature)
     state.P = P_new
+    S = np.vstack([state.S, J_imu @ state.S[:IMU_DIM]])
+    if prior_component is not None:
+        column = np.zeros((n + d, 1))
+        column[n + prior_component] = 1.0
+        S = np.hstack([S, column])
+        state.S_ids.append(feature.id)
+    state.S = S
 
 
 def remove_features(state: State, ids: set[int]) -> np.ndarray:
@@ -286,6 +306,7 @@ def remove_features(state: State, ids: set[int]) -> np.ndarray:
         if f.id in ids:
             keep[f.slice] = False
     state.P = state.P[np.ix_(keep, keep)]
+    _keep_priors(state, keep, [i for i in state.S_ids if i not in ids])
     state.features = [f for f in state.features if f.id not in ids]
     state._reindex()
     return keep
@@ -314,38 +335,60 @@ def reparametrize(state: State, feature: Feature, kind: str, value: np.ndarray, 
     P_new[np.ix_(new_idx, others_new)] = cross
     P_new[np.ix_(others_new, new_idx)] = cross.T
     P_new[np.ix_(new_idx, new_idx)] = _symmetrise(J @ P[old, old] @ J.T)
+    S_new = np.empty((n_new, state.S.shape[1]))
+    S_new[others_new] = state.S[others]
+    S_new[new_idx] = J @ state.S[old]
     feature.kind, feature.value = kind, np.asarray(value, dtype=float)
     state.P = P_new
+    state.S = S_new
+    # an XYZ point has no depth parameter: a prior still in it stays in for good
+    _keep_priors(state, np.ones(n_new, dtype=bool), [i for i in state.S_ids if i != feature.id])
     state._reindex()
 
 
-def remove_prior(state: State, feature: Feature, component: int, prior_mean: float, prior_var: float) -> bool:
-    """Take an independent Gaussian prior on one of a feature's parameters back out of its estimate.
+def _keep_priors(state: State, rows: np.ndarray, ids: list[int]) -> None:
+    """Cut ``state.S`` to ``rows`` (bool) and to the columns of the features ``ids``."""
+    kept = set(ids)
+    columns = [k for k, i in enumerate(state.S_ids) if i in kept]
+    state.S = state.S[rows][:, columns]
+    state.S_ids = [state.S_ids[k] for k in columns]
 
-    The prior ``N(prior_mean, prior_var)`` was added when the feature was created and has been
-    part of every update since; once measurements carry most of the information it is only a bias
-    (a new feature's inverse-depth guess pulls every depth towards itself). With ``i`` the
-    parameter's index, ``p = P_ii`` and ``u = P[:, i]``, subtracting its information ``1/prior_var``
-    (Sherman–Morrison) gives ``y ← y + u (y_i − prior_mean) / (prior_var − p)`` and
-    ``P ← P + u uᵀ / (prior_var − p)``. Only the feature's own parameters and block are changed
-    (the body state never took this feature's depth prior in, see ``gcs.slam.ekf``), which adds a
-    positive semi-definite term: ``P`` stays a covariance, a little conservative.
+
+def remove_prior(state: State, feature: Feature, component: int, prior_mean: float, prior_var: float) -> bool:
+    """Take a feature's depth prior ``N(prior_mean, prior_var)`` back out of every estimate.
+
+    Once measurements know the depth the prior is only a bias (a new feature's guess pulls every
+    depth, and through them the motion's scale, towards itself). With ``s = ∂x̂/∂m`` (its column
+    of ``state.S``) and ``α = s_i`` the prior's weight in its own parameter ``y_i``: had the prior's
+    mean been the answer ``y_i'``, then ``y_i' = y_i + α (y_i' − m)``, so the estimate becomes
+    ``x̂ + g (y_i − m)`` with ``g = s / (1 − α)``. The prior's error ``w = m − truth`` has
+    variance ``v`` and ``Cov(e, w) = s v``, so the error ``e + g (e_i − w)`` has the covariance
+    ``P + g P[i, :] + P[:, i] gᵀ − (v − P_ii) g gᵀ``: each estimate the prior had reached keeps
+    the correlation with the depth that it now carries. The other priors' sensitivities move
+    with the estimate: ``S ← S + g S[i, :]``. In the linear-Gaussian case this is the filter that
+    never had the prior.
 
     Returns:
-        False (nothing changed) unless the measurements already know the parameter better than
-        the prior did (``p < prior_var``) and the result is finite.
+        False (nothing changed) when the feature has no prior in, the measurements do not outweigh
+        it (``α ≥ ½``: ``g`` would amplify the noise) or the result is not finite or not positive.
     """
-    P = state.P
+    if feature.id not in state.S_ids:
+        return False
+    k = state.S_ids.index(feature.id)
+    s = state.S[:, k]
     i = feature.offset + component
-    c = prior_var - P[i, i]
-    if not (c > 1e-12 * prior_var):
+    alpha = float(s[i])
+    if not alpha < 0.5:
         return False
-    own = feature.slice
-    u = P[own, i].copy()
-    dy = u * (feature.value[component] - prior_mean) / c
-    block = P[own, own] + np.outer(u, u) / c
-    if not (np.all(np.isfinite(dy)) and np.all(np.isfinite(block))):
+    P = state.P
+    g = s / (1.0 - alpha)
+    dx = g * (feature.value[component] - prior_mean)
+    P_new = P + np.outer(g, P[i, :]) + np.outer(P[:, i], g) - (prior_var - P[i, i]) * np.outer(g, g)
+    if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(P_new)) and np.all(np.diag(P_new) > 0.0)):
         return False
-    feature.value = feature.value + dy
-    P[own, own] = _symmetrise(block)
+    S = state.S + np.outer(g, state.S[i, :])
+    state.inject(dx)
+    state.P = _symmetrise(P_new)
+    state.S = S
+    _keep_priors(state, np.ones(state.dim, dtype=bool), [j for j in state.S_ids if j != feature.id])
     return True

@@ -17,7 +17,8 @@ from gcs.slam.features import (
 from gcs.config import ImuConfig
 from gcs.slam.propagate import imu_process_noise, imu_transition, left_jacobian_so3
 from gcs.slam.state import (
-    BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, P_SLICE, THETA_SLICE, V_SLICE, XYZ, Feature, State, remove_features,
+    BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, P_SLICE, THETA_SLICE, V_SLICE, XYZ, Feature, State, augment,
+    remove_features,
 )
 from gcs.slam.update import predict
 
@@ -106,9 +107,7 @@ def random_state(rng: np.random.Generator) -> State:
             feature = Feature(i, INVERSE_DEPTH, value, np.zeros((15, 15), np.uint8), 0.5)
         else:
             feature = Feature(i, XYZ, point, np.zeros((15, 15), np.uint8), 0.5)
-        feature.offset = state.dim
-        state.features.append(feature)
-        state.P = np.eye(state.dim + feature.dim)
+        augment(state, feature, np.zeros((feature.dim, IMU_DIM)), np.eye(feature.dim))
     return state
 
 

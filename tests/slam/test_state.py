@@ -45,29 +45,6 @@ def test_linear_update_matches_the_textbook_kalman_filter():
     np.testing.assert_allclose(state.P, state.P.T, atol=0)
 
 
-def test_masked_update_corrects_only_the_unmasked_states_with_the_joseph_covariance():
-    """A Schmidt update (gain forced to 0 off one feature): the rest keeps its value, P is exact."""
-    rng = np.random.default_rng(2)
-    state = state_with_features(rng)
-    P0, p0 = state.P.copy(), state.p_W.copy()
-    n = state.dim
-    H = rng.normal(size=(2, n))
-    z = rng.normal(size=2)
-    R = np.array([0.5, 1.0])
-    own = state.features[1].slice
-    mask = np.zeros((n, 2), dtype=bool)
-    mask[own] = True
-
-    assert ekf_update(state, lambda s: (np.zeros(2), H), z, R, gain_mask=mask)
-    K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + np.diag(R)) * mask
-    I_KH = np.eye(n) - K @ H
-    np.testing.assert_allclose(state.P, I_KH @ P0 @ I_KH.T + K @ np.diag(R) @ K.T, atol=1e-12)
-    np.testing.assert_array_equal(state.p_W, p0)
-    np.testing.assert_allclose(state.features[1].value, np.array([0.0, 0.0, 1.0, 0.2, 0.1, 0.5]) + (K @ z)[own])
-    assert np.all(np.linalg.eigvalsh(state.P) > 0)
-    assert np.all(np.diag(state.P) <= np.diag(P0) + 1e-12)
-
-
 def test_a_given_linearization_updates_as_the_measurement_function_would():
     rng = np.random.default_rng(3)
     a, b = state_with_features(rng), state_with_features(np.random.default_rng(3))
@@ -145,7 +122,7 @@ def test_remove_prior_leaves_what_the_measurements_alone_say():
     J = np.zeros((6, IMU_DIM))
     cov = np.diag([1e-4, 1e-4, 1e-4, 1e-3, 1e-3, var0])
     feature = Feature(1, INVERSE_DEPTH, np.array([0.0, 0.0, 0.0, 0.1, 0.0, rho0]), np.zeros((15, 15), np.uint8), 0.5)
-    augment(state, feature, J, cov)
+    augment(state, feature, J, cov, prior_component=5)
     i = feature.offset + 5
     H = np.zeros((1, state.dim))
     H[0, i] = 1.0
@@ -166,8 +143,57 @@ def test_remove_prior_leaves_what_the_measurements_alone_say():
 def test_remove_prior_refuses_when_the_measurements_know_less_than_the_prior():
     state = State(0.0, np.eye(IMU_DIM))
     feature = Feature(1, INVERSE_DEPTH, np.array([0.0, 0.0, 0.0, 0.1, 0.0, 1.0]), np.zeros((15, 15), np.uint8), 0.5)
-    augment(state, feature, np.zeros((6, IMU_DIM)), np.eye(6) * 0.25)
+    augment(state, feature, np.zeros((6, IMU_DIM)), np.eye(6) * 0.25, prior_component=5)
     before = state.P.copy()
     assert not remove_prior(state, state.features[0], 5, 1.0, 0.25)
     np.testing.assert_array_equal(state.P, before)
     assert state.features[0].value[5] == 1.0
+
+
+def _flight_with_a_depth_prior(rho0: float, var0: float, z: np.ndarray) -> State:
+    """Body + one inverse-depth feature with a prior on ρ; IMU steps, then linear measurements that
+    see the body's position and the depth together, then a second feature seeded from the body."""
+    state = State(0.0, np.diag(np.r_[np.full(9, 1e-2), np.full(6, 1e-4)]))
+    J = np.zeros((6, IMU_DIM))
+    J[0:3, 0:3] = np.eye(3)  # anchored at the body: correlated with it
+    feature = Feature(1, INVERSE_DEPTH, np.array([0.0, 0.0, 0.0, 0.1, 0.0, rho0]), np.zeros((15, 15), np.uint8), 0.5)
+    augment(state, feature, J, np.diag([0.0, 0.0, 0.0, 1e-3, 1e-3, var0]), prior_component=5)
+    for _ in range(20):
+        propagate(state, np.array([0.3, -0.1, 9.81]), np.array([0.0, 0.0, 0.2]), 0.005, ImuConfig())
+    i = state.features[0].offset + 5
+    for k, zk in enumerate(z):
+        H = np.zeros((2, state.dim))
+        H[0, 0], H[0, i] = 1.0, 2.0 + k  # position and depth seen together (parallax grows)
+        H[1, 6] = 1.0  # and the velocity alone
+        base = np.array([state.p_W[0] + (2.0 + k) * state.features[0].value[5], state.v_W[0]])
+        assert ekf_update(state, lambda s, H=H, base=base: (base, H), zk, np.array([0.05, 0.01]))
+    augment(state, Feature(2, XYZ, state.p_W + 1.0, np.zeros((15, 15), np.uint8), 0.5),
+            np.hstack([np.eye(3), np.zeros((3, IMU_DIM - 3))]), np.eye(3) * 1e-2)
+    return state
+
+
+def test_prior_sensitivities_are_the_derivatives_of_the_estimate():
+    """``S`` (∂x̂/∂m through augment, propagation and updates) against finite differences of the
+    whole estimate with respect to the prior's mean."""
+    z = np.random.default_rng(5).normal(size=(4, 2)) * 0.1
+    a, b, step = _flight_with_a_depth_prior(1.0, 0.25, z), _flight_with_a_depth_prior(1.0 + 1e-6, 0.25, z), 1e-6
+    numeric = np.concatenate([b.p_W - a.p_W, b.v_W - a.v_W, b.features[0].value - a.features[0].value,
+                              b.features[1].value - a.features[1].value]) / step
+    S = a.S[:, 0]
+    analytic = np.concatenate([S[0:3], S[6:9], S[a.features[0].slice], S[a.features[1].slice]])
+    np.testing.assert_allclose(analytic, numeric, atol=1e-5)
+    assert abs(S[a.features[0].offset + 5]) > 1e-3 and abs(S[0]) > 1e-3  # the prior reached the body
+
+
+def test_remove_prior_is_the_filter_that_never_had_the_prior():
+    """Linear case where the prior has spread into the body: after the removal, estimate and
+    covariance are those of the same flight with a prior too weak to matter."""
+    z = np.random.default_rng(6).normal(size=(6, 2)) * 0.1
+    state = _flight_with_a_depth_prior(1.0, 0.25, z)
+    assert remove_prior(state, state.features[0], 5, 1.0, 0.25)
+    flat = _flight_with_a_depth_prior(1.0, 1e8, z)
+    np.testing.assert_allclose(state.p_W, flat.p_W, atol=1e-6)
+    np.testing.assert_allclose(state.v_W, flat.v_W, atol=1e-6)
+    np.testing.assert_allclose(state.features[0].value, flat.features[0].value, atol=1e-6)
+    np.testing.assert_allclose(state.P, flat.P, atol=1e-6, rtol=1e-5)
+    assert state.S.shape == (state.dim, 0) and state.S_ids == []

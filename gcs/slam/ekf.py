@@ -400,12 +400,13 @@ class Ekf:
         estimate (:func:`gcs.slam.state.remove_prior`)."""
         e, state = self._ekf, self._state
         var0 = e.rho_sigma_per_m**2
+        with_prior = set(state.S_ids)
         for f in state.features:
-            if f.kind != INVERSE_DEPTH or f.mature:
+            if f.id not in with_prior:  # a known target's corner, XYZ, or mature already
                 continue
             rho, var = float(f.value[5]), state.P[f.offset + 5, f.offset + 5]
             if rho > 0.0 and var <= (e.mature_depth_ratio * rho) ** 2 and var <= e.mature_prior_ratio**2 * var0:
-                f.mature = remove_prior(state, f, 5, e.rho_init_per_m, var0)
+                remove_prior(state, f, 5, e.rho_init_per_m, var0)  # refused: tried again next frame
 
     def _convert_linear_features(self) -> None:
         state = self._state

@@ -88,7 +88,6 @@ class Feature:
         offset: first index of the feature's error in ``P`` (kept up to date by :class:`State`).
         view: where the patch was seen from, to warp it to the current view
             (:func:`gcs.slam.features.warp_templates`); ``None``: matched unwarped.
-        mature: its depth is a measurement, no longer its prior (``gcs.slam.ekf``).
         residual_px: (2,) running mean of the feature's residual after each update that used it
             (measured minus re-predicted pixel) [px]; ``matches``: how many updates used it.
     """
@@ -103,7 +102,6 @@ class Feature:
     view: PatchView | None = None
     residual_px: np.ndarray = field(default_factory=lambda: np.zeros(2))
     matches: int = 0
-    mature: bool = False
 
     @property
     def dim(self) -> int:
@@ -306,7 +304,7 @@ def remove_features(state: State, ids: set[int]) -> np.ndarray:
         if f.id in ids:
             keep[f.slice] = False
     state.P = state.P[np.ix_(keep, keep)]
-    _keep_priors(state, keep, [i for i in state.S_ids if i not in ids])
+    _drop_priors(state, ids, rows=keep)
     state.features = [f for f in state.features if f.id not in ids]
     state._reindex()
     return keep
@@ -341,16 +339,15 @@ def reparametrize(state: State, feature: Feature, kind: str, value: np.ndarray, 
     feature.kind, feature.value = kind, np.asarray(value, dtype=float)
     state.P = P_new
     state.S = S_new
-    # an XYZ point has no depth parameter: a prior still in it stays in for good
-    _keep_priors(state, np.ones(n_new, dtype=bool), [i for i in state.S_ids if i != feature.id])
+    _drop_priors(state, {feature.id})  # an XYZ point has no depth parameter: a prior still in it stays in for good
     state._reindex()
 
 
-def _keep_priors(state: State, rows: np.ndarray, ids: list[int]) -> None:
-    """Cut ``state.S`` to ``rows`` (bool) and to the columns of the features ``ids``."""
-    kept = set(ids)
-    columns = [k for k, i in enumerate(state.S_ids) if i in kept]
-    state.S = state.S[rows][:, columns]
+def _drop_priors(state: State, ids: set[int], rows: np.ndarray | None = None) -> None:
+    """Stop tracking the priors of the features ``ids``; ``rows`` (bool): the rows of ``state.S`` kept."""
+    columns = [k for k, i in enumerate(state.S_ids) if i not in ids]
+    S = state.S if rows is None else state.S[rows]
+    state.S = S[:, columns]
     state.S_ids = [state.S_ids[k] for k in columns]
 
 
@@ -386,9 +383,8 @@ def remove_prior(state: State, feature: Feature, component: int, prior_mean: flo
     P_new = P + np.outer(g, P[i, :]) + np.outer(P[:, i], g) - (prior_var - P[i, i]) * np.outer(g, g)
     if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(P_new)) and np.all(np.diag(P_new) > 0.0)):
         return False
-    S = state.S + np.outer(g, state.S[i, :])
+    _drop_priors(state, {feature.id})
+    state.S = state.S + np.outer(g, state.S[i, :])
     state.inject(dx)
     state.P = _symmetrise(P_new)
-    state.S = S
-    _keep_priors(state, np.ones(state.dim, dtype=bool), [j for j in state.S_ids if j != feature.id])
     return True

@@ -214,10 +214,10 @@ class EkfConfig:
     target_seed_margin: float = 2.0  # × corner spacing: no seeds this near the target (its outline is a depth edge)
     target_search_every_frames: int = 3  # while waiting for the target, look for it this seldom
     target_iterations: int = 5  # Gauss–Newton iterations of the update that acquires the target
-    init_position_sigma_m: float = 0.01
+    init_position_sigma_m: float = 0.01  # how well the drone is put on its mark, relative to the target
     init_velocity_sigma_mps: float = 0.02
     init_tilt_sigma_rad: float = 0.02  # roll and pitch at start
-    init_yaw_sigma_rad: float = 0.005  # W's heading is the start heading
+    init_yaw_sigma_rad: float = 0.005  # W's heading is the start heading, as well as the drone is aimed
     imu_noise_scale: float = 1.0  # × ImuConfig densities (> 1: an IMU noisier in flight than its ImuConfig says)
     max_imu_gap_s: float = 0.5  # longer gaps are integrated only up to this (held last sample)
     gap_noise_scale: float = 10.0  # process noise std × this across an IMU gap

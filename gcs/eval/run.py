@@ -27,7 +27,13 @@ for that (the office) are flown out and back; ``legs`` in the report says so, an
 is there for that case.
 
 The metrics (:mod:`gcs.eval.metrics`) are unaligned, since W is fixed at take-off; the report
-adds the SE(3)-aligned ATE for the shape alone. Distance travelled is the truth's path length from
+adds the SE(3)-aligned ATE for the shape alone. Both filters start at W's origin, heading along x,
+and believe that to within their prior (``EkfConfig.init_position_sigma_m`` and
+``init_yaw_sigma_rad``); the operator who puts a real drone on its mark before take-off gets that
+right only to within the same error. So a run draws where the drone truly sits from that prior
+(:func:`start_placement`) and expresses the truth and the target's corners in that W: a filter
+started exactly at the truth would be judged more certain than it is (a NEES too low) at the
+start. Distance travelled is the truth's path length from
 take-off to the end of the run; drift is the final error over it.
 """
 
@@ -50,7 +56,7 @@ from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval import metrics
 from gcs.eval.tum import write_tum
-from gcs.geometry import quat_to_euler_zyx, quat_to_rotation
+from gcs.geometry import euler_zyx_to_quat, quat_multiply, quat_to_euler_zyx, quat_to_rotation
 from gcs.inertial import GRAVITY_MPS2, DeadReckoning
 from gcs.messages import FlightState, Hover, Move, SimTruth, TakeOff
 from gcs.sim.firmware import Lockstep, SimDrone
@@ -80,6 +86,23 @@ class PilotConfig:
     speed_gain: float = 0.6  # pitch stick per m/s of forward speed error
     lateral_gain: float = 0.6  # roll stick per m/s of sideways speed
     stick_max: float = 0.4
+
+
+def start_placement(config: Config, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the drone truly sits in W before take-off, drawn from the filters' own prior (module
+    doc): a translation and a yaw (the tilt is the floor's and gravity's, and the sensors already
+    draw their biases from the priors' values). Deterministic for a seed.
+
+    Returns:
+        ``(R, t, q)``: the start pose's rotation (3, 3), position (3,) [m] and quaternion (4,) in
+        W; a point ``x`` in the simulator's frame is ``R x + t`` in W.
+    """
+    rng = np.random.default_rng((seed, 0x57A27))  # its own stream: the simulator's draws stay as they were
+    e = config.ekf
+    t = rng.normal(0.0, e.init_position_sigma_m, 3)
+    yaw = float(rng.normal(0.0, e.init_yaw_sigma_rad))
+    q = euler_zyx_to_quat(0.0, 0.0, yaw)
+    return quat_to_rotation(q), t, q
 
 
 def cruise_speed_mps(path_length_m: float, duration_s: float, pilot: PilotConfig) -> float:
@@ -257,8 +280,9 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     dead_reckoning = DeadReckoning()
     imu_only = Ekf(config)  # never sees a frame: the covariance of IMU-only navigation
     ekf = Ekf(config) if with_ekf else None
+    R_start, t_start, q_start = start_placement(config, drone.seed)
     if ekf is not None:
-        ekf.init_target(drone.world.target_corners_W)
+        ekf.init_target(drone.world.target_corners_W @ R_start.T + t_start)
     lockstep.send(TakeOff())
     hover_since: float | None = None
     target_acquired_s: float | None = None
@@ -285,8 +309,8 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         truth = state.truth
         collided = collided or truth.collided
         rows["t"].append(step.t_s)
-        rows["truth_p"].append(truth.p_B_in_W_m)
-        rows["truth_q"].append(truth.q_WB)
+        rows["truth_p"].append(R_start @ truth.p_B_in_W_m + t_start)
+        rows["truth_q"].append(quat_multiply(q_start, truth.q_WB))
         estimate = dead_reckoning.estimate()
         rows["imu_p"].append(estimate.p_B_in_W_m if estimate else np.full(3, np.nan))
         rows["imu_q"].append(estimate.q_WB if estimate else np.full(4, np.nan))

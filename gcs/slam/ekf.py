@@ -62,7 +62,9 @@ class Ekf:
     """MonoSLAM-style EKF visual-inertial odometry with the IMU as control input.
 
     W is fixed where the filter starts (at the first IMU sample, or :meth:`reset`): origin, level,
-    heading along x, at rest, as the drone sits before take-off.
+    heading along x, at rest, as the drone sits before take-off. The known target's corners are given
+    in W, i.e. relative to where the drone was put before take-off, which is true only to within the
+    start prior (``EkfConfig.init_position_sigma_m``, ``init_yaw_sigma_rad``).
 
     Args:
         config: uses ``config.ekf``, ``config.imu`` (noise densities) and ``config.camera``.

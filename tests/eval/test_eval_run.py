@@ -13,7 +13,7 @@ from gcs.errors import EvalError, SimError
 from gcs.eval.plots import ATTITUDE_FIGURES, POSITION_FIGURES
 from gcs.cli import main
 from gcs.eval import metrics
-from gcs.eval.run import PilotConfig, cruise_speed_mps, fly, parse_scenarios, parse_seeds, report
+from gcs.eval.run import PilotConfig, cruise_speed_mps, fly, parse_scenarios, parse_seeds, report, start_placement
 from gcs.geometry import quat_to_euler_zyx
 from gcs.inertial import DeadReckoning
 from gcs.messages import TakeOff
@@ -99,6 +99,37 @@ def test_imu_only_covariance_comes_from_an_ekf_with_the_same_nominal_trajectory(
     np.testing.assert_allclose(imu_only.state.p_W, estimate.p_B_in_W_m, atol=1e-6)
     np.testing.assert_allclose(imu_only.state.q_WB, estimate.q_WB, atol=1e-9)
     assert 0.05 < np.linalg.norm(estimate.p_B_in_W_m - drone.truth().p_B_in_W_m)  # it did drift
+
+
+def test_the_true_start_is_drawn_from_the_filters_prior():
+    """Across seeds the start's offset and yaw have the prior's spread, and nothing else: no tilt,
+    no bias, a rotation about the vertical only. The same seed gives the same start."""
+    e = Config().ekf
+    draws = [start_placement(Config(), seed) for seed in range(2000)]
+    t = np.array([d[1] for d in draws])
+    yaw = np.array([quat_to_euler_zyx(d[2])[2] for d in draws])
+    # 2000 draws: the sample std is within ±5 % of σ at ~3 standard errors, the mean within 0.1 σ
+    np.testing.assert_allclose(t.std(axis=0), e.init_position_sigma_m, rtol=0.05)
+    np.testing.assert_allclose(t.mean(axis=0), 0.0, atol=0.1 * e.init_position_sigma_m)
+    assert yaw.std() == pytest.approx(e.init_yaw_sigma_rad, rel=0.05)
+    assert abs(yaw.mean()) < 0.1 * e.init_yaw_sigma_rad
+    for R, _, q in draws[:20]:
+        np.testing.assert_allclose(R[2], [0.0, 0.0, 1.0], atol=1e-15)  # gravity stays along −z
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    R0, t0, q0 = start_placement(Config(), 7)
+    R1, t1, q1 = start_placement(Config(), 7)
+    assert np.array_equal(t0, t1) and np.array_equal(q0, q1)
+    assert not np.array_equal(t0, start_placement(Config(), 8)[1])
+
+
+@pytest.mark.slow
+def test_the_truth_is_expressed_where_the_drone_was_put():
+    """The simulator's drone starts at its origin, level, facing x: in W that is the drawn start."""
+    R, t, q = start_placement(Config(), 3)
+    run = fly(Config(), "corridor", 3, 0.2, with_ekf=False)
+    np.testing.assert_allclose(run.truth.p_B_in_W_m[0], t, atol=5e-3)  # on the floor, the rotors spinning up
+    np.testing.assert_allclose(run.truth.q_WB[0], q, atol=1e-6)
+    np.testing.assert_allclose(run.imu.p_B_in_W_m[0], 0.0, atol=1e-9)  # the filters start at W's origin
 
 
 def test_cruise_speed_flies_the_path_once_within_limits():

@@ -210,7 +210,7 @@ class EkfConfig:
     ransac_seed: int = 0
     target_cols: int = 7  # the known target's inner corners (checkerboard)
     target_rows: int = 5
-    target_sigma_m: float = 0.002  # prior on the known target's corner positions
+    target_sigma_m: float = 0.0005  # each corner on the board (a flat print); the board's place in W: init_*
     target_seed_margin: float = 2.0  # × corner spacing: no seeds this near the target (its outline is a depth edge)
     target_search_every_frames: int = 3  # while waiting for the target, look for it this seldom
     target_iterations: int = 5  # Gauss–Newton iterations of the update that acquires the target

@@ -33,8 +33,8 @@ and believe that to within their prior (``EkfConfig.init_position_sigma_m`` and
 right only to within the same error. So a run draws where the drone truly sits from that prior
 (:func:`start_placement`) and expresses the truth and the target's corners in that W: a filter
 started exactly at the truth would be judged more certain than it is (a NEES too low) at the
-start. Distance travelled is the truth's path length from
-take-off to the end of the run; drift is the final error over it.
+start. Distance travelled is the truth's path length from take-off to the end of the run; drift
+is the final error over it.
 """
 
 from __future__ import annotations

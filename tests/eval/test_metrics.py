@@ -172,6 +172,27 @@ def test_monte_carlo_nees_of_honest_runs_is_inside_its_band_at_95_percent_of_fra
     assert over["above_fraction"] > 0.95 and over["anees_median"] == pytest.approx(2.25 * result["anees_median"])
 
 
+def test_a_consistent_estimate_of_a_random_walk_fails_the_per_run_bounds_and_passes_monte_carlo():
+    """What nothing observes (VIO's position and yaw once the target is out of view) has a
+    random-walk error: with P_k = k·q the estimate is exactly consistent, yet a 60 s run's mean NEES
+    lands anywhere in ~2.4–11.5 (d = 6, 1801 frames), outside the independent-sample bounds
+    [5.84, 6.16] in ~95 % of runs. The Monte Carlo band holds it, but a table of 20 runs is itself a
+    draw: the fraction of its frames inside scatters widely round 95 %."""
+    rng = np.random.default_rng(5)
+    runs, frames, d = 400, 1801, 6
+    x = np.cumsum(rng.normal(size=(runs, frames, d)), axis=1)
+    per_run = (x**2).sum(axis=2) / np.arange(1, frames + 1)
+    means = per_run.mean(axis=1)
+    assert means.mean() == pytest.approx(d, rel=0.05)
+    low, high = metrics.nees_bounds(frames, d)
+    assert np.mean((means >= low) & (means <= high)) < 0.1
+    spread = np.quantile(means, [0.025, 0.975])
+    assert spread[0] < 3.0 and spread[1] > 10.0
+    inside = [metrics.monte_carlo_nees(list(per_run[i:i + 20]), d)["inside_fraction"] for i in range(0, runs, 20)]
+    assert np.median(inside) > 0.9
+    assert min(inside) < 0.85  # an honest table can read 85 % inside, or less
+
+
 def test_monte_carlo_nees_drops_frames_without_nees_and_beyond_the_shortest_run():
     a, b = np.array([6.0, np.nan, 6.0, 6.0]), np.array([6.0, 6.0, 6.0])
     result = metrics.monte_carlo_nees([a, b], 6)

@@ -282,7 +282,7 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     ekf = Ekf(config) if with_ekf else None
     R_start, t_start, q_start = start_placement(config, drone.seed)
     if ekf is not None:
-        ekf.init_target(drone.world.target_corners_W @ R_start.T + t_start)
+        ekf.init_target(metrics.apply_alignment(drone.world.target_corners_W, R_start, t_start))
     lockstep.send(TakeOff())
     hover_since: float | None = None
     target_acquired_s: float | None = None
@@ -309,8 +309,8 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         truth = state.truth
         collided = collided or truth.collided
         rows["t"].append(step.t_s)
-        rows["truth_p"].append(R_start @ truth.p_B_in_W_m + t_start)
-        rows["truth_q"].append(quat_multiply(q_start, truth.q_WB))
+        rows["truth_p"].append(truth.p_B_in_W_m)
+        rows["truth_q"].append(truth.q_WB)
         estimate = dead_reckoning.estimate()
         rows["imu_p"].append(estimate.p_B_in_W_m if estimate else np.full(3, np.nan))
         rows["imu_q"].append(estimate.q_WB if estimate else np.full(4, np.nan))
@@ -345,7 +345,8 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         seed=drone.seed,
         duration_s=float(duration_s),
         t_s=np.array(rows["t"]),
-        truth=Track(np.array(rows["truth_p"]), np.array(rows["truth_q"])),
+        truth=Track(metrics.apply_alignment(np.array(rows["truth_p"]), R_start, t_start),
+                    np.array([quat_multiply(q_start, q) for q in rows["truth_q"]])),
         imu=Track(np.array(rows["imu_p"]), np.array(rows["imu_q"]), np.array(rows["imu_P"])),
         ekf=None if ekf is None else Track(np.array(rows["ekf_p"]), np.array(rows["ekf_q"]), np.array(rows["ekf_P"])),
         collided=collided,

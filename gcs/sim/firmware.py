@@ -49,6 +49,8 @@ from gcs.config import Config
 from gcs.geometry import euler_zyx_to_quat, quat_multiply, quat_to_euler_zyx
 from gcs.inertial import GRAVITY_MPS2
 from gcs.link.ardrone import at
+from gcs.link.ardrone.commander import ArDroneCommander, session_configs
+from gcs.link.ardrone.decoder import ArDroneDecoder
 from gcs.link.ardrone.navdata import (
     SIM_TRUTH_CONFIG_KEY,
     AltitudeOption,
@@ -61,15 +63,11 @@ from gcs.link.ardrone.navdata import (
     RawMeasuresOption,
     SimTruthOption,
     TimeOption,
-    decode_navdata,
     encode_navdata,
-    to_drone_state,
-    to_imu_sample,
 )
-from gcs.link.ardrone.pave import PaveFrameType, PaveSplitter, encode_pave, h264_pave_header
-from gcs.link.clock import Unwrapper
-from gcs.link.video import H264Decoder, H264Encoder
-from gcs.messages import DroneState, Emergency, FlightState, Frame, ImuSample, Land, SimTruth, TakeOff
+from gcs.link.ardrone.pave import PaveFrameType, encode_pave, h264_pave_header
+from gcs.link.video import H264Encoder
+from gcs.messages import DroneState, FlightState, Frame, ImuSample, SimTruth
 from gcs.sim.dynamics import DroneDynamics
 from gcs.sim.imu import ImuModel
 from gcs.sim.render import Render, Renderer
@@ -619,13 +617,16 @@ class LockstepStep:
 
 
 class Lockstep:
-    """Runs a :class:`SimDrone` as fast as the CPU allows, through the real codecs.
+    """Runs a :class:`SimDrone` as fast as the CPU allows, through the station's own protocol code.
 
-    Commands go in as AT datagrams, navdata comes out as bytes decoded by the link's decoder, and
-    each frame is H.264-encoded, PaVE-framed, split and decoded as on the wire. So the sensor
-    stream is the one ``gcs serve`` would see for the same commands at the same ticks, only
-    without waiting for the wall clock. Configured as the station's link configures the drone:
-    full navdata, simulator truth on.
+    The drone is flown as the socket link flies it: a
+    :class:`~gcs.link.ardrone.commander.ArDroneCommander` turns commands into the AT datagrams
+    of each keep-alive tick (``ArDroneLinkConfig.keepalive_s``; emergency and land at once),
+    including the CONFIG handshake that asks for full navdata and the simulator truth; an
+    :class:`~gcs.link.ardrone.decoder.ArDroneDecoder` decodes the navdata datagrams and the
+    H.264-encoded, PaVE-framed video with the simulator's clock as the receive clock. So the
+    sensor stream is the one ``gcs serve`` would see for the same commands at the same ticks,
+    without waiting for the wall clock and without network delay.
 
     Args:
         drone: a fresh simulated drone.
@@ -635,47 +636,38 @@ class Lockstep:
     def __init__(self, drone: SimDrone, video: bool = True) -> None:
         self.drone = drone
         self._video = video
-        self._sequencer = at.AtSequencer()
         self._encoder = VideoEncoder(drone.config)
-        self._splitter, self._decoder = PaveSplitter(), H264Decoder()
-        self._time = Unwrapper(2048.0)
+        self.decoder = ArDroneDecoder(full_navdata=True)
+        self._commander = ArDroneCommander(session_configs(full_navdata=True, sim_truth=True))
+        self._ticks_per_keepalive = max(1, round(drone.config.ardrone.keepalive_s / TICK_S))
         drone.wake()
-        self.send_at(at.Config("general:navdata_demo", "FALSE"), at.Config(SIM_TRUTH_CONFIG_KEY, "TRUE"),
-                     at.Ctrl(at.CTRL_ACK))
-
-    def send_at(self, *commands: at.AtCommand) -> None:
-        """Deliver AT commands to the drone, numbered and packed as a client would."""
-        for datagram in at.pack_datagrams(self._sequencer.stamp(commands)):
-            self.drone.handle_datagram(datagram)
+        self._transmit(urgent=False)
 
     def send(self, command) -> None:
-        """Deliver a station command (``gcs.messages``), with the REF state it implies."""
-        match command:
-            case TakeOff():
-                self.send_at(at.Ref(at.REF_TAKEOFF))
-            case Land():
-                self.send_at(at.Ref(at.REF_LAND))
-            case Emergency():
-                self.send_at(at.Ref(at.REF_EMERGENCY), at.Ref(at.REF_LAND))
-            case _:
-                self.send_at(at.to_at(command))
+        """Hand a station command (``gcs.messages``) to the commander; urgent ones go at once."""
+        if self._commander.send(command, self.decoder.flags):
+            self._transmit(urgent=True)
+
+    def _transmit(self, urgent: bool) -> None:
+        for datagram in self._commander.tick(self.drone.t_s, self.decoder.flags, listening=True, urgent=urgent):
+            self.drone.handle_datagram(datagram)
 
     def step(self) -> LockstepStep:
-        """Advance one tick, keeping the drone's watchdog fed."""
-        self.send_at(at.Comwdg())
+        """Advance one tick: the commander's datagrams when due, then the drone's 5 ms."""
+        if self.drone.ticks % self._ticks_per_keepalive == 0:
+            self._transmit(urgent=False)
         datagram = self.drone.tick()
         imu = state = None
         if datagram is not None:
-            navdata = decode_navdata(datagram)
-            t_s = self._time(navdata.time.t_s) if navdata.time is not None else self.drone.t_s
-            state, imu = to_drone_state(navdata, t_s), to_imu_sample(navdata, t_s)
+            decoded = self.decoder.navdata(datagram, self.drone.t_s)
+            if decoded is not None:
+                state, imu = decoded.state, decoded.imu
         frame = render = None
         if self._video and self.drone.frame_due():
             t_s, frame_number, render = self.drone.render()
             for data, _ in self._encoder.encode(t_s, frame_number, render.image):
-                for packet in self._splitter.feed(data):
-                    for image in self._decoder.decode(packet.payload, packet.header.display_size):
-                        frame = Frame(packet.header.t_s, image, packet.header.frame_number, self.drone.camera)
+                for decoded_frame in self.decoder.video(data, self.drone.t_s, self._commander.camera):
+                    frame = decoded_frame
         return LockstepStep(self.drone.t_s, imu, state, frame, render)
 
     def run(self, duration_s: float) -> Iterator[LockstepStep]:

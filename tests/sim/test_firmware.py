@@ -551,8 +551,11 @@ def _lockstep_stream(seed: int) -> list:
 def test_lockstep_is_repeatable():
     a, b = _lockstep_stream(seed=5), _lockstep_stream(seed=5)
     assert len(a) == len(b) == round(0.4 / TICK_S)
+    # The link's CONFIG handshake (full navdata, then the truth option) takes a few keep-alive ticks.
+    configured = next(k for k, step in enumerate(a) if step.state is not None and step.state.truth is not None)
+    assert configured * TICK_S <= 0.1
     frames = 0
-    for sa, sb in zip(a, b):
+    for sa, sb in zip(a[configured:], b[configured:]):
         assert sa.t_s == sb.t_s
         assert sa.imu is not None and sb.imu is not None
         np.testing.assert_array_equal(sa.imu.accel_mps2, sb.imu.accel_mps2)

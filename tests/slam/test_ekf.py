@@ -192,6 +192,8 @@ def test_short_flight_beats_dead_reckoning_with_a_plausible_nees():
                 continue
             snapshot = ekf.feed_frame(step.frame)
             assert_finite(snapshot)
+            if step.state is None or step.state.truth is None:
+                continue  # the link's CONFIG handshake has not asked for the truth yet
             truth = step.state.truth
             error = np.r_[truth.p_B_in_W_m - snapshot.p_B_in_W_m,
                           quat_to_rotvec(quat_multiply(truth.q_WB, quat_conjugate(snapshot.q_WB)))]

@@ -1,16 +1,16 @@
 """``ArDroneLink``: the asyncio client of an AR.Drone 2.0 (real, or ``gcs sim`` on loopback).
 
-What it does on the wire (``shared/protocols/ardrone2.md``):
+The sockets and timers around the two sans-IO halves of the protocol that every AR.Drone source
+shares: :class:`~gcs.link.ardrone.decoder.ArDroneDecoder` (received bytes → messages) and
+:class:`~gcs.link.ardrone.commander.ArDroneCommander` (commands → AT datagrams per tick).
 
-- navdata (UDP): wakes the drone by a datagram from the navdata socket, then asks for full
-  navdata (``general:navdata_demo`` FALSE, ~200 Hz) and, against the simulator, for the truth
-  option; each CONFIG waits for the drone's ack bit, is answered with ``CTRL 5,0``, and the next
-  waits for the bit to clear. Silence for ``navdata_timeout_s`` wakes it again.
-- commands (UDP): every ``keepalive_s`` one datagram with REF (take-off / land / emergency, held
-  until navdata shows the new state) and PCMD (the current sticks), so the drone's 50 ms com
-  watchdog never trips; one-shot commands (FTRIM, CONFIG, CTRL, COMWDG) ride in the same
-  datagram. Emergency and land are sent at once, ahead of everything else.
-- video (TCP): PaVE + H.264, decoded in a worker thread so the event loop stays free; the
+- navdata (UDP): wakes the drone by a datagram from the navdata socket; only datagrams from the
+  drone's navdata address:port are decoded (others are dropped and counted). Silence for
+  ``navdata_timeout_s`` wakes it again, and the next packet may come from a rebooted drone, which
+  is configured again.
+- commands (UDP): one datagram every ``keepalive_s`` (the commander's tick), at once for
+  emergency and land.
+- video (TCP): PaVE + H.264, decoded in a worker thread so that the event loop stays free; the
   connection is remade after ``video_reconnect_s`` when it fails or goes quiet.
 
 Consumers read async streams (:meth:`frames`, :meth:`imu`, :meth:`states`): frames are latest
@@ -20,69 +20,26 @@ wins, IMU samples and states are kept in order (bounded, drops counted).
 from __future__ import annotations
 
 import asyncio
-import collections
 import concurrent.futures
 import contextlib
-import dataclasses
 import logging
 import socket
 import time
 from collections.abc import AsyncIterator, Callable
 
 from gcs.config import ArDroneLinkConfig
-from gcs.errors import ProtocolError
-from gcs.link.ardrone import at
-from gcs.link.ardrone.navdata import (
-    SIM_TRUTH_CONFIG_KEY,
-    DroneFlags,
-    Navdata,
-    decode_navdata,
-    to_drone_state,
-    to_imu_sample,
-)
-from gcs.link.ardrone.pave import PaveSplitter
-from gcs.link.clock import ClockMap, Unwrapper
+from gcs.link.ardrone.commander import ArDroneCommander, session_configs
+from gcs.link.ardrone.decoder import ArDroneDecoder
 from gcs.link.stream import Broadcast
-from gcs.link.video import H264Decoder
-from gcs.messages import (
-    ChannelHealth,
-    Command,
-    DroneState,
-    Emergency,
-    FlatTrim,
-    Frame,
-    Hover,
-    ImuSample,
-    Land,
-    LinkHealth,
-    Move,
-    SelectCamera,
-    SetConfig,
-    TakeOff,
-)
+from gcs.messages import Camera, ChannelHealth, Command, DroneState, Frame, ImuSample, LinkHealth
 
 log = logging.getLogger(__name__)
 
 WAKE_UP = b"\x01\x00\x00\x00"
-CONFIG_ACK_TIMEOUT_S = 0.5  # node's ar-drone waits as long; a drone that never acks is not waited on
 VIDEO_SILENCE_S = 2.0  # no video bytes this long on an open connection: reconnect
 CONNECTED_WITHIN_S = 1.0  # navdata this recent means the link is up
 IMU_BUFFER = 4000  # 20 s of 200 Hz samples per consumer before the oldest are dropped
 STATE_BUFFER = 400
-NAVDATA_TIME_PERIOD_S = 2048.0  # 11-bit seconds
-PAVE_TIME_PERIOD_S = 2**32 / 1000.0
-SAME_CLOCK_S = 2.0  # video and navdata timestamps this close are taken to share a clock
-
-
-@dataclasses.dataclass
-class _Counters:
-    packets: int = 0
-    bytes: int = 0
-    drops: int = 0
-    last_s: float = float("-inf")
-
-    def health(self, now_s: float) -> ChannelHealth:
-        return ChannelHealth(now_s - self.last_s, self.packets, self.bytes, self.drops)
 
 
 class _NavdataProtocol(asyncio.DatagramProtocol):
@@ -97,7 +54,7 @@ class _NavdataProtocol(asyncio.DatagramProtocol):
 
 
 class ArDroneLink:
-    """The link to one AR.Drone 2.0.
+    """The link to one AR.Drone 2.0 (module docstring); a :class:`gcs.link.Link`.
 
     Args:
         config: addresses, ports and timing.
@@ -116,47 +73,19 @@ class ArDroneLink:
         self._config = config
         self._clock = clock
         self._host_ip = socket.gethostbyname(config.host)
+        self._decoder = ArDroneDecoder(full_navdata=config.full_navdata)
+        self._commander = ArDroneCommander(session_configs(config.full_navdata, sim_truth))
         self._frames: Broadcast[Frame] = Broadcast(1)
         self._imu: Broadcast[ImuSample] = Broadcast(IMU_BUFFER)
         self._states: Broadcast[DroneState] = Broadcast(STATE_BUFFER)
-        self._nav = _Counters()
-        self._video = _Counters()
-        self._commands = _Counters()
-        self._checksum_failures = 0
+        self._foreign_datagrams = 0
+        self._sent_packets = self._sent_bytes = self._sent_drops = 0
+        self._sent_last_s = float("-inf")
         self._reconnects = 0
         self._tasks: list[asyncio.Task] = []
         self._decoder_thread: concurrent.futures.ThreadPoolExecutor | None = None
         self._nav_transport: asyncio.DatagramTransport | None = None
         self._at_transport: asyncio.DatagramTransport | None = None
-        self._sequencer = at.AtSequencer()
-        # Drone state as navdata last reported it.
-        self._flags: DroneFlags | None = None
-        self._last_sequence: int | None = None
-        self._state: DroneState | None = None
-        self._nav_time = Unwrapper(NAVDATA_TIME_PERIOD_S)
-        self._nav_clock = ClockMap()
-        self._video_clock = ClockMap()
-        self._latest_nav_t: float | None = None
-        self._nav_has_time = False
-        self._early_frames = 0  # decoded before the first navdata: not published
-        # What the operator asked for; REF and PCMD repeat it every tick.
-        self._flying_wanted = False
-        self._emergency_wanted = False
-        self._clear_emergency = False
-        self._sticks = at.Pcmd()
-        self._one_shots: collections.deque[at.AtCommand] = collections.deque()
-        self._configs: collections.deque[tuple[str, str]] = collections.deque()
-        self._config_sent_s: float | None = None  # a CONFIG is waiting for its ack
-        self._config_acked = False  # its ack came; CTRL 5 sent, waiting for the bit to clear
-        self._camera = "front"
-        self._pending_camera: str | None = None
-        # What the drone must be told after every (re)connection: it may have rebooted.
-        self._session_configs: list[tuple[str, str]] = []
-        if config.full_navdata:
-            self._session_configs.append(("general:navdata_demo", "FALSE"))
-        if sim_truth:
-            self._session_configs.append((SIM_TRUTH_CONFIG_KEY, "TRUE"))
-        self._configs.extend(self._session_configs)
 
     # ---------------------------------------------------------------------------------------
     # Lifecycle
@@ -219,7 +148,7 @@ class ArDroneLink:
     @property
     def state(self) -> DroneState | None:
         """The latest drone state, ``None`` before the first navdata."""
-        return self._state
+        return self._decoder.state
 
     @property
     def navdata_address(self) -> tuple[str, int] | None:
@@ -229,19 +158,19 @@ class ArDroneLink:
         return self._nav_transport.get_extra_info("sockname")[:2]
 
     @property
-    def camera(self) -> str:
+    def camera(self) -> Camera:
         """The camera the video stream is from, as last acknowledged."""
-        return self._camera
+        return self._commander.camera
 
     def health(self) -> LinkHealth:
         now = self._clock()
-        nav = self._nav.health(now)
+        nav = self._decoder.navdata_health(now, self._foreign_datagrams)
         return LinkHealth(
             connected=nav.age_s < CONNECTED_WITHIN_S,
             navdata=nav,
-            video=dataclasses.replace(self._video.health(now), drops=self._video.drops + self._frames.dropped),
-            commands=self._commands.health(now),
-            checksum_failures=self._checksum_failures,
+            video=self._decoder.video_health(now, self._frames.dropped),
+            commands=ChannelHealth(now - self._sent_last_s, self._sent_packets, self._sent_bytes, self._sent_drops),
+            checksum_failures=self._decoder.checksum_failures,
             reconnects=self._reconnects,
         )
 
@@ -250,90 +179,25 @@ class ArDroneLink:
 
     def send(self, command: Command) -> None:
         """Queue a command; emergency and land go out at once, before anything else queued."""
-        match command:
-            case Emergency():
-                self._emergency_wanted, self._clear_emergency = True, False
-                self._flying_wanted = False
-                self._sticks = at.Pcmd()
-                self._tick(urgent=True)
-            case Land():
-                self._flying_wanted = False
-                self._sticks = at.Pcmd()
-                self._tick(urgent=True)
-            case TakeOff():
-                self._emergency_wanted = False
-                self._clear_emergency = bool(self._flags is not None and self._flags & DroneFlags.EMERGENCY)
-                self._flying_wanted = True
-            case Hover() | Move():
-                self._sticks = at.to_at(command)
-            case FlatTrim():
-                self._one_shots.append(at.Ftrim())
-            case SelectCamera() | SetConfig():
-                config = at.to_at(command)
-                self._configs.append((config.key, config.value))
-            case _:
-                raise TypeError(f"not a gcs command: {command!r}")
-
-    def _ref(self) -> at.Ref:
-        in_emergency = bool(self._flags is not None and self._flags & DroneFlags.EMERGENCY)
-        if self._emergency_wanted and in_emergency:
-            self._emergency_wanted = False
-        if self._clear_emergency and self._flags is not None and not in_emergency:
-            self._clear_emergency = False
-        toggle = (self._emergency_wanted and not in_emergency) or (self._clear_emergency and in_emergency)
-        takeoff = self._flying_wanted and not self._clear_emergency
-        return at.Ref(at.REF_BASE | (at.REF_TAKEOFF_BIT if takeoff else 0) | (at.REF_EMERGENCY_BIT if toggle else 0))
-
-    def _next_config(self, now: float) -> list[at.AtCommand]:
-        """The CONFIG handshake: send, wait for the ack bit, CTRL 5, wait for it to clear."""
-        acked = bool(self._flags is not None and self._flags & DroneFlags.COMMAND_ACK)
-        if self._config_sent_s is not None:
-            if not self._config_acked and acked:
-                self._config_acked = True
-                return [at.Ctrl(at.CTRL_ACK)]
-            if self._config_acked and not acked:
-                self._config_done()
-            elif now - self._config_sent_s > CONFIG_ACK_TIMEOUT_S:
-                log.warning("drone did not acknowledge CONFIG %s in time", self._configs[0])
-                self._config_done()
-                return [at.Ctrl(at.CTRL_ACK)]
-            else:
-                return []
-        if not self._configs or acked or now - self._nav.last_s > self._config.navdata_timeout_s:
-            return []  # nothing to send, the last ack not cleared yet, or nobody listening
-        key, value = self._configs[0]
-        self._config_sent_s, self._config_acked = now, False
-        if key == "video:video_channel":
-            self._pending_camera = "front" if value == "0" else "bottom"
-        return [at.Config(key, value)]
-
-    def _config_done(self) -> None:
-        self._configs.popleft()
-        self._config_sent_s, self._config_acked = None, False
-        if self._pending_camera is not None:
-            self._camera, self._pending_camera = self._pending_camera, None
+        if self._commander.send(command, self._decoder.flags):
+            self._tick(urgent=True)
 
     def _tick(self, urgent: bool = False) -> None:
-        """Send one datagram: REF, PCMD and whatever one-shot commands are due."""
+        """Send one tick's datagrams."""
         if self._at_transport is None:
             return
-        commands: list[at.AtCommand] = [self._ref(), self._sticks]
-        if not urgent:
-            commands += self._next_config(self._clock())
-            while self._one_shots:
-                commands.append(self._one_shots.popleft())
-            if self._flags is not None and self._flags & DroneFlags.COM_WATCHDOG:
-                commands.append(at.Comwdg())
-        for datagram in at.pack_datagrams(self._sequencer.stamp(commands)):
+        now = self._clock()
+        listening = self._decoder.navdata_health(now).age_s <= self._config.navdata_timeout_s
+        for datagram in self._commander.tick(now, self._decoder.flags, listening, urgent):
             try:
                 self._at_transport.sendto(datagram)
             except OSError as exc:
-                self._commands.drops += 1
+                self._sent_drops += 1
                 log.debug("AT send failed: %s", exc)
                 continue
-            self._commands.packets += 1
-            self._commands.bytes += len(datagram)
-            self._commands.last_s = self._clock()
+            self._sent_packets += 1
+            self._sent_bytes += len(datagram)
+            self._sent_last_s = now
 
     async def _control_loop(self) -> None:
         while True:
@@ -348,82 +212,38 @@ class ArDroneLink:
             self._nav_transport.sendto(WAKE_UP, (self._host_ip, self._config.navdata_port))
 
     async def _navdata_watchdog(self) -> None:
+        heard = False  # navdata since the last wake-up
         while True:
             await asyncio.sleep(self._config.navdata_timeout_s / 2)
-            if self._clock() - self._nav.last_s > self._config.navdata_timeout_s:
-                if self._nav.packets and self._last_sequence is not None:
-                    # Lost: whatever answers next may be a rebooted drone with a new count
-                    # and its configuration reset.
+            now = self._clock()
+            age = self._decoder.navdata_health(now).age_s
+            if age > self._config.navdata_timeout_s:
+                if heard:
+                    # Lost: whatever answers next may be a rebooted drone with a new count and
+                    # its configuration reset.
                     self._reconnects += 1
-                    self._last_sequence = None
-                    log.info("navdata silent for %.1f s: waking the drone", self._clock() - self._nav.last_s)
+                    self._decoder.navdata_silent()
+                    log.info("navdata silent for %.1f s: waking the drone", age)
+                heard = False
                 self._wake()
+            else:
+                heard = True
 
     def _on_navdata(self, data: bytes, addr: tuple) -> None:
-        now = self._clock()
         if addr[0] != self._host_ip or addr[1] != self._config.navdata_port:
-            self._nav.drops += 1
+            self._foreign_datagrams += 1
             return
-        self._nav.bytes += len(data)
-        try:
-            navdata = decode_navdata(data)
-        except ProtocolError as exc:
-            self._nav.drops += 1
-            log.debug("navdata dropped: %s", exc)
+        decoded = self._decoder.navdata(data, self._clock())
+        if decoded is None:
             return
-        if not navdata.checksum_ok:
-            self._checksum_failures += 1
-            self._nav.drops += 1
-            return
-        last = self._last_sequence
-        # Not newer than the last packet: reordered or repeated, drop (after a silence the count
-        # starts afresh, see _navdata_watchdog).
-        if last is not None and navdata.sequence <= last:
-            self._nav.drops += 1
-            return
-        if last is None and self._nav.packets:
-            # Back after a silence: the drone may have rebooted, so configure it afresh.
-            self._configs.extend(c for c in self._session_configs if c not in self._configs)
-        self._last_sequence = navdata.sequence
-        self._nav.packets += 1
-        self._nav.last_s = now
-        self._on_valid_navdata(navdata, now)
-
-    def _on_valid_navdata(self, navdata: Navdata, now: float) -> None:
-        self._flags = navdata.flags
-        self._nav_has_time = navdata.time is not None
-        if self._nav_has_time:
-            t_s = self._nav_time(navdata.time.t_s)
-            self._nav_clock.observe(t_s, now)
-        else:
-            t_s = now
-        self._latest_nav_t = t_s
-        state = to_drone_state(navdata, t_s)
-        self._state = state
-        self._states.publish(state)
-        sample = to_imu_sample(navdata, t_s)
-        if sample is not None:
-            self._imu.publish(sample)
+        if decoded.resumed:
+            self._commander.reconfigure()  # back after a silence: the drone may have rebooted
+        self._states.publish(decoded.state)
+        if decoded.imu is not None:
+            self._imu.publish(decoded.imu)
 
     # ---------------------------------------------------------------------------------------
     # Video
-
-    def _video_time(self, pave_t_s: float, now: float) -> float | None:
-        """A PaVE timestamp on the clock of the navdata, and so of the IMU samples.
-
-        ``None`` until navdata says which clock that is (with full navdata: until its time
-        option arrives, not in the bootstrap packets before it): a frame on the wrong clock would
-        poison whatever fuses frames with IMU samples.
-        """
-        self._video_clock.observe(pave_t_s, now)
-        nav_t = self._latest_nav_t
-        if nav_t is None or (self._config.full_navdata and not self._nav_has_time):
-            return None
-        if not self._nav_has_time:
-            return self._video_clock.to_local(pave_t_s)  # demo navdata: all on the receive clock
-        if abs(pave_t_s - nav_t) < SAME_CLOCK_S:
-            return pave_t_s  # one clock: the simulator's, or a drone whose clocks agree
-        return self._nav_clock.to_remote(self._video_clock.to_local(pave_t_s))
 
     async def _video_loop(self) -> None:
         loop = asyncio.get_running_loop()
@@ -441,31 +261,16 @@ class ArDroneLink:
             except (OSError, asyncio.TimeoutError) as exc:
                 log.debug("video connect failed: %s", exc)
                 continue
-            splitter, decoder = PaveSplitter(), H264Decoder()
-            drops_before, self._early_frames = self._video.drops, 0
+            self._decoder.new_video_stream()
             try:
                 while True:
                     data = await asyncio.wait_for(reader.read(1 << 16), timeout=VIDEO_SILENCE_S)
                     if not data:
                         break
-                    self._video.bytes += len(data)
-                    for packet in splitter.feed(data):
-                        images = await loop.run_in_executor(
-                            self._decoder_thread, decoder.decode, packet.payload, packet.header.display_size
-                        )
-                        now = self._clock()
-                        self._video.packets += 1
-                        self._video.last_s = now
-                        t_s = self._video_time(packet.header.t_s, now)
-                        if t_s is None:
-                            self._early_frames += len(images)
-                            continue
-                        for image in images:
-                            self._frames.publish(Frame(t_s, image, packet.header.frame_number, self._camera, now))
-                    split, decoded = splitter.stats, decoder.stats
-                    self._video.drops = drops_before + self._early_frames + (
-                        split.oversized + split.bad_headers + decoded.errors + decoded.skipped_after_error
-                    )
+                    frames = await loop.run_in_executor(
+                        self._decoder_thread, self._decoder.video, data, self._clock(), self.camera)
+                    for frame in frames:
+                        self._frames.publish(frame)
             except (OSError, asyncio.TimeoutError, asyncio.IncompleteReadError) as exc:
                 log.info("video connection lost: %s", exc)
             finally:

@@ -226,6 +226,23 @@ class EkfConfig:
 
 
 @dataclass(frozen=True)
+class LifecycleConfig:
+    """When the EKF starts, when it is lost and how it recovers (``gcs.slam.lifecycle``)."""
+
+    acquire_timeout_s: float = 5.0  # flying this long without the known target: VIO without its scale
+    lost_after_s: float = 1.0  # no vision update this long: lost, restart at the current estimate
+    max_position_sigma_m: float = 1.0  # position σ beyond this (what a room allows): lost too
+    recovered_after_frames: int = 15  # vision updates in a row after a restart: tracking again
+    restart_velocity_sigma_mps: float = 0.3  # a restart takes the drone's own velocity, this well known
+    min_restart_position_sigma_m: float = 0.05  # a restart's position and attitude σ are at least these
+    min_restart_attitude_sigma_rad: float = 0.02
+    target_position_sigma_m: float = 0.05  # re-initialised from the target's PnP pose: its prior
+    target_attitude_sigma_rad: float = 0.03  # (the target's own update then fixes the pose)
+    target_search_every_frames: int = 3  # without the target's scale, look for it this seldom...
+    target_search_margin: float = 1.0  # ...where it is predicted, in a box grown by this × its size
+
+
+@dataclass(frozen=True)
 class DroneLimitsConfig:
     """The AR.Drone's control limits that scale the stick fractions of a ``Move``."""
 
@@ -298,6 +315,7 @@ class Config:
     overlay: OverlayConfig = field(default_factory=OverlayConfig)
     imu: ImuConfig = field(default_factory=ImuConfig)
     ekf: EkfConfig = field(default_factory=EkfConfig)
+    lifecycle: LifecycleConfig = field(default_factory=LifecycleConfig)
     drone: DroneLimitsConfig = field(default_factory=DroneLimitsConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     ardrone: ArDroneLinkConfig = field(default_factory=ArDroneLinkConfig)

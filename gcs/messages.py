@@ -329,7 +329,9 @@ class Snapshot:
         laser: the laser range finder on this frame.
         dead_reckoning: IMU-only integration since take-off (``None`` while landed).
         ekf: the EKF visual-inertial odometry after this frame (``None`` when it is off).
-        processing_ms: the pipeline's time for this frame, vision and EKF [ms].
+        vision_ms: the vision steps' time for this frame [ms].
+        estimator_ms: the estimators' time for this frame (IMU propagation included) [ms], and
+            ``estimator_cpu_ms`` the CPU time of their thread (meaningful on a loaded machine).
     """
 
     t_s: float
@@ -339,11 +341,29 @@ class Snapshot:
     laser: LaserReading
     dead_reckoning: PoseEstimate | None = None
     ekf: EkfSnapshot | None = None
-    processing_ms: float = 0.0
+    vision_ms: float = 0.0
+    estimator_ms: float = 0.0
+    estimator_cpu_ms: float = 0.0
 
 
 # --------------------------------------------------------------------------------------------
 # The EKF visual-inertial odometry (gcs.slam), one per frame
+
+
+class EkfPhase(enum.StrEnum):
+    """The EKF's lifecycle (``gcs.slam.lifecycle``).
+
+    - ``on_ground``: not running; W and the filter start at take-off.
+    - ``acquiring``: flying, integrating the IMU, looking for the known target to start with scale.
+    - ``tracking``: vision updates the filter (with the target's scale when ``target_acquired``).
+    - ``recovering``: it lost its way (or the operator reset it) and restarted at its last good
+      estimate; looking for the target to re-initialise from it.
+    """
+
+    ON_GROUND = "on_ground"
+    ACQUIRING = "acquiring"
+    TRACKING = "tracking"
+    RECOVERING = "recovering"
 
 
 @dataclass(frozen=True, slots=True)
@@ -385,6 +405,8 @@ class EkfSnapshot:
         imu_samples: IMU samples integrated since the previous snapshot.
         imu_dropped: IMU samples dropped so far (non-finite, absurd, out of order).
         processing_ms: the filter's time for this frame (propagation not included) [ms].
+        phase: where the filter is in its lifecycle (:class:`EkfPhase`).
+        phase_reason: why it is there, for the operator (``"lost: no match for 1.0 s; ..."``).
     """
 
     t_s: float
@@ -414,3 +436,5 @@ class EkfSnapshot:
     imu_samples: int = 0
     imu_dropped: int = 0
     processing_ms: float = 0.0
+    phase: EkfPhase = EkfPhase.TRACKING
+    phase_reason: str = ""

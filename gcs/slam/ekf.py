@@ -43,6 +43,7 @@ from gcs.geometry import project, quat_to_rotation
 from gcs.messages import EkfSnapshot, Frame, ImuSample
 from gcs.slam import features as feat
 from gcs.slam.propagate import propagate
+from gcs.slam.target import find_target
 from gcs.slam.state import (
     BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, V_SLICE, XYZ,
     Feature, State, augment, ekf_update, remove_features, remove_prior, reparametrize,
@@ -99,6 +100,7 @@ class Ekf:
         self._next_id = 0
         self._rng = np.random.default_rng(e.ransac_seed)
         self._target_acquired = False
+        self._waiting_for_target = self._target_W is not None
         self._frames_waiting = 0
         self._imu_since_frame = 0
         self._imu_dropped = 0
@@ -125,6 +127,52 @@ class Ekf:
                 raise SlamError(f"target pixels: expected a finite ({n}, 2) array, got shape {corners_px.shape}")
         self._target_W, self._target_px = corners, corners_px
         self._target_acquired = False
+        self._waiting_for_target = True
+        self._frames_waiting = 0
+
+    def stop_waiting_for_target(self) -> None:
+        """Track natural features without the known target's scale (plain monocular VIO) instead of
+        waiting for it; the target's outline is still kept free of new features."""
+        self._waiting_for_target = False
+        self._target_px = None
+
+    def restart(self, t_s: float, p_W: np.ndarray, q_WB: np.ndarray, v_W: np.ndarray, sigmas: np.ndarray) -> None:
+        """Start again from a given estimate, with an empty map, in the same W.
+
+        For a filter that lost its way: the pose and velocity come from elsewhere (its last good
+        estimate, the target's PnP pose, the drone's own velocity) with the standard deviations
+        ``sigmas`` (9,) of ``[δp (m), δθ (rad, world frame), δv (m/s)]``; the bias estimates and
+        their covariance are kept (what the view does not change). Not waiting for the target
+        afterwards: :meth:`init_target` again to acquire it.
+        """
+        sigmas = np.asarray(sigmas, dtype=float)
+        if sigmas.shape != (9,) or not np.all(np.isfinite(sigmas)) or np.any(sigmas <= 0.0):
+            raise SlamError(f"restart: expected 9 positive finite standard deviations, got {sigmas!r}")
+        old = self._state
+        P = self._P0.copy()
+        P[:9, :9] = np.diag(sigmas**2)
+        if old is not None:
+            P[BA_SLICE.start:BG_SLICE.stop, BA_SLICE.start:BG_SLICE.stop] = old.P[
+                BA_SLICE.start:BG_SLICE.stop, BA_SLICE.start:BG_SLICE.stop]
+        state = State(float(t_s), P)
+        state.p_W, state.q_WB, state.v_W = (np.array(p_W, dtype=float), np.array(q_WB, dtype=float),
+                                            np.array(v_W, dtype=float))
+        if old is not None:
+            state.b_a, state.b_g, state.omega_B = old.b_a.copy(), old.b_g.copy(), old.omega_B.copy()
+        self._state = state
+        self._target_acquired = False
+        self._waiting_for_target = False
+        self._target_px = None
+
+    @property
+    def waiting_for_target(self) -> bool:
+        """The filter only propagates until it sees the known target (:meth:`init_target`)."""
+        return self._waiting_for_target and not self._target_acquired
+
+    @property
+    def target_acquired(self) -> bool:
+        """The known target has fixed position, attitude and scale since the last (re)start."""
+        return self._target_acquired
 
     @property
     def state(self) -> State | None:
@@ -196,7 +244,7 @@ class Ekf:
         grey = self._grey(frame.image)
         if grey is None:
             return self._snapshot(start, "bad_frame", stats=(0, 0, 0, 0), matched_ids=set())
-        if self._target_W is not None and not self._target_acquired:
+        if self._waiting_for_target and not self._target_acquired:
             self._frames_waiting += 1
             # The chessboard search costs tens of ms on a frame without the board: not every frame.
             due = self._target_px is not None or (self._frames_waiting - 1) % self._ekf.target_search_every_frames == 0
@@ -241,14 +289,9 @@ class Ekf:
         px = self._target_px
         self._target_px = None
         if px is None:
-            found, corners = cv2.findChessboardCorners(
-                grey, (e.target_cols, e.target_rows), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_FAST_CHECK
-            )
-            if not found:
+            px = find_target(grey, e.target_cols, e.target_rows)
+            if px is None:
                 return False
-            corners = cv2.cornerSubPix(grey, corners, (5, 5), (-1, -1),
-                                       (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01))
-            px = corners.reshape(-1, 2).astype(float)
             px = self._order_like_prediction(px)
         patches = [feat.extract_patch(grey, uv) for uv in px]
         if any(p is None for p in patches):

@@ -125,10 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = commands.add_parser(
         "eval",
         help="fly a scenario in lock-step and score the EKF and IMU-only against the truth",
-        description="Run the simulated drone in lock-step through a scenario (take off facing the "
-        "target, hover, follow the free path out and back) and report ATE, RPE, drift and NEES of "
-        "the EKF and of IMU-only dead reckoning. Several scenarios or seeds: one run each, the "
-        "table of them and its summary (median drift, IMU-only ratio, NEES, Monte Carlo NEES).",
+        description="Run the simulated drone in lock-step through the station's pipeline and a "
+        "scenario (wait on the ground, take off facing the target, hover, follow the free path out "
+        "and back) and report ATE, RPE, drift and NEES of the EKF and of IMU-only dead reckoning, "
+        "and the EKF's lifecycle. Several scenarios or seeds: one run each, the table of them and "
+        "its summary (median drift, IMU-only ratio, NEES, Monte Carlo NEES).",
     )
     evaluate.add_argument("--scenario", help="scenario name, or a comma list: one run per scenario and seed "
                           "(default from config: corridor)")
@@ -137,6 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "processes (default: one per CPU)")
     evaluate.add_argument("--duration", type=float, default=60.0, metavar="S",
                           help="simulated seconds from take-off (default 60)")
+    evaluate.add_argument("--wait", type=float, default=0.0, metavar="S",
+                          help="seconds on the ground before the take-off, as an operator waits (default 0)")
     evaluate.add_argument("--plot", metavar="DIR", help="write the paper's Figs 6-11 as PNG files into DIR")
     evaluate.add_argument("--tum", metavar="FILE", help="write the EKF trajectory to FILE in TUM format, "
                           "the truth and IMU-only beside it (FILE's stem + .truth / .imu)")

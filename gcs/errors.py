@@ -34,3 +34,7 @@ class EvalError(GcsError):
 
 class SlamError(GcsError):
     """The visual-inertial odometry was given input it cannot use."""
+
+
+class LinkError(GcsError):
+    """A drone link cannot be opened (unknown source, the simulated drone did not start)."""

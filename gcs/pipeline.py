@@ -1,13 +1,28 @@
-"""The station's pipeline: link messages in, one :class:`~gcs.messages.Snapshot` per frame out.
+"""The station's one processing path: link messages in, one :class:`~gcs.messages.Snapshot` per frame out.
 
-One worker thread does the CPU work (DESIGN §2). Frames are *latest wins*: when the worker is
-still busy with one frame, a newer frame replaces the waiting one and the replaced one is counted
-as dropped; nothing queues without bound. IMU samples are never dropped: each is integrated, in
-time order, before the frame it precedes; the ones newer than a frame wait for the next.
+Two stages, in this order for every frame:
 
-Feeding (:meth:`Pipeline.feed_frame`, :meth:`~Pipeline.feed_imu`, :meth:`~Pipeline.feed_state`)
-is cheap and thread-safe, for the event loop; results go to the ``sinks``, called on the worker
-thread (they must hand off anything slow).
+1. **vision** (:class:`Vision`): optical-flow balancing and the laser range finder, what the
+   operator's video overlay and the autopilot need at once;
+2. **estimators** (:class:`Estimators`): IMU-only dead reckoning and the EKF through its lifecycle
+   (:class:`gcs.slam.lifecycle.EkfLifecycle`), fed every drone state and IMU sample in time order
+   up to the frame, then the frame.
+
+The same code runs in two modes, which differ only in whether frames may be dropped:
+
+- **lock-step** (``realtime=False``: ``gcs eval``, replays): :meth:`Pipeline.feed_frame` runs both
+  stages on every frame in the caller's thread and returns the snapshot. Deterministic.
+- **real time** (``realtime=True``: ``gcs serve``): the feeds are cheap and thread-safe, for the
+  event loop. The vision stage runs in a worker thread and the estimators in a worker *process*
+  (:class:`EstimatorProcess`), so that neither waits for the other and the EKF's Python work does
+  not hold the station's GIL. Each stage takes the newest frame when it is free (*latest wins*:
+  a frame replaced while waiting is counted as dropped, nothing queues without bound); IMU samples
+  and states are never dropped by a stage: the estimators integrate every one, in order, before
+  the frame they precede.
+
+Results go to the ``video_sinks`` after vision (snapshot without estimates: the video need not
+wait for the filter) and to the ``sinks`` after the estimators, called on the stage's thread
+(they must hand off anything slow).
 """
 
 from __future__ import annotations
@@ -16,38 +31,42 @@ import collections
 import dataclasses
 import logging
 import math
+import multiprocessing
+import multiprocessing.connection
 import threading
 import time
 from collections.abc import Callable, Sequence
 
+import cv2
 import numpy as np
 
-from gcs.config import Config
+from gcs.config import Config, LaserConfig
 from gcs.errors import VisionError
 from gcs.inertial import DeadReckoning
-from gcs.slam import Ekf
-from gcs.messages import DroneState, FlightState, FlowResult, Frame, ImuSample, LaserReading, Snapshot
+from gcs.messages import (
+    DroneState,
+    EkfSnapshot,
+    FlowResult,
+    Frame,
+    ImuSample,
+    LaserReading,
+    PoseEstimate,
+    Snapshot,
+)
+from gcs.slam.lifecycle import AIRBORNE, GROUNDED, EkfLifecycle
 from gcs.vision.flow import FlowBalancer
 from gcs.vision.laser import RangeFinder
 
 log = logging.getLogger(__name__)
 
 Sink = Callable[[Snapshot], None]
-IMU_BACKLOG = 2000  # 10 s at 200 Hz: far more than can wait between two frames
-TIMING_WINDOW = 300  # frames over which the per-frame time is summarised
+BACKLOG = 2000  # IMU samples (10 s at 200 Hz) and states kept waiting for a frame; older ones are dropped
+TIMING_WINDOW = 300  # frames over which the per-frame times are summarised
+WORKER_START_TIMEOUT_S = 60.0
 
 
-@dataclasses.dataclass(frozen=True)
-class PipelineCounters:
-    """Frames in, processed and dropped (replaced while waiting, or failed)."""
-
-    frames_in: int
-    frames_processed: int
-    frames_dropped: int
-    imu_samples: int
-    imu_dropped: int
-    errors: int
-    processing_ms_median: float
+# ------------------------------------------------------------------------------------------------
+# The stages (no threads, no I/O)
 
 
 def _no_flow(t_s: float) -> FlowResult:
@@ -56,134 +75,429 @@ def _no_flow(t_s: float) -> FlowResult:
     return FlowResult(t_s, none, none, none, none, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-class Pipeline:
-    """Runs the vision steps, IMU dead reckoning and the EKF on every frame it can keep up with.
+class Vision:
+    """Flow balancing and the laser range finder on one frame."""
+
+    def __init__(self, config: Config) -> None:
+        self._config = config
+        self._flow = FlowBalancer(config.camera, config.flow)
+        self._laser = RangeFinder(config.camera, config.laser, config.laser_finder)
+
+    @property
+    def laser_config(self) -> LaserConfig:
+        return self._laser.laser
+
+    def set_laser(self, laser: LaserConfig) -> None:
+        """Use a new laser calibration from the next frame on."""
+        self._laser = RangeFinder(self._config.camera, laser, self._config.laser_finder)
+
+    def step(self, frame: Frame, imu: Sequence[ImuSample]) -> tuple[FlowResult, LaserReading]:
+        """The frame's flow and laser reading; ``imu``: the samples since the previous frame (for
+        de-rotation). A step that fails says so in its result, it never raises."""
+        try:
+            flow = self._flow.step(frame.image, frame.t_s, imu)
+        except VisionError as exc:
+            log.warning("flow skipped on frame %d: %s", frame.frame_number, exc)
+            flow = _no_flow(frame.t_s)
+        try:
+            laser = self._laser.step(frame.image, frame.t_s)
+        except VisionError as exc:
+            laser = LaserReading(frame.t_s, valid=False, reason=str(exc))
+        return flow, laser
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Estimate:
+    """What the estimators made of one frame.
+
+    Attributes:
+        dead_reckoning: IMU-only integration since take-off (``None`` before the first).
+        ekf: the EKF's snapshot, with its phase (``None`` before the first flight).
+        wall_ms: the estimators' time for this frame, IMU propagation included [ms].
+        cpu_ms: the same in their thread's CPU time [ms].
+    """
+
+    dead_reckoning: PoseEstimate | None
+    ekf: EkfSnapshot | None
+    wall_ms: float
+    cpu_ms: float
+
+
+class Estimators:
+    """Dead reckoning and the EKF lifecycle, both with W fixed at take-off.
 
     Args:
-        config: camera, laser, vision and EKF options.
-        sinks: called with each snapshot, on the worker thread.
-        video_sinks: called earlier, as soon as the vision steps are done and before the EKF, with
-            a snapshot whose ``ekf`` is ``None``: the operator's video need not wait for the
-            filter.
+        config: the options.
+        target_corners_W: (N, 3) the known target's corners in W [m], or ``None``.
+    """
+
+    def __init__(self, config: Config, target_corners_W: np.ndarray | None = None) -> None:
+        self._lifecycle = EkfLifecycle(config, target_corners_W)
+        self._dead_reckoning = DeadReckoning()
+        self._flying = False
+
+    def step(self, states: Sequence[DroneState], imu: Sequence[ImuSample], frame: Frame,
+             reset: bool = False) -> Estimate:
+        """Feed the states and IMU samples since the last frame (merged in time order, a state
+        before the IMU sample of the same packet), then the frame; ``reset``: the operator's
+        reset of the EKF first."""
+        started, started_cpu = time.perf_counter(), time.thread_time()
+        if reset:
+            self._lifecycle.reset()
+        events: list[tuple[float, int, DroneState | ImuSample]] = [(s.t_s, 0, s) for s in states]
+        events += [(s.t_s, 1, s) for s in imu]
+        events.sort(key=lambda e: (e[0], e[1]))
+        for _, kind, item in events:
+            if kind == 0:
+                self._feed_state(item)
+            else:
+                self._lifecycle.feed_imu(item)
+                self._dead_reckoning.feed(item)
+        ekf = self._lifecycle.feed_frame(frame)
+        return Estimate(self._dead_reckoning.estimate(), ekf, (time.perf_counter() - started) * 1000.0,
+                        (time.thread_time() - started_cpu) * 1000.0)
+
+    def _feed_state(self, state: DroneState) -> None:
+        self._lifecycle.feed_state(state)
+        if not self._flying and state.flight_state in AIRBORNE:
+            self._flying = True
+            roll = state.roll_rad if math.isfinite(state.roll_rad) else 0.0
+            pitch = state.pitch_rad if math.isfinite(state.pitch_rad) else 0.0
+            self._dead_reckoning.start(state.t_s, roll, pitch)  # W is fixed at take-off
+        elif self._flying and state.flight_state in GROUNDED:
+            self._flying = False
+
+
+# ------------------------------------------------------------------------------------------------
+# The estimators in a worker process
+
+
+def _worker_main(conn: multiprocessing.connection.Connection, config: Config,
+                 target_corners_W: np.ndarray | None) -> None:
+    """The estimator process: one :meth:`Estimators.step` per message, until the pipe closes
+    (which is also how it ends when the station dies, however it dies)."""
+    cv2.setNumThreads(1)  # one core's worth: the other belongs to vision and the link
+    estimators = Estimators(config, target_corners_W)
+    conn.send("ready")
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message is None:
+            return
+        try:
+            result: Estimate | str = estimators.step(*message)
+        except Exception as exc:  # a bad frame must never stop the estimators
+            log.exception("estimators failed")
+            result = f"{type(exc).__name__}: {exc}"
+        try:
+            conn.send(result)
+        except (BrokenPipeError, OSError):
+            return
+
+
+class EstimatorProcess:
+    """:class:`Estimators` in a spawned child process, called like the class itself.
+
+    One step at a time: :meth:`step` sends the inputs and waits for the estimate. If the process
+    dies, the next :meth:`step` starts a new one (the estimators start afresh: the EKF waits for
+    the next take-off) and the death is counted in :attr:`restarts`.
+    """
+
+    def __init__(self, config: Config, target_corners_W: np.ndarray | None) -> None:
+        self._args = (config, None if target_corners_W is None else np.asarray(target_corners_W, dtype=float))
+        self._context = multiprocessing.get_context("spawn")  # fork: a child of a threaded process can hang
+        self._process: multiprocessing.process.BaseProcess | None = None
+        self._conn: multiprocessing.connection.Connection | None = None
+        self.restarts = 0
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._process is None else self._process.pid
+
+    def start(self) -> None:
+        parent, child = self._context.Pipe()
+        self._process = self._context.Process(target=_worker_main, args=(child, *self._args),
+                                              name="gcs-estimators", daemon=True)
+        self._process.start()
+        child.close()
+        self._conn = parent
+        if not parent.poll(WORKER_START_TIMEOUT_S) or parent.recv() != "ready":
+            raise RuntimeError("the estimator process did not start")
+
+    def stop(self) -> None:
+        if self._conn is not None:
+            try:
+                self._conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+            self._conn.close()
+        if self._process is not None:
+            self._process.join(timeout=5)
+            if self._process.is_alive():
+                self._process.kill()
+                self._process.join()
+        self._process = self._conn = None
+
+    def step(self, states: Sequence[DroneState], imu: Sequence[ImuSample], frame: Frame,
+             reset: bool = False) -> Estimate:
+        """:meth:`Estimators.step` in the child.
+
+        Raises:
+            RuntimeError: the step failed in the child (its error), or the child died (it is
+                restarted for the next step).
+        """
+        if self._process is None:
+            self.start()
+        try:
+            self._conn.send((list(states), list(imu), frame, reset))
+            result = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            self.restarts += 1
+            log.error("the estimator process died (%s); starting a new one", exc)
+            self.stop()
+            raise RuntimeError(f"the estimator process died: {exc}") from exc
+        if isinstance(result, str):
+            raise RuntimeError(result)
+        return result
+
+
+# ------------------------------------------------------------------------------------------------
+# The pipeline
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineCounters:
+    """Frames through each stage, and what was dropped.
+
+    Attributes:
+        frames_in: frames fed.
+        frames_processed: frames through vision.
+        frames_dropped: frames replaced while waiting for vision, or that failed in it.
+        estimator_frames: frames through the estimators.
+        estimator_skipped: frames vision saw that the estimators skipped (replaced while waiting).
+        estimator_errors: estimator steps that failed (their frames are skipped).
+        estimator_restarts: times the estimator process died and was started again.
+        imu_samples, imu_dropped: IMU samples fed, and dropped because no frame came for so long
+            that more than ``BACKLOG`` waited.
+        errors: vision steps that failed.
+        processing_ms_median: vision's time per frame [ms] (median of the last frames).
+        estimator_ms_median: the estimators' own time per frame [ms].
+    """
+
+    frames_in: int
+    frames_processed: int
+    frames_dropped: int
+    estimator_frames: int
+    estimator_skipped: int
+    estimator_errors: int
+    estimator_restarts: int
+    imu_samples: int
+    imu_dropped: int
+    errors: int
+    processing_ms_median: float
+    estimator_ms_median: float
+
+
+def _median(values: collections.deque[float]) -> float:
+    ordered = sorted(values)
+    return ordered[len(ordered) // 2] if ordered else math.nan
+
+
+def _take_until(queue: collections.deque, t_s: float) -> list:
+    """Pop the items of a time-ordered deque up to ``t_s``."""
+    items = []
+    while queue and queue[0].t_s <= t_s:
+        items.append(queue.popleft())
+    return items
+
+
+def _grey(frame: Frame) -> Frame:
+    """The frame with a grey image: a third of the bytes to the estimator process (the EKF works on
+    grey, converted the same way)."""
+    if frame.image.ndim != 3:
+        return frame
+    return dataclasses.replace(frame, image=cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY))
+
+
+class Pipeline:
+    """Vision and the estimators on every frame they can keep up with (module docstring).
+
+    Args:
+        config: camera, laser, vision, EKF and lifecycle options.
+        sinks: called with each full snapshot.
+        video_sinks: called with each snapshot after vision, before the estimators (``ekf`` and
+            ``dead_reckoning`` are ``None``).
         target_corners_W: (N, 3) the known target's corners in W, which fix the EKF's scale
             (paper §4.2); ``None`` runs the EKF as plain monocular VIO.
+        realtime: worker thread and process, latest frame wins (``gcs serve``); else every frame
+            in the caller's thread (lock-step).
     """
 
     def __init__(self, config: Config, sinks: Sequence[Sink] = (), *, video_sinks: Sequence[Sink] = (),
-                 target_corners_W: np.ndarray | None = None) -> None:
-        self._config = config
+                 target_corners_W: np.ndarray | None = None, realtime: bool = False) -> None:
         self._sinks = list(sinks)
         self._video_sinks = list(video_sinks)
-        self._flow = FlowBalancer(config.camera, config.flow)
-        self._laser = RangeFinder(config.camera, config.laser, config.laser_finder)
-        self._dead_reckoning = DeadReckoning()
-        self._target_corners_W = target_corners_W
-        self._ekf = Ekf(config)
-        if target_corners_W is not None:
-            self._ekf.init_target(target_corners_W)
-        self._ekf_reset_wanted = False
+        self._vision = Vision(config)
+        self.realtime = realtime
+        self._estimators: Estimators | EstimatorProcess = (
+            EstimatorProcess(config, target_corners_W) if realtime else Estimators(config, target_corners_W))
         self._lock = threading.Condition()
+        # Waiting for vision: the newest frame, and every state and IMU sample not yet taken.
         self._pending: Frame | None = None
         self._imu: collections.deque[ImuSample] = collections.deque()
-        self._state: DroneState | None = None
+        self._states: collections.deque[DroneState] = collections.deque()
+        self._latest_state: DroneState | None = None
+        # Waiting for the estimators: the newest seen snapshot, and the inputs since their last step.
+        self._seen: Snapshot | None = None
+        self._estimator_imu: list[ImuSample] = []
+        self._estimator_states: list[DroneState] = []
+        self._reset_wanted = False
         self._running = False
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
         self._frames_in = self._processed = self._dropped = self._errors = 0
+        self._estimated = self._estimator_skipped = self._estimator_errors = 0
         self._imu_in = self._imu_dropped = 0
-        self._times_ms: collections.deque[float] = collections.deque(maxlen=TIMING_WINDOW)
+        self._vision_ms: collections.deque[float] = collections.deque(maxlen=TIMING_WINDOW)
+        self._estimator_ms: collections.deque[float] = collections.deque(maxlen=TIMING_WINDOW)
         self.latest: Snapshot | None = None
+        self.latest_vision: Snapshot | None = None
 
     # ---------------------------------------------------------------------------------------
     # Feeding (any thread)
 
-    def feed_frame(self, frame: Frame) -> None:
-        with self._lock:
-            self._frames_in += 1
-            if self._pending is not None:
-                self._dropped += 1
-            self._pending = frame
-            self._lock.notify()
-
     def feed_imu(self, sample: ImuSample) -> None:
         with self._lock:
             self._imu_in += 1
-            if len(self._imu) >= IMU_BACKLOG:
+            if len(self._imu) >= BACKLOG:
                 self._imu.popleft()
                 self._imu_dropped += 1
             self._imu.append(sample)
 
     def feed_state(self, state: DroneState) -> None:
         with self._lock:
-            self._state = state
+            if len(self._states) >= BACKLOG:
+                self._states.popleft()
+            self._states.append(state)
 
-    def set_laser(self, laser) -> None:
+    def feed_frame(self, frame: Frame) -> Snapshot | None:
+        """A frame: in lock-step, processed at once and its snapshot returned (``None`` if a stage
+        failed); in real time, queued for the vision thread (latest wins) and ``None`` returned."""
+        with self._lock:
+            self._frames_in += 1
+            if self.realtime:
+                if self._pending is not None:
+                    self._dropped += 1
+                self._pending = frame
+                self._lock.notify_all()
+                return None
+            work = self._take_for_vision(frame)
+        seen = self._see(*work)
+        with self._lock:
+            self._hand_to_estimators(seen, work[1], work[2])
+            if seen is None:
+                return None
+            work = self._take_for_estimators()
+        return self._estimate(*work)
+
+    def set_laser(self, laser: LaserConfig) -> None:
         """Use a new laser calibration from the next frame on."""
         with self._lock:
-            self._config = dataclasses.replace(self._config, laser=laser)
-            self._laser = RangeFinder(self._config.camera, laser, self._config.laser_finder)
+            self._vision.set_laser(laser)
 
     def reset_ekf(self) -> None:
-        """Restart the EKF (and dead reckoning) before the next frame; W is fixed anew there."""
+        """Restart the EKF at its current estimate before the next frame (W kept)."""
         with self._lock:
-            self._ekf_reset_wanted = True
+            self._reset_wanted = True
 
     @property
-    def laser(self):
-        return self._config.laser
+    def laser(self) -> LaserConfig:
+        return self._vision.laser_config
+
+    @property
+    def estimator_pid(self) -> int | None:
+        """The estimator process's pid (real time only)."""
+        return self._estimators.pid if isinstance(self._estimators, EstimatorProcess) else None
 
     def counters(self) -> PipelineCounters:
         with self._lock:
-            times = sorted(self._times_ms)
+            restarts = self._estimators.restarts if isinstance(self._estimators, EstimatorProcess) else 0
             return PipelineCounters(
-                self._frames_in, self._processed, self._dropped, self._imu_in, self._imu_dropped,
-                self._errors, times[len(times) // 2] if times else math.nan,
+                self._frames_in, self._processed, self._dropped, self._estimated, self._estimator_skipped,
+                self._estimator_errors, restarts, self._imu_in, self._imu_dropped, self._errors,
+                _median(self._vision_ms), _median(self._estimator_ms),
             )
 
     # ---------------------------------------------------------------------------------------
-    # The worker
+    # The stages' work (callers hold the lock only where they say so)
 
-    def start(self) -> None:
-        self._running = True
-        self._thread = threading.Thread(target=self._run, name="gcs-pipeline", daemon=True)
-        self._thread.start()
+    def _take_for_vision(self, frame: Frame) -> tuple[Frame, list[ImuSample], list[DroneState]]:
+        """(lock held) The frame with the samples and states up to it."""
+        imu, states = _take_until(self._imu, frame.t_s), _take_until(self._states, frame.t_s)
+        if states:
+            self._latest_state = states[-1]
+        return frame, imu, states
 
-    def stop(self) -> None:
+    def _see(self, frame: Frame, imu: list[ImuSample], states: list[DroneState]) -> Snapshot | None:
+        started = time.perf_counter()
+        try:
+            flow, laser = self._vision.step(frame, imu)
+        except Exception:  # a bad frame must never stop the station
+            log.exception("vision failed on frame %d", frame.frame_number)
+            with self._lock:
+                self._errors += 1
+                self._dropped += 1
+            return None
+        elapsed_ms = (time.perf_counter() - started) * 1000.0
+        seen = Snapshot(frame.t_s, frame, self._latest_state, flow, laser, vision_ms=elapsed_ms)
         with self._lock:
-            self._running = False
-            self._lock.notify()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
+            self._processed += 1
+            self._vision_ms.append(elapsed_ms)
+        self.latest_vision = seen
+        self._emit(self._video_sinks, seen)
+        return seen
 
-    def _take(self) -> tuple[Frame, list[ImuSample], DroneState | None] | None:
+    def _hand_to_estimators(self, seen: Snapshot | None, imu: list[ImuSample], states: list[DroneState]) -> None:
+        """(lock held) Queue a seen frame for the estimators, latest wins; its inputs always (also
+        those of a frame that vision failed on, ``seen`` ``None``)."""
+        if seen is not None:
+            if self._seen is not None:
+                self._estimator_skipped += 1
+            self._seen = seen
+        self._estimator_imu += imu
+        self._estimator_states += states
+        if len(self._estimator_imu) > BACKLOG:  # the estimators have stalled
+            self._imu_dropped += len(self._estimator_imu) - BACKLOG
+            del self._estimator_imu[:-BACKLOG]
+            del self._estimator_states[:-BACKLOG]
+        self._lock.notify_all()
+
+    def _take_for_estimators(self) -> tuple[Snapshot, list[DroneState], list[ImuSample], bool]:
+        """(lock held) The newest seen frame and every input since the estimators' last step."""
+        seen, self._seen = self._seen, None
+        states, imu = self._estimator_states, self._estimator_imu
+        self._estimator_states, self._estimator_imu = [], []
+        reset, self._reset_wanted = self._reset_wanted, False
+        return seen, states, imu, reset
+
+    def _estimate(self, seen: Snapshot, states: list[DroneState], imu: list[ImuSample], reset: bool) -> Snapshot | None:
+        frame = _grey(seen.frame) if self.realtime else seen.frame
+        try:
+            estimate = self._estimators.step(states, imu, frame, reset)
+        except Exception as exc:
+            log.error("estimators failed on frame %d: %s", seen.frame.frame_number, exc)
+            with self._lock:
+                self._estimator_errors += 1
+            return None
+        snapshot = dataclasses.replace(seen, dead_reckoning=estimate.dead_reckoning, ekf=estimate.ekf,
+                                       estimator_ms=estimate.wall_ms, estimator_cpu_ms=estimate.cpu_ms)
         with self._lock:
-            while self._running and self._pending is None:
-                self._lock.wait()
-            if not self._running:
-                return None
-            frame, self._pending = self._pending, None
-            if self._ekf_reset_wanted:
-                self._ekf_reset_wanted = False
-                self._reset_estimators()
-            samples = []
-            while self._imu and self._imu[0].t_s <= frame.t_s:
-                samples.append(self._imu.popleft())
-            return frame, samples, self._state
-
-    def _run(self) -> None:
-        while (work := self._take()) is not None:
-            frame, samples, state = work
-            try:
-                seen = self.see(frame, samples, state)
-                self._emit(self._video_sinks, seen)
-                snapshot = self.estimate(seen, samples)
-            except Exception:  # a bad frame must never stop the station
-                log.exception("pipeline failed on frame %d", frame.frame_number)
-                with self._lock:
-                    self._errors += 1
-                    self._dropped += 1
-                continue
-            self.latest = snapshot
-            self._emit(self._sinks, snapshot)
+            self._estimated += 1
+            self._estimator_ms.append(estimate.wall_ms)
+        self.latest = snapshot
+        self._emit(self._sinks, snapshot)
+        return snapshot
 
     @staticmethod
     def _emit(sinks: Sequence[Sink], snapshot: Snapshot) -> None:
@@ -193,55 +507,49 @@ class Pipeline:
             except Exception:
                 log.exception("snapshot sink %r failed", sink)
 
-    def process(self, frame: Frame, samples: Sequence[ImuSample], state: DroneState | None) -> Snapshot:
-        """One frame through every step; the IMU ``samples`` are those since the last frame."""
-        return self.estimate(self.see(frame, samples, state), samples)
+    # ---------------------------------------------------------------------------------------
+    # Real time: the workers
 
-    def see(self, frame: Frame, samples: Sequence[ImuSample], state: DroneState | None) -> Snapshot:
-        """The vision steps and dead reckoning: everything the video overlay needs (no EKF yet)."""
-        started = time.perf_counter()
-        self._update_dead_reckoning(samples, state)
-        try:
-            flow = self._flow.step(frame.image, frame.t_s, samples)
-        except VisionError as exc:
-            log.warning("flow skipped on frame %d: %s", frame.frame_number, exc)
-            flow = _no_flow(frame.t_s)
-        try:
-            laser = self._laser.step(frame.image, frame.t_s)
-        except VisionError as exc:
-            laser = LaserReading(frame.t_s, valid=False, reason=str(exc))
-        elapsed_ms = (time.perf_counter() - started) * 1000.0
-        return Snapshot(frame.t_s, frame, state, flow, laser, self._dead_reckoning.estimate(),
-                        processing_ms=elapsed_ms)
+    def start(self) -> None:
+        """Start the vision thread and the estimator process (real time only)."""
+        if not self.realtime:
+            raise RuntimeError("a lock-step pipeline runs in its caller's thread: there is nothing to start")
+        self._estimators.start()
+        self._running = True
+        self._threads = [threading.Thread(target=self._vision_loop, name="gcs-vision", daemon=True),
+                         threading.Thread(target=self._estimator_loop, name="gcs-estimators", daemon=True)]
+        for thread in self._threads:
+            thread.start()
 
-    def estimate(self, seen: Snapshot, samples: Sequence[ImuSample]) -> Snapshot:
-        """The EKF step on a frame that :meth:`see` has processed."""
-        started = time.perf_counter()
-        for sample in samples:
-            self._ekf.feed_imu(sample)
-        # The filter's camera model is the front camera's: bottom-camera frames only propagate.
-        ekf = self._ekf.feed_frame(seen.frame) if seen.frame.camera == "front" else self._ekf.snapshot()
-        elapsed_ms = seen.processing_ms + (time.perf_counter() - started) * 1000.0
+    def stop(self) -> None:
         with self._lock:
-            self._processed += 1
-            self._times_ms.append(elapsed_ms)
-        return dataclasses.replace(seen, ekf=ekf, processing_ms=elapsed_ms)
+            self._running = False
+            self._lock.notify_all()
+        for thread in self._threads:
+            thread.join(timeout=5)
+        self._threads = []
+        if isinstance(self._estimators, EstimatorProcess):
+            self._estimators.stop()
 
-    def _reset_estimators(self) -> None:
-        self._ekf.reset()
-        if self._target_corners_W is not None:
-            self._ekf.init_target(self._target_corners_W)
-        self._dead_reckoning = DeadReckoning()
+    def _vision_loop(self) -> None:
+        while True:
+            with self._lock:
+                while self._running and self._pending is None:
+                    self._lock.wait()
+                if not self._running:
+                    return
+                frame, self._pending = self._pending, None
+                work = self._take_for_vision(frame)
+            seen = self._see(*work)
+            with self._lock:
+                self._hand_to_estimators(seen, work[1], work[2])
 
-    def _update_dead_reckoning(self, samples: Sequence[ImuSample], state: DroneState | None) -> None:
-        dr = self._dead_reckoning
-        if not dr.started and state is not None and state.flight_state not in (
-            FlightState.LANDED, FlightState.UNKNOWN, FlightState.INIT, FlightState.EMERGENCY
-        ):
-            # W is fixed at take-off: start from the first sample of the flight.
-            t0 = samples[0].t_s if samples else state.t_s
-            roll = state.roll_rad if math.isfinite(state.roll_rad) else 0.0
-            pitch = state.pitch_rad if math.isfinite(state.pitch_rad) else 0.0
-            dr.start(t0, roll, pitch)
-        for sample in samples:
-            dr.feed(sample)
+    def _estimator_loop(self) -> None:
+        while True:
+            with self._lock:
+                while self._running and self._seen is None:
+                    self._lock.wait()
+                if not self._running:
+                    return
+                work = self._take_for_estimators()
+            self._estimate(*work)

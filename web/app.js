@@ -155,25 +155,33 @@ function onTelemetry(event) {
   $("ro-omega").textContent = fixed(flow?.omega, 2);
   $("ro-conf").textContent = fixed(flow?.confidence, 2);
   $("ro-features").textContent = flow ? String(flow.features) : "—";
-  showEkf(m.pose?.ekf);
+  showEkf(m.ekf_phase, m.pose?.ekf);
 
   plots.flow.push(tS, [flow?.sum_left, flow?.sum_right, flow?.omega]);
   plots.range.push(tS, [laser?.valid ? laser.range_m : null]);
   plots.alt.push(tS, [m.altitude_m]);
 }
 
-// The EKF's state: "vision lost" means it is flying on the IMU alone and its uncertainty grows.
-const EKF_LEVEL = { ok: "ok", target_acquired: "ok", waiting_for_target: "warn", lost: "bad", bad_frame: "bad" };
-const EKF_TEXT = { ok: "tracking", target_acquired: "target acquired", waiting_for_target: "looking for target",
-  lost: "VISION LOST", bad_frame: "bad frame" };
+// The EKF's lifecycle, and why it is where it is: on the ground it does not run, "recovering"
+// means it lost its way (or was reset) and restarted at its last estimate.
+const EKF_PHASE_LEVEL = { on_ground: "", acquiring: "warn", tracking: "ok", recovering: "bad" };
+const EKF_PHASE_TEXT = { on_ground: "on the ground", acquiring: "acquiring target", tracking: "tracking",
+  recovering: "RECOVERING" };
 
-function showEkf(ekf) {
-  document.body.dataset.ekf = ekf ? ekf.status : "off";
-  if (!ekf) {
-    setPill($("ro-ekf"), "off", "");
+function showEkf(phase, ekf) {
+  document.body.dataset.ekf = phase ? phase.phase : "off";
+  const pill = $("ro-ekf");
+  if (!phase) {
+    setPill(pill, "off", "");
     return;
   }
-  setPill($("ro-ekf"), EKF_TEXT[ekf.status] ?? ekf.status, EKF_LEVEL[ekf.status] ?? "");
+  let text = EKF_PHASE_TEXT[phase.phase] ?? phase.phase, level = EKF_PHASE_LEVEL[phase.phase] ?? "";
+  if (phase.phase === "tracking" && ekf && !ekf.vision_ok) [text, level] = ["tracking, no match", "warn"];
+  if (phase.phase === "tracking" && ekf && !ekf.target_acquired) text += " (no target scale)";
+  setPill(pill, text, level);
+  pill.title = phase.reason;
+  $("ro-ekf-reason").textContent = phase.reason;
+  if (!ekf) return;
   const p = ekf.p_m, sigma = ekf.position_sigma_m;
   $("ro-ekf-pos").textContent = p.map((v) => fixed(v, 2)).join(" ") + " m";
   $("ro-ekf-sigma").textContent = sigma.map((v) => fixed(v, 2)).join(" ") + " m";

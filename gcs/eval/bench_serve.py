@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import dataclasses
 import json
 import os
@@ -138,7 +137,7 @@ class ServeProcess:
                 self.token = self._printed_token()
             status = self._try_status()
             if status is not None and status["link"]["connected"] and status["counters"]["frames_processed"] > 0:
-                self.sim_pid = self._child_pid()
+                self.sim_pid = status["processes"]["simulator"]
                 return
             time.sleep(0.2)
         output = self.output()
@@ -197,15 +196,6 @@ class ServeProcess:
         except OSError:
             return False
         return b"sim" in cmdline and str(self.sim_port_base).encode() in cmdline
-
-    def _child_pid(self) -> int | None:
-        """The simulated drone's pid: the station's child process."""
-        pid = self.process.pid
-        children = []
-        for task in Path(f"/proc/{pid}/task").glob("*"):
-            with contextlib.suppress(OSError):
-                children += (task / "children").read_text().split()
-        return int(children[0]) if children else None
 
     def __enter__(self) -> ServeProcess:
         self.start()

@@ -1,19 +1,14 @@
 """``gcs eval``: fly a scenario in lock-step and measure the estimators against the truth.
 
 The run (paper §6.2, with the whole drone simulated): :class:`gcs.sim.firmware.Lockstep` drives the
-simulated AR.Drone through the real codecs; the drone takes off facing the known target, hovers
-``PilotConfig.hover_s`` (the EKF initialises from the target), turns clockwise towards the free
-path and follows the scenario's ``World.path_W`` out and back, again and again, until ``duration``
-seconds of simulated time have passed. Every IMU sample goes to IMU-only dead reckoning
-(:class:`gcs.inertial.DeadReckoning`, started at the first sample, on the floor before take-off:
-W is fixed there, as the EKF fixes it) and to the EKF (:class:`gcs.slam.ekf.Ekf`, given the known
-target's corners in W); every frame goes to the EKF; at every frame the truth and both estimates
-are recorded.
-
-IMU-only dead reckoning has no covariance of its own; the one its NEES uses is that of a second
-:class:`~gcs.slam.ekf.Ekf` fed the same IMU samples and never a frame: the same strapdown
-integration (so the same nominal trajectory, a test checks it), the same prior and process noise,
-i.e. exactly what the EKF would believe without vision.
+simulated AR.Drone through the station's own protocol code (the commander's AT datagrams, the
+decoder's navdata and H.264), and everything it delivers goes through the station's own
+:class:`gcs.pipeline.Pipeline` in lock-step: vision, IMU-only dead reckoning and the EKF through its
+lifecycle, in the station's order, on every frame. The drone waits ``wait_s`` on the ground, takes
+off facing the known target, hovers ``PilotConfig.hover_s`` (the EKF acquires the target), turns
+clockwise towards the free path and follows the scenario's ``World.path_W`` out and back, again
+and again, until ``duration`` seconds of simulated time after the take-off command have passed. At
+every frame the truth and both estimates are recorded.
 
 The pilot (:class:`PathPilot`) flies on the simulator's *truth*: it is the evaluation harness, not
 an estimator, and flying the same path whatever the estimators do keeps runs comparable. It is a
@@ -27,14 +22,14 @@ for that (the office) are flown out and back; ``legs`` in the report says so, an
 is there for that case.
 
 The metrics (:mod:`gcs.eval.metrics`) are unaligned, since W is fixed at take-off; the report
-adds the SE(3)-aligned ATE for the shape alone. Both filters start at W's origin, heading along x,
-and believe that to within their prior (``EkfConfig.init_position_sigma_m`` and
+adds the SE(3)-aligned ATE for the shape alone. Both estimators start at W's origin, heading along
+x, and the EKF believes that to within its prior (``EkfConfig.init_position_sigma_m`` and
 ``init_yaw_sigma_rad``); the operator who puts a real drone on its mark before take-off gets that
 right only to within the same error. So a run draws where the drone truly sits from that prior
 (:func:`start_placement`) and expresses the truth and the target's corners in that W: a filter
 started exactly at the truth would be judged more certain than it is (a NEES too low) at the
-start. Distance travelled is the truth's path length from take-off to the end of the run; drift
-is the final error over it.
+start. Distance travelled is the truth's path length over the run; drift is the final error over
+it. IMU-only dead reckoning has no covariance, so no NEES.
 """
 
 from __future__ import annotations
@@ -57,11 +52,11 @@ from gcs.errors import EvalError
 from gcs.eval import metrics
 from gcs.eval.tum import write_tum
 from gcs.geometry import euler_zyx_to_quat, quat_multiply, quat_to_euler_zyx, quat_to_rotation
-from gcs.inertial import GRAVITY_MPS2, DeadReckoning
-from gcs.messages import FlightState, Hover, Move, SimTruth, TakeOff
+from gcs.inertial import GRAVITY_MPS2
+from gcs.messages import EkfPhase, EkfSnapshot, FlightState, Hover, Move, PoseEstimate, SimTruth, Snapshot, TakeOff
+from gcs.pipeline import Pipeline
 from gcs.sim.firmware import Lockstep, SimDrone
 from gcs.sim.world import SCENARIOS
-from gcs.slam.ekf import Ekf
 
 log = logging.getLogger(__name__)
 
@@ -214,24 +209,27 @@ class Track:
 
 @dataclass(frozen=True)
 class EvalRun:
-    """What an evaluation flight recorded, one row per camera frame.
+    """What an evaluation flight recorded, one row per camera frame from take-off on.
 
     Attributes:
         scenario, seed: the world flown.
-        duration_s: simulated time flown [s].
-        t_s: (N,) frame times on the simulator clock [s].
+        duration_s: simulated time flown after the take-off command [s].
+        t_s: (N,) frame times on the drone's clock [s].
         truth: the simulator's truth.
         imu: IMU-only dead reckoning.
-        ekf: the EKF, or ``None`` when the run had none.
+        ekf: the EKF.
         collided: the drone touched a surface (the pilot failed; the numbers are still valid).
         wall_s: wall-clock time of the run [s].
         legs: how many times the pilot turned round at an end of the path.
         cruise_mps: the pilot's cruise speed [m/s].
-        ekf_in_view: (N,) features the EKF predicted in view per frame (empty without EKF).
+        ekf_in_view: (N,) features the EKF predicted in view per frame.
         ekf_vision_ok: (N,) bool: the frame's matches updated the EKF.
-        ekf_ms: (N,) the EKF's time per frame: ``feed_frame`` plus the ``feed_imu`` calls since
-            the previous frame [ms], wall-clock; ``ekf_cpu_ms`` the same in process CPU time.
+        ekf_status, ekf_phase: (N,) the EKF's status and lifecycle phase per frame (str).
+        ekf_ms: (N,) the estimators' time per frame (the IMU samples since the previous frame
+            included) [ms], wall-clock; ``ekf_cpu_ms`` the same in their thread's CPU time.
         target_acquired_s: when the EKF acquired the known target [s], ``None`` if never.
+        frames_in, frames_processed, frames_estimated: frames that arrived, went through vision,
+            went through the estimators (all of them, in lock-step; the live harness counts drops).
     """
 
     scenario: str
@@ -240,21 +238,84 @@ class EvalRun:
     t_s: np.ndarray
     truth: Track
     imu: Track
-    ekf: Track | None
+    ekf: Track
     collided: bool
     wall_s: float
     legs: int = 0
     cruise_mps: float = 0.0
     ekf_in_view: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     ekf_vision_ok: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    ekf_status: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
+    ekf_phase: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
     ekf_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     ekf_cpu_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     target_acquired_s: float | None = None
+    frames_in: int = 0
+    frames_processed: int = 0
+    frames_estimated: int = 0
+
+
+class Recorder:
+    """Collects an :class:`EvalRun`'s rows, one per snapshot from take-off on; shared by the lock-step
+    and the live evaluation so that both are scored alike."""
+
+    def __init__(self) -> None:
+        self.rows: dict[str, list] = {name: [] for name in (
+            "t", "truth_p", "truth_q", "imu_p", "imu_q", "ekf_p", "ekf_q", "ekf_P", "in_view", "vision_ok", "status",
+            "phase", "ms", "cpu_ms")}
+        self.collided = False
+        self.target_acquired_s: float | None = None
+
+    def add(self, t_s: float, truth: SimTruth, imu: PoseEstimate | None, ekf: EkfSnapshot | None,
+            ms: float, cpu_ms: float) -> None:
+        """One frame: the truth and both estimates at its time (``None``: no estimate yet)."""
+        rows, nan3, nan4 = self.rows, np.full(3, np.nan), np.full(4, np.nan)
+        self.collided = self.collided or truth.collided
+        rows["t"].append(t_s)
+        rows["truth_p"].append(truth.p_B_in_W_m)
+        rows["truth_q"].append(truth.q_WB)
+        rows["imu_p"].append(nan3 if imu is None else imu.p_B_in_W_m)
+        rows["imu_q"].append(nan4 if imu is None else imu.q_WB)
+        on_ground = ekf is None or ekf.phase == EkfPhase.ON_GROUND
+        rows["ekf_p"].append(nan3 if on_ground else ekf.p_B_in_W_m)
+        rows["ekf_q"].append(nan4 if on_ground else ekf.q_WB)
+        rows["ekf_P"].append(np.full((6, 6), np.nan) if on_ground else ekf.pose_covariance)
+        rows["in_view"].append(0 if ekf is None else ekf.n_in_view)
+        rows["vision_ok"].append(ekf is not None and ekf.vision_ok)
+        rows["status"].append("none" if ekf is None else ekf.status)
+        rows["phase"].append(EkfPhase.ON_GROUND.value if ekf is None else ekf.phase.value)
+        rows["ms"].append(ms)
+        rows["cpu_ms"].append(cpu_ms)
+        if ekf is not None and ekf.target_acquired and self.target_acquired_s is None:
+            self.target_acquired_s = t_s
+
+    def run(self, scenario: str, seed: int, duration_s: float, wall_s: float, start: tuple | None = None,
+            **extra) -> EvalRun:
+        """The run so far; ``start``: the start placement ``(R, t, q)`` that takes the truth into W."""
+        rows = self.rows
+        if not rows["t"]:
+            raise EvalError(f"{duration_s} s gave no camera frame with truth to evaluate")
+        truth_p, truth_q = np.array(rows["truth_p"]), np.array(rows["truth_q"])
+        if start is not None:
+            R, t, q = start
+            truth_p = metrics.apply_alignment(truth_p, R, t)
+            truth_q = np.array([quat_multiply(q, row) for row in truth_q])
+        return EvalRun(
+            scenario=scenario, seed=seed, duration_s=float(duration_s), t_s=np.array(rows["t"]),
+            truth=Track(truth_p, truth_q),
+            imu=Track(np.array(rows["imu_p"]), np.array(rows["imu_q"])),
+            ekf=Track(np.array(rows["ekf_p"]), np.array(rows["ekf_q"]), np.array(rows["ekf_P"])),
+            collided=self.collided, wall_s=wall_s,
+            ekf_in_view=np.array(rows["in_view"], dtype=int), ekf_vision_ok=np.array(rows["vision_ok"], dtype=bool),
+            ekf_status=np.array(rows["status"], dtype=object), ekf_phase=np.array(rows["phase"], dtype=object),
+            ekf_ms=np.array(rows["ms"], dtype=float), ekf_cpu_ms=np.array(rows["cpu_ms"], dtype=float),
+            target_acquired_s=self.target_acquired_s, **extra,
+        )
 
 
 def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: PilotConfig | None = None,
-        with_ekf: bool = True) -> EvalRun:
-    """Fly one evaluation run in lock-step (module doc).
+        wait_s: float = 0.0) -> EvalRun:
+    """Fly one evaluation run in lock-step through the station's pipeline (module doc).
 
     Args:
         config: every option (camera, IMU noise, dynamics, EKF, ...).
@@ -262,14 +323,17 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         seed: the world's, renderer's and IMU's seed.
         duration_s: simulated time from the take-off command [s], > 0.
         pilot: the flight; defaults when ``None``.
-        with_ekf: run the EKF (False: IMU-only, with its covariance, and the same flight).
+        wait_s: simulated time on the ground before the take-off command [s] (frames then are
+            processed, not recorded).
 
     Raises:
-        EvalError: a non-positive duration, or a run without a single frame.
+        EvalError: a non-positive duration or a negative wait, or a run without a single frame.
         SimError: an unknown scenario.
     """
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise EvalError(f"duration must be a positive number of seconds, got {duration_s!r}")
+    if not (math.isfinite(wait_s) and wait_s >= 0):
+        raise EvalError(f"the wait on the ground must be ≥ 0 s, got {wait_s!r}")
     pilot = pilot or PilotConfig()
     started = time.perf_counter()
     drone = SimDrone(config, scenario, seed)
@@ -277,88 +341,42 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     path_length = metrics.path_length_m(drone.world.path_W)
     navigator = PathPilot(drone.world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
                           cruise_speed_mps(path_length, duration_s, pilot))
-    dead_reckoning = DeadReckoning()
-    imu_only = Ekf(config)  # never sees a frame: the covariance of IMU-only navigation
-    ekf = Ekf(config) if with_ekf else None
-    R_start, t_start, q_start = start_placement(config, drone.seed)
-    if ekf is not None:
-        ekf.init_target(metrics.apply_alignment(drone.world.target_corners_W, R_start, t_start))
+    start = start_placement(config, drone.seed)
+    pipeline = Pipeline(config, target_corners_W=metrics.apply_alignment(drone.world.target_corners_W, *start[:2]))
+    recorder = Recorder()
+
+    def feed(step) -> Snapshot | None:
+        if step.state is not None:
+            pipeline.feed_state(step.state)
+        if step.imu is not None:
+            pipeline.feed_imu(step.imu)
+        return None if step.frame is None else pipeline.feed_frame(step.frame)
+
+    for step in lockstep.run(wait_s):
+        feed(step)
     lockstep.send(TakeOff())
     hover_since: float | None = None
-    target_acquired_s: float | None = None
-    rows: dict[str, list] = {name: [] for name in (
-        "t", "truth_p", "truth_q", "imu_p", "imu_q", "imu_P", "ekf_p", "ekf_q", "ekf_P", "in_view", "vision_ok", "ms",
-        "cpu_ms")}
-    collided = False
-    imu_ms = imu_cpu_ms = 0.0
     for step in lockstep.run(duration_s):
-        if step.imu is not None:
-            if dead_reckoning.started:
-                dead_reckoning.feed(step.imu)
-            elif step.state is not None:
-                dead_reckoning.start(step.imu.t_s, step.state.roll_rad, step.state.pitch_rad)
-            imu_only.feed_imu(step.imu)
-            if ekf is not None:
-                t0, c0 = time.perf_counter(), time.process_time()
-                ekf.feed_imu(step.imu)
-                imu_ms += 1e3 * (time.perf_counter() - t0)
-                imu_cpu_ms += 1e3 * (time.process_time() - c0)
-        state = step.state
-        if step.frame is None or state is None or state.truth is None:
+        snapshot = feed(step)
+        if snapshot is None or snapshot.state is None or snapshot.state.truth is None:
             continue
-        truth = state.truth
-        collided = collided or truth.collided
-        rows["t"].append(step.t_s)
-        rows["truth_p"].append(truth.p_B_in_W_m)
-        rows["truth_q"].append(truth.q_WB)
-        estimate = dead_reckoning.estimate()
-        rows["imu_p"].append(estimate.p_B_in_W_m if estimate else np.full(3, np.nan))
-        rows["imu_q"].append(estimate.q_WB if estimate else np.full(4, np.nan))
-        rows["imu_P"].append(imu_only.state.P[:6, :6].copy() if imu_only.state is not None else np.full((6, 6), np.nan))
-        if ekf is not None:
-            t0, c0 = time.perf_counter(), time.process_time()
-            snapshot = ekf.feed_frame(step.frame)
-            rows["ms"].append(imu_ms + 1e3 * (time.perf_counter() - t0))
-            rows["cpu_ms"].append(imu_cpu_ms + 1e3 * (time.process_time() - c0))
-            imu_ms = imu_cpu_ms = 0.0
-            rows["ekf_p"].append(snapshot.p_B_in_W_m)
-            rows["ekf_q"].append(snapshot.q_WB)
-            rows["ekf_P"].append(snapshot.pose_covariance)
-            rows["in_view"].append(snapshot.n_in_view)
-            rows["vision_ok"].append(snapshot.vision_ok)
-            if snapshot.target_acquired and target_acquired_s is None:
-                target_acquired_s = step.t_s
+        state, truth = snapshot.state, snapshot.state.truth
+        recorder.add(snapshot.t_s, truth, snapshot.dead_reckoning, snapshot.ekf, snapshot.estimator_ms,
+                     snapshot.estimator_cpu_ms)
         if hover_since is None and state.flight_state == FlightState.HOVERING:
-            hover_since = step.t_s
-        ready = ekf is None or target_acquired_s is not None
-        hovered = -1.0 if hover_since is None else step.t_s - hover_since
-        if collided:
+            hover_since = snapshot.t_s
+        ready = recorder.target_acquired_s is not None
+        hovered = -1.0 if hover_since is None else snapshot.t_s - hover_since
+        if recorder.collided:
             lockstep.send(Hover())
         elif hovered >= pilot.hover_max_s or (hovered >= pilot.hover_s and ready):
             lockstep.send(navigator.command(truth))
-    if not rows["t"]:
-        raise EvalError(f"{duration_s} s gave no camera frame with truth to evaluate")
-    if ekf is not None and target_acquired_s is None:
+    if recorder.target_acquired_s is None:
         log.warning("%s seed %d: the EKF never acquired the known target", scenario, seed)
-    return EvalRun(
-        scenario=drone.scenario,
-        seed=drone.seed,
-        duration_s=float(duration_s),
-        t_s=np.array(rows["t"]),
-        truth=Track(metrics.apply_alignment(np.array(rows["truth_p"]), R_start, t_start),
-                    np.array([quat_multiply(q_start, q) for q in rows["truth_q"]])),
-        imu=Track(np.array(rows["imu_p"]), np.array(rows["imu_q"]), np.array(rows["imu_P"])),
-        ekf=None if ekf is None else Track(np.array(rows["ekf_p"]), np.array(rows["ekf_q"]), np.array(rows["ekf_P"])),
-        collided=collided,
-        wall_s=time.perf_counter() - started,
-        legs=navigator.legs,
-        cruise_mps=navigator.cruise_mps,
-        ekf_in_view=np.array(rows["in_view"], dtype=int),
-        ekf_vision_ok=np.array(rows["vision_ok"], dtype=bool),
-        ekf_ms=np.array(rows["ms"], dtype=float),
-        ekf_cpu_ms=np.array(rows["cpu_ms"], dtype=float),
-        target_acquired_s=target_acquired_s,
-    )
+    counters = pipeline.counters()
+    return recorder.run(drone.scenario, drone.seed, duration_s, time.perf_counter() - started, start,
+                        legs=navigator.legs, cruise_mps=navigator.cruise_mps, frames_in=counters.frames_in,
+                        frames_processed=counters.frames_processed, frames_estimated=counters.estimator_frames)
 
 
 def score(run: EvalRun, track: Track, rpe_delta_s: float = RPE_DELTA_S) -> dict[str, float | int | list | None]:
@@ -425,28 +443,49 @@ def _round(x: float) -> float | None:
     return round(float(x), 6) if math.isfinite(x) else None
 
 
+def status_figures(run: EvalRun) -> dict:
+    """How the EKF's lifecycle went: ``ok_fraction_after_acquisition`` (frames with status ok or
+    target_acquired, from the target's acquisition on; ``None`` if never acquired),
+    ``phase_fraction`` (phase → fraction of the frames) and ``restarts`` (times it entered
+    ``recovering``)."""
+    phase = run.ekf_phase
+    after = run.t_s >= run.target_acquired_s if run.target_acquired_s is not None else None
+    ok = np.isin(run.ekf_status, ("ok", "target_acquired"))
+    names, counts = np.unique(phase.astype(str), return_counts=True) if len(phase) else ([], [])
+    entered = (phase[1:] == EkfPhase.RECOVERING.value) & (phase[:-1] != EkfPhase.RECOVERING.value)
+    return {
+        "ok_fraction_after_acquisition": None if after is None or not after.any() else round(float(ok[after].mean()), 4),
+        "phase_fraction": {str(n): round(int(c) / len(phase), 4) for n, c in zip(names, counts)},
+        "restarts": int(entered.sum()),
+    }
+
+
 def report(run: EvalRun, rpe_delta_s: float = RPE_DELTA_S) -> dict:
     """The JSON of ``gcs eval``: the run, ``distance_m``, and the metrics under ``imu`` and ``ekf``.
 
     ``ekf`` adds what the filter did: ``target_acquired_s``, ``features_in_view_median``,
-    ``vision_ok_fraction`` (frames whose matches updated it), ``ms_per_frame_median`` (wall) and
-    ``cpu_ms_per_frame_median`` (process CPU time: meaningful on a loaded machine).
+    ``vision_ok_fraction`` (frames whose matches updated it), :func:`status_figures`,
+    ``ms_per_frame_median`` (wall) and ``cpu_ms_per_frame_median`` (its thread's CPU time:
+    meaningful on a loaded machine). ``frames`` counts the rows; ``frames_in``,
+    ``frames_processed`` and ``frames_estimated`` what went through each stage.
     """
-    ekf = None
-    if run.ekf is not None:
-        ekf = score(run, run.ekf, rpe_delta_s)
-        ekf.update({
-            "target_acquired_s": run.target_acquired_s,
-            "features_in_view_median": float(np.median(run.ekf_in_view)),
-            "vision_ok_fraction": round(float(np.mean(run.ekf_vision_ok)), 4),
-            "ms_per_frame_median": round(float(np.median(run.ekf_ms)), 3),
-            "cpu_ms_per_frame_median": round(float(np.median(run.ekf_cpu_ms)), 3),
-        })
+    ekf = score(run, run.ekf, rpe_delta_s)
+    ekf.update({
+        "target_acquired_s": run.target_acquired_s,
+        "features_in_view_median": float(np.median(run.ekf_in_view)),
+        "vision_ok_fraction": round(float(np.mean(run.ekf_vision_ok)), 4),
+        **status_figures(run),
+        "ms_per_frame_median": round(float(np.median(run.ekf_ms)), 3),
+        "cpu_ms_per_frame_median": round(float(np.median(run.ekf_cpu_ms)), 3),
+    })
     return {
         "scenario": run.scenario,
         "seed": run.seed,
         "duration_s": run.duration_s,
         "frames": int(len(run.t_s)),
+        "frames_in": run.frames_in,
+        "frames_processed": run.frames_processed,
+        "frames_estimated": run.frames_estimated,
         "distance_m": round(metrics.path_length_m(run.truth.p_B_in_W_m), 4),
         "collided": run.collided,
         "legs": run.legs,
@@ -523,15 +562,16 @@ def parse_scenarios(text: str) -> list[str]:
     return names
 
 
-def _fly_and_report(config: Config, scenario: str, seed: int, duration_s: float) -> tuple[dict, np.ndarray]:
+def _fly_and_report(config: Config, scenario: str, seed: int, duration_s: float,
+                    wait_s: float = 0.0) -> tuple[dict, np.ndarray]:
     """One run of a table (module level, so that a worker process can run it): its report and
     the EKF's per-frame pose NEES."""
-    run = fly(config, scenario, seed, duration_s)
+    run = fly(config, scenario, seed, duration_s, wait_s=wait_s)
     return report(run), frame_nees(run, run.ekf)["nees_mean"]
 
 
 def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s: float, jobs: int = 1,
-              progress=None) -> dict:
+              progress=None, wait_s: float = 0.0) -> dict:
     """Every scenario × seed (:func:`fly` and :func:`report` each), ``jobs`` at a time in worker
     processes, and their summary (:func:`summarize`): ``{"runs": [...], "summary": {...}}``.
 
@@ -542,7 +582,7 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
     results: list[tuple[dict, np.ndarray] | None] = [None] * len(work)
     if jobs <= 1:
         for i, (scenario, seed) in enumerate(work):
-            results[i] = _fly_and_report(config, scenario, seed, duration_s)
+            results[i] = _fly_and_report(config, scenario, seed, duration_s, wait_s)
             if progress:
                 progress(i + 1, len(work), results[i][0])
     else:
@@ -551,7 +591,7 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
 
         # spawn, not fork: a forked child of a process with threads (OpenCV's, a server's) can hang
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s): i
+            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s, wait_s): i
                        for i, (scenario, seed) in enumerate(work)}
             for done, future in enumerate(as_completed(futures), start=1):
                 results[futures[future]] = future.result()
@@ -629,14 +669,14 @@ def main(args: argparse.Namespace) -> int:
             print(f"[{done}/{total}] {r['scenario']} seed {r['seed']}: EKF drift {_text(e['drift_percent'], 2)} %, "
                   f"NEES {_text(e['nees_mean'], 1)} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
 
-        result = fly_table(config, scenarios, seeds, args.duration, jobs, progress)
+        result = fly_table(config, scenarios, seeds, args.duration, jobs, progress, args.wait)
         if args.json:
             print(json.dumps(result))
         else:
             _print_table(result)
         return 0
     scenario, seed = scenarios[0], seeds[0]
-    run = fly(config, scenario, seed, args.duration)
+    run = fly(config, scenario, seed, args.duration, wait_s=args.wait)
     result = report(run)
     if args.plot:
         from gcs.eval.plots import write_figures  # matplotlib only when plotting
@@ -651,10 +691,19 @@ def main(args: argparse.Namespace) -> int:
               f"{result['distance_m']:.2f} m travelled")
         for name in ("ekf", "imu"):
             m = result[name]
+            nees = "" if m["nees_mean"] is None else (f", NEES {_text(m['nees_mean'], 2)} "
+                                                      f"(95 % bounds {m['nees_bounds95']})")
             print(f"  {name}: ATE {_text(m['ate_rmse_m'], 3)} m, RPE({RPE_DELTA_S:.0f} s) {_text(m['rpe_m'], 3)} m, "
-                  f"drift {_text(m['drift_percent'], 2)} %, NEES {_text(m['nees_mean'], 2)} "
-                  f"(95 % bounds {m['nees_bounds95']})")
+                  f"drift {_text(m['drift_percent'], 2)} %{nees}")
+        e = result["ekf"]
+        print(f"  ekf status ok in {_text(_percent(e['ok_fraction_after_acquisition']), 0)} % of the frames after "
+              f"the target's acquisition at {_text(e['target_acquired_s'], 1)} s; {e['restarts']} restarts; "
+              f"phases {', '.join(f'{k} {100 * v:.0f} %' for k, v in e['phase_fraction'].items())}")
     return 0
+
+
+def _percent(fraction: float | None) -> float | None:
+    return None if fraction is None else 100.0 * fraction
 
 
 def _text(value: float | None, digits: int) -> str:

@@ -1,0 +1,104 @@
+"""Links to drones: one :class:`Link` protocol, whatever the source, and :func:`open_link`.
+
+A link delivers a drone's decoded messages as async streams and takes the station's commands.
+Every AR.Drone source decodes with the same sans-IO decoder
+(:class:`gcs.link.ardrone.decoder.ArDroneDecoder`), so the pipeline behind a link cannot tell
+where the bytes came from. Sources (:func:`open_link`):
+
+- ``sim``: the simulated AR.Drone 2.0, ``gcs sim`` in a child process on loopback
+  (:class:`gcs.link.sim.SimulatedArDrone`);
+- ``ardrone://HOST``: a real AR.Drone 2.0 (:class:`gcs.link.ardrone.client.ArDroneLink`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import AsyncIterator
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from gcs.config import Config
+from gcs.errors import LinkError
+from gcs.messages import Camera, Command, DroneState, Frame, ImuSample, LinkHealth
+
+
+@runtime_checkable
+class Link(Protocol):
+    """What the station needs of a drone, whatever the source.
+
+    Attributes:
+        simulated: the source is the simulator (its states carry the truth).
+        target_corners_W: (N, 3) the known target's corners in W [m] when the source knows
+            them (the simulator does), else ``None``.
+        child_pid: the process the link runs for its source (the simulator), else ``None``.
+    """
+
+    simulated: bool
+    target_corners_W: np.ndarray | None
+    child_pid: int | None
+
+    async def start(self) -> None:
+        """Open the connection; returns once messages can flow (the drone may not answer yet)."""
+
+    async def stop(self) -> None:
+        """Close everything; the streams end."""
+
+    def frames(self) -> AsyncIterator[Frame]:
+        """Decoded video frames, latest wins."""
+
+    def imu(self) -> AsyncIterator[ImuSample]:
+        """Every IMU sample, in order."""
+
+    def states(self) -> AsyncIterator[DroneState]:
+        """Every drone state, in order."""
+
+    def send(self, command: Command) -> None:
+        """Hand a command to the drone; emergency and land go out at once."""
+
+    def health(self) -> LinkHealth:
+        """Counters and ages per channel."""
+
+    @property
+    def state(self) -> DroneState | None:
+        """The latest drone state, ``None`` before the first."""
+
+    @property
+    def camera(self) -> Camera:
+        """The camera the video comes from."""
+
+
+def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
+              config_path: str | None = None) -> Link:
+    """The link for a source string (module docstring); not started yet.
+
+    Args:
+        source: ``sim`` or ``ardrone://HOST``.
+        config: the options (the AR.Drone link's timing, the simulator's scenario and ports).
+        sim_port_base: move the simulated drone's ports (navdata B, video B+1, AT B+2, control
+            B+5); ``None``: the standard ones.
+        config_path: the config file in force, handed on to the simulated drone.
+
+    Raises:
+        LinkError: an unknown source or a malformed address.
+    """
+    from gcs.link.ardrone.client import ArDroneLink
+
+    if source == "sim":
+        from gcs.link.sim import SimulatedArDrone
+
+        return SimulatedArDrone(config, port_base=sim_port_base, config_path=config_path)
+    if source.startswith("ardrone://"):
+        host = source.removeprefix("ardrone://").strip("/")
+        if not host:
+            raise LinkError("--source ardrone://HOST needs a host, e.g. ardrone://192.168.1.1")
+        try:
+            return ArDroneLink(dataclasses.replace(config.ardrone, host=host))
+        except OSError as exc:
+            raise LinkError(f"--source {source}: cannot resolve {host!r}: {exc}") from exc
+    if source.endswith(".mcap"):
+        raise LinkError(f"replaying {source}: recordings are not supported yet")
+    raise LinkError(f"unknown source {source!r}: expected sim, ardrone://HOST or FILE.mcap")
+
+
+__all__ = ["Link", "open_link"]

@@ -26,6 +26,7 @@ from pydantic import BaseModel, Field
 
 from gcs import config as gcs_config
 from gcs.config import LaserConfig
+from gcs.link import open_link
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
 from gcs.server.hub import Client
 from gcs.server.security import StationGuard, is_loopback, new_token
@@ -108,6 +109,7 @@ class StatusModel(BaseModel):
     counters: dict[str, float | int | None]
     viewers: dict[str, int]
     viser_port: int
+    processes: dict[str, int | None]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -211,8 +213,9 @@ ekf_router = APIRouter(prefix="/api/ekf", tags=["ekf"])
 
 @ekf_router.post("/reset", response_model=CommandResult)
 async def reset_ekf(station: StationDep) -> CommandResult:
-    """Restart the EKF (and dead reckoning) from the next frame: W is fixed anew where the drone
-    is, and the known target is looked for again."""
+    """Restart the EKF at its current estimate with an empty map, from the next frame (W is kept:
+    dead reckoning goes on). Its phase says ``recovering`` until vision tracks again, and it looks
+    for the known target to re-initialise from it."""
     station.reset_ekf()
     return CommandResult(command="ekf reset")
 
@@ -363,9 +366,8 @@ def main(args) -> int:
         print(f"gcs: bound to {args.host}: every /api and /ws request needs the token {token}\n"
               f"     open http://{args.host}:{args.port}/?token={token}", file=sys.stderr, flush=True)
     # viser has no authentication of its own: the 3D view stays on loopback whatever --host says.
-    settings = StationSettings(source=args.source, viser_port=args.viser_port, sim_port_base=args.sim_port_base,
-                               config_path=args.config)
-    station = Station(config, settings)
+    link = open_link(args.source, config, sim_port_base=args.sim_port_base, config_path=args.config)
+    station = Station(config, link, StationSettings(source=args.source, viser_port=args.viser_port))
     app = create_app(station, token=token, loopback_only=loopback)
     print(f"gcs: dashboard on http://{args.host}:{args.port}/  3D view on http://127.0.0.1:{args.viser_port}/",
           file=sys.stderr, flush=True)

@@ -1,8 +1,8 @@
-"""The running station: the drone link, the pipeline, the 3D scene and the hub, wired together.
+"""The running station: a drone link, the pipeline, the 3D scene and the hub, wired together.
 
 ``Station`` is owned by the FastAPI lifespan: :meth:`Station.start` on start-up,
-:meth:`Station.stop` on shutdown. With ``source="sim"`` it first starts ``gcs sim`` in a child
-process (its own core, and the link really crosses sockets, DESIGN §5).
+:meth:`Station.stop` on shutdown. It is given its link (:func:`gcs.link.open_link` makes one from
+the ``--source``); the link brings the simulated drone's child process when there is one.
 """
 
 from __future__ import annotations
@@ -12,19 +12,19 @@ import dataclasses
 import json
 import logging
 import math
-import subprocess
-import sys
+import os
 import time
 
 import numpy as np
 
-from gcs.config import ArDroneLinkConfig, Config, LaserConfig
+from gcs.config import Config, LaserConfig
 from gcs.errors import GcsError
-from gcs.link.ardrone.client import ArDroneLink
+from gcs.link import Link
 from gcs.messages import (
     Command,
-    EkfSnapshot,
     DroneState,
+    EkfPhase,
+    EkfSnapshot,
     Emergency,
     FlatTrim,
     FlightState,
@@ -42,7 +42,6 @@ from gcs.server.scene import Scene
 log = logging.getLogger(__name__)
 
 TELEMETRY_HZ = 25.0
-SIM_START_TIMEOUT_S = 20.0
 FPS_WINDOW_S = 2.0
 ON_THE_GROUND = frozenset({FlightState.LANDED, FlightState.EMERGENCY, FlightState.UNKNOWN, FlightState.INIT})
 
@@ -53,43 +52,19 @@ class CommandRefused(GcsError):
 
 @dataclasses.dataclass(frozen=True)
 class StationSettings:
-    """Where the station gets its drone and where it serves.
+    """What the station shows and how it serves.
 
     Attributes:
-        source: ``"sim"``, or ``"ardrone://HOST"``.
+        source: the ``--source`` the link was made from, for display.
         viser_host, viser_port: the 3D view's address.
-        sim_port_base: the simulated drone's navdata port (video +1, AT +2, control +5);
-            ``None`` means the standard AR.Drone ports.
         move_timeout_s: a move without a duration ends (hover) after this long unless repeated:
             a browser that dies with a key held must not fly the drone into a wall.
-        config_path: the config file the station loaded, handed on to the simulated drone.
     """
 
     source: str = "sim"
     viser_host: str = "127.0.0.1"
     viser_port: int = 8080
-    sim_port_base: int | None = None
     move_timeout_s: float = 1.0
-    config_path: str | None = None
-
-
-def _link_config(config: Config, settings: StationSettings) -> tuple[ArDroneLinkConfig, bool]:
-    """The link's configuration for the source, and whether it is the simulator."""
-    if settings.source == "sim":
-        base = settings.sim_port_base
-        sim = config.sim
-        ports = (sim.navdata_port, sim.video_port, sim.at_port, sim.control_port) if base is None else (
-            base, base + 1, base + 2, base + 5)
-        return dataclasses.replace(config.ardrone, host="127.0.0.1", navdata_port=ports[0],
-                                   video_port=ports[1], at_port=ports[2], control_port=ports[3]), True
-    if settings.source.startswith("ardrone://"):
-        host = settings.source.removeprefix("ardrone://").strip("/")
-        if not host:
-            raise GcsError("--source ardrone://HOST needs a host, e.g. ardrone://192.168.1.1")
-        return dataclasses.replace(config.ardrone, host=host), False
-    if settings.source.endswith(".mcap"):
-        raise GcsError(f"replaying {settings.source}: recordings are not supported yet")
-    raise GcsError(f"unknown source {settings.source!r}: expected sim, ardrone://HOST or FILE.mcap")
 
 
 class Station:
@@ -97,23 +72,24 @@ class Station:
 
     Args:
         config: every component's options.
-        settings: the source and the 3D view's address.
+        link: the drone's link, not started (the station starts and stops it).
+        settings: the 3D view's address and the command policy.
     """
 
-    def __init__(self, config: Config, settings: StationSettings) -> None:
+    def __init__(self, config: Config, link: Link, settings: StationSettings) -> None:
         self.config = config
+        self.link = link
         self.settings = settings
-        self.link_config, self.simulated = _link_config(config, settings)
+        self.simulated = link.simulated
         self.mode = "manual"
-        self.link: ArDroneLink | None = None
         self.pipeline: Pipeline | None = None
         self.scene: Scene | None = None
         self.hub: Hub | None = None
         self.last_imu: ImuSample | None = None
-        self._sim_process: subprocess.Popen | None = None
         self._tasks: list[asyncio.Task] = []
         self._move_timer: asyncio.TimerHandle | None = None
         self._frame_times: list[float] = []
+        self._last_phase: EkfPhase | None = None
         self.started_s = time.monotonic()
 
     # ---------------------------------------------------------------------------------------
@@ -121,22 +97,15 @@ class Station:
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
-        if self.simulated:
-            await self._start_sim()
+        await self.link.start()
+        target = self.link.target_corners_W
         self.hub = Hub(loop, self.config.overlay)
-        target = None
-        if self.simulated:
-            from gcs.sim.world import make_world
-
-            target = make_world(self.config.sim.scenario, self.config.sim.seed).target_corners_W
         self.scene = Scene(self.config.camera, host=self.settings.viser_host, port=self.settings.viser_port,
                            target_corners_W=target)
         self.scene.start()
-        self.pipeline = Pipeline(self.config, sinks=[self.scene.update, self._count_frame],
-                                 video_sinks=[self.hub.on_snapshot], target_corners_W=target)
-        self.pipeline.start()
-        self.link = ArDroneLink(self.link_config, sim_truth=self.simulated)
-        await self.link.start()
+        self.pipeline = Pipeline(self.config, sinks=[self._on_snapshot, self.scene.update],
+                                 video_sinks=[self.hub.on_snapshot], target_corners_W=target, realtime=True)
+        await asyncio.to_thread(self.pipeline.start)  # the estimator process takes a second to import
         self._tasks = [
             asyncio.create_task(self._pump_frames(), name="station-frames"),
             asyncio.create_task(self._pump_imu(), name="station-imu"),
@@ -150,36 +119,11 @@ class Station:
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
-        if self.link is not None:
-            await self.link.stop()
+        await self.link.stop()
         if self.pipeline is not None:
-            self.pipeline.stop()
+            await asyncio.to_thread(self.pipeline.stop)
         if self.scene is not None:
             self.scene.stop()
-        if self._sim_process is not None:
-            self._sim_process.terminate()
-            try:
-                await asyncio.to_thread(self._sim_process.wait, 5)
-            except subprocess.TimeoutExpired:
-                self._sim_process.kill()
-
-    async def _start_sim(self) -> None:
-        """``gcs sim`` in a child process; returns once it says it is listening."""
-        sim = self.config.sim
-        args = [sys.executable, "-m", "gcs", "sim", "--scenario", sim.scenario, "--seed", str(sim.seed)]
-        if self.settings.sim_port_base is not None:
-            args += ["--port-base", str(self.settings.sim_port_base)]
-        if self.settings.config_path is not None:
-            args += ["--config", str(self.settings.config_path)]  # the same camera, laser, IMU
-        self._sim_process = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
-        try:
-            line = await asyncio.wait_for(asyncio.to_thread(self._sim_process.stdout.readline),
-                                          SIM_START_TIMEOUT_S)
-            ready = json.loads(line)
-        except (asyncio.TimeoutError, json.JSONDecodeError) as exc:
-            self._sim_process.kill()
-            raise GcsError(f"the simulated drone did not start (ports in use? try --sim-port-base): {exc}") from exc
-        log.info("simulated drone (pid %d) ready: %s", self._sim_process.pid, ready)
 
     # ---------------------------------------------------------------------------------------
     # Link → pipeline
@@ -197,9 +141,15 @@ class Station:
         async for state in self.link.states():
             self.pipeline.feed_state(state)
 
-    def _count_frame(self, snapshot) -> None:
+    def _on_snapshot(self, snapshot) -> None:
+        """Count the frame; a new take-off (W fixed anew) clears the drawn trajectories, before the
+        scene takes the snapshot."""
         now = time.monotonic()
         self._frame_times = [t for t in self._frame_times if now - t < FPS_WINDOW_S] + [now]
+        phase = None if snapshot.ekf is None else snapshot.ekf.phase
+        if phase == EkfPhase.ACQUIRING and self._last_phase in (None, EkfPhase.ON_GROUND):
+            self.scene.reset()
+        self._last_phase = phase
 
     @property
     def fps(self) -> float:
@@ -218,7 +168,7 @@ class Station:
 
     @property
     def state(self) -> DroneState | None:
-        return None if self.link is None else self.link.state
+        return self.link.state
 
     def command(self, command: Command, duration_s: float | None = None) -> None:
         """Send a command, or raise :class:`CommandRefused` saying why it cannot go now."""
@@ -257,9 +207,9 @@ class Station:
         self.pipeline.set_laser(laser)
 
     def reset_ekf(self) -> None:
-        """Restart the EKF, dead reckoning and the drawn trajectories; W is fixed anew."""
+        """Restart the EKF at its current estimate with an empty map (W kept; the EKF's phase then
+        says what it does)."""
         self.pipeline.reset_ekf()
-        self.scene.reset()
 
     def _arm_move_timer(self, seconds: float) -> None:
         self._cancel_move_timer()
@@ -291,11 +241,17 @@ class Station:
             "counters": dataclasses.asdict(counters),
             "viewers": {"video": len(self.hub.video_clients), "telemetry": len(self.hub.telemetry_clients)},
             "viser_port": self.scene.port,
+            "processes": {"station": os.getpid(), "estimators": self.pipeline.estimator_pid,
+                          "simulator": self.link.child_pid},
         })
 
     def telemetry(self) -> dict:
-        state, snap, imu = self.state, self.pipeline.latest, self.last_imu
+        """What the dashboard shows, 25 times a second. The poses (truth, IMU-only, EKF) are those
+        of the newest frame through the estimators, so that they compare at one time."""
+        state, snap, seen, imu = self.state, self.pipeline.latest, self.pipeline.latest_vision, self.last_imu
         health = self.link.health()
+        at_frame = snap.state if snap is not None and snap.state is not None else state
+        truth = None if at_frame is None else at_frame.truth
         message: dict = {
             "t_s": state.t_s if state else None,
             "flight_state": state.flight_state.value if state else FlightState.UNKNOWN.value,
@@ -310,24 +266,30 @@ class Station:
             "flow": None,
             "laser": None,
             "pose": {
+                "t_s": None if snap is None else snap.t_s,
                 "imu": None,
-                "truth": None if state is None or state.truth is None else {
-                    "p_m": state.truth.p_B_in_W_m, "q_wxyz": state.truth.q_WB},
+                "truth": None if truth is None else {
+                    "p_m": truth.p_B_in_W_m, "q_wxyz": truth.q_WB, "v_mps": truth.v_B_in_W_mps,
+                    "collided": truth.collided},
                 "ekf": None,
             },
+            "ekf_phase": {"phase": EkfPhase.ON_GROUND.value, "reason": "on the ground: the filter starts at take-off"},
             "link": {"connected": health.connected, "navdata_age_s": health.navdata.age_s,
                      "video_age_s": health.video.age_s},
             "fps": self.fps,
             "latency_ms": self.hub.latency_ms_median(),
             "counters": dataclasses.asdict(self.pipeline.counters()),
         }
-        if snap is not None:
+        if snap is not None and snap.ekf is not None:
+            message["ekf_phase"] = {"phase": snap.ekf.phase.value, "reason": snap.ekf.phase_reason}
+        if seen is not None:
             message["flow"] = {
-                "sum_left": snap.flow.sum_left, "sum_right": snap.flow.sum_right, "omega": snap.flow.omega,
-                "yaw_command": snap.flow.yaw_command, "confidence": snap.flow.confidence,
-                "ttc_s": snap.flow.ttc_s, "features": len(snap.flow.points_left) + len(snap.flow.points_right)}
-            message["laser"] = {"valid": snap.laser.valid, "range_m": snap.laser.range_m,
-                                "ttc_s": snap.laser.ttc_s, "reason": snap.laser.reason}
+                "sum_left": seen.flow.sum_left, "sum_right": seen.flow.sum_right, "omega": seen.flow.omega,
+                "yaw_command": seen.flow.yaw_command, "confidence": seen.flow.confidence,
+                "ttc_s": seen.flow.ttc_s, "features": len(seen.flow.points_left) + len(seen.flow.points_right)}
+            message["laser"] = {"valid": seen.laser.valid, "range_m": seen.laser.range_m,
+                                "ttc_s": seen.laser.ttc_s, "reason": seen.laser.reason}
+        if snap is not None:
             if snap.dead_reckoning is not None:
                 message["pose"]["imu"] = {"p_m": snap.dead_reckoning.p_B_in_W_m,
                                           "q_wxyz": snap.dead_reckoning.q_WB}
@@ -345,7 +307,9 @@ def _ekf_telemetry(ekf: EkfSnapshot) -> dict:
         "attitude_sigma_rad": np.sqrt(np.clip(np.diag(P)[3:6], 0.0, None)),
         "position_covariance": P[:3, :3],
         "accel_bias_mps2": ekf.accel_bias_mps2, "gyro_bias_rad_s": ekf.gyro_bias_rad_s,
+        "pose_covariance": P,
         "status": ekf.status, "vision_ok": ekf.vision_ok, "target_acquired": ekf.target_acquired,
+        "phase": ekf.phase.value, "phase_reason": ekf.phase_reason,
         "features": len(ekf.feature_ids), "in_view": ekf.n_in_view, "matched": ekf.n_matched,
         "processing_ms": ekf.processing_ms,
     }

@@ -713,8 +713,10 @@ def main(args) -> int:
                                 port_base=args.port_base)
 
     def ready(srv: SimServer) -> None:
+        # One JSON line on stdout: what a parent process (gcs.link.sim) needs to fly it.
         print(json.dumps({"scenario": srv.drone.scenario, "seed": srv.drone.seed, "host": srv.host,
-                          "ports": srv.ports}), flush=True)
+                          "ports": srv.ports, "target_corners_W": srv.drone.world.target_corners_W.tolist()}),
+              flush=True)
         print(f"simulated AR.Drone 2.0 ready on {srv.host}: navdata {srv.ports['navdata']}, "
               f"video {srv.ports['video']}, AT {srv.ports['at']}, control {srv.ports['control']}",
               file=sys.stderr, flush=True)

@@ -131,9 +131,10 @@ def test_dashboard_loads_offline_and_video_keeps_arriving(dashboard: Dashboard, 
     assert page.inner_text("#st-flight") == "landed"
     assert page.inner_text("#ro-alt").endswith(" m")
     assert page.inner_text("#ro-features").isdigit()
-    # the EKF's state is shown, and says when vision is lost
-    assert page.get_attribute("body", "data-ekf") in {"ok", "lost", "waiting_for_target", "target_acquired"}
-    assert page.inner_text("#ro-ekf") not in ("—", "off")
+    # the EKF's phase is shown, and why: landed, it waits for the take-off
+    assert page.get_attribute("body", "data-ekf") == "on_ground"
+    assert page.inner_text("#ro-ekf") == "on the ground"
+    assert "take-off" in page.inner_text("#ro-ekf-reason")
     # no CDN, no fonts from elsewhere: every request went to the station (or its 3D view)
     hosts = {url.split("/")[2].split(":")[0] for url in dashboard.urls if not url.startswith("data:")}
     assert hosts == {"127.0.0.1"}, dashboard.urls
@@ -192,6 +193,10 @@ def test_takeoff_changes_the_flight_state_and_the_keyboard_flies(dashboard: Dash
     assert y1_m < y0_m - 0.05, f"y went from {y0_m:.2f} m to {y1_m:.2f} m after holding D"
     assert page.is_hidden("#toast"), page.inner_text("#toast")
     dashboard.wait_flight_state("hovering")
+    # flying in front of the known target, the EKF tracks with its scale
+    page.wait_for_function("() => document.body.dataset.ekf === 'tracking'", timeout=WAIT_MS)
+    assert page.inner_text("#ro-ekf").startswith("tracking")
+    assert "target" in page.inner_text("#ro-ekf-reason")
 
 
 def test_autonomous_switch_shows_why_it_is_refused(dashboard: Dashboard) -> None:

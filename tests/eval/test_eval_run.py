@@ -15,10 +15,6 @@ from gcs.cli import main
 from gcs.eval import metrics
 from gcs.eval.run import PilotConfig, cruise_speed_mps, fly, parse_scenarios, parse_seeds, report, start_placement
 from gcs.geometry import quat_to_euler_zyx
-from gcs.inertial import DeadReckoning
-from gcs.messages import TakeOff
-from gcs.sim.firmware import Lockstep, SimDrone
-from gcs.slam.ekf import Ekf
 
 from .conftest import EVAL_SECONDS
 
@@ -37,7 +33,7 @@ def test_json_has_the_issue_keys_and_sane_values(eval_cli_run):
     imu = result["imu"]
     for key in KEYS:
         assert key in imu
-    assert imu["samples"] == result["frames"]
+    assert result["frames"] - 3 <= imu["samples"] <= result["frames"]  # from take-off on
     assert imu["ate_rmse_m"] > 0 and imu["rpe_m"] > 0 and imu["drift_percent"] > 0
     # IMU-only integrates a biased accelerometer: wrong by decimetres within seconds, not kilometres
     assert 0.05 < imu["final_error_m"] < 10.0
@@ -45,14 +41,17 @@ def test_json_has_the_issue_keys_and_sane_values(eval_cli_run):
     ekf = result["ekf"]
     for key in KEYS:
         assert ekf[key] is not None, key
-    assert ekf["samples"] == result["frames"]
+    assert result["frames"] - 3 <= ekf["samples"] <= result["frames"]
+    assert result["frames_in"] == result["frames_processed"] == result["frames_estimated"] >= result["frames"]
+    assert ekf["ok_fraction_after_acquisition"] == 1.0 and ekf["restarts"] == 0
+    assert set(ekf["phase_fraction"]) <= {"on_ground", "acquiring", "tracking"}
     assert ekf["target_acquired_s"] is not None and ekf["target_acquired_s"] < EVAL_SECONDS
     assert ekf["features_in_view_median"] > 0 and ekf["ms_per_frame_median"] > 0 and ekf["cpu_ms_per_frame_median"] > 0
     # the known target fixes the pose: the EKF must beat integrating the IMU alone
     assert ekf["ate_rmse_m"] < imu["ate_rmse_m"]
     assert ekf["final_error_m"] < imu["final_error_m"]
-    for name in ("imu", "ekf"):
-        assert result[name]["nees_mean"] > 0 and len(result[name]["nees_bounds95"]) == 2
+    assert ekf["nees_mean"] > 0 and len(ekf["nees_bounds95"]) == 2
+    assert imu["nees_mean"] is None  # dead reckoning has no covariance
 
 
 @pytest.mark.slow
@@ -68,7 +67,7 @@ def test_plots_are_written(eval_cli_run):
 
 @pytest.mark.slow
 def test_the_pilot_follows_the_free_path_out_of_the_start():
-    run = fly(Config(), "l_turn", 0, 6.0, PilotConfig(hover_s=0.0), with_ekf=False)
+    run = fly(Config(), "l_turn", 0, 6.0, PilotConfig(hover_s=0.0))
     p = run.truth.p_B_in_W_m
     assert not run.collided
     assert p[-1, 1] < -0.6  # it turned right (clockwise) and went down the corridor towards −y
@@ -78,27 +77,6 @@ def test_the_pilot_follows_the_free_path_out_of_the_start():
     result = report(run)
     assert result["distance_m"] > 1.8
     assert np.all(run.imu.valid)
-
-
-@pytest.mark.slow
-def test_imu_only_covariance_comes_from_an_ekf_with_the_same_nominal_trajectory():
-    """The IMU-only NEES uses a frame-less EKF's covariance: its pose must be dead reckoning's."""
-    drone = SimDrone(Config(), "corridor", 2)
-    lockstep = Lockstep(drone, video=False)
-    lockstep.send(TakeOff())
-    dead_reckoning, imu_only = DeadReckoning(), Ekf(Config())
-    for step in lockstep.run(3.0):
-        if step.imu is None:
-            continue
-        if dead_reckoning.started:
-            dead_reckoning.feed(step.imu)
-        else:
-            dead_reckoning.start(step.imu.t_s, step.state.roll_rad, step.state.pitch_rad)
-        imu_only.feed_imu(step.imu)
-    estimate = dead_reckoning.estimate()
-    np.testing.assert_allclose(imu_only.state.p_W, estimate.p_B_in_W_m, atol=1e-6)
-    np.testing.assert_allclose(imu_only.state.q_WB, estimate.q_WB, atol=1e-9)
-    assert 0.05 < np.linalg.norm(estimate.p_B_in_W_m - drone.truth().p_B_in_W_m)  # it did drift
 
 
 def test_the_true_start_is_drawn_from_the_filters_prior():
@@ -126,10 +104,12 @@ def test_the_true_start_is_drawn_from_the_filters_prior():
 def test_the_truth_is_expressed_where_the_drone_was_put():
     """The simulator's drone starts at its origin, level, facing x: in W that is the drawn start."""
     R, t, q = start_placement(Config(), 3)
-    run = fly(Config(), "corridor", 3, 0.2, with_ekf=False)
-    np.testing.assert_allclose(run.truth.p_B_in_W_m[0], t, atol=5e-3)  # on the floor, the rotors spinning up
+    run = fly(Config(), "corridor", 3, 0.3)
+    np.testing.assert_allclose(run.truth.p_B_in_W_m[0, :2], t[:2], atol=1e-3)
+    assert 0.0 <= run.truth.p_B_in_W_m[0, 2] - t[2] < 0.03  # the first frame with truth: just lifting off
     np.testing.assert_allclose(run.truth.q_WB[0], q, atol=1e-6)
-    np.testing.assert_allclose(run.imu.p_B_in_W_m[0], 0.0, atol=1e-9)  # the filters start at W's origin
+    first = np.flatnonzero(run.imu.valid)[0]
+    np.testing.assert_allclose(run.imu.p_B_in_W_m[first, :2], 0.0, atol=2e-3)  # the estimators start at W's origin
 
 
 def test_cruise_speed_flies_the_path_once_within_limits():
@@ -146,6 +126,8 @@ def test_bad_arguments_are_specific():
         fly(Config(), "corridor", 0, 0.0)
     with pytest.raises(SimError, match="unknown scenario"):
         fly(Config(), "moon", 0, 1.0)
+    with pytest.raises(EvalError, match="wait"):
+        fly(Config(), "corridor", 0, 1.0, wait_s=-1.0)
 
 
 @pytest.mark.slow

@@ -364,12 +364,14 @@ def test_telemetry_arrives_at_20_hz_or_more(station):
     assert len(ekf["p_m"]) == 3 and len(ekf["position_sigma_m"]) == 3
     assert np.array(ekf["position_covariance"]).shape == (3, 3)
     assert ekf["status"] in {"ok", "lost", "waiting_for_target", "target_acquired", "bad_frame"}
+    assert ekf["phase"] in {"on_ground", "acquiring", "tracking", "recovering"} and ekf["phase_reason"]
+    assert np.array(ekf["pose_covariance"]).shape == (6, 6)
     assert isinstance(ekf["vision_ok"], bool)
     assert last["camera"] in ("front", "bottom")
 
 
-def test_ekf_reset_restarts_the_filter(api, station):
-    async def ekf_statuses(seconds: float) -> list[dict]:
+def test_ekf_reset_in_flight_restarts_the_filter_and_says_so(api, station):
+    async def ekf_phases(seconds: float) -> list[dict]:
         async with websockets.connect(f"{station.ws_url}/ws/telemetry") as ws:
             seen, end = [], time.monotonic() + seconds
             while time.monotonic() < end:
@@ -378,10 +380,15 @@ def test_ekf_reset_restarts_the_filter(api, station):
                     seen.append(message["pose"]["ekf"])
             return seen
 
+    assert post(api, "/api/commands/takeoff").status_code == 200
+    wait_until(lambda: flight_state(api) in {"hovering", "flying"}, 15.0, "hovering after take-off")
+    before = asyncio.run(ekf_phases(1.0))
+    assert before[-1]["phase"] == "tracking" and before[-1]["target_acquired"], before[-1]
     response = post(api, "/api/ekf/reset")
     assert response.status_code == 200 and response.json()["command"] == "ekf reset"
-    seen = asyncio.run(ekf_statuses(3.0))
-    # Restarted: the map is rebuilt from nothing, starting with the search for the known target.
-    assert seen, "no EKF telemetry after the reset"
-    assert any(e["status"] in ("waiting_for_target", "target_acquired") or e["features"] < 10 for e in seen), \
-        [e["status"] for e in seen]
+    seen = asyncio.run(ekf_phases(4.0))
+    recovering = [e for e in seen if e["phase"] == "recovering"]
+    assert recovering and "reset by the operator" in recovering[0]["phase_reason"], [e["phase"] for e in seen]
+    assert seen[-1]["phase"] == "tracking", seen[-1]  # facing the target: re-initialised from it at once
+    assert post(api, "/api/commands/land").status_code == 200
+    wait_until(lambda: flight_state(api) in ON_THE_GROUND, 20.0, "landed after land")

@@ -63,6 +63,10 @@ class ArDroneLink:
         clock: the receive clock, monotonic seconds (injectable for tests).
     """
 
+    simulated = False
+    target_corners_W = None  # a real drone's source knows no target
+    child_pid = None
+
     def __init__(
         self,
         config: ArDroneLinkConfig,

@@ -1,0 +1,116 @@
+"""The simulated AR.Drone 2.0 as a link: ``gcs sim`` in a child process, flown over loopback.
+
+The simulator runs in its own process (its own core, and the link really crosses sockets); this
+link starts it, waits until it says it listens, and then talks to it with the same
+:class:`~gcs.link.ardrone.client.ArDroneLink` a real drone gets, asking also for the simulator's
+truth option. The child prints one JSON line when ready, with its ports and the known target's
+corners, which is how the station knows the target without building the world itself.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import logging
+import subprocess
+import sys
+from collections.abc import AsyncIterator
+
+import numpy as np
+
+from gcs.config import Config
+from gcs.errors import LinkError
+from gcs.link.ardrone.client import ArDroneLink
+from gcs.messages import Camera, Command, DroneState, Frame, ImuSample, LinkHealth
+
+log = logging.getLogger(__name__)
+
+START_TIMEOUT_S = 20.0
+STOP_TIMEOUT_S = 5.0
+
+
+class SimulatedArDrone:
+    """A :class:`gcs.link.Link` to ``gcs sim`` in a child process (module docstring).
+
+    Args:
+        config: the simulator's scenario, seed and ports, and the AR.Drone link's timing.
+        port_base: move the drone's ports (navdata B, video B+1, AT B+2, control B+5); ``None``:
+            the configured ones.
+        config_path: the config file in force, handed to the child (the same camera, laser, IMU).
+    """
+
+    simulated = True
+
+    def __init__(self, config: Config, *, port_base: int | None = None, config_path: str | None = None) -> None:
+        sim = config.sim
+        ports = (sim.navdata_port, sim.video_port, sim.at_port, sim.control_port) if port_base is None else (
+            port_base, port_base + 1, port_base + 2, port_base + 5)
+        self._link_config = dataclasses.replace(
+            config.ardrone, host="127.0.0.1", navdata_port=ports[0], video_port=ports[1], at_port=ports[2],
+            control_port=ports[3])
+        self._args = [sys.executable, "-m", "gcs", "sim", "--scenario", sim.scenario, "--seed", str(sim.seed)]
+        if port_base is not None:
+            self._args += ["--port-base", str(port_base)]
+        if config_path is not None:
+            self._args += ["--config", str(config_path)]
+        self._process: subprocess.Popen | None = None
+        self._link = ArDroneLink(self._link_config, sim_truth=True)
+        self.target_corners_W: np.ndarray | None = None
+        self.child_pid: int | None = None
+
+    async def start(self) -> None:
+        """Start the child and connect once it listens.
+
+        Raises:
+            LinkError: the child exited or said nothing within ``START_TIMEOUT_S``.
+        """
+        self._process = subprocess.Popen(self._args, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+        self.child_pid = self._process.pid
+        try:
+            line = await asyncio.wait_for(asyncio.to_thread(self._process.stdout.readline), START_TIMEOUT_S)
+            ready = json.loads(line)
+        except (asyncio.TimeoutError, json.JSONDecodeError) as exc:
+            await self._end_child()
+            raise LinkError(f"the simulated drone did not start (ports in use? try --sim-port-base): {exc}") from exc
+        self.target_corners_W = np.asarray(ready["target_corners_W"], dtype=float)
+        log.info("simulated drone (pid %d) ready: %s seed %s on ports %s", self.child_pid, ready["scenario"],
+                 ready["seed"], ready["ports"])
+        await self._link.start()
+
+    async def stop(self) -> None:
+        await self._link.stop()
+        await self._end_child()
+
+    async def _end_child(self) -> None:
+        if self._process is None or self._process.poll() is not None:
+            return
+        self._process.terminate()
+        try:
+            await asyncio.to_thread(self._process.wait, STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            await asyncio.to_thread(self._process.wait)
+
+    def frames(self) -> AsyncIterator[Frame]:
+        return self._link.frames()
+
+    def imu(self) -> AsyncIterator[ImuSample]:
+        return self._link.imu()
+
+    def states(self) -> AsyncIterator[DroneState]:
+        return self._link.states()
+
+    def send(self, command: Command) -> None:
+        self._link.send(command)
+
+    def health(self) -> LinkHealth:
+        return self._link.health()
+
+    @property
+    def state(self) -> DroneState | None:
+        return self._link.state
+
+    @property
+    def camera(self) -> Camera:
+        return self._link.camera

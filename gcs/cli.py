@@ -114,6 +114,10 @@ def build_parser() -> argparse.ArgumentParser:
         target.add_argument("--runs", type=int, default=runs, help=f"repetitions (default {runs})")
         _add_json(target, "the figures")
         _add_config(target)
+        if name == "vision":
+            target.add_argument("--video", metavar="FILE",
+                                help="time on the frames of a PaVE capture or raw Annex-B H.264 file instead of "
+                                "the simulated corridor (no IMU there: the flow is not de-rotated)")
         if name == "slam":
             target.add_argument("--frames", type=int, default=60, metavar="N",
                                 help="frames timed per feature count, after a 4.5 s lead-in (default 60)")

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import math
+import statistics
 from collections.abc import Sequence
 
 import cv2
@@ -110,8 +111,9 @@ def lateral_nearness(points_px: np.ndarray, flow_px: np.ndarray, camera: CameraC
     """
     if len(points_px) == 0:
         return np.zeros(0)
-    x1 = undistort_normalized(points_px, camera, _UNDISTORT_ITERATIONS)[:, 0]
-    x0 = undistort_normalized(points_px - flow_px, camera, _UNDISTORT_ITERATIONS)[:, 0]
+    # Both frames' positions in one call: its cost is mostly per call, not per point.
+    x1, x0 = np.split(undistort_normalized(np.concatenate([points_px, points_px - flow_px]), camera,
+                                           _UNDISTORT_ITERATIONS)[:, 0], 2)
     x_mean = 0.5 * (x0 + x1)
     ok = np.abs(x_mean) >= max(min_lateral_norm, 1e-6)
     near = np.full(len(points_px), np.nan)
@@ -140,17 +142,17 @@ def integrate_gyro(samples: Sequence[ImuSample], t0_s: float, t1_s: float,
     """
     if not (math.isfinite(t0_s) and math.isfinite(t1_s)) or t1_s <= t0_s:
         return None
-    usable = []
-    for sample in samples:
-        gyro = np.asarray(sample.gyro_rad_s, dtype=float)
-        if gyro.shape == (3,) and math.isfinite(sample.t_s) and np.all(np.isfinite(gyro)):
-            usable.append((sample.t_s, gyro))
-    if not usable:
+    # The checks in one array pass, not numpy calls per sample: at 200 Hz a frame brings several.
+    shaped = [sample for sample in samples if np.shape(sample.gyro_rad_s) == (3,)]
+    times = np.array([sample.t_s for sample in shaped], dtype=float)
+    rates = np.array([sample.gyro_rad_s for sample in shaped], dtype=float).reshape(-1, 3)
+    usable = np.isfinite(times) & np.isfinite(rates).all(axis=1)
+    if not usable.any():
         return None
-    usable.sort(key=lambda s: s[0])
-    times = np.clip([t for t, _ in usable], t0_s, t1_s)
+    order = np.argsort(times[usable], kind="stable")  # stable: samples of equal time keep their order
+    times, rates = np.clip(times[usable][order], t0_s, t1_s), rates[usable][order]
     bounds = np.concatenate([[t0_s], times[1:], [t1_s]])
-    steps = np.array([gyro for _, gyro in usable]) * np.diff(bounds)[:, None]  # (N, 3) rotation vectors
+    steps = rates * np.diff(bounds)[:, None]  # (N, 3) rotation vectors
     angles = np.linalg.norm(steps, axis=1)
     if angles.sum() > max_angle_rad:
         return None
@@ -187,6 +189,8 @@ def rotate_pixels(points_px: np.ndarray, R_B0B1: np.ndarray, camera: CameraConfi
     f0 = np.column_stack([xy, np.ones(len(xy))])
     f1 = f0 @ R_C0C1  # rows: (R_C0C1ᵀ f₀)ᵀ
     ok = f1[:, 2] > 1e-3
+    if ok.all():  # the usual case, without the copies of the masked one
+        return project(f1, camera).astype(np.float32), ok
     predicted = np.zeros((len(f1), 2))
     if np.any(ok):
         predicted[ok] = project(f1[ok], camera)
@@ -329,9 +333,12 @@ class FlowBalancer:
         n_left, n_right = int(left.sum()), int((~left).sum())
         if c.balance_cue == "nearness" and matched:
             near = lateral_nearness(p1, flow, self.camera, c.min_lateral_norm)
-            near_left, near_right = near[left & np.isfinite(near)], near[~left & np.isfinite(near)]
-            omega = balance(float(np.median(near_left)) if len(near_left) else 0.0,
-                            float(np.median(near_right)) if len(near_right) else 0.0, 2.0 * c.nearness_floor_px)
+            finite = np.isfinite(near)
+            # statistics.median of a list: np.median's value ((a + b) / 2 of the middle two) for a
+            # fifth of its cost on a few hundred features.
+            near_left, near_right = near[left & finite].tolist(), near[~left & finite].tolist()
+            omega = balance(statistics.median(near_left) if near_left else 0.0,
+                            statistics.median(near_right) if near_right else 0.0, 2.0 * c.nearness_floor_px)
         else:
             omega = balance(sum_left, sum_right, (n_left + n_right) * c.flow_noise_px)
         mean_flow = (sum_left + sum_right) / max(n_left + n_right, 1)

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from gcs.config import CameraConfig, FlowConfig
 from gcs.errors import VisionError
-from gcs.geometry import R_BC, camera_matrix, project, quat_from_rotvec, quat_to_rotation
+from gcs.geometry import R_BC, camera_matrix, project, quat_from_rotvec, quat_multiply, quat_to_rotation
 from gcs.messages import FlowResult, ImuSample
 from gcs.vision.flow import (
     FlowBalancer,
@@ -93,6 +93,27 @@ def test_rotate_pixels_matches_projecting_rotated_points_at_any_depth():
     predicted, ok = rotate_pixels(project(p_C0, camera), R_B0B1, camera)
     assert ok.all()
     np.testing.assert_allclose(predicted, truth, atol=1e-3)
+
+
+def test_integrate_gyro_holds_samples_of_equal_time_in_their_order():
+    a, b = np.array([0.0, 0.0, 0.4]), np.array([0.3, 0.0, 0.0])
+    samples = [ImuSample(0.5 * DT, np.zeros(3), a), ImuSample(0.5 * DT, np.zeros(3), b)]
+    # the first is held from t0 to its time, the second from there to t1
+    expected = quat_to_rotation(quat_multiply(quat_from_rotvec(a * 0.5 * DT), quat_from_rotvec(b * 0.5 * DT)))
+    np.testing.assert_allclose(integrate_gyro(samples, 0.0, DT), expected, atol=1e-12)
+    assert not np.allclose(integrate_gyro(samples[::-1], 0.0, DT), expected, atol=1e-6)
+
+
+def test_rotate_pixels_marks_bearings_turned_behind_the_camera():
+    camera = CameraConfig()
+    points = np.array([[5.0, 180.0], [320.0, 180.0], [635.0, 180.0]])
+    R_B0B1 = quat_to_rotation(quat_from_rotvec(np.array([0.0, 0.0, np.radians(120.0)])))  # yaw 120° left
+    predicted, ok = rotate_pixels(points, R_B0B1, camera)
+    assert ok.tolist() == [True, False, False]  # only the leftmost bearing stays in front
+    np.testing.assert_array_equal(predicted[1:], 0.0)
+    alone, ok_alone = rotate_pixels(points[:1], R_B0B1, camera)
+    assert ok_alone.all() and predicted.dtype == alone.dtype == np.float32
+    np.testing.assert_array_equal(predicted[:1], alone)  # the same whether or not others fall behind
 
 
 def test_expansion_rate_recovers_one_over_ttc():

@@ -58,8 +58,8 @@ T = TypeVar("T")
 
 
 @dataclass(frozen=True)
-class Sequence:
-    """The frames a benchmark runs on.
+class Frames:
+    """The frames a benchmark runs on, with their times and gyro samples.
 
     Attributes:
         source: what they are, for the report.
@@ -172,7 +172,7 @@ class PlainTracker:
         return np.concatenate(kept).astype(np.float32)
 
 
-def simulated_sequence(config: Config) -> Sequence:
+def simulated_sequence(config: Config) -> Frames:
     """The rendered corridor frames and the gyro samples before each."""
     world = make_world("corridor", 0)
     renderer = Renderer(world, config.camera, config.laser, seed=0)
@@ -187,10 +187,10 @@ def simulated_sequence(config: Config) -> Sequence:
         times = np.arange(t, t - dt, -1.0 / IMU_HZ)[::-1] if k else np.array([])
         rate = YAW_AMPLITUDE_RAD * omega * np.cos(omega * times)
         imu.append([ImuSample(float(s), np.array([0.0, 0.0, 9.81]), np.array([0.0, 0.0, r])) for s, r in zip(times, rate)])
-    return Sequence("simulated corridor", frames, [k * dt for k in range(FRAMES)], imu)
+    return Frames("simulated corridor", frames, [k * dt for k in range(FRAMES)], imu)
 
 
-def video_sequence(path: Path, camera: CameraConfig) -> Sequence:
+def video_sequence(path: Path, camera: CameraConfig) -> Frames:
     """The frames of a PaVE capture or raw Annex-B H.264 file, decoded with the link's decoder.
 
     PaVE frames are timed by their headers; raw H.264 by the SPS frame rate, else ``camera.fps``.
@@ -226,7 +226,7 @@ def video_sequence(path: Path, camera: CameraConfig) -> Sequence:
         else:
             found = "no PaVE packet and no decodable Annex-B H.264 (not a video?)"
         raise VideoError(f"{path}: {found}; the bench needs at least 2 frames")
-    return Sequence(f"{path} ({kind}; no IMU, so the flow is not de-rotated)", frames, times, [[] for _ in frames])
+    return Frames(f"{path} ({kind}; no IMU, so the flow is not de-rotated)", frames, times, [[] for _ in frames])
 
 
 def _timed(function: Callable[..., T], *args: Any, **kwargs: Any) -> tuple[T, float]:
@@ -248,7 +248,7 @@ def cpu_name() -> str:
     return platform.processor() or "unknown"
 
 
-def measure(config: Config, runs: int, sequence: Sequence | None = None) -> dict:
+def measure(config: Config, runs: int, sequence: Frames | None = None) -> dict:
     """Run the benchmark; the figures as a dict (ms are medians per frame pair).
 
     Args:

@@ -107,10 +107,11 @@ def build_parser() -> argparse.ArgumentParser:
         ("sim", "simulator render + encode time per frame"),
         ("vision", "flow, laser and overlay time per frame against bare OpenCV LK"),
         ("slam", "EKF time per frame for 10, 25, 50 and 100 features, beside the vision steps"),
-        ("serve", "the station's frame rate and latency with 20 video viewers and REST polling"),
+        ("serve", "the station in flight: frames per stage, latency and CPU with 20 video viewers and REST polling"),
     ):
         target = targets.add_parser(name, help=text)
-        runs = 1 if name == "slam" else 5  # one EKF replay per feature count already takes minutes
+        # one EKF replay per feature count already takes minutes; a serve run is a whole flight
+        runs = {"slam": 1, "serve": 3}.get(name, 5)
         target.add_argument("--runs", type=int, default=runs, help=f"repetitions (default {runs})")
         _add_json(target, "the figures")
         _add_config(target)
@@ -122,8 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
             target.add_argument("--frames", type=int, default=60, metavar="N",
                                 help="frames timed per feature count, after a 4.5 s lead-in (default 60)")
         if name == "serve":
-            target.add_argument("--seconds", type=float, default=10.0, metavar="S",
-                                help="measurement window per run, after a 3 s warm-up (default 10)")
+            target.add_argument("--seconds", type=float, default=15.0, metavar="S",
+                                help="flight per run, from the take-off command to the landing (default 15)")
 
     # gcs eval
     evaluate = commands.add_parser(
@@ -140,10 +141,16 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--seed", help="random seed, a range 0-4 or a comma list (default from config: 0)")
     evaluate.add_argument("--jobs", type=int, metavar="N", help="several runs: how many fly at once, in worker "
                           "processes (default: one per CPU)")
-    evaluate.add_argument("--duration", type=float, default=60.0, metavar="S",
-                          help="simulated seconds from take-off (default 60)")
-    evaluate.add_argument("--wait", type=float, default=0.0, metavar="S",
-                          help="seconds on the ground before the take-off, as an operator waits (default 0)")
+    evaluate.add_argument("--duration", type=float, metavar="S",
+                          help="seconds from the take-off command (default 60 in lock-step, 15 live)")
+    evaluate.add_argument("--wait", default="0", metavar="S",
+                          help="seconds on the ground before the take-off, as an operator waits (default 0); "
+                          "with --live a comma list gives one flight each")
+    evaluate.add_argument("--live", action="store_true",
+                          help="fly a real gcs serve in real time over REST instead of lock-step, and add the "
+                          "station's figures: frames per stage, latency, CPU per process")
+    evaluate.add_argument("--viewers", type=int, default=1, metavar="N",
+                          help="--live: video viewers connected during the flight (default 1)")
     evaluate.add_argument("--plot", metavar="DIR", help="write the paper's Figs 6-11 as PNG files into DIR")
     evaluate.add_argument("--tum", metavar="FILE", help="write the EKF trajectory to FILE in TUM format, "
                           "the truth and IMU-only beside it (FILE's stem + .truth / .imu)")

@@ -61,6 +61,7 @@ from gcs.sim.world import SCENARIOS
 log = logging.getLogger(__name__)
 
 RPE_DELTA_S = 1.0  # the RPE's time delta (gcs.eval.metrics explains why time, not distance)
+DEFAULT_DURATION_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -255,8 +256,27 @@ class EvalRun:
     frames_estimated: int = 0
 
 
+@dataclass(frozen=True)
+class EkfRow:
+    """What a frame's row needs of the EKF (from a snapshot, or from the station's telemetry)."""
+
+    p_B_in_W_m: np.ndarray
+    q_WB: np.ndarray
+    pose_covariance: np.ndarray
+    n_in_view: int
+    vision_ok: bool
+    status: str
+    phase: str
+    target_acquired: bool
+
+    @classmethod
+    def of(cls, ekf: EkfSnapshot) -> EkfRow:
+        return cls(ekf.p_B_in_W_m, ekf.q_WB, ekf.pose_covariance, ekf.n_in_view, ekf.vision_ok, ekf.status,
+                   ekf.phase.value, ekf.target_acquired)
+
+
 class Recorder:
-    """Collects an :class:`EvalRun`'s rows, one per snapshot from take-off on; shared by the lock-step
+    """Collects an :class:`EvalRun`'s rows, one per frame from take-off on; shared by the lock-step
     and the live evaluation so that both are scored alike."""
 
     def __init__(self) -> None:
@@ -266,7 +286,7 @@ class Recorder:
         self.collided = False
         self.target_acquired_s: float | None = None
 
-    def add(self, t_s: float, truth: SimTruth, imu: PoseEstimate | None, ekf: EkfSnapshot | None,
+    def add(self, t_s: float, truth: SimTruth, imu: PoseEstimate | None, ekf: EkfRow | None,
             ms: float, cpu_ms: float) -> None:
         """One frame: the truth and both estimates at its time (``None``: no estimate yet)."""
         rows, nan3, nan4 = self.rows, np.full(3, np.nan), np.full(4, np.nan)
@@ -276,14 +296,14 @@ class Recorder:
         rows["truth_q"].append(truth.q_WB)
         rows["imu_p"].append(nan3 if imu is None else imu.p_B_in_W_m)
         rows["imu_q"].append(nan4 if imu is None else imu.q_WB)
-        on_ground = ekf is None or ekf.phase == EkfPhase.ON_GROUND
+        on_ground = ekf is None or ekf.phase == EkfPhase.ON_GROUND.value
         rows["ekf_p"].append(nan3 if on_ground else ekf.p_B_in_W_m)
         rows["ekf_q"].append(nan4 if on_ground else ekf.q_WB)
         rows["ekf_P"].append(np.full((6, 6), np.nan) if on_ground else ekf.pose_covariance)
         rows["in_view"].append(0 if ekf is None else ekf.n_in_view)
         rows["vision_ok"].append(ekf is not None and ekf.vision_ok)
         rows["status"].append("none" if ekf is None else ekf.status)
-        rows["phase"].append(EkfPhase.ON_GROUND.value if ekf is None else ekf.phase.value)
+        rows["phase"].append(EkfPhase.ON_GROUND.value if ekf is None else ekf.phase)
         rows["ms"].append(ms)
         rows["cpu_ms"].append(cpu_ms)
         if ekf is not None and ekf.target_acquired and self.target_acquired_s is None:
@@ -314,7 +334,7 @@ class Recorder:
 
 
 def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: PilotConfig | None = None,
-        wait_s: float = 0.0) -> EvalRun:
+        wait_s: float = 0.0, place_start: bool = True) -> EvalRun:
     """Fly one evaluation run in lock-step through the station's pipeline (module doc).
 
     Args:
@@ -325,6 +345,8 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         pilot: the flight; defaults when ``None``.
         wait_s: simulated time on the ground before the take-off command [s] (frames then are
             processed, not recorded).
+        place_start: draw the drone's true start from the filter's start prior (module doc);
+            False starts it exactly at W's origin, as ``gcs serve``'s simulated drone does.
 
     Raises:
         EvalError: a non-positive duration or a negative wait, or a run without a single frame.
@@ -341,8 +363,9 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     path_length = metrics.path_length_m(drone.world.path_W)
     navigator = PathPilot(drone.world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
                           cruise_speed_mps(path_length, duration_s, pilot))
-    start = start_placement(config, drone.seed)
-    pipeline = Pipeline(config, target_corners_W=metrics.apply_alignment(drone.world.target_corners_W, *start[:2]))
+    start = start_placement(config, drone.seed) if place_start else None
+    target = drone.world.target_corners_W
+    pipeline = Pipeline(config, target_corners_W=target if start is None else metrics.apply_alignment(target, *start[:2]))
     recorder = Recorder()
 
     def feed(step) -> Snapshot | None:
@@ -361,8 +384,8 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         if snapshot is None or snapshot.state is None or snapshot.state.truth is None:
             continue
         state, truth = snapshot.state, snapshot.state.truth
-        recorder.add(snapshot.t_s, truth, snapshot.dead_reckoning, snapshot.ekf, snapshot.estimator_ms,
-                     snapshot.estimator_cpu_ms)
+        recorder.add(snapshot.t_s, truth, snapshot.dead_reckoning, None if snapshot.ekf is None else EkfRow.of(snapshot.ekf),
+                     snapshot.estimator_ms, snapshot.estimator_cpu_ms)
         if hover_since is None and state.flight_state == FlightState.HOVERING:
             hover_since = snapshot.t_s
         ready = recorder.target_acquired_s is not None
@@ -550,6 +573,24 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def parse_waits(text: str | float) -> list[float]:
+    """Waits on the ground from ``S`` or a comma list (``"0,20,60"``), each ≥ 0 s.
+
+    Raises:
+        EvalError: anything else.
+    """
+    waits = []
+    for item in str(text).split(","):
+        try:
+            wait = float(item)
+        except ValueError:
+            raise EvalError(f"--wait: expected seconds or a comma list of them, got {text!r}") from None
+        if not (math.isfinite(wait) and wait >= 0):
+            raise EvalError(f"--wait: {item.strip()!r} is not a number of seconds ≥ 0")
+        waits.append(wait)
+    return waits
+
+
 def parse_scenarios(text: str) -> list[str]:
     """Scenario names from a comma list (``"corridor,office"``), each one of
     :data:`gcs.sim.world.SCENARIOS` (checked before anything flies)."""
@@ -655,6 +696,17 @@ def main(args: argparse.Namespace) -> int:
     """``gcs eval``: fly, score, and print (one JSON object with ``--json``); several scenarios or
     seeds: the table of runs and its summary (:func:`fly_table`)."""
     config = gcs_config.load(getattr(args, "config", None))
+    if args.live:
+        if args.plot or args.tum or args.jobs is not None:
+            raise EvalError("--plot, --tum and --jobs are for lock-step runs, not --live")
+        from gcs.eval.live import main as live_main
+
+        return live_main(args, config)
+    waits = parse_waits(args.wait)
+    if len(waits) != 1:
+        raise EvalError("--wait: a list of waits is for --live; a lock-step run takes one")
+    wait = waits[0]
+    duration = DEFAULT_DURATION_S if args.duration is None else args.duration
     scenarios = parse_scenarios(args.scenario) if args.scenario else [config.sim.scenario]
     seeds = parse_seeds(args.seed) if args.seed is not None else [config.sim.seed]
     if len(scenarios) * len(seeds) > 1:
@@ -669,14 +721,14 @@ def main(args: argparse.Namespace) -> int:
             print(f"[{done}/{total}] {r['scenario']} seed {r['seed']}: EKF drift {_text(e['drift_percent'], 2)} %, "
                   f"NEES {_text(e['nees_mean'], 1)} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
 
-        result = fly_table(config, scenarios, seeds, args.duration, jobs, progress, args.wait)
+        result = fly_table(config, scenarios, seeds, duration, jobs, progress, wait)
         if args.json:
             print(json.dumps(result))
         else:
             _print_table(result)
         return 0
     scenario, seed = scenarios[0], seeds[0]
-    run = fly(config, scenario, seed, args.duration, wait_s=args.wait)
+    run = fly(config, scenario, seed, duration, wait_s=wait)
     result = report(run)
     if args.plot:
         from gcs.eval.plots import write_figures  # matplotlib only when plotting

@@ -24,7 +24,7 @@ import pytest
 from playwright.sync_api import Page
 from websockets.sync.client import connect
 
-from gcs.eval.bench_serve import ServeProcess
+from gcs.eval.station import ServeProcess
 
 WAIT_MS = 8000  # any state the page should reach
 TOKEN = "browser-test-token"

@@ -1,25 +1,28 @@
-"""``gcs bench serve --json``: a short run prints its figures (no timing is asserted)."""
+"""``gcs bench serve --json``: a short loaded flight prints its figures (no timing is asserted)."""
 
 from __future__ import annotations
 
 import json
 
+import pytest
+
 from gcs.cli import main
 from gcs.eval.bench_serve import VIEWERS
 
 
-def test_bench_serve_json_has_the_figures(capsys):
-    assert main(["bench", "serve", "--runs", "1", "--seconds", "3", "--json"]) == 0
+@pytest.mark.slow
+def test_bench_serve_flies_and_prints_the_figures(capsys):
+    assert main(["bench", "serve", "--runs", "1", "--seconds", "6", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert 0 < result["fps_ratio"] <= result["input_ratio"] + 0.1 <= 1.3  # processed ≤ arrived
+    assert 0 < result["vision_fraction"] <= 1.0
+    assert 0 < result["estimator_fraction"] <= result["vision_fraction"]
+    assert result["estimator_fps"] > 0
+    assert 0 < result["input_ratio"] <= 1.3
     assert result["latency_ms_median"] > 0  # frame receipt to JPEG out: viewers got frames
-    assert result["pipeline_ms_median"] > 0
-    assert result["rest_ms_median"] > 0
-    assert result["viewer_fps_median"] > 0
-    assert result["viewers"] == VIEWERS and result["viewers_seen"] == VIEWERS
-    # a window's counter deltas: a frame that arrived before it opened (one pending, one in the
-    # worker: latest frame wins) can be processed inside it
-    assert 0 < result["frames_processed"] <= result["frames_in"] + 2
-    assert 0 <= result["frames_dropped"] <= result["frames_in"]
-    assert result["polls"] >= 10  # 10 Hz over 3 s, give or take a slow machine
-    assert (result["runs"], result["window_s"], result["camera_fps"]) == (1, 3.0, 30.0)
+    assert result["vision_ms_median"] > 0 and result["estimator_ms_median"] > 0
+    assert result["rest_ms_median"] > 0 and result["viewer_fps_median"] > 0
+    assert set(result["cpu_percent"]) == {"station", "estimators", "simulator"}
+    assert all(v is not None and v > 0 for v in result["cpu_percent"].values())
+    assert result["ekf_final_error_m"] is not None  # it flew, and the EKF followed
+    assert (result["viewers"], result["runs"], result["flight_s"], result["camera_fps"]) == (VIEWERS, 1, 6.0, 30.0)
+    assert result["cpu"]

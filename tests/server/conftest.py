@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 import httpx
 import pytest
 
-from gcs.eval.bench_serve import ServeProcess
+from gcs.eval.station import ServeProcess
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:

@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error, response_schema_conformance
 
-from gcs.eval.bench_serve import ServeProcess
+from gcs.eval.station import ServeProcess
 
 OPERATIONS = {"GET /api/status", "GET /api/config/laser", "PUT /api/config/laser", "POST /api/mode",
               "POST /api/camera", "POST /api/commands/move"} | {

@@ -15,7 +15,7 @@ import pytest
 import websockets
 from websockets.exceptions import InvalidStatus
 
-from gcs.eval.bench_serve import ServeProcess
+from gcs.eval.station import ServeProcess
 from gcs.server.security import MAX_BODY_BYTES, StationGuard, is_loopback
 
 EVIL = "http://evil.example"

@@ -16,12 +16,14 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gcs.cli import build_parser
 from gcs.config import Config
 from gcs.link.ardrone.navdata import DroneFlags, decode_navdata
 from gcs.sim.firmware import server_from_config
+from gcs.sim.world import make_world
 
 STANDARD_PORTS = {"navdata": 5554, "video": 5555, "at": 5556, "control": 5559}
 PORT_OFFSETS = {"navdata": 0, "video": 1, "at": 2, "control": 5}  # from --port-base
@@ -125,8 +127,10 @@ def test_gcs_sim_prints_its_ports_serves_them_and_stops_after_the_duration(empty
     started_s = time.monotonic()
     args = ("--port-base", str(base), "--duration", "2", "--config", str(empty_config))
     with gcs_sim(*args) as (process, ready):
+        corners = ready.pop("target_corners_W")  # what a parent needs to know of the known target
         assert ready == {"scenario": "corridor", "seed": 0, "host": "127.0.0.1",
                          "ports": {name: base + offset for name, offset in PORT_OFFSETS.items()}}
+        np.testing.assert_array_equal(corners, make_world("corridor", 0).target_corners_W)
         data, sender = _bootstrap_navdata(base)
         assert sender == ("127.0.0.1", base)
         assert decode_navdata(data).flags & DroneFlags.BOOTSTRAP

@@ -1,0 +1,187 @@
+"""``gcs serve`` in a subprocess on free loopback ports, as the live evaluation, the benchmarks and
+the tests drive it: the program an operator runs, started as an operator starts it.
+
+The station always gets a config file of its own (``--config``: the sections given, on top of the
+defaults), so that nothing a user keeps in ``~/.config/gcs`` changes what is measured.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from gcs.errors import GcsError
+from gcs.server.security import is_loopback
+
+START_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 10.0
+SIM_PORT_SPAN = 6  # navdata B, video B+1, AT B+2, control B+5
+
+
+def _is_free(port: int) -> bool:
+    """Whether ``port`` can be bound on loopback, over TCP and over UDP."""
+    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
+        with socket.socket(socket.AF_INET, kind) as sock:
+            try:
+                sock.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
+def free_ports(count: int, rng: random.Random | None = None) -> int:
+    """The first of ``count`` consecutive ports free on loopback (TCP and UDP).
+
+    Raises:
+        GcsError: no such block was found after many tries.
+    """
+    rng = rng or random.Random()
+    for _ in range(200):
+        base = rng.randrange(20000, 60000 - count)
+        if all(_is_free(base + k) for k in range(count)):
+            return base
+    raise GcsError(f"no {count} consecutive free ports on loopback")
+
+
+@dataclasses.dataclass
+class ServeProcess:
+    """``gcs serve`` on free ports in a subprocess, started by :meth:`start`, ended by :meth:`stop`.
+
+    Attributes:
+        host: the address the station binds (``--host``); requests go to 127.0.0.1 anyway.
+        token: ``--token``; ``None`` lets the station generate one when ``host`` is not loopback,
+            which :meth:`start` then reads from its stderr.
+        config: TOML sections for the station's own config file (``{"sim": {"scenario": ...}}``).
+        port, viser_port, sim_port_base: chosen free by :meth:`start`.
+    """
+
+    host: str = "127.0.0.1"
+    token: str | None = None
+    config: dict[str, Any] = dataclasses.field(default_factory=dict)
+    port: int = 0
+    viser_port: int = 0
+    sim_port_base: int = 0
+    process: subprocess.Popen | None = None
+    sim_pid: int | None = None
+    log_path: Path | None = None
+    config_path: Path | None = None
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://127.0.0.1:{self.port}"
+
+    def start(self) -> None:
+        """Start the station and return once it serves status with the link up and frames processed.
+
+        Raises:
+            GcsError: the station exited or was not ready within ``START_TIMEOUT_S``.
+        """
+        base = free_ports(SIM_PORT_SPAN + 2)
+        self.port, self.viser_port, self.sim_port_base = base, base + 1, base + 2
+        fd, name = tempfile.mkstemp(prefix="gcs-serve-", suffix=".toml")
+        self.config_path = Path(name)
+        with os.fdopen(fd, "w") as config_file:
+            config_file.write(tomli_w.dumps(self.config))
+        args = [sys.executable, "-m", "gcs", "serve", "--host", self.host, "--port", str(self.port),
+                "--viser-port", str(self.viser_port), "--sim-port-base", str(self.sim_port_base),
+                "--config", str(self.config_path)]
+        if self.token is not None:
+            args += ["--token", self.token]
+        fd, name = tempfile.mkstemp(prefix="gcs-serve-", suffix=".log")
+        self.log_path = Path(name)
+        with os.fdopen(fd, "w") as log_file:
+            self.process = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=log_file,
+                                            stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise GcsError(f"gcs serve exited with {self.process.returncode}: {self.output()}")
+            if self.token is None and not is_loopback(self.host):
+                self.token = self._printed_token()
+            status = self._try_status()
+            if status is not None and status["link"]["connected"] and status["counters"]["frames_processed"] > 0:
+                self.sim_pid = status["processes"]["simulator"]
+                return
+            time.sleep(0.2)
+        output = self.output()
+        self.stop()
+        raise GcsError(f"gcs serve was not ready in {START_TIMEOUT_S:.0f} s: {output}")
+
+    def stop(self) -> None:
+        """Stop the station as Ctrl-C does (its lifespan stops the simulated drone), kill if stuck."""
+        if self.process is None:
+            return
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGINT)
+            try:
+                self.process.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        if self._sim_alive():
+            os.kill(self.sim_pid, signal.SIGKILL)  # the station could not end it
+        for path in (self.log_path, self.config_path):
+            if path is not None:
+                path.unlink(missing_ok=True)
+        self.process = None
+
+    def output(self) -> str:
+        """What the station printed so far (stdout and stderr)."""
+        return "" if self.log_path is None else self.log_path.read_text(errors="replace")
+
+    def headers(self) -> dict[str, str]:
+        return {} if self.token is None else {"Authorization": f"Bearer {self.token}"}
+
+    def status(self) -> dict:
+        """``GET /api/status`` (with the token if there is one)."""
+        request = urllib.request.Request(self.base_url + "/api/status", headers=self.headers())
+        with urllib.request.urlopen(request, timeout=5) as response:
+            return json.loads(response.read())
+
+    def _try_status(self) -> dict | None:
+        try:
+            return self.status()
+        except (urllib.error.URLError, ConnectionError, TimeoutError, json.JSONDecodeError):
+            return None
+
+    def _printed_token(self) -> str | None:
+        marker = "needs the token "
+        for line in self.output().splitlines():
+            if marker in line:
+                return line.split(marker, 1)[1].split()[0]
+        return None
+
+    def _sim_alive(self) -> bool:
+        """Whether our simulated drone still runs (checked by its command line: pids are reused)."""
+        if self.sim_pid is None:
+            return False
+        try:
+            cmdline = Path(f"/proc/{self.sim_pid}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            return False
+        return b"sim" in cmdline and str(self.sim_port_base).encode() in cmdline
+
+    def __enter__(self) -> ServeProcess:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

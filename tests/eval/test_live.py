@@ -1,0 +1,126 @@
+"""The live harness: ``gcs serve`` flown over REST in real time, as an operator flies it."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import time
+
+import httpx
+import numpy as np
+import pytest
+import websockets
+
+from gcs.cli import main
+from gcs.config import Config
+from gcs.eval.live import LiveOptions, beyond_walls, fly_live, live_report
+from gcs.eval.station import ServeProcess
+from gcs.geometry import R_BC, project, quat_to_rotation
+from gcs.sim.world import make_world
+
+
+@pytest.mark.slow
+def test_waiting_on_the_ground_then_flying_the_corridor_keeps_the_ekf():
+    """Today's operator: 20 s landed, take off, hover at the target, fly down the corridor. The EKF
+    must not have drifted on the ground, must track, and must stay inside the walls."""
+    options = LiveOptions("corridor", 0, duration_s=14.0, wait_s=20.0)
+    run, figures = fly_live(options)
+    result = live_report(run, figures, options, make_world("corridor", 0))
+    ekf = result["ekf"]
+    assert result["distance_m"] > 2.0 and not result["collided"]
+    assert ekf["target_acquired_s"] is not None
+    assert ekf["final_error_m"] <= ekf["final_error_goal_m"], ekf
+    assert ekf["ok_fraction_after_acquisition"] >= 0.9, ekf["timeline"]
+    assert ekf["beyond_walls"] == 0
+    station = result["station"]
+    assert station["imu_dropped"] == 0 and station["estimator_errors"] == 0
+    assert 0 < station["estimator_fraction"] <= station["vision_fraction"] <= 1.0
+    assert all(v > 0 for v in station["cpu_percent"].values()), station["cpu_percent"]
+
+
+def _target_in_view(truth: dict, corners_W: np.ndarray) -> bool:
+    camera = Config().camera
+    R_CW = (quat_to_rotation(np.array(truth["q_wxyz"])) @ R_BC).T
+    p_C = (corners_W - np.array(truth["p_m"])) @ R_CW.T
+    if np.any(p_C[:, 2] <= 0):
+        return False
+    uv = project(p_C, camera)
+    return bool(np.all((uv >= 0) & (uv < (camera.width_px, camera.height_px))))
+
+
+@pytest.mark.slow
+def test_a_reset_with_the_target_out_of_view_says_so_and_the_target_brings_it_back():
+    world = make_world("corridor", 0)
+
+    async def scenario(station: ServeProcess) -> tuple[list[dict], float]:
+        seen: list[dict] = []
+
+        async def telemetry() -> None:
+            async with websockets.connect(f"{station.ws_url}/ws/telemetry") as ws:
+                async for text in ws:
+                    seen.append(json.loads(text))
+
+        async def until(predicate, timeout_s: float, what: str) -> None:
+            deadline = time.monotonic() + timeout_s
+            while not (seen and predicate(seen[-1])):
+                assert time.monotonic() < deadline, f"no {what} within {timeout_s} s"
+                await asyncio.sleep(0.05)
+
+        task = asyncio.create_task(telemetry())
+        async with httpx.AsyncClient(base_url=station.base_url, timeout=5.0) as api:
+            await api.post("/api/commands/takeoff")
+            await until(lambda m: m["flight_state"] == "hovering" and m["ekf_phase"]["phase"] == "tracking",
+                        20.0, "hovering and tracking")
+            for _ in range(18):  # turn right, away from the target, as keys held would
+                await api.post("/api/commands/move", json={"yaw": -0.5, "duration_s": 0.3})
+                await asyncio.sleep(0.1)
+            await api.post("/api/commands/hover")
+            await until(lambda m: not _target_in_view(m["pose"]["truth"], world.target_corners_W), 5.0,
+                        "target out of view")
+            await asyncio.sleep(0.5)
+            reset_at = len(seen)
+            assert (await api.post("/api/ekf/reset")).json()["command"] == "ekf reset"
+            await asyncio.sleep(1.5)
+            for _ in range(18):  # and back
+                await api.post("/api/commands/move", json={"yaw": 0.5, "duration_s": 0.3})
+                await asyncio.sleep(0.1)
+            await api.post("/api/commands/hover")
+            await asyncio.sleep(3.0)
+            await api.post("/api/commands/land")
+        task.cancel()
+        return seen[reset_at:]
+
+    with ServeProcess() as station:
+        after = asyncio.run(scenario(station))
+    phases = [m["ekf_phase"] for m in after]
+    recovering = next(i for i, p in enumerate(phases) if p["phase"] == "recovering")
+    assert "reset by the operator" in phases[recovering]["reason"]
+    assert not _target_in_view(after[recovering]["pose"]["truth"], world.target_corners_W)
+    in_view = next(m for m in after[recovering:] if _target_in_view(m["pose"]["truth"], world.target_corners_W))
+    back = next(m for m in after[recovering:] if m["pose"]["ekf"]["target_acquired"])
+    assert back["pose"]["t_s"] - in_view["pose"]["t_s"] <= 2.0
+    assert back["ekf_phase"]["phase"] == "tracking" and "re-initialised" in back["ekf_phase"]["reason"]
+    errors = [np.linalg.norm(np.subtract(m["pose"]["ekf"]["p_m"], m["pose"]["truth"]["p_m"])) for m in after]
+    assert max(errors) < 0.2, max(errors)
+
+
+def test_an_estimate_beyond_a_wall_is_counted():
+    world = make_world("corridor", 0)
+    truth = np.array([[0.0, 0.0, 1.0]] * 4)
+    estimate = np.array([[0.2, 0.1, 1.0],  # same room
+                         [2.5, 0.0, 1.0],  # through the target's wall (x = 1.6)
+                         [0.0, 0.0, -0.5],  # under the floor
+                         [math.nan] * 3])  # no estimate
+    assert beyond_walls(world, truth, estimate).tolist() == [False, True, True, False]
+
+
+def test_live_arguments_are_checked(capsys):
+    assert main(["eval", "--live", "--plot", "/tmp/never"]) == 2
+    assert "--live" in capsys.readouterr().err
+    assert main(["eval", "--wait", "0,20", "--duration", "1"]) == 2
+    assert "--wait" in capsys.readouterr().err
+    assert main(["eval", "--live", "--wait", "soon"]) == 2
+    assert "--wait" in capsys.readouterr().err
+    assert main(["eval", "--wait", "-3", "--duration", "1"]) == 2
+    assert "≥ 0" in capsys.readouterr().err

@@ -33,6 +33,7 @@ import logging
 import math
 import multiprocessing
 import multiprocessing.connection
+import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -177,6 +178,7 @@ def _worker_main(conn: multiprocessing.connection.Connection, config: Config,
     """The estimator process: one :meth:`Estimators.step` per message, until the pipe closes
     (which is also how it ends when the station dies, however it dies)."""
     cv2.setNumThreads(1)  # one core's worth: the other belongs to vision and the link
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the station stops us
     estimators = Estimators(config, target_corners_W)
     conn.send("ready")
     while True:

@@ -146,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--wait", default="0", metavar="S",
                           help="seconds on the ground before the take-off, as an operator waits (default 0); "
                           "with --live a comma list gives one flight each")
+    evaluate.add_argument("--exact-start", action="store_true",
+                          help="start the simulated drone exactly at W's origin, as gcs serve's does, instead of "
+                          "drawing its start from the filter's start prior (to compare with --live)")
     evaluate.add_argument("--live", action="store_true",
                           help="fly a real gcs serve in real time over REST instead of lock-step, and add the "
                           "station's figures: frames per stage, latency, CPU per process")

@@ -125,7 +125,8 @@ class Estimate:
 
 
 class Estimators:
-    """Dead reckoning and the EKF lifecycle, both with W fixed at take-off.
+    """Dead reckoning and the EKF lifecycle, both with W fixed at take-off, both running only in
+    flight (from the first state that says the drone is airborne to the one that says it landed).
 
     Args:
         config: the options.
@@ -153,7 +154,8 @@ class Estimators:
                 self._feed_state(item)
             else:
                 self._lifecycle.feed_imu(item)
-                self._dead_reckoning.feed(item)
+                if self._flying:  # on the ground it would only drift; its last estimate is held
+                    self._dead_reckoning.feed(item)
         ekf = self._lifecycle.feed_frame(frame)
         return Estimate(self._dead_reckoning.estimate(), ekf, (time.perf_counter() - started) * 1000.0,
                         (time.thread_time() - started_cpu) * 1000.0)

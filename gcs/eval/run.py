@@ -231,6 +231,8 @@ class EvalRun:
         target_acquired_s: when the EKF acquired the known target [s], ``None`` if never.
         frames_in, frames_processed, frames_estimated: frames that arrived, went through vision,
             went through the estimators (all of them, in lock-step; the live harness counts drops).
+        start: ``"drawn"`` (the true start drawn from the filter's start prior) or ``"exact"``
+            (at W's origin, as ``gcs serve``'s simulated drone starts).
     """
 
     scenario: str
@@ -254,6 +256,7 @@ class EvalRun:
     frames_in: int = 0
     frames_processed: int = 0
     frames_estimated: int = 0
+    start: str = "exact"
 
 
 @dataclass(frozen=True)
@@ -329,7 +332,7 @@ class Recorder:
             ekf_in_view=np.array(rows["in_view"], dtype=int), ekf_vision_ok=np.array(rows["vision_ok"], dtype=bool),
             ekf_status=np.array(rows["status"], dtype=object), ekf_phase=np.array(rows["phase"], dtype=object),
             ekf_ms=np.array(rows["ms"], dtype=float), ekf_cpu_ms=np.array(rows["cpu_ms"], dtype=float),
-            target_acquired_s=self.target_acquired_s, **extra,
+            target_acquired_s=self.target_acquired_s, start="exact" if start is None else "drawn", **extra,
         )
 
 
@@ -515,6 +518,7 @@ def report(run: EvalRun, rpe_delta_s: float = RPE_DELTA_S) -> dict:
         "cruise_mps": round(run.cruise_mps, 3),
         "rpe_delta_s": rpe_delta_s,
         "alignment": "none (W fixed at take-off); ate_rmse_se3_m after SE(3) Umeyama",
+        "start": run.start,
         "wall_s": round(run.wall_s, 3),
         "imu": score(run, run.imu, rpe_delta_s),
         "ekf": ekf,
@@ -603,16 +607,16 @@ def parse_scenarios(text: str) -> list[str]:
     return names
 
 
-def _fly_and_report(config: Config, scenario: str, seed: int, duration_s: float,
-                    wait_s: float = 0.0) -> tuple[dict, np.ndarray]:
+def _fly_and_report(config: Config, scenario: str, seed: int, duration_s: float, wait_s: float = 0.0,
+                    place_start: bool = True) -> tuple[dict, np.ndarray]:
     """One run of a table (module level, so that a worker process can run it): its report and
     the EKF's per-frame pose NEES."""
-    run = fly(config, scenario, seed, duration_s, wait_s=wait_s)
+    run = fly(config, scenario, seed, duration_s, wait_s=wait_s, place_start=place_start)
     return report(run), frame_nees(run, run.ekf)["nees_mean"]
 
 
 def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s: float, jobs: int = 1,
-              progress=None, wait_s: float = 0.0) -> dict:
+              progress=None, wait_s: float = 0.0, place_start: bool = True) -> dict:
     """Every scenario × seed (:func:`fly` and :func:`report` each), ``jobs`` at a time in worker
     processes, and their summary (:func:`summarize`): ``{"runs": [...], "summary": {...}}``.
 
@@ -623,7 +627,7 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
     results: list[tuple[dict, np.ndarray] | None] = [None] * len(work)
     if jobs <= 1:
         for i, (scenario, seed) in enumerate(work):
-            results[i] = _fly_and_report(config, scenario, seed, duration_s, wait_s)
+            results[i] = _fly_and_report(config, scenario, seed, duration_s, wait_s, place_start)
             if progress:
                 progress(i + 1, len(work), results[i][0])
     else:
@@ -632,7 +636,7 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
 
         # spawn, not fork: a forked child of a process with threads (OpenCV's, a server's) can hang
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s, wait_s): i
+            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s, wait_s, place_start): i
                        for i, (scenario, seed) in enumerate(work)}
             for done, future in enumerate(as_completed(futures), start=1):
                 results[futures[future]] = future.result()
@@ -721,14 +725,14 @@ def main(args: argparse.Namespace) -> int:
             print(f"[{done}/{total}] {r['scenario']} seed {r['seed']}: EKF drift {_text(e['drift_percent'], 2)} %, "
                   f"NEES {_text(e['nees_mean'], 1)} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
 
-        result = fly_table(config, scenarios, seeds, duration, jobs, progress, wait)
+        result = fly_table(config, scenarios, seeds, duration, jobs, progress, wait, not args.exact_start)
         if args.json:
             print(json.dumps(result))
         else:
             _print_table(result)
         return 0
     scenario, seed = scenarios[0], seeds[0]
-    run = fly(config, scenario, seed, duration, wait_s=wait)
+    run = fly(config, scenario, seed, duration, wait_s=wait, place_start=not args.exact_start)
     result = report(run)
     if args.plot:
         from gcs.eval.plots import write_figures  # matplotlib only when plotting

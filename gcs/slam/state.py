@@ -20,7 +20,9 @@ uncertainty is the gyro bias's plus the gyro's white noise.
 
 Only the functions of this module write ``P`` (OpenVINS' StateHelper): :func:`propagate_covariance`,
 :func:`ekf_update`, :func:`augment`, :func:`remove_features`, :func:`reparametrize`,
-:func:`remove_prior`.
+:func:`remove_prior`. :func:`propagate_covariance` moves the IMU block at every IMU sample but
+leaves the IMU rows of the cross-covariances and of ``S`` to the product of the samples'
+transitions, applied when ``P`` or ``S`` is next read (:attr:`State.P`).
 
 A new inverse-depth feature starts from a depth prior ``N(m, v)`` that is a guess, not a
 measurement. It is needed (a ray has no depth until parallax gives it one) and every feature
@@ -124,9 +126,7 @@ class State:
         b_g: (3,) gyro bias in B [rad/s].
         omega_B: (3,) last bias-corrected body rate [rad/s] (not a filter variable, see module).
         features: the map, in the order of their blocks in ``P``.
-        P: error-state covariance.
-        S: (dim, k) sensitivities ``∂x̂/∂m`` to the depth priors still in (module docstring), one
-            column per feature in ``S_ids``.
+        S_ids: the features whose depth prior is still in, one per column of ``S``.
     """
 
     def __init__(self, t_s: float, P_imu: np.ndarray) -> None:
@@ -138,13 +138,57 @@ class State:
         self.b_g = np.zeros(3)
         self.omega_B = np.zeros(3)
         self.features: list[Feature] = []
-        self.P = np.array(P_imu, dtype=float)
-        self.S = np.zeros((self.dim, 0))
+        self._Phi_pending: np.ndarray | None = None
+        self._P = np.array(P_imu, dtype=float)
+        self._S = np.zeros((self.dim, 0))
         self.S_ids: list[int] = []
 
     @property
     def dim(self) -> int:
-        return self.P.shape[0]
+        return self._P.shape[0]
+
+    @property
+    def P(self) -> np.ndarray:
+        """(dim, dim) error-state covariance, with every IMU step so far applied."""
+        self._apply_pending_transition()
+        return self._P
+
+    @P.setter
+    def P(self, value: np.ndarray) -> None:
+        self._apply_pending_transition()  # to S: a new P is computed from the current one
+        self._P = value
+
+    @property
+    def S(self) -> np.ndarray:
+        """(dim, k) sensitivities ``∂x̂/∂m`` to the depth priors still in (module docstring), one
+        column per feature in ``S_ids``, with every IMU step so far applied."""
+        self._apply_pending_transition()
+        return self._S
+
+    @S.setter
+    def S(self, value: np.ndarray) -> None:
+        self._apply_pending_transition()
+        self._S = value
+
+    def _apply_pending_transition(self) -> None:
+        """Apply the IMU steps' transition product ``Φ = Φ_k ⋯ Φ_1`` held back by
+        :func:`propagate_covariance` to the IMU rows of the cross-covariances and of ``S``.
+
+        The features are static, so each step maps ``P_IF ← Φ_j P_IF`` and ``S_I ← Φ_j S_I`` and
+        nothing else reads them between two frames: ``Φ_k (⋯ (Φ_1 P_IF))`` is ``(Φ_k ⋯ Φ_1) P_IF``
+        (associativity; only the rounding differs), one (15, 15) × (15, dim − 15) product per
+        frame instead of one per sample.
+        """
+        Phi = self._Phi_pending
+        if Phi is None:
+            return
+        self._Phi_pending = None
+        P = self._P
+        cross = Phi @ P[:IMU_DIM, IMU_DIM:]
+        P[:IMU_DIM, IMU_DIM:] = cross
+        P[IMU_DIM:, :IMU_DIM] = cross.T
+        if self.S_ids:
+            self._S[:IMU_DIM] = Phi @ self._S[:IMU_DIM]
 
     def copy_nominal(self) -> State:
         """A copy of the nominal values (features' values copied, ``P`` shared, not to be written)."""
@@ -153,7 +197,8 @@ class State:
         other.p_W, other.q_WB, other.v_W = self.p_W.copy(), self.q_WB.copy(), self.v_W.copy()
         other.b_a, other.b_g, other.omega_B = self.b_a.copy(), self.b_g.copy(), self.omega_B.copy()
         other.features = [replace(f, value=f.value.copy(), residual_px=f.residual_px.copy()) for f in self.features]
-        other.P = self.P
+        other._Phi_pending = None
+        other._P = self.P
         return other
 
     def inject(self, dx: np.ndarray) -> None:
@@ -178,20 +223,21 @@ def _symmetrise(P: np.ndarray) -> np.ndarray:
 
 
 def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
-    """``P ← Φ P Φᵀ + Q`` where Φ and Q act on the IMU block only (features are static).
+    """``P ← Φ P Φᵀ + Q`` and ``S ← Φ S`` where Φ and Q act on the IMU block only (features are static).
+
+    With ``P = [[P_II, P_IF], [P_FI, P_FF]]``: ``P_II ← Φ P_II Φᵀ + Q`` now (the next step needs
+    it), ``P_IF ← Φ P_IF`` and ``S_I ← Φ S_I`` folded into the pending product
+    (:meth:`State._apply_pending_transition`), ``P_FF`` unchanged.
 
     Args:
         Phi: (15, 15) error-state transition of the IMU block.
         Q: (15, 15) discrete process noise of the IMU block.
     """
-    P = state.P
+    P = state._P
     P[:IMU_DIM, :IMU_DIM] = _symmetrise(Phi @ P[:IMU_DIM, :IMU_DIM] @ Phi.T + Q)
-    if state.S_ids:
-        state.S[:IMU_DIM] = Phi @ state.S[:IMU_DIM]
     if state.dim > IMU_DIM:
-        cross = Phi @ P[:IMU_DIM, IMU_DIM:]
-        P[:IMU_DIM, IMU_DIM:] = cross
-        P[IMU_DIM:, :IMU_DIM] = cross.T
+        pending = state._Phi_pending
+        state._Phi_pending = Phi if pending is None else Phi @ pending
 
 
 MeasureFn = Callable[[State], tuple[np.ndarray, np.ndarray]]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from gcs.config import ImuConfig
@@ -197,3 +199,43 @@ def test_remove_prior_is_the_filter_that_never_had_the_prior():
     np.testing.assert_allclose(state.features[0].value, flat.features[0].value, atol=1e-6)
     np.testing.assert_allclose(state.P, flat.P, atol=1e-6, rtol=1e-5)
     assert state.S.shape == (state.dim, 0) and state.S_ids == []
+
+
+def _propagate_per_sample(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
+    """The reference: every IMU step applied to the whole of ``P`` and ``S`` at once."""
+    P, S = state.P.copy(), state.S.copy()
+    P[:IMU_DIM, :IMU_DIM] = Phi @ P[:IMU_DIM, :IMU_DIM] @ Phi.T + Q
+    P[:IMU_DIM, :IMU_DIM] = 0.5 * (P[:IMU_DIM, :IMU_DIM] + P[:IMU_DIM, :IMU_DIM].T)
+    P[:IMU_DIM, IMU_DIM:] = Phi @ P[:IMU_DIM, IMU_DIM:]
+    P[IMU_DIM:, :IMU_DIM] = P[:IMU_DIM, IMU_DIM:].T
+    S[:IMU_DIM] = Phi @ S[:IMU_DIM]
+    state.P, state.S = P, S
+
+
+def test_the_cross_covariances_propagated_once_per_frame_equal_the_per_sample_propagation():
+    """``P_IF`` and ``S_I`` moved by the product of a frame's transitions, applied when read, are
+    the per-sample ``Φ P Φᵀ + Q`` and ``Φ S`` (to rounding), across frames and map changes."""
+    from gcs.slam.propagate import imu_process_noise, imu_transition
+    from gcs.slam.state import propagate_covariance
+
+    rng = np.random.default_rng(7)
+    batched = State(0.0, random_spd(rng, IMU_DIM) * 1e-2)
+    for i in range(3):
+        J = rng.normal(size=(6, IMU_DIM)) * 0.1
+        augment(batched, Feature(i, INVERSE_DEPTH, np.array([0.0, 0.0, 1.0, 0.2, 0.1, 0.5]),
+                                 np.zeros((15, 15), np.uint8), 0.5), J, random_spd(rng, 6), prior_component=5)
+    batched.S = rng.normal(size=batched.S.shape)  # as after updates: the priors have reached the body
+    reference = copy.deepcopy(batched)
+    q = np.array([0.9, 0.1, -0.2, 0.3]) / np.linalg.norm([0.9, 0.1, -0.2, 0.3])
+    for frame in range(4):
+        for _ in range(7):
+            f_B, omega_B = np.array([0.3, -0.2, 9.8]) + rng.normal(size=3), rng.normal(size=3)
+            Phi, Q = imu_transition(q, f_B, omega_B, 0.005), imu_process_noise(ImuConfig(), 0.005)
+            propagate_covariance(batched, Phi, Q)
+            _propagate_per_sample(reference, Phi, Q)
+        np.testing.assert_allclose(batched.P, reference.P, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(batched.S, reference.S, rtol=1e-9, atol=1e-12)
+        if frame == 1:  # the map changes between frames: the pending steps are applied first
+            remove_features(batched, {1})
+            remove_features(reference, {1})
+    assert batched.dim == reference.dim == IMU_DIM + 12 and np.abs(batched.S[:IMU_DIM]).max() > 1e-3

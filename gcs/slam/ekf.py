@@ -42,6 +42,7 @@ from gcs.errors import SlamError
 from gcs.geometry import project, quat_to_rotation
 from gcs.messages import EkfSnapshot, Frame, ImuSample
 from gcs.slam import features as feat
+from gcs.slam.blas import single_threaded_blas
 from gcs.slam.propagate import propagate
 from gcs.slam.state import (
     BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, V_SLICE, XYZ,
@@ -290,6 +291,7 @@ class Ekf:
     # -------------------------------------------------------------------------------------------
     # Tracking
 
+    @single_threaded_blas()  # the filter's products are too small to gain from a second thread (gcs.slam.blas)
     def _track(self, grey: np.ndarray, start: float) -> EkfSnapshot:
         e, cam, state = self._ekf, self._config.camera, self._state
         n_deleted = 0

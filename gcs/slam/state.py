@@ -39,7 +39,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf, dpotrs
 
 from gcs.geometry import quat_from_rotvec, quat_multiply, quat_normalize
 
@@ -208,8 +208,12 @@ class State:
         self.v_W = self.v_W + dx[V_SLICE]
         self.b_a = self.b_a + dx[BA_SLICE]
         self.b_g = self.b_g + dx[BG_SLICE]
-        for f in self.features:
-            f.value = f.value + dx[f.slice]
+        if self.features:
+            # One addition for the whole map (the features' blocks follow each other from IMU_DIM);
+            # each value becomes a view of the sum, which nothing writes in place.
+            values = np.concatenate([f.value for f in self.features]) + dx[IMU_DIM:]
+            for f in self.features:
+                f.value = values[f.offset - IMU_DIM : f.offset - IMU_DIM + len(f.value)]
 
     def _reindex(self) -> None:
         offset = IMU_DIM
@@ -284,21 +288,24 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         if PHt is None:
             PHt = P @ H.T
         S = H @ PHt
-        S[np.diag_indices_from(S)] += R_diag
-        try:
-            factor = cho_factor(S)
-        except np.linalg.LinAlgError:
+        S.flat[:: len(S) + 1] += R_diag
+        # LAPACK's Cholesky directly: what scipy's cho_factor / cho_solve call, without their
+        # argument checks (S and P Hᵀ are finite here).
+        factor, info = dpotrf(S, lower=False, clean=False)
+        if info != 0:
             return False
-        K = cho_solve(factor, PHt.T).T
+        K_t, info = dpotrs(factor, PHt.T, lower=False)
+        K = K_t.T
         dx = K @ (z - h + H @ dx)
-        if not np.all(np.isfinite(dx)):
+        if info != 0 or not np.all(np.isfinite(dx)):
             return False
     X = K @ (0.5 * (K @ S) - PHt).T
-    P_new = P + X + X.T
+    P_new = X + X.T  # exactly symmetric (x + y = y + x), and so is P: no symmetrisation pass
+    P_new += P
     if not np.all(np.isfinite(P_new)):
         return False
     state.inject(dx)
-    state.P = _symmetrise(P_new)
+    state.P = P_new
     if state.S_ids:  # x⁺ = x + K (z − h(x)): ∂x⁺/∂m = (I − K H) ∂x/∂m (the last iterate's K and H)
         state.S = state.S - K @ (H @ state.S)
     return True

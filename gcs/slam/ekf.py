@@ -50,7 +50,7 @@ from gcs.slam.state import (
 )
 from gcs.slam.update import (
     Prediction, camera_rotation, in_image, innovation_covariances, measurement_fn, one_point_ransac, predict,
-    search_patch,
+    search_patches,
 )
 
 log = logging.getLogger(__name__)
@@ -336,19 +336,11 @@ class Ekf:
         warps = feat.warp_templates(feat.feature_points_W(state.features, RHO_MIN_PER_M),
                                     [f.view for f in state.features], state.p_W, camera_rotation(state), cam)
         templates = feat.warped_templates([f.patch for f in state.features], warps)
-        matches: list[int] = []
-        z: list[np.ndarray] = []
-        for i, template in enumerate(templates):
-            if template is None:
-                continue
-            uv, _ = search_patch(grey, template, prediction.uv[i], S[i], e)
-            if uv is not None:
-                matches.append(i)
-                z.append(uv)
-        if not matches:
+        found = search_patches(grey, templates, prediction.uv, S, e)
+        idx = np.flatnonzero(~np.isnan(found[:, 0]))
+        if not len(idx):
             return set()
-        idx = np.array(matches)
-        z_arr = np.array(z)
+        z_arr = found[idx]
         rows = _rows(idx)
         innovation = z_arr - prediction.uv[idx]
         inlier = one_point_ransac(innovation, prediction.H[rows], PHt[:, rows], S[idx], e, self._rng)

@@ -140,64 +140,110 @@ def innovation_covariances(H: np.ndarray, PHt: np.ndarray, pixel_var: float) -> 
     return S
 
 
-def search_patch(grey: np.ndarray, patch: np.ndarray, uv_pred: np.ndarray, S: np.ndarray,
-                 config: EkfConfig) -> tuple[np.ndarray | None, float]:
-    """Active search (paper §5): the best NCC match of ``patch`` inside the innovation ellipse.
+def search_boxes(uv_pred: np.ndarray, S: np.ndarray, image_shape: tuple[int, int], config: EkfConfig) -> np.ndarray:
+    """The active search's boxes of candidate centres: the innovation ellipses' bounding boxes.
 
-    The ellipse is ``dᵀ S⁻¹ d ≤ χ²`` round the predicted pixel (its bounding box capped at
-    ``max_search_half_px``); every candidate centre inside it is scored by normalised
-    cross-correlation (``cv2.TM_CCOEFF_NORMED``), and the peak is refined to sub-pixel by a
-    parabola through its neighbours.
+    The ellipse ``dᵀ S⁻¹ d ≤ χ²`` spans ``±√(χ² S_uu)`` in u and ``±√(χ² S_vv)`` in v round the
+    predicted pixel; each half-width is at least 1 px and at most ``max_search_half_px``, and
+    the box is cut to the centres whose template stays in the image.
+
+    Args:
+        uv_pred: (N, 2) predicted pixels.
+        S: (N, 2, 2) innovation covariances [px²].
+        image_shape: ``(height, width)`` [px].
 
     Returns:
-        ``(uv, score)``: the matched pixel (2,) or None when the best score is below
-        ``ncc_threshold`` or the ellipse has left the image; the best score (−1 if none).
+        (N, 4) int ``[u0, u1, v0, v1]``, inclusive; empty where ``u1 < u0`` or ``v1 < v0``.
     """
-    h_img, w_img = grey.shape
-    s_uu, s_uv, s_vv = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
-    u_pred, v_pred = float(uv_pred[0]), float(uv_pred[1])
+    h_img, w_img = image_shape
     cap = config.max_search_half_px
-    half_u = min(max(math.sqrt(config.chi2_gate * max(s_uu, 0.0)), 1.0), cap)
-    half_v = min(max(math.sqrt(config.chi2_gate * max(s_vv, 0.0)), 1.0), cap)
-    u0 = max(math.floor(u_pred - half_u), PATCH_HALF_PX)
-    u1 = min(math.ceil(u_pred + half_u), w_img - 1 - PATCH_HALF_PX)
-    v0 = max(math.floor(v_pred - half_v), PATCH_HALF_PX)
-    v1 = min(math.ceil(v_pred + half_v), h_img - 1 - PATCH_HALF_PX)
-    if u1 < u0 or v1 < v0:
-        return None, -1.0
-    region = grey[v0 - PATCH_HALF_PX : v1 + PATCH_HALF_PX + 1, u0 - PATCH_HALF_PX : u1 + PATCH_HALF_PX + 1]
-    score = cv2.matchTemplate(region, patch, cv2.TM_CCOEFF_NORMED)
-    det = s_uu * s_vv - s_uv * s_uv
-    _, best, _, (j, i) = cv2.minMaxLoc(score)
-    if math.isfinite(best) and best < config.ncc_threshold:
-        return None, best  # nothing in the box reaches the threshold, so nothing in the ellipse
-    du, dv = u0 + j - u_pred, v0 + i - v_pred
-    if not (math.isfinite(best) and (s_vv * du * du - 2.0 * s_uv * du * dv + s_uu * dv * dv) / det <= config.chi2_gate):
-        # The box's best is outside the ellipse: mask the box with dᵀ S⁻¹ d, as separable terms
-        # plus the cross term.
-        du = np.arange(u0, u1 + 1) - u_pred
-        dv = np.arange(v0, v1 + 1) - v_pred
-        m2 = (s_vv / det * du * du)[None, :] + (s_uu / det * dv * dv)[:, None] - np.outer(2.0 * s_uv / det * dv, du)
-        outside = ~(m2 <= config.chi2_gate)
-        if outside.all():
-            outside.flat[int(np.argmin(m2))] = False  # the ellipse is under a pixel
-        outside |= np.isnan(score)  # no defined correlation
-        score[outside] = -1.0
+    half = np.clip(np.sqrt(config.chi2_gate * np.maximum(S[:, [0, 1], [0, 1]], 0.0)), 1.0, cap)  # (N, 2)
+    lo = np.maximum(np.floor(uv_pred - half), PATCH_HALF_PX)
+    hi = np.minimum(np.ceil(uv_pred + half), np.array([w_img, h_img]) - 1 - PATCH_HALF_PX)
+    return np.column_stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1]]).astype(int)
+
+
+def search_patches(grey: np.ndarray, templates: list[np.ndarray | None], uv_pred: np.ndarray, S: np.ndarray,
+                   config: EkfConfig) -> np.ndarray:
+    """Active search (paper §5): each template's best NCC match inside its innovation ellipse.
+
+    Every candidate centre of the ellipse ``dᵀ S⁻¹ d ≤ χ²`` round the predicted pixel (its box:
+    :func:`search_boxes`) is scored by normalised cross-correlation (``cv2.TM_CCOEFF_NORMED``),
+    and the peak is refined to sub-pixel by a parabola through its neighbours in u and in v
+    (:func:`_subpixel`). The box's best is taken when it lies in the ellipse (nearly always);
+    otherwise the box is masked to the ellipse first (:func:`_best_in_ellipse`).
+
+    Args:
+        templates: N templates (odd size, ``2 PATCH_HALF_PX + 1``), None: not searched.
+        uv_pred: (N, 2) predicted pixels.
+        S: (N, 2, 2) innovation covariances [px²].
+
+    Returns:
+        (N, 2) matched pixels; NaN where there is no template, the ellipse has left the image, or
+        the best score is below ``ncc_threshold``.
+    """
+    matches = np.full((len(templates), 2), np.nan)
+    boxes = search_boxes(uv_pred, S, grey.shape, config).tolist()
+    threshold, gate, half = config.ncc_threshold, config.chi2_gate, PATCH_HALF_PX
+    for k, (template, (u0, u1, v0, v1)) in enumerate(zip(templates, boxes, strict=True)):
+        if template is None or u1 < u0 or v1 < v0:
+            continue
+        score = cv2.matchTemplate(grey[v0 - half : v1 + half + 1, u0 - half : u1 + half + 1], template,
+                                  cv2.TM_CCOEFF_NORMED)
         _, best, _, (j, i) = cv2.minMaxLoc(score)
-        if best < config.ncc_threshold:
-            return None, best
-    row, col = score[i].tolist(), score[:, j].tolist()
-    return np.array([u0 + j + _subpixel(row, j), v0 + i + _subpixel(col, i)]), best
+        if math.isfinite(best) and best < threshold:
+            continue  # nothing in the box reaches the threshold, so nothing in the ellipse
+        (s_uu, s_uv), (_, s_vv) = S[k].tolist()
+        u_pred, v_pred = uv_pred[k].tolist()
+        det = s_uu * s_vv - s_uv * s_uv
+        du, dv = u0 + j - u_pred, v0 + i - v_pred
+        if not (math.isfinite(best) and (s_vv * du * du - 2.0 * s_uv * du * dv + s_uu * dv * dv) / det <= gate):
+            best, (j, i) = _best_in_ellipse(score, (u0, v0), (u_pred, v_pred), (s_uu, s_uv, s_vv), config)
+            if best < threshold:
+                continue
+        rows, cols = score.shape
+        sub_u = _subpixel(*score[i, j - 1 : j + 2].tolist()) if 0 < j < cols - 1 else 0.0
+        sub_v = _subpixel(*score[i - 1 : i + 2, j].tolist()) if 0 < i < rows - 1 else 0.0
+        matches[k] = u0 + j + sub_u, v0 + i + sub_v
+    return matches
 
 
-def _subpixel(line: list[float], k: int) -> float:
-    """Offset of the vertex of the parabola through ``line[k-1:k+2]`` (0 at an edge or no peak)."""
-    if k == 0 or k == len(line) - 1 or line[k - 1] < -0.5 or line[k + 1] < -0.5:
+def _best_in_ellipse(score: np.ndarray, corner: tuple[int, int], uv_pred: tuple[float, float],
+                     S: tuple[float, float, float], config: EkfConfig) -> tuple[float, tuple[int, int]]:
+    """The best score (and its ``(column, row)``) of the centres inside the ellipse ``dᵀ S⁻¹ d ≤ χ²``.
+
+    ``score`` (rows: v, columns: u) is masked in place with ``dᵀ S⁻¹ d`` written as separable
+    terms plus the cross term; a centre outside, or with no defined correlation (NaN), scores −1.
+    An ellipse smaller than a pixel keeps its nearest centre.
+
+    Args:
+        corner: ``(u0, v0)``, the pixel of ``score[0, 0]``.
+        uv_pred: the predicted pixel (the ellipse's centre).
+        S: ``(S_uu, S_uv, S_vv)`` [px²].
+    """
+    (u0, v0), (u_pred, v_pred), (s_uu, s_uv, s_vv) = corner, uv_pred, S
+    det = s_uu * s_vv - s_uv * s_uv
+    du = np.arange(u0, u0 + score.shape[1]) - u_pred
+    dv = np.arange(v0, v0 + score.shape[0]) - v_pred
+    m2 = (s_vv / det * du * du)[None, :] + (s_uu / det * dv * dv)[:, None] - np.outer(2.0 * s_uv / det * dv, du)
+    outside = ~(m2 <= config.chi2_gate)
+    if outside.all():
+        outside.flat[int(np.argmin(m2))] = False  # the ellipse is under a pixel
+    outside |= np.isnan(score)  # no defined correlation
+    score[outside] = -1.0
+    _, best, _, loc = cv2.minMaxLoc(score)
+    return best, loc
+
+
+def _subpixel(before: float, peak: float, after: float) -> float:
+    """Offset of the vertex of the parabola through ``(−1, before), (0, peak), (1, after)`` (0 when a
+    neighbour was masked out of the ellipse, or when the three are not a peak)."""
+    if before < -0.5 or after < -0.5:
         return 0.0
-    denom = line[k - 1] - 2.0 * line[k] + line[k + 1]
+    denom = before - 2.0 * peak + after
     if denom >= -1e-9:
         return 0.0
-    return min(0.5, max(-0.5, 0.5 * (line[k - 1] - line[k + 1]) / denom))
+    return min(0.5, max(-0.5, 0.5 * (before - after) / denom))
 
 
 def one_point_ransac(innovation: np.ndarray, H: np.ndarray, PHt: np.ndarray, S: np.ndarray,

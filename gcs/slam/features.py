@@ -36,15 +36,30 @@ REFINE_HALF_PX = 6  # a seed corner found at half resolution is refined within t
 
 def ray_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Unit rays ``m_W(θ, φ)`` (eq. 13, module docstring). theta, phi: (N,). Returns (N, 3)."""
-    m_c = np.column_stack([np.cos(phi) * np.sin(theta), -np.sin(phi), np.cos(phi) * np.cos(theta)])
-    return m_c @ R_BC.T
+    return ray_direction_and_jacobian(theta, phi, jacobian=False)[0]
 
 
 def ray_direction_jacobian(theta: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``∂m_W/∂θ`` and ``∂m_W/∂φ``, each (N, 3)."""
-    dtheta = np.column_stack([np.cos(phi) * np.cos(theta), np.zeros_like(phi), -np.cos(phi) * np.sin(theta)])
-    dphi = np.column_stack([-np.sin(phi) * np.sin(theta), -np.cos(phi), -np.sin(phi) * np.cos(theta)])
-    return dtheta @ R_BC.T, dphi @ R_BC.T
+    return ray_direction_and_jacobian(theta, phi)[1:]
+
+
+def ray_direction_and_jacobian(theta: np.ndarray, phi: np.ndarray, jacobian: bool = True
+                               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """``m_W(θ, φ)``, ``∂m_W/∂θ`` and ``∂m_W/∂φ`` (each (N, 3); the two derivatives None without
+    ``jacobian``), from one evaluation of the four sines and cosines.
+
+    In the start camera frame ``m_c = [cφ sθ, −sφ, cφ cθ]``, ``∂m_c/∂θ = [cφ cθ, 0, −cφ sθ]``,
+    ``∂m_c/∂φ = [−sφ sθ, −cφ, −sφ cθ]``; each is rotated to W by ``R_BC``.
+    """
+    s_t, c_t, s_p, c_p = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
+    m_c = np.empty((len(theta), 3, 3) if jacobian else (len(theta), 1, 3))
+    m_c[:, 0, 0], m_c[:, 0, 1], m_c[:, 0, 2] = c_p * s_t, -s_p, c_p * c_t
+    if jacobian:
+        m_c[:, 1, 0], m_c[:, 1, 1], m_c[:, 1, 2] = c_p * c_t, 0.0, -c_p * s_t
+        m_c[:, 2, 0], m_c[:, 2, 1], m_c[:, 2, 2] = -s_p * s_t, -c_p, -s_p * c_t
+    m_W = m_c @ R_BC.T
+    return (m_W[:, 0], m_W[:, 1], m_W[:, 2]) if jacobian else (m_W[:, 0], None, None)
 
 
 def ray_angles(d_W: np.ndarray) -> tuple[float, float, np.ndarray]:

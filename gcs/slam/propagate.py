@@ -12,6 +12,7 @@ import functools
 import math
 
 import numpy as np
+from numba import njit
 
 from gcs.config import ImuConfig
 from gcs.geometry import quat_to_rotation
@@ -19,12 +20,18 @@ from gcs.inertial import strapdown_step
 from gcs.slam.state import BA_SLICE, BG_SLICE, IMU_DIM, P_SLICE, THETA_SLICE, V_SLICE, State, propagate_covariance
 
 
+# First indices of the IMU error blocks, as ints: numba freezes int globals, not slices.
+_P0, _TH0, _V0, _BA0, _BG0 = P_SLICE.start, THETA_SLICE.start, V_SLICE.start, BA_SLICE.start, BG_SLICE.start
+
+
+@njit(cache=True)
 def left_jacobian_so3(phi: np.ndarray) -> np.ndarray:
     """Left Jacobian of SO(3): ``Exp(φ + δ) ≈ Exp(J_l(φ) δ) Exp(φ)``.
 
     ``J_l = I + (1 − cos θ)/θ² [φ]× + (θ − sin θ)/θ³ [φ]×²``, θ = |φ| (series below 1e-6).
+    Compiled (numba): it is evaluated at every IMU sample.
     """
-    x, y, z = np.asarray(phi, dtype=float).tolist()
+    x, y, z = phi[0], phi[1], phi[2]
     theta2 = x * x + y * y + z * z
     theta = math.sqrt(theta2)
     if theta < 1e-6:
@@ -32,14 +39,11 @@ def left_jacobian_so3(phi: np.ndarray) -> np.ndarray:
     else:
         a, b = (1.0 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
     c = 1.0 - b * theta2  # [φ]×² = φφᵀ − θ² I
-    return np.array([
-        [c + b * x * x, b * x * y - a * z, b * x * z + a * y],
-        [b * x * y + a * z, c + b * y * y, b * y * z - a * x],
-        [b * x * z - a * y, b * y * z + a * x, c + b * z * z],
-    ])
-
-
-_P_AND_V_ROWS = np.r_[P_SLICE, V_SLICE]  # the rows of Φ that depend on the attitude and the specific force
+    J = np.empty((3, 3))
+    J[0, 0], J[0, 1], J[0, 2] = c + b * x * x, b * x * y - a * z, b * x * z + a * y
+    J[1, 0], J[1, 1], J[1, 2] = b * x * y + a * z, c + b * y * y, b * y * z - a * x
+    J[2, 0], J[2, 1], J[2, 2] = b * x * z - a * y, b * y * z + a * x, c + b * z * z
+    return J
 
 
 def imu_transition(q_WB: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: float) -> np.ndarray:
@@ -59,21 +63,29 @@ def imu_transition(q_WB: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: f
         omega_B: (3,) bias-corrected body rate [rad/s].
         dt: step [s].
     """
-    R = quat_to_rotation(q_WB)
-    Ra = R.tolist()
-    ax, ay, az = (R @ f_B).tolist()
+    return _transition(quat_to_rotation(q_WB), np.asarray(f_B, dtype=float), np.asarray(omega_B, dtype=float), dt)
+
+
+@njit(cache=True)
+def _transition(R: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: float) -> np.ndarray:
+    """:func:`imu_transition` from ``R = R(q̂_WB)``, compiled (numba): 15 × 15 is small enough that
+    numpy's per-call cost would dominate at every IMU sample."""
+    a = R @ f_B
+    ax, ay, az = a[0], a[1], a[2]
     h = 0.5 * dt * dt
-    # Rows δp and δv, columns δθ, δv, δb_a: [½dt² ∂a/∂δθ, dt I, −½dt² R] and [dt ∂a/∂δθ, I, −dt R],
-    # with ∂a/∂δθ = −[a]× = [[0, az, −ay], [−az, 0, ax], [ay, −ax, 0]]. Python floats: 15 × 15 is
-    # small enough that numpy's per-call cost would dominate.
-    da = ((0.0, az, -ay), (-az, 0.0, ax), (ay, -ax, 0.0))
-    block = [
-        [k * d for d in da[i]] + [identity if j == i else 0.0 for j in range(3)] + [-k * r for r in Ra[i]]
-        for k, identity in ((h, dt), (dt, 1.0)) for i in range(3)
-    ]
+    # ∂a/∂δθ = −[a]× = [[0, az, −ay], [−az, 0, ax], [ay, −ax, 0]]
+    da = np.array([[0.0, az, -ay], [-az, 0.0, ax], [ay, -ax, 0.0]])
+    RJ = R @ left_jacobian_so3(omega_B * dt)
     Phi = np.eye(IMU_DIM)
-    Phi[_P_AND_V_ROWS, THETA_SLICE.start : BA_SLICE.stop] = block
-    Phi[THETA_SLICE, BG_SLICE] = -dt * (R @ left_jacobian_so3(omega_B * dt))
+    for i in range(3):
+        Phi[_P0 + i, _V0 + i] = dt
+        for j in range(3):
+            # rows δp and δv, columns δθ and δb_a: [½dt² ∂a/∂δθ, −½dt² R] and [dt ∂a/∂δθ, −dt R]
+            Phi[_P0 + i, _TH0 + j] = h * da[i, j]
+            Phi[_P0 + i, _BA0 + j] = -h * R[i, j]
+            Phi[_V0 + i, _TH0 + j] = dt * da[i, j]
+            Phi[_V0 + i, _BA0 + j] = -dt * R[i, j]
+            Phi[_TH0 + i, _BG0 + j] = -dt * RJ[i, j]
     return Phi
 
 
@@ -88,7 +100,12 @@ def imu_process_noise(imu: ImuConfig, dt: float, scale: float = 1.0) -> np.ndarr
     Args:
         scale: multiplies every standard deviation (gaps, tuning).
     """
-    A, B, C = _noise_terms(imu, scale)
+    return _noise(*_noise_terms(imu, scale), dt)
+
+
+@njit(cache=True)
+def _noise(A: np.ndarray, B: np.ndarray, C: np.ndarray, dt: float) -> np.ndarray:
+    """``Q(dt) = dt (A + dt (B + dt C))``, compiled (numba): one pass instead of five numpy calls."""
     return dt * (A + dt * (B + dt * C))
 
 

@@ -39,6 +39,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from numba import njit
 from scipy.linalg.lapack import dpotrf, dpotrs
 
 from gcs.geometry import quat_from_rotvec, quat_multiply, quat_normalize
@@ -238,10 +239,20 @@ def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
         Q: (15, 15) discrete process noise of the IMU block.
     """
     P = state._P
-    P[:IMU_DIM, :IMU_DIM] = _symmetrise(Phi @ P[:IMU_DIM, :IMU_DIM] @ Phi.T + Q)
+    _propagate_imu_block(P, Phi, Q)
     if state.dim > IMU_DIM:
         pending = state._Phi_pending
         state._Phi_pending = Phi if pending is None else Phi @ pending
+
+
+@njit(cache=True)
+def _propagate_imu_block(P: np.ndarray, Phi: np.ndarray, Q: np.ndarray) -> None:
+    """``P_II ← ½ (M + Mᵀ)``, ``M = Φ P_II Φᵀ + Q``, in place; compiled (numba): at every IMU
+    sample, where numpy's five calls on 15 × 15 cost more than their arithmetic."""
+    M = Phi @ np.ascontiguousarray(P[:IMU_DIM, :IMU_DIM]) @ Phi.T + Q
+    for i in range(IMU_DIM):
+        for j in range(IMU_DIM):
+            P[i, j] = 0.5 * (M[i, j] + M[j, i])
 
 
 MeasureFn = Callable[[State], tuple[np.ndarray, np.ndarray]]

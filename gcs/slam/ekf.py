@@ -462,25 +462,17 @@ class Ekf:
     @staticmethod
     def _feature_points(state: State) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) positions in W and (N,) σ [m] (largest axis of the position covariance)."""
-        n = len(state.features)
         points = feat.feature_points_W(state.features, RHO_MIN_PER_M)
-        if n == 0:
+        if not state.features:
             return points, np.zeros(0)
-        cov = np.zeros((n, 3, 3))
         offsets = np.array([f.offset for f in state.features])
         idp = np.array([f.kind == INVERSE_DEPTH for f in state.features], dtype=bool)
-        if (~idp).any():
-            index = offsets[~idp, None] + np.arange(3)
-            cov[~idp] = state.P[index[:, :, None], index[:, None, :]]
+        J = np.zeros((len(offsets), 3, 6))  # ∂p/∂y: [I 0] for an XYZ point
+        J[~idp, :, :3] = np.eye(3)
         if idp.any():
             y = np.array([f.value for f, i in zip(state.features, idp, strict=True) if i])
-            index = offsets[idp, None] + np.arange(6)
-            blocks = state.P[index[:, :, None], index[:, None, :]]
-            J = feat.inverse_depth_jacobians(y, np.maximum(y[:, 5], RHO_MIN_PER_M))
-            cov[idp] = J @ blocks @ J.transpose(0, 2, 1)
-        cov = np.nan_to_num(0.5 * (cov + cov.transpose(0, 2, 1)), nan=SIGMA_CAP_M**2, posinf=SIGMA_CAP_M**2)
-        eig = np.linalg.eigvalsh(cov)[:, -1]
-        return points, np.minimum(np.sqrt(np.clip(eig, 0.0, None)), SIGMA_CAP_M)
+            J[idp] = feat.inverse_depth_jacobians(y, np.maximum(y[:, 5], RHO_MIN_PER_M))
+        return points, feat.position_sigmas(state.P, offsets, np.where(idp, 6, 3), J, SIGMA_CAP_M)
 
     def _snapshot(self, start: float, status: str, stats: tuple[int, int, int, int], matched_ids: set[int]) -> EkfSnapshot:
         state = self._state

@@ -19,8 +19,11 @@ parametrisation's singularity (φ = ±90°) is straight up or down, where the fr
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
+from numba import njit
 
 from gcs.config import CameraConfig, EkfConfig
 from gcs.geometry import R_BC, project, skew, undistort_normalized
@@ -37,11 +40,6 @@ REFINE_HALF_PX = 6  # a seed corner found at half resolution is refined within t
 def ray_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Unit rays ``m_W(θ, φ)`` (eq. 13, module docstring). theta, phi: (N,). Returns (N, 3)."""
     return ray_direction_and_jacobian(theta, phi, jacobian=False)[0]
-
-
-def ray_direction_jacobian(theta: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``∂m_W/∂θ`` and ``∂m_W/∂φ``, each (N, 3)."""
-    return ray_direction_and_jacobian(theta, phi)[1:]
 
 
 def ray_direction_and_jacobian(theta: np.ndarray, phi: np.ndarray, jacobian: bool = True
@@ -136,8 +134,7 @@ def inverse_depth_to_xyz(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def inverse_depth_jacobians(y: np.ndarray, rho: np.ndarray) -> np.ndarray:
     """``∂p/∂[x y z θ φ ρ]`` (N, 3, 6) of eq. 12 for inverse-depth features ``y`` (N, 6), evaluated
     at the inverse depths ``rho`` (N,) (the features' own, or clamped by the caller)."""
-    m = ray_direction(y[:, 3], y[:, 4])
-    dm_dtheta, dm_dphi = ray_direction_jacobian(y[:, 3], y[:, 4])
+    m, dm_dtheta, dm_dphi = ray_direction_and_jacobian(y[:, 3], y[:, 4])
     J = np.zeros((len(y), 3, 6))
     J[:, :, 0:3] = np.eye(3)
     J[:, :, 3] = dm_dtheta / rho[:, None]
@@ -158,6 +155,55 @@ def feature_points_W(features: list, rho_min_per_m: float) -> np.ndarray:
         y = np.array([features[i].value for i in idp])
         points[idp] = y[:, 0:3] + ray_direction(y[:, 3], y[:, 4]) / np.maximum(y[:, 5], rho_min_per_m)[:, None]
     return points
+
+
+_FLOAT_MAX = float(np.finfo(float).max)
+
+
+@njit(cache=True)
+def position_sigmas(P: np.ndarray, offsets: np.ndarray, dims: np.ndarray, J: np.ndarray, cap_m: float) -> np.ndarray:
+    """Each feature's positional σ: the square root of the largest eigenvalue of ``J_i P_ii J_iᵀ``.
+
+    ``P_ii`` is the feature's block of ``P`` and ``J_i`` the Jacobian of its point in W w.r.t.
+    its parameters (:func:`inverse_depth_jacobians`; ``[I 0]`` for XYZ). A non-finite
+    covariance counts as ``cap_m²``; σ is at most ``cap_m``. Compiled (numba): one loop over the
+    map instead of gathering its blocks with fancy indexing.
+
+    Args:
+        P: (n, n) error-state covariance.
+        offsets: (N,) first index of each feature's block.
+        dims: (N,) block sizes (3 or 6).
+        J: (N, 3, 6) Jacobians (the first ``dims[i]`` columns are used).
+        cap_m: largest σ reported [m].
+
+    Returns:
+        (N,) σ [m].
+    """
+    sigma = np.empty(len(offsets))
+    JB, C, cov = np.empty((3, 6)), np.empty((3, 3)), np.empty((3, 3))
+    for i in range(len(offsets)):
+        o, d = offsets[i], dims[i]
+        for a in range(3):
+            for c in range(d):
+                JB[a, c] = 0.0
+                for k in range(d):
+                    JB[a, c] += J[i, a, k] * P[o + k, o + c]
+        for a in range(3):
+            for b in range(3):
+                C[a, b] = 0.0
+                for c in range(d):
+                    C[a, b] += JB[a, c] * J[i, b, c]
+        for a in range(3):
+            for b in range(3):
+                c = 0.5 * (C[a, b] + C[b, a])
+                if math.isnan(c) or c == math.inf:
+                    c = cap_m * cap_m
+                elif c == -math.inf:
+                    c = -_FLOAT_MAX  # as np.nan_to_num
+                cov[a, b] = c
+        largest = np.linalg.eigvalsh(cov)[-1]
+        sigma[i] = min(math.sqrt(max(largest, 0.0)), cap_m)
+    return sigma
 
 
 def linearity_index(y: np.ndarray, sigma_rho: np.ndarray, p_camera_W: np.ndarray) -> np.ndarray:

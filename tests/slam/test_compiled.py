@@ -61,3 +61,27 @@ def test_compiled_imu_covariance_step_equals_numpy():
     propagate_covariance(state, Phi, Q)
     np.testing.assert_allclose(state.P, 0.5 * (expected + expected.T), rtol=1e-12, atol=1e-15)
     np.testing.assert_array_equal(state.P, state.P.T)
+
+
+def test_compiled_position_sigmas_equal_numpy():
+    """Against the stacked numpy version: blocks gathered by fancy indexing, J P Jᵀ, eigvalsh;
+    a NaN block is capped."""
+    from gcs.slam.features import inverse_depth_jacobians, position_sigmas
+
+    rng = np.random.default_rng(2)
+    dims = np.array([3, 6, 6, 3, 6])
+    offsets = IMU_DIM + np.concatenate([[0], np.cumsum(dims)[:-1]])
+    n = IMU_DIM + dims.sum()
+    M = rng.normal(size=(n, n))
+    P = M @ M.T / n
+    y = np.column_stack([rng.normal(size=(5, 3)), rng.uniform(-1, 1, (5, 2)), rng.uniform(0.2, 2.0, 5)])
+    J = np.zeros((5, 3, 6))
+    J[:, :, :3] = np.eye(3)
+    J[dims == 6] = inverse_depth_jacobians(y[dims == 6], y[dims == 6, 5])
+    P[offsets[3], offsets[3]] = np.nan
+    cov = np.array([J[i, :, :d] @ P[o : o + d, o : o + d] @ J[i, :, :d].T for i, (o, d) in enumerate(zip(offsets, dims))])
+    cov = np.nan_to_num(0.5 * (cov + cov.transpose(0, 2, 1)), nan=100.0**2, posinf=100.0**2)
+    expected = np.minimum(np.sqrt(np.clip(np.linalg.eigvalsh(cov)[:, -1], 0.0, None)), 100.0)
+    got = position_sigmas(P, offsets, dims, J, 100.0)
+    np.testing.assert_allclose(got, expected, rtol=1e-12)
+    assert got[3] == 100.0

@@ -444,11 +444,15 @@ def remove_prior(state: State, feature: Feature, component: int, prior_mean: flo
     P = state.P
     g = s / (1.0 - alpha)
     dx = g * (feature.value[component] - prior_mean)
-    P_new = P + np.outer(g, P[i, :]) + np.outer(P[:, i], g) - (prior_var - P[i, i]) * np.outer(g, g)
+    # P + g P_iᵀ + P_i gᵀ − c g gᵀ (P_i = P[:, i] = P[i, :]) is P + Y + Yᵀ with Y = g (P_i − ½ c g)ᵀ:
+    # one outer product, and exactly symmetric without a symmetrisation pass.
+    Y = np.outer(g, P[i] - 0.5 * (prior_var - P[i, i]) * g)
+    P_new = Y + Y.T
+    P_new += P
     if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(P_new)) and np.all(np.diag(P_new) > 0.0)):
         return False
     _drop_priors(state, {feature.id})
     state.S = state.S + np.outer(g, state.S[i, :])
     state.inject(dx)
-    state.P = _symmetrise(P_new)
+    state.P = P_new
     return True

@@ -239,3 +239,17 @@ def test_the_cross_covariances_propagated_once_per_frame_equal_the_per_sample_pr
             remove_features(batched, {1})
             remove_features(reference, {1})
     assert batched.dim == reference.dim == IMU_DIM + 12 and np.abs(batched.S[:IMU_DIM]).max() > 1e-3
+
+
+def test_remove_prior_covariance_is_the_expanded_formula_and_exactly_symmetric():
+    """``P + g P_iᵀ + P_i gᵀ − (v − P_ii) g gᵀ`` (the docstring's form) to rounding, evaluated as
+    ``P + Y + Yᵀ``."""
+    z = np.random.default_rng(8).normal(size=(6, 2)) * 0.1
+    state = _flight_with_a_depth_prior(1.0, 0.25, z)
+    P, f = state.P.copy(), state.features[0]
+    i = f.offset + 5
+    g = state.S[:, 0] / (1.0 - state.S[i, 0])
+    expected = P + np.outer(g, P[i]) + np.outer(P[:, i], g) - (0.25 - P[i, i]) * np.outer(g, g)
+    assert remove_prior(state, f, 5, 1.0, 0.25)
+    np.testing.assert_allclose(state.P, expected, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(state.P, state.P.T)

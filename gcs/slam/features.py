@@ -39,25 +39,29 @@ REFINE_HALF_PX = 6  # a seed corner found at half resolution is refined within t
 
 def ray_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Unit rays ``m_W(θ, φ)`` (eq. 13, module docstring). theta, phi: (N,). Returns (N, 3)."""
-    return ray_direction_and_jacobian(theta, phi, jacobian=False)[0]
+    return ray_direction_and_jacobian(theta, phi)[0]
 
 
-def ray_direction_and_jacobian(theta: np.ndarray, phi: np.ndarray, jacobian: bool = True
-                               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """``m_W(θ, φ)``, ``∂m_W/∂θ`` and ``∂m_W/∂φ`` (each (N, 3); the two derivatives None without
-    ``jacobian``), from one evaluation of the four sines and cosines.
+@njit(cache=True)
+def ray_direction_and_jacobian(theta: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``m_W(θ, φ)``, ``∂m_W/∂θ`` and ``∂m_W/∂φ``, each (N, 3), from one evaluation of the four
+    sines and cosines per ray; compiled (numba), also called from the prediction's kernel.
 
     In the start camera frame ``m_c = [cφ sθ, −sφ, cφ cθ]``, ``∂m_c/∂θ = [cφ cθ, 0, −cφ sθ]``,
     ``∂m_c/∂φ = [−sφ sθ, −cφ, −sφ cθ]``; each is rotated to W by ``R_BC``.
     """
-    s_t, c_t, s_p, c_p = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
-    m_c = np.empty((len(theta), 3, 3) if jacobian else (len(theta), 1, 3))
-    m_c[:, 0, 0], m_c[:, 0, 1], m_c[:, 0, 2] = c_p * s_t, -s_p, c_p * c_t
-    if jacobian:
-        m_c[:, 1, 0], m_c[:, 1, 1], m_c[:, 1, 2] = c_p * c_t, 0.0, -c_p * s_t
-        m_c[:, 2, 0], m_c[:, 2, 1], m_c[:, 2, 2] = -s_p * s_t, -c_p, -s_p * c_t
-    m_W = m_c @ R_BC.T
-    return (m_W[:, 0], m_W[:, 1], m_W[:, 2]) if jacobian else (m_W[:, 0], None, None)
+    n = len(theta)
+    m, d_theta, d_phi = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    for i in range(n):
+        s_t, c_t, s_p, c_p = math.sin(theta[i]), math.cos(theta[i]), math.sin(phi[i]), math.cos(phi[i])
+        m_c = (c_p * s_t, -s_p, c_p * c_t)
+        dt_c = (c_p * c_t, 0.0, -c_p * s_t)
+        dp_c = (-s_p * s_t, -c_p, -s_p * c_t)
+        for a in range(3):
+            m[i, a] = R_BC[a, 0] * m_c[0] + R_BC[a, 1] * m_c[1] + R_BC[a, 2] * m_c[2]
+            d_theta[i, a] = R_BC[a, 0] * dt_c[0] + R_BC[a, 1] * dt_c[1] + R_BC[a, 2] * dt_c[2]
+            d_phi[i, a] = R_BC[a, 0] * dp_c[0] + R_BC[a, 1] * dp_c[1] + R_BC[a, 2] * dp_c[2]
+    return m, d_theta, d_phi
 
 
 def ray_angles(d_W: np.ndarray) -> tuple[float, float, np.ndarray]:
@@ -75,19 +79,29 @@ def ray_angles(d_W: np.ndarray) -> tuple[float, float, np.ndarray]:
 
 
 def projection_jacobian_normalized(xy: np.ndarray, camera: CameraConfig) -> np.ndarray:
-    """``∂(u, v)/∂(x, y)`` (N, 2, 2) of the distorted projection at normalised coordinates ``xy`` (N, 2).
+    """``∂(u, v)/∂(x, y)`` (N, 2, 2) of the distorted projection at normalised coordinates ``xy`` (N, 2)
+    (:func:`projection_jacobian_at`)."""
+    J = np.empty((len(xy), 2, 2))
+    for i, (x, y) in enumerate(np.asarray(xy, dtype=float).tolist()):
+        J[i] = projection_jacobian_at(x, y, camera.fx_px, camera.fy_px, camera.k1, camera.k2)
+    return J
+
+
+@njit(cache=True)
+def projection_jacobian_at(x: float, y: float, fx: float, fy: float, k1: float, k2: float) -> np.ndarray:
+    """``∂(u, v)/∂(x, y)`` (2, 2) of the distorted projection at the normalised point ``(x, y)``.
 
     ``u = fx d x + cx``, ``v = fy d y + cy``, ``d = 1 + k1 r² + k2 r⁴``, ``∂d/∂x = 2x (k1 + 2 k2 r²)``.
+    Compiled (numba): the prediction's kernel evaluates it for every feature.
     """
-    x, y = xy[:, 0], xy[:, 1]
     r2 = x * x + y * y
-    d = 1.0 + camera.k1 * r2 + camera.k2 * r2 * r2
-    dd = 2.0 * (camera.k1 + 2.0 * camera.k2 * r2)
-    J = np.empty((len(xy), 2, 2))
-    J[:, 0, 0] = camera.fx_px * (d + x * x * dd)
-    J[:, 0, 1] = camera.fx_px * x * y * dd
-    J[:, 1, 0] = camera.fy_px * x * y * dd
-    J[:, 1, 1] = camera.fy_px * (d + y * y * dd)
+    d = 1.0 + k1 * r2 + k2 * r2 * r2
+    dd = 2.0 * (k1 + 2.0 * k2 * r2)
+    J = np.empty((2, 2))
+    J[0, 0] = fx * (d + x * x * dd)
+    J[0, 1] = fx * x * y * dd
+    J[1, 0] = fy * x * y * dd
+    J[1, 1] = fy * (d + y * y * dd)
     return J
 
 

@@ -21,13 +21,15 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from gcs.config import CameraConfig, EkfConfig
 from gcs.geometry import R_BC, project, quat_to_rotation
-from gcs.slam.features import PATCH_HALF_PX, projection_jacobian_normalized, ray_direction_and_jacobian
+from gcs.slam.features import PATCH_HALF_PX, projection_jacobian_at, ray_direction_and_jacobian
 from gcs.slam.state import INVERSE_DEPTH, P_SLICE, THETA_SLICE, Feature, State
 
 MIN_DEPTH_COSINE = 0.1  # rays more than ~84° off the optical axis are not in view
+_P0, _TH0 = P_SLICE.start, THETA_SLICE.start  # as ints: numba freezes int globals, not slices
 
 
 @dataclass(frozen=True)
@@ -61,21 +63,17 @@ def camera_rotation(state: State) -> np.ndarray:
 def predict(state: State, features: list[Feature], camera: CameraConfig, jacobian: bool = True) -> Prediction:
     """Project ``features`` (a subset of ``state.features``) with the state's pose (module docstring).
 
-    ``jacobian=False`` leaves ``H`` empty (0 × dim): only the pixels are wanted.
+    ``jacobian=False`` leaves ``H`` empty (0 × dim): only the pixels are wanted. The per-feature
+    arithmetic is compiled (:func:`_rays_in_world`, :func:`_fill_jacobian`); the pixels are
+    :func:`gcs.geometry.project`'s.
     """
     n = len(features)
     R_WC = camera_rotation(state)
-    h_W = np.empty((n, 3))
-    rho = np.ones(n)
     idp = np.array([f.kind == INVERSE_DEPTH for f in features], dtype=bool)
-    values = [f.value for f in features]
-    if idp.any():
-        y = np.array([v for v, i in zip(values, idp, strict=True) if i])
-        m, dm_dtheta, dm_dphi = ray_direction_and_jacobian(y[:, 3], y[:, 4], jacobian)
-        rho[idp] = y[:, 5]
-        h_W[idp] = y[:, 5:6] * (y[:, 0:3] - state.p_W) + m
-    if (~idp).any():
-        h_W[~idp] = np.array([v for v, i in zip(values, idp, strict=True) if not i]) - state.p_W
+    values = np.concatenate([f.value for f in features]) if n else np.zeros(0)
+    dims = np.where(idp, 6, 3)
+    starts = np.cumsum(dims) - dims  # each feature's first entry in values
+    h_W, dm = _rays_in_world(values, starts, idp, state.p_W)
     h_C = h_W @ R_WC  # rows: R_CW h_W
     norm = np.sqrt(np.add.reduce(h_C * h_C, axis=1))  # np.linalg.norm's own arithmetic, without its checks
     in_front = np.isfinite(norm) & (h_C[:, 2] > MIN_DEPTH_COSINE * np.maximum(norm, 1e-12))
@@ -84,42 +82,88 @@ def predict(state: State, features: list[Feature], camera: CameraConfig, jacobia
     if not in_front.any():
         return Prediction(uv, H, in_front)
     k = np.flatnonzero(in_front)
-    hc = h_C[k]
-    uv[k] = project(hc, camera)
-    if not jacobian:
-        return Prediction(uv, H, in_front)
-    xy = hc[:, :2] / hc[:, 2:3]
-    J_xy_h = np.zeros((len(k), 2, 3))
-    J_xy_h[:, 0, 0] = J_xy_h[:, 1, 1] = 1.0 / hc[:, 2]
-    J_xy_h[:, :, 2] = -xy / hc[:, 2:3]
-    J_uv_hC = projection_jacobian_normalized(xy, camera) @ J_xy_h  # (k, 2, 3)
-    J_uv_hW = J_uv_hC @ R_WC.T  # ∂uv/∂h_W = ∂uv/∂h_C R_CW
-    hw = h_W[k]
-    skew_hw = np.zeros((len(k), 3, 3))
-    skew_hw[:, 0, 1], skew_hw[:, 0, 2] = -hw[:, 2], hw[:, 1]
-    skew_hw[:, 1, 0], skew_hw[:, 1, 2] = hw[:, 2], -hw[:, 0]
-    skew_hw[:, 2, 0], skew_hw[:, 2, 1] = -hw[:, 1], hw[:, 0]
-    rows = 2 * k[:, None] + np.arange(2)  # (k, 2)
-    H[rows[:, :, None], np.arange(P_SLICE.start, P_SLICE.stop)[None, None, :]] = -J_uv_hW * rho[k, None, None]  # δp
-    H[rows[:, :, None], np.arange(THETA_SLICE.start, THETA_SLICE.stop)[None, None, :]] = J_uv_hW @ skew_hw  # δθ
-    offsets = np.array([features[i].offset for i in k])
-    front_idp = idp[k]
-    if (~front_idp).any():
-        sel = ~front_idp
-        H[rows[sel][:, :, None], offsets[sel, None, None] + np.arange(3)] = J_uv_hW[sel]
-    if front_idp.any():
-        sel = front_idp
-        front_of_idp = in_front[idp]  # the inverse-depth features' rows of y that are in front
-        y, dm_dtheta, dm_dphi = y[front_of_idp], dm_dtheta[front_of_idp], dm_dphi[front_of_idp]
-        J = J_uv_hW[sel]
-        block = np.concatenate([
-            y[:, 5, None, None] * J,
-            (J @ dm_dtheta[:, :, None]),
-            (J @ dm_dphi[:, :, None]),
-            (J @ (y[:, 0:3] - state.p_W)[:, :, None]),
-        ], axis=2)  # (k', 2, 6): ∂uv/∂[a θ φ ρ]
-        H[rows[sel][:, :, None], offsets[sel, None, None] + np.arange(6)] = block
+    uv[k] = project(h_C[k], camera)
+    if jacobian:
+        offsets = np.array([f.offset for f in features], dtype=np.int64)
+        _fill_jacobian(H, k, h_C, h_W, dm, idp, values, starts, offsets, state.p_W, R_WC,
+                       camera.fx_px, camera.fy_px, camera.k1, camera.k2)
     return Prediction(uv, H, in_front)
+
+
+@njit(cache=True)
+def _rays_in_world(values: np.ndarray, starts: np.ndarray, idp: np.ndarray, p_W: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """``h_W`` (N, 3) of each feature (module docstring) and, for inverse depth, ``∂m/∂(θ, φ)``
+    (N, 2, 3; zero for XYZ).
+
+    Args:
+        values: the features' parameters one after the other; feature ``i``'s start at ``starts[i]``.
+        idp: (N,) inverse depth (else XYZ).
+        p_W: (3,) the camera centre in W [m].
+    """
+    n = len(starts)
+    h_W, dm = np.empty((n, 3)), np.zeros((n, 2, 3))
+    for i in range(n):
+        y = values[starts[i] : starts[i] + (6 if idp[i] else 3)]
+        if idp[i]:
+            m, dm_dtheta, dm_dphi = ray_direction_and_jacobian(y[3:4], y[4:5])
+            for a in range(3):
+                h_W[i, a] = y[5] * (y[a] - p_W[a]) + m[0, a]
+                dm[i, 0, a], dm[i, 1, a] = dm_dtheta[0, a], dm_dphi[0, a]
+        else:
+            for a in range(3):
+                h_W[i, a] = y[a] - p_W[a]
+    return h_W, dm
+
+
+@njit(cache=True)
+def _fill_jacobian(H: np.ndarray, front: np.ndarray, h_C: np.ndarray, h_W: np.ndarray, dm: np.ndarray,
+                   idp: np.ndarray, values: np.ndarray, starts: np.ndarray, offsets: np.ndarray, p_W: np.ndarray,
+                   R_WC: np.ndarray, fx: float, fy: float, k1: float, k2: float) -> None:
+    """The rows ``(2i, 2i + 1)`` of ``H`` of the features ``front`` (in front of the camera), in place.
+
+    ``∂uv/∂h_W = ∂uv/∂(x, y) · ∂(x, y)/∂h_C · R_CW`` with ``∂(x, y)/∂h_C = [[1/z, 0, −x/z],
+    [0, 1/z, −y/z]]``, then the module docstring's ``∂h_C`` terms: ``δp`` (−ρ, ρ = 1 for XYZ),
+    ``δθ`` (``[h_W]×``), and the feature's own block (``[ρ I, ∂m/∂θ, ∂m/∂φ, a − p_W]`` for inverse
+    depth, ``I`` for XYZ).
+
+    Args:
+        H: (2N, dim) zeros, written here.
+        front: indices of the features in front.
+        h_C, h_W: (N, 3) rays in C and in W; dm: (N, 2, 3) ``∂m/∂(θ, φ)`` (:func:`_rays_in_world`).
+        values, starts, idp: the features' parameters (:func:`_rays_in_world`); offsets: (N,) their
+            first index in the error state.
+        fx, fy, k1, k2: the camera's focal lengths [px] and radial distortion.
+    """
+    J_xy_h = np.zeros((2, 3))
+    for i in front:
+        z = h_C[i, 2]
+        x, y = h_C[i, 0] / z, h_C[i, 1] / z
+        J_xy_h[0, 0] = J_xy_h[1, 1] = 1.0 / z
+        J_xy_h[0, 2], J_xy_h[1, 2] = -x / z, -y / z
+        J = projection_jacobian_at(x, y, fx, fy, k1, k2) @ J_xy_h @ R_WC.T  # ∂uv/∂h_W (2, 3)
+        hw = h_W[i]
+        v = values[starts[i] : starts[i] + (6 if idp[i] else 3)]
+        rho = v[5] if idp[i] else 1.0
+        o = offsets[i]
+        for r in range(2):
+            row = 2 * i + r
+            Jr = J[r]
+            for a in range(3):
+                H[row, _P0 + a] = -Jr[a] * rho
+            # δθ: J [h_W]×, [h]× = [[0, −h2, h1], [h2, 0, −h0], [−h1, h0, 0]]
+            H[row, _TH0 + 0] = Jr[1] * hw[2] - Jr[2] * hw[1]
+            H[row, _TH0 + 1] = -Jr[0] * hw[2] + Jr[2] * hw[0]
+            H[row, _TH0 + 2] = Jr[0] * hw[1] - Jr[1] * hw[0]
+            if idp[i]:
+                for a in range(3):
+                    H[row, o + a] = rho * Jr[a]
+                H[row, o + 3] = Jr[0] * dm[i, 0, 0] + Jr[1] * dm[i, 0, 1] + Jr[2] * dm[i, 0, 2]
+                H[row, o + 4] = Jr[0] * dm[i, 1, 0] + Jr[1] * dm[i, 1, 1] + Jr[2] * dm[i, 1, 2]
+                H[row, o + 5] = Jr[0] * (v[0] - p_W[0]) + Jr[1] * (v[1] - p_W[1]) + Jr[2] * (v[2] - p_W[2])
+            else:
+                for a in range(3):
+                    H[row, o + a] = Jr[a]
 
 
 def in_image(uv: np.ndarray, camera: CameraConfig, margin_px: float) -> np.ndarray:

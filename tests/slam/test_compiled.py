@@ -85,3 +85,60 @@ def test_compiled_position_sigmas_equal_numpy():
     got = position_sigmas(P, offsets, dims, J, 100.0)
     np.testing.assert_allclose(got, expected, rtol=1e-12)
     assert got[3] == 100.0
+
+
+def _predict_reference(state, features, camera):
+    """The stacked-numpy prediction that the compiled kernels replaced: ``(uv, H, in_front)``."""
+    from gcs.geometry import R_BC, project
+
+    R_WC = quat_to_rotation(state.q_WB) @ R_BC
+    n = len(features)
+    idp = np.array([f.kind == "inverse_depth" for f in features])
+    y = np.array([np.r_[f.value, np.zeros(6 - len(f.value))] for f in features])
+    s_t, c_t, s_p, c_p = np.sin(y[:, 3]), np.cos(y[:, 3]), np.sin(y[:, 4]), np.cos(y[:, 4])
+    m = np.column_stack([c_p * s_t, -s_p, c_p * c_t]) @ R_BC.T
+    dm_t = np.column_stack([c_p * c_t, 0 * c_p, -c_p * s_t]) @ R_BC.T
+    dm_p = np.column_stack([-s_p * s_t, -c_p, -s_p * c_t]) @ R_BC.T
+    rho = np.where(idp, y[:, 5], 1.0)
+    h_W = np.where(idp[:, None], y[:, 5:6] * (y[:, :3] - state.p_W) + m, y[:, :3] - state.p_W)
+    h_C = h_W @ R_WC
+    in_front = h_C[:, 2] > 0.1 * np.linalg.norm(h_C, axis=1)
+    uv, H = np.zeros((n, 2)), np.zeros((2 * n, state.dim))
+    for i in np.flatnonzero(in_front):
+        x, yy, z = h_C[i] / h_C[i, 2]
+        r2 = x * x + yy * yy
+        d, dd = 1 + camera.k1 * r2 + camera.k2 * r2 * r2, 2 * (camera.k1 + 2 * camera.k2 * r2)
+        J_uv_xy = np.array([[camera.fx_px * (d + x * x * dd), camera.fx_px * x * yy * dd],
+                            [camera.fy_px * x * yy * dd, camera.fy_px * (d + yy * yy * dd)]])
+        J_xy_h = np.array([[1 / h_C[i, 2], 0, -x / h_C[i, 2]], [0, 1 / h_C[i, 2], -yy / h_C[i, 2]]])
+        J = J_uv_xy @ J_xy_h @ R_WC.T
+        hw = h_W[i]
+        skew = np.array([[0, -hw[2], hw[1]], [hw[2], 0, -hw[0]], [-hw[1], hw[0], 0]])
+        rows, o = slice(2 * i, 2 * i + 2), features[i].offset
+        H[rows, 0:3], H[rows, 3:6] = -J * rho[i], J @ skew
+        if idp[i]:
+            H[rows, o : o + 6] = np.column_stack([rho[i] * J, J @ dm_t[i], J @ dm_p[i], J @ (y[i, :3] - state.p_W)])
+        else:
+            H[rows, o : o + 3] = J
+        uv[i] = project(h_C[i][None], camera)[0]
+    return uv, H, in_front
+
+
+def test_compiled_prediction_equals_numpy():
+    from gcs.config import CameraConfig
+    from gcs.slam.update import predict
+    from tests.slam.test_jacobians import random_state
+
+    camera = CameraConfig()
+    for seed in range(4):
+        state = random_state(np.random.default_rng(seed))
+        state.features[2].value = 2.0 * state.p_W - state.features[2].value  # behind the camera
+        prediction = predict(state, state.features, camera)
+        uv, H, in_front = _predict_reference(state, state.features, camera)
+        np.testing.assert_array_equal(prediction.in_front, in_front)
+        assert not in_front.all()
+        np.testing.assert_allclose(prediction.uv, uv, rtol=1e-13, atol=1e-10)
+        np.testing.assert_allclose(prediction.H, H, rtol=1e-12, atol=1e-10)
+        subset = predict(state, state.features[1:4], camera, jacobian=False)
+        np.testing.assert_allclose(subset.uv, uv[1:4], rtol=1e-13, atol=1e-10)
+        assert subset.H.shape == (0, state.dim)

@@ -17,6 +17,13 @@ frame's time is its ``feed_imu`` calls plus ``feed_frame``. The vision steps
 the same frames. Single-threaded OpenCV, as the other benches. Goal: ≤ 10 ms per frame at 30
 features.
 
+The baseline is ``gcs bench vision``'s "bare LK": one ``cv2.calcOpticalFlowPyrLK`` of the features
+that :class:`~gcs.vision.flow.FlowBalancer` tracks from the previous frame into this one, with its
+``lk_params``, on the same recorded frame pairs. It is timed right after each timed EKF frame of
+every replay, so that both see the same load on a shared machine; ``ekf_to_lk_ratio`` (wall) and
+``ekf_to_lk_cpu_ratio`` (CPU) divide the EKF's median at ``GOAL_FEATURES`` by the bare LK's median
+in the same replays. Goal: ≤ ``GOAL_RATIO``.
+
 Every figure is given twice: wall-clock (``perf_counter``, what the issue asks for) and the
 process's CPU time (``process_time``, ``cpu_*`` keys), which stays meaningful on a machine whose
 cores are shared with other work, where wall-clock per frame includes the time spent waiting.
@@ -28,6 +35,7 @@ import argparse
 import dataclasses
 import json
 import math
+import platform
 import statistics
 import time
 
@@ -48,6 +56,7 @@ LEAD_IN_S = 4.5  # take-off, hover and the start of the turn before the timed fr
 HOVER_S = 0.5
 GOAL_MS = 10.0
 GOAL_FEATURES = 30
+GOAL_RATIO = 1.5  # EKF at GOAL_FEATURES over one bare LK call
 CAP_TRIES = 3  # replays per feature count, to find the cap that keeps that many in view
 
 
@@ -94,13 +103,62 @@ def ekf_config_for(config: Config, features: int) -> Config:
     return dataclasses.replace(config, ekf=ekf)
 
 
-def time_ekf(
-    config: Config, recorded: list[RecordedFrame], target_corners_W: np.ndarray, timed: int
-) -> tuple[list[float], list[float], list[int]]:
-    """Replay into a fresh EKF; (wall ms, CPU ms, features in view) of the last ``timed`` frames."""
+@dataclasses.dataclass(frozen=True)
+class LkPair:
+    """The bare LK call of one frame: the previous and this grey frame, and the features that the
+    flow step tracks between them ((N, 1, 2) float32)."""
+
+    prev_grey: np.ndarray
+    grey: np.ndarray
+    points: np.ndarray
+
+
+@dataclasses.dataclass
+class Timings:
+    """Per timed frame: the EKF's wall and CPU ms, its features in view, and the bare LK's wall and
+    CPU ms on the same frame pair (empty where a frame had no LK pair)."""
+
+    wall_ms: list[float] = dataclasses.field(default_factory=list)
+    cpu_ms: list[float] = dataclasses.field(default_factory=list)
+    in_view: list[int] = dataclasses.field(default_factory=list)
+    lk_wall_ms: list[float] = dataclasses.field(default_factory=list)
+    lk_cpu_ms: list[float] = dataclasses.field(default_factory=list)
+
+    def extend(self, other: Timings) -> None:
+        for name in ("wall_ms", "cpu_ms", "in_view", "lk_wall_ms", "lk_cpu_ms"):
+            getattr(self, name).extend(getattr(other, name))
+
+
+def lk_pairs(config: Config, recorded: list[RecordedFrame]) -> list[LkPair | None]:
+    """Run the flow step over the flight once; per frame, the bare LK call it makes (None on the
+    first frame and where it tracks nothing), as ``gcs bench vision`` times it."""
+    flow = FlowBalancer(config.camera, config.flow)
+    pairs: list[LkPair | None] = []
+    prev_grey = None
+    for item in recorded:
+        points = flow.points
+        flow.step(item.frame.image, item.frame.t_s, item.imu)
+        grey = cv2.cvtColor(item.frame.image, cv2.COLOR_BGR2GRAY)
+        pairs.append(LkPair(prev_grey, grey, points.reshape(-1, 1, 2)) if prev_grey is not None and len(points) else None)
+        prev_grey = grey
+    return pairs
+
+
+def time_bare_lk(pair: LkPair, lk_params: dict) -> tuple[float, float]:
+    """(wall ms, CPU ms) of one ``cv2.calcOpticalFlowPyrLK`` call on ``pair``."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    cv2.calcOpticalFlowPyrLK(pair.prev_grey, pair.grey, pair.points, None, **lk_params)
+    return 1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)
+
+
+def time_ekf(config: Config, recorded: list[RecordedFrame], target_corners_W: np.ndarray, timed: int,
+             pairs: list[LkPair | None] | None = None) -> Timings:
+    """Replay into a fresh EKF; the last ``timed`` frames' timings, with the bare LK call of each
+    frame's ``pairs`` entry timed right after the frame (when ``pairs`` is given)."""
     ekf = Ekf(config)
     ekf.init_target(target_corners_W)
-    wall_ms, cpu_ms, in_view = [], [], []
+    lk_params = FlowBalancer(config.camera, config.flow).lk_params
+    timings = Timings()
     first_timed = len(recorded) - timed
     for index, item in enumerate(recorded):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -108,10 +166,26 @@ def time_ekf(
             ekf.feed_imu(sample)
         snapshot = ekf.feed_frame(item.frame)
         if index >= first_timed:
-            wall_ms.append(1e3 * (time.perf_counter() - t0))
-            cpu_ms.append(1e3 * (time.process_time() - c0))
-            in_view.append(snapshot.n_in_view)
-    return wall_ms, cpu_ms, in_view
+            timings.wall_ms.append(1e3 * (time.perf_counter() - t0))
+            timings.cpu_ms.append(1e3 * (time.process_time() - c0))
+            timings.in_view.append(snapshot.n_in_view)
+            if pairs is not None and pairs[index] is not None:
+                wall, cpu = time_bare_lk(pairs[index], lk_params)
+                timings.lk_wall_ms.append(wall)
+                timings.lk_cpu_ms.append(cpu)
+    return timings
+
+
+def cpu_model() -> str:
+    """The processor's model name (``/proc/cpuinfo``; ``platform.processor()`` elsewhere)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def time_vision(config: Config, recorded: list[RecordedFrame], timed: int) -> tuple[list[float], list[float]]:
@@ -177,50 +251,63 @@ def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LE
         ``ms_per_frame`` (feature count → median wall ms), ``cpu_ms_per_frame`` (the same in
         CPU ms), ``features_in_view_median`` (feature count → median of what the EKF actually
         had in view), ``max_features`` (feature count → the cap that gave it),
-        ``vision_ms_median``, ``vision_cpu_ms_median``, and ``frames``, ``runs``, ``goal_ms``,
-        ``goal_features``.
+        ``lk_ms_median`` and ``lk_cpu_ms_median`` (the bare LK call, timed in the
+        ``GOAL_FEATURES`` replays), ``ekf_to_lk_ratio`` and ``ekf_to_lk_cpu_ratio`` (the EKF at
+        ``GOAL_FEATURES`` over it), ``meets_ratio_goal`` (the CPU ratio, the EKF's own cost, ≤
+        ``GOAL_RATIO``), ``vision_ms_median``, ``vision_cpu_ms_median``, ``cpu_model``, and
+        ``frames``, ``runs``, ``goal_ms``, ``goal_features``, ``goal_ratio``, ``threads`` (OpenCV's).
     """
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         recorded, world = record_flight(config, frames, lead_in_s)
+        pairs = lk_pairs(config, recorded)
         timed = min(frames, len(recorded))
         ms_per_frame, cpu_per_frame, in_view, caps = {}, {}, {}, {}
         vision_wall: list[float] = []
         vision_cpu: list[float] = []
 
-        def replay(cap: int) -> tuple[list[float], list[float], float]:
-            wall_all, cpu_all, view_all = [], [], []
+        def replay(cap: int) -> tuple[Timings, float]:
+            timings = Timings()
             for _ in range(runs):
-                wall, cpu, view = time_ekf(ekf_config_for(config, cap), recorded, world.target_corners_W, timed)
-                wall_all += wall
-                cpu_all += cpu
-                view_all += view
-            return wall_all, cpu_all, float(statistics.median(view_all))
+                timings.extend(time_ekf(ekf_config_for(config, cap), recorded, world.target_corners_W, timed, pairs))
+            return timings, float(statistics.median(timings.in_view))
 
         for features in sorted({*counts, GOAL_FEATURES}):
-            cap, (wall, cpu, view) = search_cap(features, replay)
-            ms_per_frame[str(features)] = round(statistics.median(wall), 3)
-            cpu_per_frame[str(features)] = round(statistics.median(cpu), 3)
+            cap, (timings, view) = search_cap(features, replay)
+            ms_per_frame[str(features)] = round(statistics.median(timings.wall_ms), 3)
+            cpu_per_frame[str(features)] = round(statistics.median(timings.cpu_ms), 3)
             in_view[str(features)] = view
             caps[str(features)] = cap
+            if features == GOAL_FEATURES:
+                lk_wall, lk_cpu = statistics.median(timings.lk_wall_ms), statistics.median(timings.lk_cpu_ms)
         for _ in range(runs):
             wall, cpu = time_vision(config, recorded, timed)
             vision_wall += wall
             vision_cpu += cpu
     finally:
         cv2.setNumThreads(threads)
+    goal = str(GOAL_FEATURES)
+    cpu_ratio = cpu_per_frame[goal] / lk_cpu
     return {
         "ms_per_frame": ms_per_frame,
         "cpu_ms_per_frame": cpu_per_frame,
         "features_in_view_median": in_view,
         "max_features": caps,
+        "lk_ms_median": round(lk_wall, 3),
+        "lk_cpu_ms_median": round(lk_cpu, 3),
+        "ekf_to_lk_ratio": round(ms_per_frame[goal] / lk_wall, 3),
+        "ekf_to_lk_cpu_ratio": round(cpu_ratio, 3),
+        "meets_ratio_goal": cpu_ratio <= GOAL_RATIO,
         "vision_ms_median": round(statistics.median(vision_wall), 3),
         "vision_cpu_ms_median": round(statistics.median(vision_cpu), 3),
+        "cpu_model": cpu_model(),
         "frames": timed,
         "runs": runs,
         "goal_ms": GOAL_MS,
         "goal_features": GOAL_FEATURES,
+        "goal_ratio": GOAL_RATIO,
+        "threads": 1,
     }
 
 
@@ -236,5 +323,9 @@ def main(args: argparse.Namespace) -> int:
         for count, ms in results["ms_per_frame"].items():
             print(f"  {count:>4} features in view (median {results['features_in_view_median'][count]:.0f}, "
                   f"cap {results['max_features'][count]}): {ms:.2f} ms, CPU {results['cpu_ms_per_frame'][count]:.2f} ms")
+        print(f"bare LK {results['lk_ms_median']:.2f} ms, CPU {results['lk_cpu_ms_median']:.2f} ms; EKF at "
+              f"{GOAL_FEATURES} features / bare LK: {results['ekf_to_lk_ratio']:.2f}, CPU "
+              f"{results['ekf_to_lk_cpu_ratio']:.2f} (goal ≤ {GOAL_RATIO}: "
+              f"{'met' if results['meets_ratio_goal'] else 'missed'}); {results['cpu_model']}")
         print(f"goal ≤ {GOAL_MS:.0f} ms at {GOAL_FEATURES} features")
     return 0

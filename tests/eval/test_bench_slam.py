@@ -41,6 +41,40 @@ def test_bench_slam_reports_medians_per_feature_count():
         assert cap >= 1 and 0 < in_view <= cap + 35  # + the target's corners (in view in this short flight)
     assert figures["vision_ms_median"] > 0 and figures["vision_cpu_ms_median"] > 0
     assert figures["frames"] == 3 and figures["runs"] == 1
+    # the bare LK baseline, timed in the goal count's replays, and the ratio to it
+    assert figures["lk_ms_median"] > 0 and figures["lk_cpu_ms_median"] > 0
+    assert figures["ekf_to_lk_ratio"] == pytest.approx(figures["ms_per_frame"][goal] / figures["lk_ms_median"], rel=1e-2)
+    assert figures["ekf_to_lk_cpu_ratio"] == pytest.approx(
+        figures["cpu_ms_per_frame"][goal] / figures["lk_cpu_ms_median"], rel=1e-2)
+    assert figures["meets_ratio_goal"] == (figures["ekf_to_lk_cpu_ratio"] <= figures["goal_ratio"] == 1.5)
+    assert isinstance(figures["cpu_model"], str) and figures["cpu_model"]
+
+
+def test_the_bare_lk_pairs_are_the_flow_steps_calls():
+    """Each pair is the flow step's previous and current grey frame with the points it tracked
+    from (what ``gcs bench vision`` times as bare LK)."""
+    import cv2
+    import numpy as np
+
+    from gcs.eval.bench_slam import lk_pairs, record_flight, time_bare_lk
+    from gcs.vision.flow import FlowBalancer
+
+    config = Config()
+    recorded, _ = record_flight(config, frames=4, lead_in_s=0.3)
+    pairs = lk_pairs(config, recorded)
+    assert len(pairs) == len(recorded) and pairs[0] is None
+    flow = FlowBalancer(config.camera, config.flow)
+    for k, item in enumerate(recorded):
+        points = flow.points
+        flow.step(item.frame.image, item.frame.t_s, item.imu)
+        if pairs[k] is None:
+            continue
+        np.testing.assert_array_equal(pairs[k].points.reshape(-1, 2), points)
+        np.testing.assert_array_equal(pairs[k].grey, cv2.cvtColor(item.frame.image, cv2.COLOR_BGR2GRAY))
+        np.testing.assert_array_equal(pairs[k].prev_grey, cv2.cvtColor(recorded[k - 1].frame.image, cv2.COLOR_BGR2GRAY))
+    assert sum(p is not None for p in pairs) >= len(recorded) - 2
+    wall, cpu = time_bare_lk(next(p for p in pairs if p is not None), flow.lk_params)
+    assert wall > 0 and cpu >= 0
 
 
 def test_search_cap_finds_the_cap_that_keeps_n_in_view_within_its_replays():

@@ -307,9 +307,9 @@ class Ekf:
         if state.features:
             accepted = self._measure(grey, prediction)
             low = set()
-            for f in state.features:
+            for f, disagrees in zip(state.features, self._disagreeing(state.features), strict=True):
                 f.confidence = feat.update_confidence(f.confidence, f.id in accepted, e)
-                if f.confidence < e.confidence_delete or self._disagrees(f):
+                if f.confidence < e.confidence_delete or disagrees:
                     low.add(f.id)
             remove_features(state, low)
             n_deleted += len(low)
@@ -365,19 +365,23 @@ class Ekf:
             return set()
         indices = np.concatenate([u[0] for u in used])
         pixels = np.concatenate([u[1] for u in used])
-        after = predict(state, [state.features[i] for i in indices], cam, jacobian=False)
+        used_features = [state.features[i] for i in indices.tolist()]
+        after = predict(state, used_features, cam, jacobian=False)
         w = e.residual_weight
-        for i, residual in zip(indices, pixels - after.uv, strict=True):
-            f = state.features[i]
-            f.residual_px = (1.0 - w) * f.residual_px + w * residual
+        means = (1.0 - w) * np.array([f.residual_px for f in used_features]) + w * (pixels - after.uv)
+        for f, mean in zip(used_features, means, strict=True):
+            f.residual_px = mean
             f.matches += 1
-        return {state.features[i].id for i in indices}
+        return {f.id for f in used_features}
 
-    def _disagrees(self, f: Feature) -> bool:
-        """The feature's mean residual exceeds ``max_mean_residual_px``, once it has averaged over
-        enough updates (1 / ``residual_weight``) to be a mean."""
+    def _disagreeing(self, features: list[Feature]) -> np.ndarray:
+        """(N,) bool: the feature's mean residual exceeds ``max_mean_residual_px``, once it has
+        averaged over enough updates (1 / ``residual_weight``) to be a mean (one array operation
+        for the map: per feature, numpy's scalar calls cost more than the test)."""
         e = self._ekf
-        return f.matches * e.residual_weight >= 1.0 and float(np.hypot(*f.residual_px)) > e.max_mean_residual_px
+        matches = np.array([f.matches for f in features])
+        residual = np.array([f.residual_px for f in features]).reshape(-1, 2)
+        return (matches * e.residual_weight >= 1.0) & (np.hypot(residual[:, 0], residual[:, 1]) > e.max_mean_residual_px)
 
     def _update(self, indices: np.ndarray, z: np.ndarray,
                 linearization: tuple[np.ndarray, np.ndarray, np.ndarray]) -> bool:

@@ -367,7 +367,9 @@ def remove_features(state: State, ids: set[int]) -> np.ndarray:
     for f in state.features:
         if f.id in ids:
             keep[f.slice] = False
-    state.P = state.P[keep][:, keep]  # rows, then columns: ~4× faster than np.ix_'s gather, the same values
+    # Columns, then rows: the same matrix as np.ix_'s gather in a third of the time, and C-ordered
+    # (rows first would leave it F-ordered, a second layout for every compiled kernel taking P).
+    state.P = state.P[:, keep][keep]
     _drop_priors(state, ids, rows=keep)
     state.features = [f for f in state.features if f.id not in ids]
     state._reindex()

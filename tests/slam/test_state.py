@@ -253,3 +253,18 @@ def test_remove_prior_covariance_is_the_expanded_formula_and_exactly_symmetric()
     assert remove_prior(state, f, 5, 1.0, 0.25)
     np.testing.assert_allclose(state.P, expected, rtol=1e-12, atol=1e-15)
     np.testing.assert_array_equal(state.P, state.P.T)
+
+
+def test_every_writer_of_p_leaves_it_c_ordered():
+    """The compiled kernels are specialised per memory layout: P stays in one."""
+    rng = np.random.default_rng(9)
+    state = state_with_features(rng)
+    assert state.P.flags.c_contiguous
+    remove_features(state, {0})
+    assert state.P.flags.c_contiguous
+    H = rng.normal(size=(2, state.dim))
+    assert ekf_update(state, lambda s: (np.zeros(2), H), np.ones(2), np.ones(2))
+    assert state.P.flags.c_contiguous
+    f = state.features[0]
+    reparametrize(state, f, XYZ, *inverse_depth_to_xyz(f.value))
+    assert state.P.flags.c_contiguous

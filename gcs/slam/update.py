@@ -227,6 +227,8 @@ def search_patches(grey: np.ndarray, templates: list[np.ndarray | None], uv_pred
     """
     matches = np.full((len(templates), 2), np.nan)
     boxes = search_boxes(uv_pred, S, grey.shape, config).tolist()
+    # Python floats: per feature, numpy's indexing and scalar conversions cost more than the tests.
+    S_list, uv_list = S.reshape(-1, 4).tolist(), uv_pred.tolist()
     threshold, gate, half = config.ncc_threshold, config.chi2_gate, PATCH_HALF_PX
     for k, (template, (u0, u1, v0, v1)) in enumerate(zip(templates, boxes, strict=True)):
         if template is None or u1 < u0 or v1 < v0:
@@ -236,8 +238,8 @@ def search_patches(grey: np.ndarray, templates: list[np.ndarray | None], uv_pred
         _, best, _, (j, i) = cv2.minMaxLoc(score)
         if math.isfinite(best) and best < threshold:
             continue  # nothing in the box reaches the threshold, so nothing in the ellipse
-        (s_uu, s_uv), (_, s_vv) = S[k].tolist()
-        u_pred, v_pred = uv_pred[k].tolist()
+        s_uu, s_uv, _, s_vv = S_list[k]
+        u_pred, v_pred = uv_list[k]
         det = s_uu * s_vv - s_uv * s_uv
         du, dv = u0 + j - u_pred, v0 + i - v_pred
         if not (math.isfinite(best) and (s_vv * du * du - 2.0 * s_uv * du * dv + s_uu * dv * dv) / det <= gate):
@@ -245,8 +247,9 @@ def search_patches(grey: np.ndarray, templates: list[np.ndarray | None], uv_pred
             if best < threshold:
                 continue
         rows, cols = score.shape
-        sub_u = _subpixel(*score[i, j - 1 : j + 2].tolist()) if 0 < j < cols - 1 else 0.0
-        sub_v = _subpixel(*score[i - 1 : i + 2, j].tolist()) if 0 < i < rows - 1 else 0.0
+        at = score.item
+        sub_u = _subpixel(at(i, j - 1), best, at(i, j + 1)) if 0 < j < cols - 1 else 0.0
+        sub_v = _subpixel(at(i - 1, j), best, at(i + 1, j)) if 0 < i < rows - 1 else 0.0
         matches[k] = u0 + j + sub_u, v0 + i + sub_v
     return matches
 

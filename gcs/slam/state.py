@@ -35,6 +35,7 @@ know the depth, with the covariance that then holds.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -227,6 +228,29 @@ def _symmetrise(P: np.ndarray) -> np.ndarray:
     return 0.5 * (P + P.T)
 
 
+@njit(cache=True)
+def _plus_symmetric_part(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, bool]:
+    """``P + (X + Xᵀ)`` and whether it is finite, in one pass over the upper triangle.
+
+    ``x + y = y + x`` exactly, so for an exactly symmetric ``P`` (every writer of ``P`` keeps it
+    so) the sum is exactly symmetric: no symmetrisation pass. Compiled (numba): numpy would take
+    three passes over n² plus one for the finiteness test.
+
+    Args:
+        P: (n, n) symmetric.
+        X: (n, n).
+    """
+    n = P.shape[0]
+    out = np.empty((n, n))
+    finite = True
+    for i in range(n):
+        for j in range(i, n):
+            value = (X[i, j] + X[j, i]) + P[i, j]
+            out[i, j] = out[j, i] = value
+            finite &= math.isfinite(value)
+    return out, finite
+
+
 def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
     """``P ← Φ P Φᵀ + Q`` and ``S ← Φ S`` where Φ and Q act on the IMU block only (features are static).
 
@@ -310,10 +334,8 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         dx = K @ (z - h + H @ dx)
         if info != 0 or not np.all(np.isfinite(dx)):
             return False
-    X = K @ (0.5 * (K @ S) - PHt).T
-    P_new = X + X.T  # exactly symmetric (x + y = y + x), and so is P: no symmetrisation pass
-    P_new += P
-    if not np.all(np.isfinite(P_new)):
+    P_new, finite = _plus_symmetric_part(P, K @ (0.5 * (K @ S) - PHt).T)
+    if not finite:
         return False
     state.inject(dx)
     state.P = P_new
@@ -448,10 +470,8 @@ def remove_prior(state: State, feature: Feature, component: int, prior_mean: flo
     dx = g * (feature.value[component] - prior_mean)
     # P + g P_iᵀ + P_i gᵀ − c g gᵀ (P_i = P[:, i] = P[i, :]) is P + Y + Yᵀ with Y = g (P_i − ½ c g)ᵀ:
     # one outer product, and exactly symmetric without a symmetrisation pass.
-    Y = np.outer(g, P[i] - 0.5 * (prior_var - P[i, i]) * g)
-    P_new = Y + Y.T
-    P_new += P
-    if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(P_new)) and np.all(np.diag(P_new) > 0.0)):
+    P_new, finite = _plus_symmetric_part(P, np.outer(g, P[i] - 0.5 * (prior_var - P[i, i]) * g))
+    if not (finite and np.all(np.isfinite(dx)) and np.all(np.diag(P_new) > 0.0)):
         return False
     _drop_priors(state, {feature.id})
     state.S = state.S + np.outer(g, state.S[i, :])

@@ -142,3 +142,16 @@ def test_compiled_prediction_equals_numpy():
         subset = predict(state, state.features[1:4], camera, jacobian=False)
         np.testing.assert_allclose(subset.uv, uv[1:4], rtol=1e-13, atol=1e-10)
         assert subset.H.shape == (0, state.dim)
+
+
+def test_compiled_symmetric_sum_equals_numpy():
+    from gcs.slam.state import _plus_symmetric_part
+
+    rng = np.random.default_rng(3)
+    M, X = rng.normal(size=(40, 40)), rng.normal(size=(40, 40))
+    P = 0.5 * (M + M.T)
+    total, finite = _plus_symmetric_part(P, X)
+    np.testing.assert_array_equal(total, (X + X.T) + P)
+    assert finite and np.array_equal(total, total.T)
+    X[3, 7] = np.inf
+    assert not _plus_symmetric_part(P, X)[1]

@@ -466,17 +466,12 @@ class Ekf:
     @staticmethod
     def _feature_points(state: State) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) positions in W and (N,) σ [m] (largest axis of the position covariance)."""
-        points = feat.feature_points_W(state.features, RHO_MIN_PER_M)
+        points, J = feat.feature_points_and_jacobians(state.features, RHO_MIN_PER_M)
         if not state.features:
             return points, np.zeros(0)
         offsets = np.array([f.offset for f in state.features])
-        idp = np.array([f.kind == INVERSE_DEPTH for f in state.features], dtype=bool)
-        J = np.zeros((len(offsets), 3, 6))  # ∂p/∂y: [I 0] for an XYZ point
-        J[~idp, :, :3] = np.eye(3)
-        if idp.any():
-            y = np.array([f.value for f, i in zip(state.features, idp, strict=True) if i])
-            J[idp] = feat.inverse_depth_jacobians(y, np.maximum(y[:, 5], RHO_MIN_PER_M))
-        return points, feat.position_sigmas(state.P, offsets, np.where(idp, 6, 3), J, SIGMA_CAP_M)
+        dims = np.array([f.dim for f in state.features])
+        return points, feat.position_sigmas(state.P, offsets, dims, J, SIGMA_CAP_M)
 
     def _snapshot(self, start: float, status: str, stats: tuple[int, int, int, int], matched_ids: set[int]) -> EkfSnapshot:
         state = self._state

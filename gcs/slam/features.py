@@ -145,30 +145,64 @@ def inverse_depth_to_xyz(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return y[0:3] + ray_direction(y[3:4], y[4:5])[0] / float(y[5]), J
 
 
+@njit(cache=True)
 def inverse_depth_jacobians(y: np.ndarray, rho: np.ndarray) -> np.ndarray:
     """``∂p/∂[x y z θ φ ρ]`` (N, 3, 6) of eq. 12 for inverse-depth features ``y`` (N, 6), evaluated
-    at the inverse depths ``rho`` (N,) (the features' own, or clamped by the caller)."""
+    at the inverse depths ``rho`` (N,) (the features' own, or clamped by the caller):
+    ``[I, (∂m/∂θ)/ρ, (∂m/∂φ)/ρ, −m/ρ²]``. Compiled (numba), also called from :func:`_map_points`."""
     m, dm_dtheta, dm_dphi = ray_direction_and_jacobian(y[:, 3], y[:, 4])
     J = np.zeros((len(y), 3, 6))
-    J[:, :, 0:3] = np.eye(3)
-    J[:, :, 3] = dm_dtheta / rho[:, None]
-    J[:, :, 4] = dm_dphi / rho[:, None]
-    J[:, :, 5] = -m / (rho * rho)[:, None]
+    for i in range(len(y)):
+        for a in range(3):
+            J[i, a, a] = 1.0
+            J[i, a, 3] = dm_dtheta[i, a] / rho[i]
+            J[i, a, 4] = dm_dphi[i, a] / rho[i]
+            J[i, a, 5] = -m[i, a] / (rho[i] * rho[i])
     return J
 
 
 def feature_points_W(features: list, rho_min_per_m: float) -> np.ndarray:
     """(N, 3) the features' points in W: XYZ as they are, inverse depth by eq. 12 with ρ at least
     ``rho_min_per_m`` (points nearer infinity are put at ``1/rho_min_per_m``)."""
-    points = np.zeros((len(features), 3))
-    idp = [i for i, f in enumerate(features) if f.kind == INVERSE_DEPTH]
-    xyz = [i for i, f in enumerate(features) if f.kind != INVERSE_DEPTH]
-    if xyz:
-        points[xyz] = np.array([features[i].value for i in xyz])
-    if idp:
-        y = np.array([features[i].value for i in idp])
-        points[idp] = y[:, 0:3] + ray_direction(y[:, 3], y[:, 4]) / np.maximum(y[:, 5], rho_min_per_m)[:, None]
-    return points
+    return _map_points(*stacked_features(features), rho_min_per_m, False)[0]
+
+
+def feature_points_and_jacobians(features: list, rho_min_per_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`feature_points_W` and each point's Jacobian w.r.t. its feature's parameters (N, 3, 6):
+    ``[I 0]`` for XYZ, :func:`inverse_depth_jacobians` at the clamped ρ for inverse depth."""
+    return _map_points(*stacked_features(features), rho_min_per_m, True)
+
+
+def stacked_features(features: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The features' parameters one after the other, each one's first index there, and which are
+    inverse depth: the compiled kernels' view of a feature list."""
+    idp = np.array([f.kind == INVERSE_DEPTH for f in features], dtype=bool)
+    dims = np.where(idp, 6, 3)
+    values = np.concatenate([f.value for f in features]) if features else np.zeros(0)
+    return values, np.cumsum(dims) - dims, idp
+
+
+@njit(cache=True)
+def _map_points(values: np.ndarray, starts: np.ndarray, idp: np.ndarray, rho_min_per_m: float,
+                jacobians: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The points (N, 3) of :func:`feature_points_W` and, with ``jacobians``, their Jacobians
+    (N, 3, 6; zeros otherwise), from the stacked parameters (:func:`stacked_features`)."""
+    n = len(starts)
+    points, J = np.empty((n, 3)), np.zeros((n, 3, 6))
+    for i in range(n):
+        if idp[i]:
+            y = values[starts[i] : starts[i] + 6].reshape(1, 6)
+            rho = np.array([max(y[0, 5], rho_min_per_m)])
+            m = ray_direction_and_jacobian(y[:, 3], y[:, 4])[0]
+            for a in range(3):
+                points[i, a] = y[0, a] + m[0, a] / rho[0]
+            if jacobians:
+                J[i] = inverse_depth_jacobians(y, rho)[0]
+        else:
+            for a in range(3):
+                points[i, a] = values[starts[i] + a]
+                J[i, a, a] = 1.0
+    return points, J
 
 
 _FLOAT_MAX = float(np.finfo(float).max)

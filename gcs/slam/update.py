@@ -25,8 +25,8 @@ from numba import njit
 
 from gcs.config import CameraConfig, EkfConfig
 from gcs.geometry import R_BC, project, quat_to_rotation
-from gcs.slam.features import PATCH_HALF_PX, projection_jacobian_at, ray_direction_and_jacobian
-from gcs.slam.state import INVERSE_DEPTH, P_SLICE, THETA_SLICE, Feature, State
+from gcs.slam.features import PATCH_HALF_PX, projection_jacobian_at, ray_direction_and_jacobian, stacked_features
+from gcs.slam.state import P_SLICE, THETA_SLICE, Feature, State
 
 MIN_DEPTH_COSINE = 0.1  # rays more than ~84° off the optical axis are not in view
 _P0, _TH0 = P_SLICE.start, THETA_SLICE.start  # as ints: numba freezes int globals, not slices
@@ -69,10 +69,7 @@ def predict(state: State, features: list[Feature], camera: CameraConfig, jacobia
     """
     n = len(features)
     R_WC = camera_rotation(state)
-    idp = np.array([f.kind == INVERSE_DEPTH for f in features], dtype=bool)
-    values = np.concatenate([f.value for f in features]) if n else np.zeros(0)
-    dims = np.where(idp, 6, 3)
-    starts = np.cumsum(dims) - dims  # each feature's first entry in values
+    values, starts, idp = stacked_features(features)
     h_W, dm = _rays_in_world(values, starts, idp, state.p_W)
     h_C = h_W @ R_WC  # rows: R_CW h_W
     norm = np.sqrt(np.add.reduce(h_C * h_C, axis=1))  # np.linalg.norm's own arithmetic, without its checks

@@ -155,3 +155,31 @@ def test_compiled_symmetric_sum_equals_numpy():
     assert finite and np.array_equal(total, total.T)
     X[3, 7] = np.inf
     assert not _plus_symmetric_part(P, X)[1]
+
+
+def test_compiled_map_points_and_jacobians_equal_numpy():
+    """Eq. 12 with ρ clamped, and [I, m_θ/ρ, m_φ/ρ, −m/ρ²] ([I 0] for XYZ), as numpy computes them."""
+    from gcs.geometry import R_BC
+    from gcs.slam.features import feature_points_and_jacobians, feature_points_W
+    from gcs.slam.state import INVERSE_DEPTH, XYZ, Feature
+
+    rng = np.random.default_rng(4)
+    patch = np.zeros((31, 31), np.uint8)
+    features = [Feature(i, INVERSE_DEPTH, np.r_[rng.normal(size=3), rng.uniform(-1, 1, 2), rho], patch, 0.5)
+                for i, rho in enumerate([0.5, 2.0, 1e-4, -0.3])]
+    features.insert(2, Feature(9, XYZ, rng.normal(size=3), patch, 0.5))
+    points, J = feature_points_and_jacobians(features, 0.01)
+    np.testing.assert_array_equal(points, feature_points_W(features, 0.01))
+    for f, p, Jf in zip(features, points, J, strict=True):
+        if f.kind == XYZ:
+            np.testing.assert_array_equal(p, f.value)
+            np.testing.assert_array_equal(Jf, np.eye(3, 6))
+            continue
+        x, y, z, theta, phi, rho = f.value
+        rho = max(rho, 0.01)
+        m = R_BC @ [np.cos(phi) * np.sin(theta), -np.sin(phi), np.cos(phi) * np.cos(theta)]
+        dm_t = R_BC @ [np.cos(phi) * np.cos(theta), 0.0, -np.cos(phi) * np.sin(theta)]
+        dm_p = R_BC @ [-np.sin(phi) * np.sin(theta), -np.cos(phi), -np.sin(phi) * np.cos(theta)]
+        np.testing.assert_allclose(p, [x, y, z] + m / rho, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(Jf, np.column_stack([np.eye(3), dm_t / rho, dm_p / rho, -m / rho**2]),
+                                   rtol=1e-14, atol=1e-14)

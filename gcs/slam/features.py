@@ -340,22 +340,61 @@ def _warp_maps(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndar
     n = len(views)
     ref_p = np.array([v.p_W for v in views])
     rays_W = np.array([v.rays_W for v in views])  # (n, 3 points, 3)
-    to_point = points_W - ref_p
-    dist = np.linalg.norm(to_point, axis=1)
-    normal = to_point / np.maximum(dist, 1e-9)[:, None]
-    along = np.einsum("nkj,nj->nk", rays_W, normal)
-    lam = dist[:, None] / np.where(along > 1e-6, along, np.nan)
-    on_plane = ref_p[:, None, :] + lam[:, :, None] * rays_W
-    h_C = (on_plane - p_W) @ R_WC  # rows: R_CW (x − p)
-    z = h_C[:, :, 2]
-    front = np.all(z > 1e-6, axis=1) & np.all(np.isfinite(lam), axis=1)
+    h_C, front = _patch_plane_in_camera(points_W, ref_p, rays_W, p_W, R_WC)
     uv_now = np.full((n, 3, 2), np.nan)
     if front.any():
         uv_now[front] = project(h_C[front].reshape(-1, 3), camera).reshape(-1, 3, 2)
-    A = np.stack([uv_now[:, 1] - uv_now[:, 0], uv_now[:, 2] - uv_now[:, 0]], axis=2) / WARP_STEP_PX
-    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
-    ok = np.isfinite(det) & (det > MAX_WARP_SCALE**-2) & (det < MAX_WARP_SCALE**2)
-    A[~ok] = np.nan
+    return _affine_maps(uv_now)
+
+
+@njit(cache=True)
+def _patch_plane_in_camera(points_W: np.ndarray, ref_p: np.ndarray, rays_W: np.ndarray, p_W: np.ndarray,
+                           R_WC: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The reference rays' points on each patch's plane, in the current camera (:func:`warp_templates`).
+
+    The plane passes through the feature's point with the normal ``n`` from the reference centre
+    ``c`` to it, at distance ``d``; the ray ``r`` meets it at ``c + λ r``, ``λ = d / (r · n)``, and
+    that point is ``R_CW (c + λ r − p_W)`` in the current camera.
+
+    Args:
+        points_W: (n, 3) the features' points; ref_p: (n, 3) reference centres; rays_W: (n, 3, 3)
+            the reference rays (rows); p_W, R_WC: the current camera.
+
+    Returns:
+        ``(h_C (n, 3, 3), front (n,))``: front where every λ is finite (ray not parallel to the
+        plane) and every point is in front of the current camera.
+    """
+    n = len(points_W)
+    h_C, front = np.empty((n, 3, 3)), np.ones(n, dtype=np.bool_)
+    for i in range(n):
+        to_point = points_W[i] - ref_p[i]
+        dist = math.sqrt(to_point[0] * to_point[0] + to_point[1] * to_point[1] + to_point[2] * to_point[2])
+        normal = to_point / max(dist, 1e-9)
+        for k in range(3):
+            ray = rays_W[i, k]
+            along = ray[0] * normal[0] + ray[1] * normal[1] + ray[2] * normal[2]
+            lam = dist / along if along > 1e-6 else math.nan
+            d = ref_p[i] + lam * ray - p_W
+            for a in range(3):
+                h_C[i, k, a] = d[0] * R_WC[0, a] + d[1] * R_WC[1, a] + d[2] * R_WC[2, a]
+            front[i] &= math.isfinite(lam) and h_C[i, k, 2] > 1e-6
+    return h_C, front
+
+
+@njit(cache=True)
+def _affine_maps(uv_now: np.ndarray) -> np.ndarray:
+    """``A`` (n, 2, 2) from the current pixels of the reference centre and of the two pixels
+    ``WARP_STEP_PX`` right of and below it (n, 3, 2): columns ``(uv₁ − uv₀, uv₂ − uv₀) / step``;
+    NaN where not finite or the scale ``det A`` is beyond ``MAX_WARP_SCALE``."""
+    n = len(uv_now)
+    A = np.empty((n, 2, 2))
+    for i in range(n):
+        for c in range(2):
+            A[i, 0, c] = (uv_now[i, c + 1, 0] - uv_now[i, 0, 0]) / WARP_STEP_PX
+            A[i, 1, c] = (uv_now[i, c + 1, 1] - uv_now[i, 0, 1]) / WARP_STEP_PX
+        det = A[i, 0, 0] * A[i, 1, 1] - A[i, 0, 1] * A[i, 1, 0]
+        if not (math.isfinite(det) and MAX_WARP_SCALE**-2 < det < MAX_WARP_SCALE**2):
+            A[i] = math.nan
     return A
 
 

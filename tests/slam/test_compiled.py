@@ -183,3 +183,47 @@ def test_compiled_map_points_and_jacobians_equal_numpy():
         np.testing.assert_allclose(p, [x, y, z] + m / rho, rtol=1e-14, atol=1e-14)
         np.testing.assert_allclose(Jf, np.column_stack([np.eye(3), dm_t / rho, dm_p / rho, -m / rho**2]),
                                    rtol=1e-14, atol=1e-14)
+
+
+def _warp_maps_reference(points_W, views, p_W, R_WC, camera):
+    """The stacked-numpy warp maps that the compiled kernels replaced."""
+    from gcs.geometry import project
+    from gcs.slam.features import MAX_WARP_SCALE, WARP_STEP_PX
+
+    ref_p, rays_W = np.array([v.p_W for v in views]), np.array([v.rays_W for v in views])
+    to_point = points_W - ref_p
+    dist = np.linalg.norm(to_point, axis=1)
+    normal = to_point / np.maximum(dist, 1e-9)[:, None]
+    along = np.einsum("nkj,nj->nk", rays_W, normal)
+    lam = dist[:, None] / np.where(along > 1e-6, along, np.nan)
+    h_C = (ref_p[:, None, :] + lam[:, :, None] * rays_W - p_W) @ R_WC
+    front = np.all(h_C[:, :, 2] > 1e-6, axis=1) & np.all(np.isfinite(lam), axis=1)
+    uv_now = np.full((len(views), 3, 2), np.nan)
+    uv_now[front] = project(h_C[front].reshape(-1, 3), camera).reshape(-1, 3, 2)
+    A = np.stack([uv_now[:, 1] - uv_now[:, 0], uv_now[:, 2] - uv_now[:, 0]], axis=2) / WARP_STEP_PX
+    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+    A[~(np.isfinite(det) & (det > MAX_WARP_SCALE**-2) & (det < MAX_WARP_SCALE**2))] = np.nan
+    return A
+
+
+def test_compiled_warp_maps_equal_numpy():
+    """Views from around the points, some behind the current camera, some scaled past the limit."""
+    from gcs.config import CameraConfig
+    from gcs.geometry import R_BC, euler_zyx_to_quat
+    from gcs.slam.features import patch_view, warp_templates
+
+    camera = CameraConfig()
+    rng = np.random.default_rng(5)
+    points = np.column_stack([rng.uniform(1.0, 6.0, 30), rng.uniform(-2, 2, 30), rng.uniform(0, 2, 30)])
+    views = []
+    for point in points:
+        p_ref = point - np.array([rng.uniform(0.2, 5.0), rng.uniform(-1, 1), rng.uniform(-0.5, 0.5)])
+        R_ref = quat_to_rotation(euler_zyx_to_quat(*rng.uniform(-0.3, 0.3, 3))) @ R_BC
+        views.append(patch_view(p_ref, R_ref, rng.uniform([50, 50], [590, 310]), camera))
+    p_now = np.array([0.5, 0.0, 1.0])
+    R_now = quat_to_rotation(euler_zyx_to_quat(0.1, -0.05, 0.2)) @ R_BC
+    got = warp_templates(points, views, p_now, R_now, camera)
+    want = _warp_maps_reference(points, views, p_now, R_now, camera)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    assert 5 < np.isfinite(got[:, 0, 0]).sum() < 30

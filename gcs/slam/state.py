@@ -406,24 +406,21 @@ def reparametrize(state: State, feature: Feature, kind: str, value: np.ndarray, 
         value: the new parameters.
         J: (new dim, old dim) Jacobian ``∂g/∂old``.
     """
-    P = state.P
-    old = feature.slice
-    before = np.arange(0, old.start)
-    after = np.arange(old.stop, state.dim)
-    others = np.concatenate([before, after])
+    P, S = state.P, state.S
+    a, b = feature.offset, feature.offset + feature.dim  # the old block
     d = J.shape[0]
-    n_new = state.dim - feature.dim + d
-    new_idx = np.arange(old.start, old.start + d)
-    others_new = np.concatenate([before, after - feature.dim + d])
+    e = a + d  # the new block is [a, e); the blocks after it move by e − b
+    n_new = state.dim - (b - a) + d
+    # Slices, not index arrays: the other blocks move as contiguous pieces (np.ix_'s gather and
+    # scatter cost ~0.5 ms at 231 states).
     P_new = np.empty((n_new, n_new))
-    P_new[np.ix_(others_new, others_new)] = P[np.ix_(others, others)]
-    cross = J @ P[old, :][:, others]
-    P_new[np.ix_(new_idx, others_new)] = cross
-    P_new[np.ix_(others_new, new_idx)] = cross.T
-    P_new[np.ix_(new_idx, new_idx)] = _symmetrise(J @ P[old, old] @ J.T)
-    S_new = np.empty((n_new, state.S.shape[1]))
-    S_new[others_new] = state.S[others]
-    S_new[new_idx] = J @ state.S[old]
+    P_new[:a, :a], P_new[:a, e:], P_new[e:, :a], P_new[e:, e:] = P[:a, :a], P[:a, b:], P[b:, :a], P[b:, b:]
+    cross = J @ P[a:b]  # (d, old dim): the new parameters against every error-state index
+    P_new[a:e, :a], P_new[a:e, e:] = cross[:, :a], cross[:, b:]
+    P_new[:a, a:e], P_new[e:, a:e] = cross[:, :a].T, cross[:, b:].T
+    P_new[a:e, a:e] = _symmetrise(cross[:, a:b] @ J.T)
+    S_new = np.empty((n_new, S.shape[1]))
+    S_new[:a], S_new[a:e], S_new[e:] = S[:a], J @ S[a:b], S[b:]
     feature.kind, feature.value = kind, np.asarray(value, dtype=float)
     state.P = P_new
     state.S = S_new

@@ -46,7 +46,7 @@ from gcs.slam.blas import single_threaded_blas
 from gcs.slam.propagate import propagate
 from gcs.slam.state import (
     BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, V_SLICE, XYZ,
-    Feature, State, augment, ekf_update, remove_features, remove_prior, reparametrize,
+    Feature, State, augment, covariance_times, ekf_update, remove_features, remove_prior, reparametrize,
 )
 from gcs.slam.update import (
     Prediction, camera_rotation, in_image, innovation_covariances, measurement_fn, one_point_ransac, predict,
@@ -331,7 +331,7 @@ class Ekf:
         ids of the features whose match updated the state."""
         e, cam, state = self._ekf, self._config.camera, self._state
         pixel_var = e.pixel_sigma_px**2
-        PHt = state.P @ prediction.H.T
+        PHt = covariance_times(state, prediction.H)
         S = innovation_covariances(prediction.H, PHt, pixel_var)
         warps = feat.warp_templates(feat.feature_points_W(state.features, RHO_MIN_PER_M),
                                     [f.view for f in state.features], state.p_W, camera_rotation(state), cam)
@@ -353,7 +353,7 @@ class Ekf:
         z_rest = z_arr[~inlier] if used else z_arr
         if len(rest):
             again = predict(state, [state.features[i] for i in rest], cam)
-            PHt_rest = state.P @ again.H.T
+            PHt_rest = covariance_times(state, again.H)
             S_rest = innovation_covariances(again.H, PHt_rest, pixel_var)
             nu = z_rest - again.uv
             m2 = np.einsum("ia,iab,ib->i", nu, np.linalg.inv(S_rest), nu)

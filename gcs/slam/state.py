@@ -228,6 +228,34 @@ def _symmetrise(P: np.ndarray) -> np.ndarray:
     return 0.5 * (P + P.T)
 
 
+def covariance_times(state: State, H: np.ndarray) -> np.ndarray:
+    """``P Hᵀ`` (dim, m) for a measurement Jacobian ``H`` (m, dim), as ``(H P)ᵀ`` (``P`` is
+    symmetric) by :func:`sparse_rows_dot`: a pixel's row of ``H`` has 9–12 non-zeros (the pose
+    and its feature's block) of ``dim``."""
+    return sparse_rows_dot(H, state.P).T
+
+
+@njit(cache=True)
+def sparse_rows_dot(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A @ B`` for an ``A`` (m, n) whose rows are mostly zeros, such as a measurement Jacobian.
+
+    Each row of the product is the sum of the rows of ``B`` (n, k) at ``A``'s non-zeros, scaled by
+    them: ``m·nnz·k`` multiply-adds instead of BLAS's ``m·n·k`` (~12 of ~230 columns at 38
+    features), and the zeros' products, exact zeros for a finite ``B``, are not added. Compiled
+    (numba); the same sums as BLAS up to their order.
+    """
+    m, n = A.shape
+    k = B.shape[1]
+    out = np.zeros((m, k))
+    for r in range(m):
+        for c in range(n):
+            a = A[r, c]
+            if a != 0.0:
+                for j in range(k):
+                    out[r, j] += a * B[c, j]
+    return out
+
+
 @njit(cache=True)
 def _plus_symmetric_part(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, bool]:
     """``P + (X + Xᵀ)`` and whether it is finite, in one pass over the upper triangle.
@@ -321,8 +349,8 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         if not (np.all(np.isfinite(h)) and np.all(np.isfinite(H)) and np.all(np.isfinite(z))):
             return False
         if PHt is None:
-            PHt = P @ H.T
-        S = H @ PHt
+            PHt = covariance_times(state, H)
+        S = sparse_rows_dot(H, PHt)
         S.flat[:: len(S) + 1] += R_diag
         # LAPACK's Cholesky directly: what scipy's cho_factor / cho_solve call, without their
         # argument checks (S and P Hᵀ are finite here).
@@ -340,7 +368,7 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
     state.inject(dx)
     state.P = P_new
     if state.S_ids:  # x⁺ = x + K (z − h(x)): ∂x⁺/∂m = (I − K H) ∂x/∂m (the last iterate's K and H)
-        state.S = state.S - K @ (H @ state.S)
+        state.S = state.S - K @ sparse_rows_dot(H, state.S)
     return True
 
 

@@ -26,7 +26,7 @@ from numba import njit
 from gcs.config import CameraConfig, EkfConfig
 from gcs.geometry import R_BC, project, quat_to_rotation
 from gcs.slam.features import PATCH_HALF_PX, projection_jacobian_at, ray_direction_and_jacobian, stacked_features
-from gcs.slam.state import P_SLICE, THETA_SLICE, Feature, State
+from gcs.slam.state import P_SLICE, THETA_SLICE, Feature, State, sparse_rows_dot
 
 MIN_DEPTH_COSINE = 0.1  # rays more than ~84° off the optical axis are not in view
 _P0, _TH0 = P_SLICE.start, THETA_SLICE.start  # as ints: numba freezes int globals, not slices
@@ -315,7 +315,7 @@ def one_point_ransac(innovation: np.ndarray, H: np.ndarray, PHt: np.ndarray, S: 
     gains = np.linalg.solve(S[picks], innovation[picks][:, :, None])[:, :, 0]  # (k, 2): S_i⁻¹ ν_i
     PHb = PHt.reshape(PHt.shape[0], m, 2)
     dx = np.einsum("nka,ka->nk", PHb[:, picks, :], gains)  # (n, k)
-    residual = innovation.reshape(-1, 1) - H @ dx  # (2M, k)
+    residual = innovation.reshape(-1, 1) - sparse_rows_dot(H, dx)  # (2M, k)
     err = np.hypot(residual[0::2], residual[1::2])  # (M, k)
     inliers = err < config.ransac_threshold_px
     best = int(np.argmax(inliers.sum(axis=0)))

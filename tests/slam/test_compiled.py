@@ -227,3 +227,20 @@ def test_compiled_warp_maps_equal_numpy():
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
     assert 5 < np.isfinite(got[:, 0, 0]).sum() < 30
+
+
+def test_sparse_rows_dot_is_the_dense_product():
+    """On a measurement Jacobian's pattern (pose + one block per row pair), for C and F operands."""
+    from gcs.slam.state import covariance_times, sparse_rows_dot
+
+    rng = np.random.default_rng(6)
+    n = IMU_DIM + 30
+    H = np.zeros((10, n))
+    H[:, :6] = rng.normal(size=(10, 6))
+    for i in range(5):
+        H[2 * i : 2 * i + 2, IMU_DIM + 6 * i : IMU_DIM + 6 * i + 6] = rng.normal(size=(2, 6))
+    M = rng.normal(size=(n, n))
+    state = State(0.0, M @ M.T)
+    for B in (state.P, np.asfortranarray(rng.normal(size=(n, 7))), rng.normal(size=(n, 3))):
+        np.testing.assert_allclose(sparse_rows_dot(H, B), H @ B, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(covariance_times(state, H), state.P @ H.T, rtol=1e-13, atol=1e-13)

@@ -37,6 +37,11 @@ REFINE_HALF_PX = 6  # a seed corner found at half resolution is refined within t
 # maximum of blurred texture can sit a few pixels off the fine one)
 
 
+# R_BC's rows as a tuple: numba compiles a tuple of floats in as constants, where a global array
+# is unpickled at every call of a cached kernel that reads it (~2.5 µs each).
+_R_BC_ROWS = tuple(tuple(row) for row in R_BC.tolist())
+
+
 def ray_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Unit rays ``m_W(θ, φ)`` (eq. 13, module docstring). theta, phi: (N,). Returns (N, 3)."""
     return ray_direction_and_jacobian(theta, phi)[0]
@@ -58,9 +63,10 @@ def ray_direction_and_jacobian(theta: np.ndarray, phi: np.ndarray) -> tuple[np.n
         dt_c = (c_p * c_t, 0.0, -c_p * s_t)
         dp_c = (-s_p * s_t, -c_p, -s_p * c_t)
         for a in range(3):
-            m[i, a] = R_BC[a, 0] * m_c[0] + R_BC[a, 1] * m_c[1] + R_BC[a, 2] * m_c[2]
-            d_theta[i, a] = R_BC[a, 0] * dt_c[0] + R_BC[a, 1] * dt_c[1] + R_BC[a, 2] * dt_c[2]
-            d_phi[i, a] = R_BC[a, 0] * dp_c[0] + R_BC[a, 1] * dp_c[1] + R_BC[a, 2] * dp_c[2]
+            r = _R_BC_ROWS[a]
+            m[i, a] = r[0] * m_c[0] + r[1] * m_c[1] + r[2] * m_c[2]
+            d_theta[i, a] = r[0] * dt_c[0] + r[1] * dt_c[1] + r[2] * dt_c[2]
+            d_phi[i, a] = r[0] * dp_c[0] + r[1] * dp_c[1] + r[2] * dp_c[2]
     return m, d_theta, d_phi
 
 

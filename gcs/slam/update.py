@@ -237,18 +237,33 @@ def search_patches(grey: np.ndarray, templates: list[np.ndarray | None], uv_pred
             continue  # nothing in the box reaches the threshold, so nothing in the ellipse
         s_uu, s_uv, _, s_vv = S_list[k]
         u_pred, v_pred = uv_list[k]
+        if not _match_in_ellipse(score, j, i, best, u0, v0, u_pred, v_pred, s_uu, s_uv, s_vv, gate, True, matches, k):
+            best, (j, i) = _best_in_ellipse(score, (u0, v0), (u_pred, v_pred), (s_uu, s_uv, s_vv), config)
+            if best >= threshold:
+                _match_in_ellipse(score, j, i, best, u0, v0, u_pred, v_pred, s_uu, s_uv, s_vv, gate, False, matches, k)
+    return matches
+
+
+@njit(cache=True)
+def _match_in_ellipse(score: np.ndarray, j: int, i: int, best: float, u0: int, v0: int, u_pred: float, v_pred: float,
+                      s_uu: float, s_uv: float, s_vv: float, gate: float, test_ellipse: bool, matches: np.ndarray,
+                      k: int) -> bool:
+    """Write ``matches[k]``, the sub-pixel peak at ``score[i, j]`` (pixel ``(u0 + j, v0 + i)``), if
+    it lies in the ellipse ``dᵀ S⁻¹ d ≤ gate`` round ``(u_pred, v_pred)`` (or ``test_ellipse`` is
+    False: the peak of a masked score); False (nothing written) when it does not, or the peak is
+    not finite. Compiled (numba): the per-match arithmetic, in Python floats' double precision.
+    """
+    if test_ellipse:
         det = s_uu * s_vv - s_uv * s_uv
         du, dv = u0 + j - u_pred, v0 + i - v_pred
         if not (math.isfinite(best) and (s_vv * du * du - 2.0 * s_uv * du * dv + s_uu * dv * dv) / det <= gate):
-            best, (j, i) = _best_in_ellipse(score, (u0, v0), (u_pred, v_pred), (s_uu, s_uv, s_vv), config)
-            if best < threshold:
-                continue
-        rows, cols = score.shape
-        at = score.item
-        sub_u = _subpixel(at(i, j - 1), best, at(i, j + 1)) if 0 < j < cols - 1 else 0.0
-        sub_v = _subpixel(at(i - 1, j), best, at(i + 1, j)) if 0 < i < rows - 1 else 0.0
-        matches[k] = u0 + j + sub_u, v0 + i + sub_v
-    return matches
+            return False
+    rows, cols = score.shape
+    sub_u = _subpixel(float(score[i, j - 1]), best, float(score[i, j + 1])) if 0 < j < cols - 1 else 0.0
+    sub_v = _subpixel(float(score[i - 1, j]), best, float(score[i + 1, j])) if 0 < i < rows - 1 else 0.0
+    matches[k, 0] = u0 + j + sub_u
+    matches[k, 1] = v0 + i + sub_v
+    return True
 
 
 def _best_in_ellipse(score: np.ndarray, corner: tuple[int, int], uv_pred: tuple[float, float],
@@ -278,15 +293,19 @@ def _best_in_ellipse(score: np.ndarray, corner: tuple[int, int], uv_pred: tuple[
     return best, loc
 
 
+@njit(cache=True)
 def _subpixel(before: float, peak: float, after: float) -> float:
     """Offset of the vertex of the parabola through ``(−1, before), (0, peak), (1, after)`` (0 when a
-    neighbour was masked out of the ellipse, or when the three are not a peak)."""
+    neighbour was masked out of the ellipse, or when the three are not a peak), clamped to ±½
+    (``min(0.5, max(−0.5, x))`` spelled out, with Python's result for NaN: −½)."""
     if before < -0.5 or after < -0.5:
         return 0.0
     denom = before - 2.0 * peak + after
     if denom >= -1e-9:
         return 0.0
-    return min(0.5, max(-0.5, 0.5 * (before - after) / denom))
+    x = 0.5 * (before - after) / denom
+    x = x if x > -0.5 else -0.5
+    return x if x < 0.5 else 0.5
 
 
 def one_point_ransac(innovation: np.ndarray, H: np.ndarray, PHt: np.ndarray, S: np.ndarray,

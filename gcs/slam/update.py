@@ -259,8 +259,9 @@ def _match_in_ellipse(score: np.ndarray, j: int, i: int, best: float, u0: int, v
         if not (math.isfinite(best) and (s_vv * du * du - 2.0 * s_uv * du * dv + s_uu * dv * dv) / det <= gate):
             return False
     rows, cols = score.shape
-    sub_u = _subpixel(float(score[i, j - 1]), best, float(score[i, j + 1])) if 0 < j < cols - 1 else 0.0
-    sub_v = _subpixel(float(score[i - 1, j]), best, float(score[i + 1, j])) if 0 < i < rows - 1 else 0.0
+    # np.float64, not float(): numba's float() of a float32 stays float32, and so would the parabola.
+    sub_u = _subpixel(np.float64(score[i, j - 1]), best, np.float64(score[i, j + 1])) if 0 < j < cols - 1 else 0.0
+    sub_v = _subpixel(np.float64(score[i - 1, j]), best, np.float64(score[i + 1, j])) if 0 < i < rows - 1 else 0.0
     matches[k, 0] = u0 + j + sub_u
     matches[k, 1] = v0 + i + sub_v
     return True

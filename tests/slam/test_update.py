@@ -103,3 +103,25 @@ def test_the_batched_active_search_finds_what_the_per_feature_search_found():
         else:
             np.testing.assert_array_equal(got, want, err_msg=str(k))
     assert 10 <= sum(r is not None for r in reference) < 38
+
+
+def test_the_compiled_sub_pixel_peak_is_the_python_parabola_in_double_precision():
+    """On float32 scores whose neighbours differ enough for float32 arithmetic to round."""
+    from gcs.slam.update import _match_in_ellipse
+
+    def subpixel(line, k):
+        if k == 0 or k == len(line) - 1 or line[k - 1] < -0.5 or line[k + 1] < -0.5:
+            return 0.0
+        denom = line[k - 1] - 2.0 * line[k] + line[k + 1]
+        if denom >= -1e-9:
+            return 0.0
+        return min(0.5, max(-0.5, 0.5 * (line[k - 1] - line[k + 1]) / denom))
+
+    rng = np.random.default_rng(2)
+    out = np.zeros((1, 2))
+    for _ in range(2000):
+        score = rng.uniform(-1.0, 1.0, (9, 11)).astype(np.float32)
+        i, j = int(rng.integers(0, 9)), int(rng.integers(0, 11))
+        score[i, j] = rng.choice([1.0, 0.99])
+        assert _match_in_ellipse(score, j, i, float(score[i, j]), 100, 50, 0.0, 0.0, 1.0, 0.0, 1.0, 9.21, False, out, 0)
+        assert out[0].tolist() == [100 + j + subpixel(score[i].tolist(), j), 50 + i + subpixel(score[:, j].tolist(), i)]

@@ -42,15 +42,16 @@ from gcs.errors import SlamError
 from gcs.geometry import project, quat_to_rotation
 from gcs.messages import EkfSnapshot, Frame, ImuSample
 from gcs.slam import features as feat
+from gcs.slam.blas import single_threaded_blas
 from gcs.slam.propagate import propagate
 from gcs.slam.target import find_target
 from gcs.slam.state import (
     BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, V_SLICE, XYZ,
-    Feature, State, augment, ekf_update, remove_features, remove_prior, reparametrize,
+    Feature, State, augment, covariance_times, ekf_update, remove_features, remove_prior, reparametrize,
 )
 from gcs.slam.update import (
     Prediction, camera_rotation, in_image, innovation_covariances, measurement_fn, one_point_ransac, predict,
-    search_patch,
+    search_patches,
 )
 
 log = logging.getLogger(__name__)
@@ -333,6 +334,7 @@ class Ekf:
     # -------------------------------------------------------------------------------------------
     # Tracking
 
+    @single_threaded_blas()  # the filter's products are too small to gain from a second thread (gcs.slam.blas)
     def _track(self, grey: np.ndarray, start: float) -> EkfSnapshot:
         e, cam, state = self._ekf, self._config.camera, self._state
         n_deleted = 0
@@ -348,9 +350,9 @@ class Ekf:
         if state.features:
             accepted = self._measure(grey, prediction)
             low = set()
-            for f in state.features:
+            for f, disagrees in zip(state.features, self._disagreeing(state.features), strict=True):
                 f.confidence = feat.update_confidence(f.confidence, f.id in accepted, e)
-                if f.confidence < e.confidence_delete or self._disagrees(f):
+                if f.confidence < e.confidence_delete or disagrees:
                     low.add(f.id)
             remove_features(state, low)
             n_deleted += len(low)
@@ -372,24 +374,16 @@ class Ekf:
         ids of the features whose match updated the state."""
         e, cam, state = self._ekf, self._config.camera, self._state
         pixel_var = e.pixel_sigma_px**2
-        PHt = state.P @ prediction.H.T
+        PHt = covariance_times(state, prediction.H)
         S = innovation_covariances(prediction.H, PHt, pixel_var)
         warps = feat.warp_templates(feat.feature_points_W(state.features, RHO_MIN_PER_M),
                                     [f.view for f in state.features], state.p_W, camera_rotation(state), cam)
         templates = feat.warped_templates([f.patch for f in state.features], warps)
-        matches: list[int] = []
-        z: list[np.ndarray] = []
-        for i, template in enumerate(templates):
-            if template is None:
-                continue
-            uv, _ = search_patch(grey, template, prediction.uv[i], S[i], e)
-            if uv is not None:
-                matches.append(i)
-                z.append(uv)
-        if not matches:
+        found = search_patches(grey, templates, prediction.uv, S, e)
+        idx = np.flatnonzero(~np.isnan(found[:, 0]))
+        if not len(idx):
             return set()
-        idx = np.array(matches)
-        z_arr = np.array(z)
+        z_arr = found[idx]
         rows = _rows(idx)
         innovation = z_arr - prediction.uv[idx]
         inlier = one_point_ransac(innovation, prediction.H[rows], PHt[:, rows], S[idx], e, self._rng)
@@ -402,7 +396,7 @@ class Ekf:
         z_rest = z_arr[~inlier] if used else z_arr
         if len(rest):
             again = predict(state, [state.features[i] for i in rest], cam)
-            PHt_rest = state.P @ again.H.T
+            PHt_rest = covariance_times(state, again.H)
             S_rest = innovation_covariances(again.H, PHt_rest, pixel_var)
             nu = z_rest - again.uv
             m2 = np.einsum("ia,iab,ib->i", nu, np.linalg.inv(S_rest), nu)
@@ -414,19 +408,23 @@ class Ekf:
             return set()
         indices = np.concatenate([u[0] for u in used])
         pixels = np.concatenate([u[1] for u in used])
-        after = predict(state, [state.features[i] for i in indices], cam, jacobian=False)
+        used_features = [state.features[i] for i in indices.tolist()]
+        after = predict(state, used_features, cam, jacobian=False)
         w = e.residual_weight
-        for i, residual in zip(indices, pixels - after.uv, strict=True):
-            f = state.features[i]
-            f.residual_px = (1.0 - w) * f.residual_px + w * residual
+        means = (1.0 - w) * np.array([f.residual_px for f in used_features]) + w * (pixels - after.uv)
+        for f, mean in zip(used_features, means, strict=True):
+            f.residual_px = mean
             f.matches += 1
-        return {state.features[i].id for i in indices}
+        return {f.id for f in used_features}
 
-    def _disagrees(self, f: Feature) -> bool:
-        """The feature's mean residual exceeds ``max_mean_residual_px``, once it has averaged over
-        enough updates (1 / ``residual_weight``) to be a mean."""
+    def _disagreeing(self, features: list[Feature]) -> np.ndarray:
+        """(N,) bool: the feature's mean residual exceeds ``max_mean_residual_px``, once it has
+        averaged over enough updates (1 / ``residual_weight``) to be a mean (one array operation
+        for the map: per feature, numpy's scalar calls cost more than the test)."""
         e = self._ekf
-        return f.matches * e.residual_weight >= 1.0 and float(np.hypot(*f.residual_px)) > e.max_mean_residual_px
+        matches = np.array([f.matches for f in features])
+        residual = np.array([f.residual_px for f in features]).reshape(-1, 2)
+        return (matches * e.residual_weight >= 1.0) & (np.hypot(residual[:, 0], residual[:, 1]) > e.max_mean_residual_px)
 
     def _update(self, indices: np.ndarray, z: np.ndarray,
                 linearization: tuple[np.ndarray, np.ndarray, np.ndarray]) -> bool:
@@ -511,25 +509,12 @@ class Ekf:
     @staticmethod
     def _feature_points(state: State) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) positions in W and (N,) σ [m] (largest axis of the position covariance)."""
-        n = len(state.features)
-        points = feat.feature_points_W(state.features, RHO_MIN_PER_M)
-        if n == 0:
+        points, J = feat.feature_points_and_jacobians(state.features, RHO_MIN_PER_M)
+        if not state.features:
             return points, np.zeros(0)
-        cov = np.zeros((n, 3, 3))
         offsets = np.array([f.offset for f in state.features])
-        idp = np.array([f.kind == INVERSE_DEPTH for f in state.features], dtype=bool)
-        if (~idp).any():
-            index = offsets[~idp, None] + np.arange(3)
-            cov[~idp] = state.P[index[:, :, None], index[:, None, :]]
-        if idp.any():
-            y = np.array([f.value for f, i in zip(state.features, idp, strict=True) if i])
-            index = offsets[idp, None] + np.arange(6)
-            blocks = state.P[index[:, :, None], index[:, None, :]]
-            J = feat.inverse_depth_jacobians(y, np.maximum(y[:, 5], RHO_MIN_PER_M))
-            cov[idp] = J @ blocks @ J.transpose(0, 2, 1)
-        cov = np.nan_to_num(0.5 * (cov + cov.transpose(0, 2, 1)), nan=SIGMA_CAP_M**2, posinf=SIGMA_CAP_M**2)
-        eig = np.linalg.eigvalsh(cov)[:, -1]
-        return points, np.minimum(np.sqrt(np.clip(eig, 0.0, None)), SIGMA_CAP_M)
+        dims = np.array([f.dim for f in state.features])
+        return points, feat.position_sigmas(state.P, offsets, dims, J, SIGMA_CAP_M)
 
     def _snapshot(self, start: float, status: str, stats: tuple[int, int, int, int], matched_ids: set[int]) -> EkfSnapshot:
         state = self._state

@@ -19,8 +19,11 @@ parametrisation's singularity (φ = ±90°) is straight up or down, where the fr
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
+from numba import njit
 
 from gcs.config import CameraConfig, EkfConfig
 from gcs.geometry import R_BC, project, skew, undistort_normalized
@@ -34,17 +37,37 @@ REFINE_HALF_PX = 6  # a seed corner found at half resolution is refined within t
 # maximum of blurred texture can sit a few pixels off the fine one)
 
 
+# R_BC's rows as a tuple: numba compiles a tuple of floats in as constants, where a global array
+# is unpickled at every call of a cached kernel that reads it (~2.5 µs each).
+_R_BC_ROWS = tuple(tuple(row) for row in R_BC.tolist())
+
+
 def ray_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Unit rays ``m_W(θ, φ)`` (eq. 13, module docstring). theta, phi: (N,). Returns (N, 3)."""
-    m_c = np.column_stack([np.cos(phi) * np.sin(theta), -np.sin(phi), np.cos(phi) * np.cos(theta)])
-    return m_c @ R_BC.T
+    return ray_direction_and_jacobian(theta, phi)[0]
 
 
-def ray_direction_jacobian(theta: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``∂m_W/∂θ`` and ``∂m_W/∂φ``, each (N, 3)."""
-    dtheta = np.column_stack([np.cos(phi) * np.cos(theta), np.zeros_like(phi), -np.cos(phi) * np.sin(theta)])
-    dphi = np.column_stack([-np.sin(phi) * np.sin(theta), -np.cos(phi), -np.sin(phi) * np.cos(theta)])
-    return dtheta @ R_BC.T, dphi @ R_BC.T
+@njit(cache=True)
+def ray_direction_and_jacobian(theta: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``m_W(θ, φ)``, ``∂m_W/∂θ`` and ``∂m_W/∂φ``, each (N, 3), from one evaluation of the four
+    sines and cosines per ray; compiled (numba), also called from the prediction's kernel.
+
+    In the start camera frame ``m_c = [cφ sθ, −sφ, cφ cθ]``, ``∂m_c/∂θ = [cφ cθ, 0, −cφ sθ]``,
+    ``∂m_c/∂φ = [−sφ sθ, −cφ, −sφ cθ]``; each is rotated to W by ``R_BC``.
+    """
+    n = len(theta)
+    m, d_theta, d_phi = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    for i in range(n):
+        s_t, c_t, s_p, c_p = math.sin(theta[i]), math.cos(theta[i]), math.sin(phi[i]), math.cos(phi[i])
+        m_c = (c_p * s_t, -s_p, c_p * c_t)
+        dt_c = (c_p * c_t, 0.0, -c_p * s_t)
+        dp_c = (-s_p * s_t, -c_p, -s_p * c_t)
+        for a in range(3):
+            r = _R_BC_ROWS[a]
+            m[i, a] = r[0] * m_c[0] + r[1] * m_c[1] + r[2] * m_c[2]
+            d_theta[i, a] = r[0] * dt_c[0] + r[1] * dt_c[1] + r[2] * dt_c[2]
+            d_phi[i, a] = r[0] * dp_c[0] + r[1] * dp_c[1] + r[2] * dp_c[2]
+    return m, d_theta, d_phi
 
 
 def ray_angles(d_W: np.ndarray) -> tuple[float, float, np.ndarray]:
@@ -62,19 +85,29 @@ def ray_angles(d_W: np.ndarray) -> tuple[float, float, np.ndarray]:
 
 
 def projection_jacobian_normalized(xy: np.ndarray, camera: CameraConfig) -> np.ndarray:
-    """``∂(u, v)/∂(x, y)`` (N, 2, 2) of the distorted projection at normalised coordinates ``xy`` (N, 2).
+    """``∂(u, v)/∂(x, y)`` (N, 2, 2) of the distorted projection at normalised coordinates ``xy`` (N, 2)
+    (:func:`projection_jacobian_at`)."""
+    J = np.empty((len(xy), 2, 2))
+    for i, (x, y) in enumerate(np.asarray(xy, dtype=float).tolist()):
+        J[i] = projection_jacobian_at(x, y, camera.fx_px, camera.fy_px, camera.k1, camera.k2)
+    return J
+
+
+@njit(cache=True)
+def projection_jacobian_at(x: float, y: float, fx: float, fy: float, k1: float, k2: float) -> np.ndarray:
+    """``∂(u, v)/∂(x, y)`` (2, 2) of the distorted projection at the normalised point ``(x, y)``.
 
     ``u = fx d x + cx``, ``v = fy d y + cy``, ``d = 1 + k1 r² + k2 r⁴``, ``∂d/∂x = 2x (k1 + 2 k2 r²)``.
+    Compiled (numba): the prediction's kernel evaluates it for every feature.
     """
-    x, y = xy[:, 0], xy[:, 1]
     r2 = x * x + y * y
-    d = 1.0 + camera.k1 * r2 + camera.k2 * r2 * r2
-    dd = 2.0 * (camera.k1 + 2.0 * camera.k2 * r2)
-    J = np.empty((len(xy), 2, 2))
-    J[:, 0, 0] = camera.fx_px * (d + x * x * dd)
-    J[:, 0, 1] = camera.fx_px * x * y * dd
-    J[:, 1, 0] = camera.fy_px * x * y * dd
-    J[:, 1, 1] = camera.fy_px * (d + y * y * dd)
+    d = 1.0 + k1 * r2 + k2 * r2 * r2
+    dd = 2.0 * (k1 + 2.0 * k2 * r2)
+    J = np.empty((2, 2))
+    J[0, 0] = fx * (d + x * x * dd)
+    J[0, 1] = fx * x * y * dd
+    J[1, 0] = fy * x * y * dd
+    J[1, 1] = fy * (d + y * y * dd)
     return J
 
 
@@ -118,31 +151,113 @@ def inverse_depth_to_xyz(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return y[0:3] + ray_direction(y[3:4], y[4:5])[0] / float(y[5]), J
 
 
+@njit(cache=True)
 def inverse_depth_jacobians(y: np.ndarray, rho: np.ndarray) -> np.ndarray:
     """``∂p/∂[x y z θ φ ρ]`` (N, 3, 6) of eq. 12 for inverse-depth features ``y`` (N, 6), evaluated
-    at the inverse depths ``rho`` (N,) (the features' own, or clamped by the caller)."""
-    m = ray_direction(y[:, 3], y[:, 4])
-    dm_dtheta, dm_dphi = ray_direction_jacobian(y[:, 3], y[:, 4])
+    at the inverse depths ``rho`` (N,) (the features' own, or clamped by the caller):
+    ``[I, (∂m/∂θ)/ρ, (∂m/∂φ)/ρ, −m/ρ²]``. Compiled (numba), also called from :func:`_map_points`."""
+    m, dm_dtheta, dm_dphi = ray_direction_and_jacobian(y[:, 3], y[:, 4])
     J = np.zeros((len(y), 3, 6))
-    J[:, :, 0:3] = np.eye(3)
-    J[:, :, 3] = dm_dtheta / rho[:, None]
-    J[:, :, 4] = dm_dphi / rho[:, None]
-    J[:, :, 5] = -m / (rho * rho)[:, None]
+    for i in range(len(y)):
+        for a in range(3):
+            J[i, a, a] = 1.0
+            J[i, a, 3] = dm_dtheta[i, a] / rho[i]
+            J[i, a, 4] = dm_dphi[i, a] / rho[i]
+            J[i, a, 5] = -m[i, a] / (rho[i] * rho[i])
     return J
 
 
 def feature_points_W(features: list, rho_min_per_m: float) -> np.ndarray:
     """(N, 3) the features' points in W: XYZ as they are, inverse depth by eq. 12 with ρ at least
     ``rho_min_per_m`` (points nearer infinity are put at ``1/rho_min_per_m``)."""
-    points = np.zeros((len(features), 3))
-    idp = [i for i, f in enumerate(features) if f.kind == INVERSE_DEPTH]
-    xyz = [i for i, f in enumerate(features) if f.kind != INVERSE_DEPTH]
-    if xyz:
-        points[xyz] = np.array([features[i].value for i in xyz])
-    if idp:
-        y = np.array([features[i].value for i in idp])
-        points[idp] = y[:, 0:3] + ray_direction(y[:, 3], y[:, 4]) / np.maximum(y[:, 5], rho_min_per_m)[:, None]
-    return points
+    return _map_points(*stacked_features(features), rho_min_per_m, False)[0]
+
+
+def feature_points_and_jacobians(features: list, rho_min_per_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`feature_points_W` and each point's Jacobian w.r.t. its feature's parameters (N, 3, 6):
+    ``[I 0]`` for XYZ, :func:`inverse_depth_jacobians` at the clamped ρ for inverse depth."""
+    return _map_points(*stacked_features(features), rho_min_per_m, True)
+
+
+def stacked_features(features: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The features' parameters one after the other, each one's first index there, and which are
+    inverse depth: the compiled kernels' view of a feature list."""
+    idp = np.array([f.kind == INVERSE_DEPTH for f in features], dtype=bool)
+    dims = np.where(idp, 6, 3)
+    values = np.concatenate([f.value for f in features]) if features else np.zeros(0)
+    return values, np.cumsum(dims) - dims, idp
+
+
+@njit(cache=True)
+def _map_points(values: np.ndarray, starts: np.ndarray, idp: np.ndarray, rho_min_per_m: float,
+                jacobians: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The points (N, 3) of :func:`feature_points_W` and, with ``jacobians``, their Jacobians
+    (N, 3, 6; zeros otherwise), from the stacked parameters (:func:`stacked_features`)."""
+    n = len(starts)
+    points, J = np.empty((n, 3)), np.zeros((n, 3, 6))
+    for i in range(n):
+        if idp[i]:
+            y = values[starts[i] : starts[i] + 6].reshape(1, 6)
+            rho = np.array([max(y[0, 5], rho_min_per_m)])
+            m = ray_direction_and_jacobian(y[:, 3], y[:, 4])[0]
+            for a in range(3):
+                points[i, a] = y[0, a] + m[0, a] / rho[0]
+            if jacobians:
+                J[i] = inverse_depth_jacobians(y, rho)[0]
+        else:
+            for a in range(3):
+                points[i, a] = values[starts[i] + a]
+                J[i, a, a] = 1.0
+    return points, J
+
+
+_FLOAT_MAX = float(np.finfo(float).max)
+
+
+@njit(cache=True)
+def position_sigmas(P: np.ndarray, offsets: np.ndarray, dims: np.ndarray, J: np.ndarray, cap_m: float) -> np.ndarray:
+    """Each feature's positional σ: the square root of the largest eigenvalue of ``J_i P_ii J_iᵀ``.
+
+    ``P_ii`` is the feature's block of ``P`` and ``J_i`` the Jacobian of its point in W w.r.t.
+    its parameters (:func:`inverse_depth_jacobians`; ``[I 0]`` for XYZ). A non-finite
+    covariance counts as ``cap_m²``; σ is at most ``cap_m``. Compiled (numba): one loop over the
+    map instead of gathering its blocks with fancy indexing.
+
+    Args:
+        P: (n, n) error-state covariance.
+        offsets: (N,) first index of each feature's block.
+        dims: (N,) block sizes (3 or 6).
+        J: (N, 3, 6) Jacobians (the first ``dims[i]`` columns are used).
+        cap_m: largest σ reported [m].
+
+    Returns:
+        (N,) σ [m].
+    """
+    sigma = np.empty(len(offsets))
+    JB, C, cov = np.empty((3, 6)), np.empty((3, 3)), np.empty((3, 3))
+    for i in range(len(offsets)):
+        o, d = offsets[i], dims[i]
+        for a in range(3):
+            for c in range(d):
+                JB[a, c] = 0.0
+                for k in range(d):
+                    JB[a, c] += J[i, a, k] * P[o + k, o + c]
+        for a in range(3):
+            for b in range(3):
+                C[a, b] = 0.0
+                for c in range(d):
+                    C[a, b] += JB[a, c] * J[i, b, c]
+        for a in range(3):
+            for b in range(3):
+                c = 0.5 * (C[a, b] + C[b, a])
+                if math.isnan(c) or c == math.inf:
+                    c = cap_m * cap_m
+                elif c == -math.inf:
+                    c = -_FLOAT_MAX  # as np.nan_to_num
+                cov[a, b] = c
+        largest = np.linalg.eigvalsh(cov)[-1]
+        sigma[i] = min(math.sqrt(max(largest, 0.0)), cap_m)
+    return sigma
 
 
 def linearity_index(y: np.ndarray, sigma_rho: np.ndarray, p_camera_W: np.ndarray) -> np.ndarray:
@@ -231,22 +346,61 @@ def _warp_maps(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndar
     n = len(views)
     ref_p = np.array([v.p_W for v in views])
     rays_W = np.array([v.rays_W for v in views])  # (n, 3 points, 3)
-    to_point = points_W - ref_p
-    dist = np.linalg.norm(to_point, axis=1)
-    normal = to_point / np.maximum(dist, 1e-9)[:, None]
-    along = np.einsum("nkj,nj->nk", rays_W, normal)
-    lam = dist[:, None] / np.where(along > 1e-6, along, np.nan)
-    on_plane = ref_p[:, None, :] + lam[:, :, None] * rays_W
-    h_C = (on_plane - p_W) @ R_WC  # rows: R_CW (x − p)
-    z = h_C[:, :, 2]
-    front = np.all(z > 1e-6, axis=1) & np.all(np.isfinite(lam), axis=1)
+    h_C, front = _patch_plane_in_camera(points_W, ref_p, rays_W, p_W, R_WC)
     uv_now = np.full((n, 3, 2), np.nan)
     if front.any():
         uv_now[front] = project(h_C[front].reshape(-1, 3), camera).reshape(-1, 3, 2)
-    A = np.stack([uv_now[:, 1] - uv_now[:, 0], uv_now[:, 2] - uv_now[:, 0]], axis=2) / WARP_STEP_PX
-    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
-    ok = np.isfinite(det) & (det > MAX_WARP_SCALE**-2) & (det < MAX_WARP_SCALE**2)
-    A[~ok] = np.nan
+    return _affine_maps(uv_now)
+
+
+@njit(cache=True)
+def _patch_plane_in_camera(points_W: np.ndarray, ref_p: np.ndarray, rays_W: np.ndarray, p_W: np.ndarray,
+                           R_WC: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The reference rays' points on each patch's plane, in the current camera (:func:`warp_templates`).
+
+    The plane passes through the feature's point with the normal ``n`` from the reference centre
+    ``c`` to it, at distance ``d``; the ray ``r`` meets it at ``c + λ r``, ``λ = d / (r · n)``, and
+    that point is ``R_CW (c + λ r − p_W)`` in the current camera.
+
+    Args:
+        points_W: (n, 3) the features' points; ref_p: (n, 3) reference centres; rays_W: (n, 3, 3)
+            the reference rays (rows); p_W, R_WC: the current camera.
+
+    Returns:
+        ``(h_C (n, 3, 3), front (n,))``: front where every λ is finite (ray not parallel to the
+        plane) and every point is in front of the current camera.
+    """
+    n = len(points_W)
+    h_C, front = np.empty((n, 3, 3)), np.ones(n, dtype=np.bool_)
+    for i in range(n):
+        to_point = points_W[i] - ref_p[i]
+        dist = math.sqrt(to_point[0] * to_point[0] + to_point[1] * to_point[1] + to_point[2] * to_point[2])
+        normal = to_point / max(dist, 1e-9)
+        for k in range(3):
+            ray = rays_W[i, k]
+            along = ray[0] * normal[0] + ray[1] * normal[1] + ray[2] * normal[2]
+            lam = dist / along if along > 1e-6 else math.nan
+            d = ref_p[i] + lam * ray - p_W
+            for a in range(3):
+                h_C[i, k, a] = d[0] * R_WC[0, a] + d[1] * R_WC[1, a] + d[2] * R_WC[2, a]
+            front[i] &= math.isfinite(lam) and h_C[i, k, 2] > 1e-6
+    return h_C, front
+
+
+@njit(cache=True)
+def _affine_maps(uv_now: np.ndarray) -> np.ndarray:
+    """``A`` (n, 2, 2) from the current pixels of the reference centre and of the two pixels
+    ``WARP_STEP_PX`` right of and below it (n, 3, 2): columns ``(uv₁ − uv₀, uv₂ − uv₀) / step``;
+    NaN where not finite or the scale ``det A`` is beyond ``MAX_WARP_SCALE``."""
+    n = len(uv_now)
+    A = np.empty((n, 2, 2))
+    for i in range(n):
+        for c in range(2):
+            A[i, 0, c] = (uv_now[i, c + 1, 0] - uv_now[i, 0, 0]) / WARP_STEP_PX
+            A[i, 1, c] = (uv_now[i, c + 1, 1] - uv_now[i, 0, 1]) / WARP_STEP_PX
+        det = A[i, 0, 0] * A[i, 1, 1] - A[i, 0, 1] * A[i, 1, 0]
+        if not (math.isfinite(det) and MAX_WARP_SCALE**-2 < det < MAX_WARP_SCALE**2):
+            A[i] = math.nan
     return A
 
 

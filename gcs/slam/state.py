@@ -20,7 +20,9 @@ uncertainty is the gyro bias's plus the gyro's white noise.
 
 Only the functions of this module write ``P`` (OpenVINS' StateHelper): :func:`propagate_covariance`,
 :func:`ekf_update`, :func:`augment`, :func:`remove_features`, :func:`reparametrize`,
-:func:`remove_prior`.
+:func:`remove_prior`. :func:`propagate_covariance` moves the IMU block at every IMU sample but
+leaves the IMU rows of the cross-covariances and of ``S`` to the product of the samples'
+transitions, applied when ``P`` or ``S`` is next read (:attr:`State.P`).
 
 A new inverse-depth feature starts from a depth prior ``N(m, v)`` that is a guess, not a
 measurement. It is needed (a ray has no depth until parallax gives it one) and every feature
@@ -33,11 +35,13 @@ know the depth, with the covariance that then holds.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from numba import njit
+from scipy.linalg.lapack import dpotrf, dpotrs
 
 from gcs.geometry import quat_from_rotvec, quat_multiply, quat_normalize
 
@@ -124,9 +128,7 @@ class State:
         b_g: (3,) gyro bias in B [rad/s].
         omega_B: (3,) last bias-corrected body rate [rad/s] (not a filter variable, see module).
         features: the map, in the order of their blocks in ``P``.
-        P: error-state covariance.
-        S: (dim, k) sensitivities ``∂x̂/∂m`` to the depth priors still in (module docstring), one
-            column per feature in ``S_ids``.
+        S_ids: the features whose depth prior is still in, one per column of ``S``.
     """
 
     def __init__(self, t_s: float, P_imu: np.ndarray) -> None:
@@ -138,13 +140,57 @@ class State:
         self.b_g = np.zeros(3)
         self.omega_B = np.zeros(3)
         self.features: list[Feature] = []
-        self.P = np.array(P_imu, dtype=float)
-        self.S = np.zeros((self.dim, 0))
+        self._Phi_pending: np.ndarray | None = None
+        self._P = np.array(P_imu, dtype=float)
+        self._S = np.zeros((self.dim, 0))
         self.S_ids: list[int] = []
 
     @property
     def dim(self) -> int:
-        return self.P.shape[0]
+        return self._P.shape[0]
+
+    @property
+    def P(self) -> np.ndarray:
+        """(dim, dim) error-state covariance, with every IMU step so far applied."""
+        self._apply_pending_transition()
+        return self._P
+
+    @P.setter
+    def P(self, value: np.ndarray) -> None:
+        self._apply_pending_transition()  # to S: a new P is computed from the current one
+        self._P = value
+
+    @property
+    def S(self) -> np.ndarray:
+        """(dim, k) sensitivities ``∂x̂/∂m`` to the depth priors still in (module docstring), one
+        column per feature in ``S_ids``, with every IMU step so far applied."""
+        self._apply_pending_transition()
+        return self._S
+
+    @S.setter
+    def S(self, value: np.ndarray) -> None:
+        self._apply_pending_transition()
+        self._S = value
+
+    def _apply_pending_transition(self) -> None:
+        """Apply the IMU steps' transition product ``Φ = Φ_k ⋯ Φ_1`` held back by
+        :func:`propagate_covariance` to the IMU rows of the cross-covariances and of ``S``.
+
+        The features are static, so each step maps ``P_IF ← Φ_j P_IF`` and ``S_I ← Φ_j S_I`` and
+        nothing else reads them between two frames: ``Φ_k (⋯ (Φ_1 P_IF))`` is ``(Φ_k ⋯ Φ_1) P_IF``
+        (associativity; only the rounding differs), one (15, 15) × (15, dim − 15) product per
+        frame instead of one per sample.
+        """
+        Phi = self._Phi_pending
+        if Phi is None:
+            return
+        self._Phi_pending = None
+        P = self._P
+        cross = Phi @ P[:IMU_DIM, IMU_DIM:]
+        P[:IMU_DIM, IMU_DIM:] = cross
+        P[IMU_DIM:, :IMU_DIM] = cross.T
+        if self.S_ids:
+            self._S[:IMU_DIM] = Phi @ self._S[:IMU_DIM]
 
     def copy_nominal(self) -> State:
         """A copy of the nominal values (features' values copied, ``P`` shared, not to be written)."""
@@ -153,7 +199,8 @@ class State:
         other.p_W, other.q_WB, other.v_W = self.p_W.copy(), self.q_WB.copy(), self.v_W.copy()
         other.b_a, other.b_g, other.omega_B = self.b_a.copy(), self.b_g.copy(), self.omega_B.copy()
         other.features = [replace(f, value=f.value.copy(), residual_px=f.residual_px.copy()) for f in self.features]
-        other.P = self.P
+        other._Phi_pending = None
+        other._P = self.P
         return other
 
     def inject(self, dx: np.ndarray) -> None:
@@ -163,8 +210,12 @@ class State:
         self.v_W = self.v_W + dx[V_SLICE]
         self.b_a = self.b_a + dx[BA_SLICE]
         self.b_g = self.b_g + dx[BG_SLICE]
-        for f in self.features:
-            f.value = f.value + dx[f.slice]
+        if self.features:
+            # One addition for the whole map (the features' blocks follow each other from IMU_DIM);
+            # each value becomes a view of the sum, which nothing writes in place.
+            values = np.concatenate([f.value for f in self.features]) + dx[IMU_DIM:]
+            for f in self.features:
+                f.value = values[f.offset - IMU_DIM : f.offset - IMU_DIM + len(f.value)]
 
     def _reindex(self) -> None:
         offset = IMU_DIM
@@ -177,21 +228,83 @@ def _symmetrise(P: np.ndarray) -> np.ndarray:
     return 0.5 * (P + P.T)
 
 
+def covariance_times(state: State, H: np.ndarray) -> np.ndarray:
+    """``P Hᵀ`` (dim, m) for a measurement Jacobian ``H`` (m, dim), as ``(H P)ᵀ`` (``P`` is
+    symmetric) by :func:`sparse_rows_dot`: a pixel's row of ``H`` has 9–12 non-zeros (the pose
+    and its feature's block) of ``dim``."""
+    return sparse_rows_dot(H, state.P).T
+
+
+@njit(cache=True)
+def sparse_rows_dot(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A @ B`` for an ``A`` (m, n) whose rows are mostly zeros, such as a measurement Jacobian.
+
+    Each row of the product is the sum of the rows of ``B`` (n, k) at ``A``'s non-zeros, scaled by
+    them: ``m·nnz·k`` multiply-adds instead of BLAS's ``m·n·k`` (~12 of ~230 columns at 38
+    features), and the zeros' products, exact zeros for a finite ``B``, are not added. Compiled
+    (numba); the same sums as BLAS up to their order.
+    """
+    m, n = A.shape
+    k = B.shape[1]
+    out = np.zeros((m, k))
+    for r in range(m):
+        for c in range(n):
+            a = A[r, c]
+            if a != 0.0:
+                for j in range(k):
+                    out[r, j] += a * B[c, j]
+    return out
+
+
+@njit(cache=True)
+def _plus_symmetric_part(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, bool]:
+    """``P + (X + Xᵀ)`` and whether it is finite, in one pass over the upper triangle.
+
+    ``x + y = y + x`` exactly, so for an exactly symmetric ``P`` (every writer of ``P`` keeps it
+    so) the sum is exactly symmetric: no symmetrisation pass. Compiled (numba): numpy would take
+    three passes over n² plus one for the finiteness test.
+
+    Args:
+        P: (n, n) symmetric.
+        X: (n, n).
+    """
+    n = P.shape[0]
+    out = np.empty((n, n))
+    finite = True
+    for i in range(n):
+        for j in range(i, n):
+            value = (X[i, j] + X[j, i]) + P[i, j]
+            out[i, j] = out[j, i] = value
+            finite &= math.isfinite(value)
+    return out, finite
+
+
 def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
-    """``P ← Φ P Φᵀ + Q`` where Φ and Q act on the IMU block only (features are static).
+    """``P ← Φ P Φᵀ + Q`` and ``S ← Φ S`` where Φ and Q act on the IMU block only (features are static).
+
+    With ``P = [[P_II, P_IF], [P_FI, P_FF]]``: ``P_II ← Φ P_II Φᵀ + Q`` now (the next step needs
+    it), ``P_IF ← Φ P_IF`` and ``S_I ← Φ S_I`` folded into the pending product
+    (:meth:`State._apply_pending_transition`), ``P_FF`` unchanged.
 
     Args:
         Phi: (15, 15) error-state transition of the IMU block.
         Q: (15, 15) discrete process noise of the IMU block.
     """
-    P = state.P
-    P[:IMU_DIM, :IMU_DIM] = _symmetrise(Phi @ P[:IMU_DIM, :IMU_DIM] @ Phi.T + Q)
-    if state.S_ids:
-        state.S[:IMU_DIM] = Phi @ state.S[:IMU_DIM]
+    P = state._P
+    _propagate_imu_block(P, Phi, Q)
     if state.dim > IMU_DIM:
-        cross = Phi @ P[:IMU_DIM, IMU_DIM:]
-        P[:IMU_DIM, IMU_DIM:] = cross
-        P[IMU_DIM:, :IMU_DIM] = cross.T
+        pending = state._Phi_pending
+        state._Phi_pending = Phi if pending is None else Phi @ pending
+
+
+@njit(cache=True)
+def _propagate_imu_block(P: np.ndarray, Phi: np.ndarray, Q: np.ndarray) -> None:
+    """``P_II ← ½ (M + Mᵀ)``, ``M = Φ P_II Φᵀ + Q``, in place; compiled (numba): at every IMU
+    sample, where numpy's five calls on 15 × 15 cost more than their arithmetic."""
+    M = Phi @ np.ascontiguousarray(P[:IMU_DIM, :IMU_DIM]) @ Phi.T + Q
+    for i in range(IMU_DIM):
+        for j in range(IMU_DIM):
+            P[i, j] = 0.5 * (M[i, j] + M[j, i])
 
 
 MeasureFn = Callable[[State], tuple[np.ndarray, np.ndarray]]
@@ -236,25 +349,26 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
         if not (np.all(np.isfinite(h)) and np.all(np.isfinite(H)) and np.all(np.isfinite(z))):
             return False
         if PHt is None:
-            PHt = P @ H.T
-        S = H @ PHt
-        S[np.diag_indices_from(S)] += R_diag
-        try:
-            factor = cho_factor(S)
-        except np.linalg.LinAlgError:
+            PHt = covariance_times(state, H)
+        S = sparse_rows_dot(H, PHt)
+        S.flat[:: len(S) + 1] += R_diag
+        # LAPACK's Cholesky directly: what scipy's cho_factor / cho_solve call, without their
+        # argument checks (S and P Hᵀ are finite here).
+        factor, info = dpotrf(S, lower=False, clean=False)
+        if info != 0:
             return False
-        K = cho_solve(factor, PHt.T).T
+        K_t, info = dpotrs(factor, PHt.T, lower=False)
+        K = K_t.T
         dx = K @ (z - h + H @ dx)
-        if not np.all(np.isfinite(dx)):
+        if info != 0 or not np.all(np.isfinite(dx)):
             return False
-    X = K @ (0.5 * (K @ S) - PHt).T
-    P_new = P + X + X.T
-    if not np.all(np.isfinite(P_new)):
+    P_new, finite = _plus_symmetric_part(P, K @ (0.5 * (K @ S) - PHt).T)
+    if not finite:
         return False
     state.inject(dx)
-    state.P = _symmetrise(P_new)
+    state.P = P_new
     if state.S_ids:  # x⁺ = x + K (z − h(x)): ∂x⁺/∂m = (I − K H) ∂x/∂m (the last iterate's K and H)
-        state.S = state.S - K @ (H @ state.S)
+        state.S = state.S - K @ sparse_rows_dot(H, state.S)
     return True
 
 
@@ -303,7 +417,9 @@ def remove_features(state: State, ids: set[int]) -> np.ndarray:
     for f in state.features:
         if f.id in ids:
             keep[f.slice] = False
-    state.P = state.P[np.ix_(keep, keep)]
+    # Columns, then rows: the same matrix as np.ix_'s gather in a third of the time, and C-ordered
+    # (rows first would leave it F-ordered, a second layout for every compiled kernel taking P).
+    state.P = state.P[:, keep][keep]
     _drop_priors(state, ids, rows=keep)
     state.features = [f for f in state.features if f.id not in ids]
     state._reindex()
@@ -318,24 +434,21 @@ def reparametrize(state: State, feature: Feature, kind: str, value: np.ndarray, 
         value: the new parameters.
         J: (new dim, old dim) Jacobian ``∂g/∂old``.
     """
-    P = state.P
-    old = feature.slice
-    before = np.arange(0, old.start)
-    after = np.arange(old.stop, state.dim)
-    others = np.concatenate([before, after])
+    P, S = state.P, state.S
+    a, b = feature.offset, feature.offset + feature.dim  # the old block
     d = J.shape[0]
-    n_new = state.dim - feature.dim + d
-    new_idx = np.arange(old.start, old.start + d)
-    others_new = np.concatenate([before, after - feature.dim + d])
+    e = a + d  # the new block is [a, e); the blocks after it move by e − b
+    n_new = state.dim - (b - a) + d
+    # Slices, not index arrays: the other blocks move as contiguous pieces (np.ix_'s gather and
+    # scatter cost ~0.5 ms at 231 states).
     P_new = np.empty((n_new, n_new))
-    P_new[np.ix_(others_new, others_new)] = P[np.ix_(others, others)]
-    cross = J @ P[old, :][:, others]
-    P_new[np.ix_(new_idx, others_new)] = cross
-    P_new[np.ix_(others_new, new_idx)] = cross.T
-    P_new[np.ix_(new_idx, new_idx)] = _symmetrise(J @ P[old, old] @ J.T)
-    S_new = np.empty((n_new, state.S.shape[1]))
-    S_new[others_new] = state.S[others]
-    S_new[new_idx] = J @ state.S[old]
+    P_new[:a, :a], P_new[:a, e:], P_new[e:, :a], P_new[e:, e:] = P[:a, :a], P[:a, b:], P[b:, :a], P[b:, b:]
+    cross = J @ P[a:b]  # (d, old dim): the new parameters against every error-state index
+    P_new[a:e, :a], P_new[a:e, e:] = cross[:, :a], cross[:, b:]
+    P_new[:a, a:e], P_new[e:, a:e] = cross[:, :a].T, cross[:, b:].T
+    P_new[a:e, a:e] = _symmetrise(cross[:, a:b] @ J.T)
+    S_new = np.empty((n_new, S.shape[1]))
+    S_new[:a], S_new[a:e], S_new[e:] = S[:a], J @ S[a:b], S[b:]
     feature.kind, feature.value = kind, np.asarray(value, dtype=float)
     state.P = P_new
     state.S = S_new
@@ -380,11 +493,13 @@ def remove_prior(state: State, feature: Feature, component: int, prior_mean: flo
     P = state.P
     g = s / (1.0 - alpha)
     dx = g * (feature.value[component] - prior_mean)
-    P_new = P + np.outer(g, P[i, :]) + np.outer(P[:, i], g) - (prior_var - P[i, i]) * np.outer(g, g)
-    if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(P_new)) and np.all(np.diag(P_new) > 0.0)):
+    # P + g P_iᵀ + P_i gᵀ − c g gᵀ (P_i = P[:, i] = P[i, :]) is P + Y + Yᵀ with Y = g (P_i − ½ c g)ᵀ:
+    # one outer product, and exactly symmetric without a symmetrisation pass.
+    P_new, finite = _plus_symmetric_part(P, np.outer(g, P[i] - 0.5 * (prior_var - P[i, i]) * g))
+    if not (finite and np.all(np.isfinite(dx)) and np.all(np.diag(P_new) > 0.0)):
         return False
     _drop_priors(state, {feature.id})
     state.S = state.S + np.outer(g, state.S[i, :])
     state.inject(dx)
-    state.P = _symmetrise(P_new)
+    state.P = P_new
     return True

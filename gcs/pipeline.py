@@ -37,16 +37,19 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import cv2
 import numpy as np
 
+import gcs.slam as slam_package
 from gcs.config import Config, LaserConfig
 from gcs.errors import VisionError
 from gcs.inertial import DeadReckoning
 from gcs.messages import (
     DroneState,
     EkfSnapshot,
+    FlightState,
     FlowResult,
     Frame,
     ImuSample,
@@ -175,12 +178,33 @@ class Estimators:
 # The estimators in a worker process
 
 
+def warm_up(config: Config, frames: int = 12) -> None:
+    """Run the estimators once over a short synthetic flight (a textured view sliding past, the IMU
+    at rest), so that the EKF's compiled kernels are loaded (or, on the first run after an install,
+    compiled: ~15 s) before a real take-off needs them, not during it."""
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.integers(0, 256, (config.camera.height_px, config.camera.width_px + 4 * frames),
+                                            dtype=np.uint8), (3, 3), 0)
+    estimators = Estimators(config, None)
+    flying = DroneState(0.0, FlightState.HOVERING, 100.0, 0.0, 0.0, 0.0, 1.0, np.zeros(3))
+    period = 1.0 / config.imu.rate_hz
+    t_s = 0.0
+    for k in range(frames):
+        imu = []
+        for _ in range(round(1.0 / config.camera.fps / period)):
+            t_s += period
+            imu.append(ImuSample(t_s, np.array([0.0, 0.0, 9.80665]), np.zeros(3)))
+        image = np.ascontiguousarray(texture[:, 4 * k:4 * k + config.camera.width_px])
+        estimators.step([flying] if k == 0 else [], imu, Frame(t_s, image, k))
+
+
 def _worker_main(conn: multiprocessing.connection.Connection, config: Config,
                  target_corners_W: np.ndarray | None) -> None:
     """The estimator process: one :meth:`Estimators.step` per message, until the pipe closes
     (which is also how it ends when the station dies, however it dies)."""
     cv2.setNumThreads(1)  # one core's worth: the other belongs to vision and the link
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the station stops us
+    warm_up(config)
     estimators = Estimators(config, target_corners_W)
     conn.send("ready")
     while True:
@@ -221,14 +245,22 @@ class EstimatorProcess:
         return None if self._process is None else self._process.pid
 
     def start(self) -> None:
+        """Start the process; returns once it has loaded the EKF's compiled kernels (:func:`warm_up`)."""
         parent, child = self._context.Pipe()
         self._process = self._context.Process(target=_worker_main, args=(child, *self._args),
                                               name="gcs-estimators", daemon=True)
         self._process.start()
         child.close()
         self._conn = parent
-        if not parent.poll(WORKER_START_TIMEOUT_S) or parent.recv() != "ready":
-            raise RuntimeError("the estimator process did not start")
+        if not any(Path(slam_package.__file__).parent.glob("__pycache__/*.nbi")):
+            log.warning("compiling the EKF's kernels for this machine (the first run after an install, ~15 s)")
+        try:
+            ready = parent.poll(WORKER_START_TIMEOUT_S) and parent.recv() == "ready"
+        except (EOFError, OSError):
+            ready = False
+        if not ready:
+            self.stop()
+            raise RuntimeError(f"the estimator process did not start within {WORKER_START_TIMEOUT_S:.0f} s")
 
     def stop(self) -> None:
         if self._conn is not None:

@@ -14,8 +14,11 @@ from gcs.eval.bench_serve import VIEWERS
 def test_bench_serve_flies_and_prints_the_figures(capsys):
     assert main(["bench", "serve", "--runs", "1", "--seconds", "6", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert 0 < result["vision_fraction"] <= 1.0
-    assert 0 < result["estimator_fraction"] <= result["vision_fraction"]
+    # a window's counter deltas: a frame that arrived before it opened (one waiting, one in each
+    # stage: latest frame wins) can be processed inside it
+    assert 0 < result["frames_processed"] <= result["frames_in"] + 2
+    assert 0 < result["estimator_frames"] <= result["frames_processed"] + 2
+    assert 0 < result["vision_fraction"] <= 1.1 and 0 < result["estimator_fraction"] <= 1.1
     assert result["estimator_fps"] > 0
     assert 0 < result["input_ratio"] <= 1.3
     assert result["latency_ms_median"] > 0  # frame receipt to JPEG out: viewers got frames

@@ -35,7 +35,7 @@ def test_waiting_on_the_ground_then_flying_the_corridor_keeps_the_ekf():
     assert ekf["beyond_walls"] == 0
     station = result["station"]
     assert station["imu_dropped"] == 0 and station["estimator_errors"] == 0
-    assert 0 < station["estimator_fraction"] <= station["vision_fraction"] <= 1.0
+    assert station["estimator_frames"] <= station["frames_processed"] + 2 <= station["frames_in"] + 4
     assert all(v > 0 for v in station["cpu_percent"].values()), station["cpu_percent"]
 
 

@@ -200,6 +200,7 @@ async def _fly(station: ServeProcess, options: LiveOptions, config: Config, worl
             status = (await api.get("/api/status")).json()
             pids = status["processes"]
             cpu0 = {name: _cpu_s(pid) for name, pid in pids.items()}
+            frames0 = list(flight.frames)
             t_command = time.monotonic()
             await post("/api/commands/takeoff")
             pilot = options.pilot
@@ -228,13 +229,14 @@ async def _fly(station: ServeProcess, options: LiveOptions, config: Config, worl
                 await asyncio.sleep(period)
             t_end = time.monotonic()
             cpu1 = {name: _cpu_s(pid) for name, pid in pids.items()}
+            viewer_frames = [b - a for a, b in zip(frames0, flight.frames, strict=True)]
             await post("/api/commands/land")
         finally:
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
     return {"flight": flight, "t_command": t_command, "t_end": t_end, "cpu0": cpu0, "cpu1": cpu1,
-            "legs": navigator.legs, "cruise_mps": navigator.cruise_mps}
+            "viewer_frames": viewer_frames, "legs": navigator.legs, "cruise_mps": navigator.cruise_mps}
 
 
 def _median(values) -> float | None:
@@ -270,8 +272,8 @@ def _station_figures(raw: dict, camera_fps: float) -> dict:
         "vision_ms_median": _median(s["counters"]["processing_ms_median"] for _, _, s in polls),
         "estimator_ms_median": _median(s["counters"]["estimator_ms_median"] for _, _, s in polls),
         "rest_ms_median": _median(1000.0 * answer for _, answer, _ in polls),
-        "viewers": len(flight.frames),
-        "viewer_fps_median": _median(n / (t1 - t0) for n in flight.frames) if flight.frames else None,
+        "viewers": len(raw["viewer_frames"]),
+        "viewer_fps_median": _median(n / (t1 - t0) for n in raw["viewer_frames"]) if raw["viewer_frames"] else None,
         "cpu_percent": cpu,
         "commands": flight.commands,
         "commands_refused": flight.refused,

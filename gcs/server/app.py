@@ -334,11 +334,11 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        await station.start()
         try:
+            await station.start()
             yield
         finally:
-            await station.stop()
+            await station.stop()  # also after a failed start: the simulated drone's process must end
 
     app = FastAPI(title="gcs", summary="Ground control station for one-camera indoor drones",
                   version="0.1.0", lifespan=lifespan)

@@ -74,15 +74,6 @@ class EkfLifecycle:
         self._updates_in_row = 0
         self._frames_since_search = 0
 
-    @property
-    def phase(self) -> EkfPhase:
-        return self._phase
-
-    @property
-    def ekf(self) -> Ekf:
-        """The filter (read it; only this class drives it)."""
-        return self._ekf
-
     # -------------------------------------------------------------------------------------------
     # Inputs
 

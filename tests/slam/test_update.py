@@ -19,6 +19,16 @@ def test_innovation_covariances_are_the_diagonal_blocks_of_h_p_ht_plus_the_pixel
         np.testing.assert_allclose(S[i], full[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] + 4.0 * np.eye(2), rtol=1e-12)
 
 
+def _subpixel(line, k):
+    """The reference parabola vertex through ``line[k-1:k+2]`` (0 at an edge or without a peak)."""
+    if k == 0 or k == len(line) - 1 or line[k - 1] < -0.5 or line[k + 1] < -0.5:
+        return 0.0
+    denom = line[k - 1] - 2.0 * line[k] + line[k + 1]
+    if denom >= -1e-9:
+        return 0.0
+    return min(0.5, max(-0.5, 0.5 * (line[k - 1] - line[k + 1]) / denom))
+
+
 def _search_patch_one_by_one(grey, patch, uv_pred, S, config):
     """The per-feature active search that :func:`search_patches` replaced, kept as the reference."""
     import math
@@ -26,14 +36,6 @@ def _search_patch_one_by_one(grey, patch, uv_pred, S, config):
     import cv2
 
     from gcs.slam.features import PATCH_HALF_PX
-
-    def subpixel(line, k):
-        if k == 0 or k == len(line) - 1 or line[k - 1] < -0.5 or line[k + 1] < -0.5:
-            return 0.0
-        denom = line[k - 1] - 2.0 * line[k] + line[k + 1]
-        if denom >= -1e-9:
-            return 0.0
-        return min(0.5, max(-0.5, 0.5 * (line[k - 1] - line[k + 1]) / denom))
 
     h_img, w_img = grey.shape
     s_uu, s_uv, s_vv = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
@@ -67,7 +69,7 @@ def _search_patch_one_by_one(grey, patch, uv_pred, S, config):
         if best < config.ncc_threshold:
             return None
     row, col = score[i].tolist(), score[:, j].tolist()
-    return np.array([u0 + j + subpixel(row, j), v0 + i + subpixel(col, i)])
+    return np.array([u0 + j + _subpixel(row, j), v0 + i + _subpixel(col, i)])
 
 
 def test_the_batched_active_search_finds_what_the_per_feature_search_found():
@@ -109,14 +111,6 @@ def test_the_compiled_sub_pixel_peak_is_the_python_parabola_in_double_precision(
     """On float32 scores whose neighbours differ enough for float32 arithmetic to round."""
     from gcs.slam.update import _match_in_ellipse
 
-    def subpixel(line, k):
-        if k == 0 or k == len(line) - 1 or line[k - 1] < -0.5 or line[k + 1] < -0.5:
-            return 0.0
-        denom = line[k - 1] - 2.0 * line[k] + line[k + 1]
-        if denom >= -1e-9:
-            return 0.0
-        return min(0.5, max(-0.5, 0.5 * (line[k - 1] - line[k + 1]) / denom))
-
     rng = np.random.default_rng(2)
     out = np.zeros((1, 2))
     for _ in range(2000):
@@ -124,4 +118,4 @@ def test_the_compiled_sub_pixel_peak_is_the_python_parabola_in_double_precision(
         i, j = int(rng.integers(0, 9)), int(rng.integers(0, 11))
         score[i, j] = rng.choice([1.0, 0.99])
         assert _match_in_ellipse(score, j, i, float(score[i, j]), 100, 50, 0.0, 0.0, 1.0, 0.0, 1.0, 9.21, False, out, 0)
-        assert out[0].tolist() == [100 + j + subpixel(score[i].tolist(), j), 50 + i + subpixel(score[:, j].tolist(), i)]
+        assert out[0].tolist() == [100 + j + _subpixel(score[i].tolist(), j), 50 + i + _subpixel(score[:, j].tolist(), i)]

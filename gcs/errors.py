@@ -38,3 +38,7 @@ class SlamError(GcsError):
 
 class LinkError(GcsError):
     """A drone link cannot be opened (unknown source, the simulated drone did not start)."""
+
+
+class RecordingError(GcsError):
+    """A recording cannot be written, read or replayed."""

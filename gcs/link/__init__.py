@@ -20,6 +20,7 @@ import numpy as np
 
 from gcs.config import Config
 from gcs.errors import LinkError
+from gcs.link.tap import RawTap
 from gcs.messages import Camera, Command, DroneState, Frame, ImuSample, LinkHealth
 
 
@@ -32,11 +33,13 @@ class Link(Protocol):
         target_corners_W: (N, 3) the known target's corners in W [m] when the source knows
             them (the simulator does), else ``None``.
         child_pid: the process the link runs for its source (the simulator), else ``None``.
+        tap: sees the raw bytes from the drone (a recorder), or ``None``; set before ``start``.
     """
 
     simulated: bool
     target_corners_W: np.ndarray | None
     child_pid: int | None
+    tap: RawTap | None
 
     async def start(self) -> None:
         """Open the connection; returns once messages can flow (the drone may not answer yet)."""

@@ -22,6 +22,7 @@ import numpy as np
 from gcs.config import Config
 from gcs.errors import LinkError
 from gcs.link.ardrone.client import ArDroneLink
+from gcs.link.tap import RawTap
 from gcs.messages import Camera, Command, DroneState, Frame, ImuSample, LinkHealth
 
 log = logging.getLogger(__name__)
@@ -91,6 +92,14 @@ class SimulatedArDrone:
         except subprocess.TimeoutExpired:
             self._process.kill()
             await asyncio.to_thread(self._process.wait)
+
+    @property
+    def tap(self) -> RawTap | None:
+        return self._link.tap
+
+    @tap.setter
+    def tap(self, tap: RawTap | None) -> None:
+        self._link.tap = tap
 
     def frames(self) -> AsyncIterator[Frame]:
         return self._link.frames()

@@ -31,6 +31,7 @@ from gcs.config import ArDroneLinkConfig
 from gcs.link.ardrone.commander import ArDroneCommander, session_configs
 from gcs.link.ardrone.decoder import ArDroneDecoder
 from gcs.link.stream import Broadcast
+from gcs.link.tap import RawTap
 from gcs.messages import Camera, ChannelHealth, Command, DroneState, Frame, ImuSample, LinkHealth
 
 log = logging.getLogger(__name__)
@@ -90,6 +91,7 @@ class ArDroneLink:
         self._decoder_thread: concurrent.futures.ThreadPoolExecutor | None = None
         self._nav_transport: asyncio.DatagramTransport | None = None
         self._at_transport: asyncio.DatagramTransport | None = None
+        self.tap: RawTap | None = None  # sees every byte from the drone, as it arrives (a recorder)
 
     # ---------------------------------------------------------------------------------------
     # Lifecycle
@@ -227,6 +229,8 @@ class ArDroneLink:
                     # its configuration reset.
                     self._reconnects += 1
                     self._decoder.navdata_silent()
+                    if self.tap is not None:
+                        self.tap.link_event("navdata_silent", now)
                     log.info("navdata silent for %.1f s: waking the drone", age)
                 heard = False
                 self._wake()
@@ -237,7 +241,10 @@ class ArDroneLink:
         if addr[0] != self._host_ip or addr[1] != self._config.navdata_port:
             self._foreign_datagrams += 1
             return
-        decoded = self._decoder.navdata(data, self._clock())
+        now = self._clock()
+        if self.tap is not None:
+            self.tap.navdata(data, now)
+        decoded = self._decoder.navdata(data, now)
         if decoded is None:
             return
         if decoded.resumed:
@@ -266,13 +273,18 @@ class ArDroneLink:
                 log.debug("video connect failed: %s", exc)
                 continue
             self._decoder.new_video_stream()
+            if self.tap is not None:
+                self.tap.link_event("video_connected", self._clock())
             try:
                 while True:
                     data = await asyncio.wait_for(reader.read(1 << 16), timeout=VIDEO_SILENCE_S)
                     if not data:
                         break
+                    now = self._clock()
+                    if self.tap is not None:
+                        self.tap.video(data, now)
                     frames = await loop.run_in_executor(
-                        self._decoder_thread, self._decoder.video, data, self._clock(), self.camera)
+                        self._decoder_thread, self._decoder.video, data, now, self.camera)
                     for frame in frames:
                         self._frames.publish(frame)
             except (OSError, asyncio.TimeoutError, asyncio.IncompleteReadError) as exc:

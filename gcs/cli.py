@@ -19,6 +19,8 @@ HANDLERS = {
     "inspect navdata": "gcs.link.inspect:inspect_navdata",
     "inspect video": "gcs.link.inspect:inspect_video",
     "serve": "gcs.server.app:main",
+    "replay": "gcs.server.app:main",
+    "record repair": "gcs.record.repair:main",
     "sim": "gcs.sim.firmware:main",
     "bench link": "gcs.eval.bench_link:main",
     "bench sim": "gcs.eval.bench_sim:main",
@@ -61,23 +63,51 @@ def build_parser() -> argparse.ArgumentParser:
     vid.add_argument("file", metavar="FILE")
     _add_json(vid, "one summary object")
 
-    # gcs serve
+    # gcs serve, and gcs replay FILE (the same station on a recording)
     serve = commands.add_parser(
         "serve",
         help="run the station: drone link, vision, dashboard and 3D view",
-        description="Connect to the drone (the simulated one by default), run the vision pipeline "
-        "and serve the operator dashboard and the viser 3D view.",
+        description="Connect to the drone (the simulated one by default) or replay a recording, run the "
+        "vision pipeline and serve the operator dashboard and the viser 3D view. Live flights are recorded.",
     )
     serve.add_argument("--source", default="sim", metavar="SOURCE",
-                       help="sim (default: a simulated AR.Drone 2.0 in a child process) or ardrone://HOST")
-    serve.add_argument("--host", default="127.0.0.1",
-                       help="address to serve the dashboard on (default 127.0.0.1; any other needs a token)")
-    serve.add_argument("--port", type=int, default=8000, help="dashboard and API port (default 8000)")
-    serve.add_argument("--viser-port", type=int, default=8080, help="3D view port (default 8080, loopback)")
+                       help="sim (default: a simulated AR.Drone 2.0 in a child process), ardrone://HOST, or a "
+                       "recording FILE.mcap to replay")
+    replay = commands.add_parser(
+        "replay",
+        help="replay a flight recording through the station (the same as serve --source FILE)",
+        description="Replay a recorded flight through the station's pipeline at its own pace (or faster), "
+        "with the dashboard's play, pause, speed and seek controls. Drone commands answer 409.",
+    )
+    replay.add_argument("source", metavar="FILE", help="the recording (.mcap)")
+    for station in (serve, replay):
+        station.add_argument("--host", default="127.0.0.1",
+                            help="address to serve the dashboard on (default 127.0.0.1; any other needs a token)")
+        station.add_argument("--port", type=int, default=8000, help="dashboard and API port (default 8000)")
+        station.add_argument("--viser-port", type=int, default=8080, help="3D view port (default 8080, loopback)")
+        station.add_argument("--token", help="API token (generated and printed when --host is not loopback)")
+        station.add_argument("--speed", type=float, default=1.0, metavar="X",
+                            help="a recording's replay speed, 0.25 to 10 (default 1)")
+        station.add_argument("--start", type=float, default=0.0, metavar="S",
+                            help="start a recording's replay S seconds in (default 0)")
+        _add_config(station)
     serve.add_argument("--sim-port-base", type=int, metavar="B",
                        help="move the simulated drone's ports: navdata B, video B+1, AT B+2, control B+5")
-    serve.add_argument("--token", help="API token (generated and printed when --host is not loopback)")
-    _add_config(serve)
+    serve.add_argument("--record", metavar="DIR",
+                       help="keep the recordings in DIR (default: the config's, else ~/.local/share/gcs/recordings)")
+    serve.add_argument("--no-record", action="store_true", help="do not record this session")
+    replay.set_defaults(sim_port_base=None, record=None, no_record=True)
+
+    # gcs record repair FILE
+    record = commands.add_parser("record", help="flight recordings")
+    record_cmds = record.add_subparsers(dest="action", metavar="ACTION", required=True)
+    repair = record_cmds.add_parser(
+        "repair", help="write a complete, indexed copy of a recording cut short or damaged",
+        description="Read a recording as far as its damage allows (a crash leaves no summary or footer; a "
+        "damaged chunk is skipped) and write a complete, indexed MCAP copy of what is there.")
+    repair.add_argument("file", metavar="FILE")
+    repair.add_argument("-o", "--output", metavar="OUT", help="the copy (default: FILE's name + .repaired.mcap)")
+    _add_json(repair, "what was read and written")
 
     # gcs sim
     sim = commands.add_parser(
@@ -136,6 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
         "and the EKF's lifecycle. Several scenarios or seeds: one run each, the table of them and "
         "its summary (median drift, IMU-only ratio, NEES, Monte Carlo NEES).",
     )
+    evaluate.add_argument("file", nargs="?", metavar="FILE",
+                          help="a flight recording (.mcap): run the pipeline over it again, every frame, and score "
+                          "it when it has the truth (a simulated drone's)")
     evaluate.add_argument("--scenario", help="scenario name, or a comma list: one run per scenario and seed "
                           "(default from config: corridor)")
     evaluate.add_argument("--seed", help="random seed, a range 0-4 or a comma list (default from config: 0)")
@@ -155,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--viewers", type=int, default=1, metavar="N",
                           help="--live: video viewers connected during the flight (default 1)")
     evaluate.add_argument("--plot", metavar="DIR", help="write the paper's Figs 6-11 as PNG files into DIR")
+    evaluate.add_argument("--record", metavar="FILE", help="record the lock-step flight to FILE (.mcap) as the "
+                          "station records its flights")
     evaluate.add_argument("--tum", metavar="FILE", help="write the EKF trajectory to FILE in TUM format, "
                           "the truth and IMU-only beside it (FILE's stem + .truth / .imu)")
     _add_json(evaluate, "the metrics")

@@ -305,6 +305,15 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class RecordingConfig:
+    """Where ``gcs serve`` keeps its flight recordings (``gcs.record``)."""
+
+    enabled: bool = True  # record every session (``--no-record`` turns it off)
+    directory: str = ""  # "" is the user's data directory: $XDG_DATA_HOME/gcs/recordings (~/.local/share/...)
+    max_total_mb: int = 4000  # beyond this, the oldest recordings are removed (never the one being written)
+
+
+@dataclass(frozen=True)
 class Config:
     """Every component's options."""
 
@@ -320,6 +329,7 @@ class Config:
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     ardrone: ArDroneLinkConfig = field(default_factory=ArDroneLinkConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
 
 
 def default_path() -> Path:

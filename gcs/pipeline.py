@@ -95,6 +95,11 @@ class Vision:
         """Use a new laser calibration from the next frame on."""
         self._laser = RangeFinder(self._config.camera, laser, self._config.laser_finder)
 
+    def reset(self) -> None:
+        """Forget the previous frame and the filters (the next frame does not follow the last)."""
+        self._flow.reset()
+        self._laser = RangeFinder(self._config.camera, self._laser.laser, self._config.laser_finder)
+
     def step(self, frame: Frame, imu: Sequence[ImuSample]) -> tuple[FlowResult, LaserReading]:
         """The frame's flow and laser reading; ``imu``: the samples since the previous frame (for
         de-rotation). A step that fails says so in its result, it never raises."""
@@ -137,17 +142,24 @@ class Estimators:
     """
 
     def __init__(self, config: Config, target_corners_W: np.ndarray | None = None) -> None:
-        self._lifecycle = EkfLifecycle(config, target_corners_W)
+        self._config, self._target = config, target_corners_W
+        self._start_afresh()
+
+    def _start_afresh(self) -> None:
+        self._lifecycle = EkfLifecycle(self._config, self._target)
         self._dead_reckoning = DeadReckoning()
         self._flying = False
 
     def step(self, states: Sequence[DroneState], imu: Sequence[ImuSample], frame: Frame,
-             reset: bool = False) -> Estimate:
+             reset: str | None = None) -> Estimate:
         """Feed the states and IMU samples since the last frame (merged in time order, a state
-        before the IMU sample of the same packet), then the frame; ``reset``: the operator's
-        reset of the EKF first."""
+        before the IMU sample of the same packet), then the frame. ``reset`` first: ``"ekf"``, the
+        operator's reset of the EKF (:meth:`EkfLifecycle.reset`); ``"all"``, both estimators start
+        afresh, as before the first take-off (a replay that jumped in time)."""
         started, started_cpu = time.perf_counter(), time.thread_time()
-        if reset:
+        if reset == "all":
+            self._start_afresh()
+        elif reset == "ekf":
             self._lifecycle.reset()
         events: list[tuple[float, int, DroneState | ImuSample]] = [(s.t_s, 0, s) for s in states]
         events += [(s.t_s, 1, s) for s in imu]
@@ -277,7 +289,7 @@ class EstimatorProcess:
         self._process = self._conn = None
 
     def step(self, states: Sequence[DroneState], imu: Sequence[ImuSample], frame: Frame,
-             reset: bool = False) -> Estimate:
+             reset: str | None = None) -> Estimate:
         """:meth:`Estimators.step` in the child.
 
         Raises:
@@ -389,7 +401,8 @@ class Pipeline:
         self._seen: Snapshot | None = None
         self._estimator_imu: list[ImuSample] = []
         self._estimator_states: list[DroneState] = []
-        self._reset_wanted = False
+        self._reset: str | None = None
+        self._vision_reset = False
         self._running = False
         self._threads: list[threading.Thread] = []
         self._frames_in = self._processed = self._dropped = self._errors = 0
@@ -445,7 +458,20 @@ class Pipeline:
     def reset_ekf(self) -> None:
         """Restart the EKF at its current estimate before the next frame (W kept)."""
         with self._lock:
-            self._reset_wanted = True
+            self._reset = self._reset or "ekf"
+
+    def restart(self) -> None:
+        """Start vision and the estimators afresh before the next frame, as before the first
+        take-off: the input jumps in time (a replay's seek)."""
+        with self._lock:
+            self._reset = "all"
+            self._vision_reset = True
+
+    def ready_for_frame(self) -> bool:
+        """No frame waits for either stage: a frame fed now is processed, not dropped (a replay
+        feeds every frame this way)."""
+        with self._lock:
+            return self._pending is None and self._seen is None
 
     @property
     def laser(self) -> LaserConfig:
@@ -469,7 +495,10 @@ class Pipeline:
     # The stages' work (callers hold the lock only where they say so)
 
     def _take_for_vision(self, frame: Frame) -> tuple[Frame, list[ImuSample], list[DroneState]]:
-        """(lock held) The frame with the samples and states up to it."""
+        """(lock held, in the stage's thread) The frame with the samples and states up to it."""
+        if self._vision_reset:
+            self._vision_reset = False
+            self._vision.reset()
         imu, states = _take_until(self._imu, frame.t_s), _take_until(self._states, frame.t_s)
         if states:
             self._latest_state = states[-1]
@@ -509,15 +538,16 @@ class Pipeline:
             del self._estimator_states[:-BACKLOG]
         self._lock.notify_all()
 
-    def _take_for_estimators(self) -> tuple[Snapshot, list[DroneState], list[ImuSample], bool]:
+    def _take_for_estimators(self) -> tuple[Snapshot, list[DroneState], list[ImuSample], str | None]:
         """(lock held) The newest seen frame and every input since the estimators' last step."""
         seen, self._seen = self._seen, None
         states, imu = self._estimator_states, self._estimator_imu
         self._estimator_states, self._estimator_imu = [], []
-        reset, self._reset_wanted = self._reset_wanted, False
+        reset, self._reset = self._reset, None
         return seen, states, imu, reset
 
-    def _estimate(self, seen: Snapshot, states: list[DroneState], imu: list[ImuSample], reset: bool) -> Snapshot | None:
+    def _estimate(self, seen: Snapshot, states: list[DroneState], imu: list[ImuSample],
+                  reset: str | None) -> Snapshot | None:
         frame = _grey(seen.frame) if self.realtime else seen.frame
         try:
             estimate = self._estimators.step(states, imu, frame, reset)

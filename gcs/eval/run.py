@@ -337,7 +337,7 @@ class Recorder:
 
 
 def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: PilotConfig | None = None,
-        wait_s: float = 0.0, place_start: bool = True) -> EvalRun:
+        wait_s: float = 0.0, place_start: bool = True, record: str | Path | None = None) -> EvalRun:
     """Fly one evaluation run in lock-step through the station's pipeline (module doc).
 
     Args:
@@ -350,10 +350,14 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
             processed, not recorded).
         place_start: draw the drone's true start from the filter's start prior (module doc);
             False starts it exactly at W's origin, as ``gcs serve``'s simulated drone does.
+        record: write the flight to this MCAP file as the station records one (the drone's bytes,
+            the commands, what the pipeline made of each frame), on the simulator's clock; the
+            start placement goes into its metadata, so that ``gcs eval FILE`` scores it alike.
 
     Raises:
         EvalError: a non-positive duration or a negative wait, or a run without a single frame.
         SimError: an unknown scenario.
+        RecordingError: the recording cannot be written.
     """
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise EvalError(f"duration must be a positive number of seconds, got {duration_s!r}")
@@ -362,14 +366,27 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     pilot = pilot or PilotConfig()
     started = time.perf_counter()
     drone = SimDrone(config, scenario, seed)
-    lockstep = Lockstep(drone, video=True)
     path_length = metrics.path_length_m(drone.world.path_W)
     navigator = PathPilot(drone.world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
                           cruise_speed_mps(path_length, duration_s, pilot))
     start = start_placement(config, drone.seed) if place_start else None
     target = drone.world.target_corners_W
-    pipeline = Pipeline(config, target_corners_W=target if start is None else metrics.apply_alignment(target, *start[:2]))
+    target = target if start is None else metrics.apply_alignment(target, *start[:2])
+    flight = None
+    if record is not None:
+        from gcs.record.flight import FlightRecorder  # only when recording
+
+        flight = FlightRecorder(record, source="sim", config=config, target_corners_W=target, clock=lambda: drone.t_s,
+                                truth_in_W=None if start is None else start[:2])
+        flight.start()
+    lockstep = Lockstep(drone, video=True, tap=flight)
+    pipeline = Pipeline(config, target_corners_W=target, sinks=[] if flight is None else [flight.snapshot])
     recorder = Recorder()
+
+    def send(command) -> None:
+        lockstep.send(command)
+        if flight is not None:
+            flight.command_message(command, "autopilot")
 
     def feed(step) -> Snapshot | None:
         if step.state is not None:
@@ -380,7 +397,7 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
 
     for step in lockstep.run(wait_s):
         feed(step)
-    lockstep.send(TakeOff())
+    send(TakeOff())
     hover_since: float | None = None
     for step in lockstep.run(duration_s):
         snapshot = feed(step)
@@ -394,9 +411,11 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         ready = recorder.target_acquired_s is not None
         hovered = -1.0 if hover_since is None else snapshot.t_s - hover_since
         if recorder.collided:
-            lockstep.send(Hover())
+            send(Hover())
         elif hovered >= pilot.hover_max_s or (hovered >= pilot.hover_s and ready):
-            lockstep.send(navigator.command(truth))
+            send(navigator.command(truth))
+    if flight is not None:
+        flight.stop()
     if recorder.target_acquired_s is None:
         log.warning("%s seed %d: the EKF never acquired the known target", scenario, seed)
     counters = pipeline.counters()
@@ -699,10 +718,19 @@ def _print_table(result: dict) -> None:
 def main(args: argparse.Namespace) -> int:
     """``gcs eval``: fly, score, and print (one JSON object with ``--json``); several scenarios or
     seeds: the table of runs and its summary (:func:`fly_table`)."""
+    if args.file is not None:
+        if args.live or args.scenario or args.seed is not None or args.plot or args.tum or args.record:
+            raise EvalError("a recording is evaluated alone: FILE takes no --live, --scenario, --seed, --plot, "
+                            "--tum or --record")
+        from gcs.eval.offline import main as offline_main
+
+        # The recording's own config unless another is named: it is what was in force in flight.
+        return offline_main(args, gcs_config.load(args.config) if args.config else None)
     config = gcs_config.load(getattr(args, "config", None))
     if args.live:
-        if args.plot or args.tum or args.jobs is not None:
-            raise EvalError("--plot, --tum and --jobs are for lock-step runs, not --live")
+        if args.plot or args.tum or args.jobs is not None or args.record:
+            raise EvalError("--plot, --tum, --record and --jobs are for lock-step runs, not --live (the live "
+                            "station records its flights itself)")
         from gcs.eval.live import main as live_main
 
         return live_main(args, config)
@@ -714,8 +742,8 @@ def main(args: argparse.Namespace) -> int:
     scenarios = parse_scenarios(args.scenario) if args.scenario else [config.sim.scenario]
     seeds = parse_seeds(args.seed) if args.seed is not None else [config.sim.seed]
     if len(scenarios) * len(seeds) > 1:
-        if args.plot or args.tum:
-            raise EvalError("--plot and --tum write one run: give one scenario and one seed")
+        if args.plot or args.tum or args.record:
+            raise EvalError("--plot, --tum and --record write one run: give one scenario and one seed")
         jobs = args.jobs if args.jobs is not None else min(len(scenarios) * len(seeds), os.cpu_count() or 1)
         if jobs < 1:
             raise EvalError(f"--jobs: expected at least 1, got {jobs}")
@@ -732,7 +760,7 @@ def main(args: argparse.Namespace) -> int:
             _print_table(result)
         return 0
     scenario, seed = scenarios[0], seeds[0]
-    run = fly(config, scenario, seed, duration, wait_s=wait, place_start=not args.exact_start)
+    run = fly(config, scenario, seed, duration, wait_s=wait, place_start=not args.exact_start, record=args.record)
     result = report(run)
     if args.plot:
         from gcs.eval.plots import write_figures  # matplotlib only when plotting

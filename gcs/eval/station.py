@@ -11,6 +11,7 @@ import dataclasses
 import json
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
@@ -61,24 +62,29 @@ def free_ports(count: int, rng: random.Random | None = None) -> int:
 class ServeProcess:
     """``gcs serve`` on free ports in a subprocess, started by :meth:`start`, ended by :meth:`stop`.
 
+    The station lives in a temporary home of its own (``HOME`` and the XDG folders point there): its
+    config file, its log and its recordings go there, and nothing of the user's is read or written.
+
     Attributes:
         host: the address the station binds (``--host``); requests go to 127.0.0.1 anyway.
         token: ``--token``; ``None`` lets the station generate one when ``host`` is not loopback,
             which :meth:`start` then reads from its stderr.
         config: TOML sections for the station's own config file (``{"sim": {"scenario": ...}}``).
+        record: record the session (into :attr:`record_dir`), as ``gcs serve`` does by default.
         port, viser_port, sim_port_base: chosen free by :meth:`start`.
+        home: the temporary home (removed by :meth:`stop`).
     """
 
     host: str = "127.0.0.1"
     token: str | None = None
     config: dict[str, Any] = dataclasses.field(default_factory=dict)
+    record: bool = True
     port: int = 0
     viser_port: int = 0
     sim_port_base: int = 0
     process: subprocess.Popen | None = None
     sim_pid: int | None = None
-    log_path: Path | None = None
-    config_path: Path | None = None
+    home: Path | None = None
 
     @property
     def base_url(self) -> str:
@@ -88,6 +94,14 @@ class ServeProcess:
     def ws_url(self) -> str:
         return f"ws://127.0.0.1:{self.port}"
 
+    @property
+    def record_dir(self) -> Path | None:
+        return None if self.home is None else self.home / "recordings"
+
+    @property
+    def log_path(self) -> Path | None:
+        return None if self.home is None else self.home / "serve.log"
+
     def start(self) -> None:
         """Start the station and return once it serves status with the link up and frames processed.
 
@@ -96,24 +110,27 @@ class ServeProcess:
         """
         base = free_ports(SIM_PORT_SPAN + 2)
         self.port, self.viser_port, self.sim_port_base = base, base + 1, base + 2
-        fd, name = tempfile.mkstemp(prefix="gcs-serve-", suffix=".toml")
-        self.config_path = Path(name)
-        with os.fdopen(fd, "w") as config_file:
-            config_file.write(tomli_w.dumps(self.config))
+        self.home = Path(tempfile.mkdtemp(prefix="gcs-serve-"))
+        config_path = self.home / "config.toml"
+        config_path.write_text(tomli_w.dumps(self.config))
         args = [sys.executable, "-m", "gcs", "serve", "--host", self.host, "--port", str(self.port),
                 "--viser-port", str(self.viser_port), "--sim-port-base", str(self.sim_port_base),
-                "--config", str(self.config_path)]
+                "--config", str(config_path)]
+        args += ["--record", str(self.record_dir)] if self.record else ["--no-record"]
         if self.token is not None:
             args += ["--token", self.token]
-        fd, name = tempfile.mkstemp(prefix="gcs-serve-", suffix=".log")
-        self.log_path = Path(name)
-        with os.fdopen(fd, "w") as log_file:
+        env = {**os.environ, "HOME": str(self.home), "XDG_CONFIG_HOME": str(self.home / ".config"),
+               "XDG_DATA_HOME": str(self.home / ".local" / "share")}
+        env.pop("GCS_CONFIG", None)
+        with open(self.log_path, "w") as log_file:
             self.process = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=log_file,
-                                            stderr=subprocess.STDOUT)
+                                            stderr=subprocess.STDOUT, env=env)
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
-                raise GcsError(f"gcs serve exited with {self.process.returncode}: {self.output()}")
+                code, output = self.process.returncode, self.output()
+                self.stop()
+                raise GcsError(f"gcs serve exited with {code}: {output}")
             if self.token is None and not is_loopback(self.host):
                 self.token = self._printed_token()
             status = self._try_status()
@@ -126,26 +143,27 @@ class ServeProcess:
         raise GcsError(f"gcs serve was not ready in {START_TIMEOUT_S:.0f} s: {output}")
 
     def stop(self) -> None:
-        """Stop the station as Ctrl-C does (its lifespan stops the simulated drone), kill if stuck."""
-        if self.process is None:
-            return
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGINT)
-            try:
-                self.process.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
-        if self._sim_alive():
-            os.kill(self.sim_pid, signal.SIGKILL)  # the station could not end it
-        for path in (self.log_path, self.config_path):
-            if path is not None:
-                path.unlink(missing_ok=True)
-        self.process = None
+        """Stop the station as Ctrl-C does (its lifespan stops the simulated drone), kill if stuck;
+        remove its home."""
+        if self.process is not None:
+            if self.process.poll() is None:
+                self.process.send_signal(signal.SIGINT)
+                try:
+                    self.process.wait(STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    self.process.kill()
+                    self.process.wait()
+            if self._sim_alive():
+                os.kill(self.sim_pid, signal.SIGKILL)  # the station could not end it
+            self.process = None
+        if self.home is not None:
+            shutil.rmtree(self.home, ignore_errors=True)
+            self.home = None
 
     def output(self) -> str:
         """What the station printed so far (stdout and stderr)."""
-        return "" if self.log_path is None else self.log_path.read_text(errors="replace")
+        path = self.log_path
+        return "" if path is None or not path.exists() else path.read_text(errors="replace")
 
     def headers(self) -> dict[str, str]:
         return {} if self.token is None else {"Authorization": f"Bearer {self.token}"}

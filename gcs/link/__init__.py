@@ -7,7 +7,8 @@ where the bytes came from. Sources (:func:`open_link`):
 
 - ``sim``: the simulated AR.Drone 2.0, ``gcs sim`` in a child process on loopback
   (:class:`gcs.link.sim.SimulatedArDrone`);
-- ``ardrone://HOST``: a real AR.Drone 2.0 (:class:`gcs.link.ardrone.client.ArDroneLink`).
+- ``ardrone://HOST``: a real AR.Drone 2.0 (:class:`gcs.link.ardrone.client.ArDroneLink`);
+- ``FILE.mcap``: a flight recording, replayed (:class:`gcs.record.replay.ReplayLink`).
 """
 
 from __future__ import annotations
@@ -34,12 +35,14 @@ class Link(Protocol):
             them (the simulator does), else ``None``.
         child_pid: the process the link runs for its source (the simulator), else ``None``.
         tap: sees the raw bytes from the drone (a recorder), or ``None``; set before ``start``.
+        replay: the replay's control when the source is a recording, else ``None``.
     """
 
     simulated: bool
     target_corners_W: np.ndarray | None
     child_pid: int | None
     tap: RawTap | None
+    replay: object | None
 
     async def start(self) -> None:
         """Open the connection; returns once messages can flow (the drone may not answer yet)."""
@@ -72,18 +75,20 @@ class Link(Protocol):
 
 
 def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
-              config_path: str | None = None) -> Link:
+              config_path: str | None = None, replay_speed: float = 1.0, replay_start_s: float = 0.0) -> Link:
     """The link for a source string (module docstring); not started yet.
 
     Args:
-        source: ``sim`` or ``ardrone://HOST``.
+        source: ``sim``, ``ardrone://HOST`` or a recording's path.
         config: the options (the AR.Drone link's timing, the simulator's scenario and ports).
         sim_port_base: move the simulated drone's ports (navdata B, video B+1, AT B+2, control
             B+5); ``None``: the standard ones.
         config_path: the config file in force, handed on to the simulated drone.
+        replay_speed, replay_start_s: for a recording, its speed and where to start [s].
 
     Raises:
         LinkError: an unknown source or a malformed address.
+        RecordingError: a recording that cannot be replayed.
     """
     from gcs.link.ardrone.client import ArDroneLink
 
@@ -100,7 +105,9 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
         except OSError as exc:
             raise LinkError(f"--source {source}: cannot resolve {host!r}: {exc}") from exc
     if source.endswith(".mcap"):
-        raise LinkError(f"replaying {source}: recordings are not supported yet")
+        from gcs.record.replay import ReplayLink
+
+        return ReplayLink(source, config, speed=replay_speed, start_s=replay_start_s)
     raise LinkError(f"unknown source {source!r}: expected sim, ardrone://HOST or FILE.mcap")
 
 

@@ -42,6 +42,7 @@ class SimulatedArDrone:
     """
 
     simulated = True
+    replay = None
 
     def __init__(self, config: Config, *, port_base: int | None = None, config_path: str | None = None) -> None:
         sim = config.sim

@@ -17,4 +17,5 @@ class RawTap(Protocol):
 
     def link_event(self, event: str, received_s: float) -> None:
         """``"video_connected"``: a new video stream starts; ``"navdata_silent"``: navdata stopped
-        (the next packet may come from a rebooted drone)."""
+        (the next packet may come from a rebooted drone); ``"camera:front"`` / ``"camera:bottom"``:
+        the video that follows is that camera's."""

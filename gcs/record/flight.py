@@ -54,7 +54,7 @@ from gcs.config import Config
 from gcs.errors import RecordingError
 from gcs.link.ardrone.pave import PaveSplitter
 from gcs.link.video import NalType, annexb_nal_units
-from gcs.messages import Snapshot
+from gcs.messages import Command, Snapshot
 from gcs.record.mcapfile import McapWriter
 
 log = logging.getLogger(__name__)
@@ -239,14 +239,17 @@ class FlightRecorder:
         config: the config in force, kept as TOML.
         target_corners_W: (N, 3) the known target's corners in W, or ``None``.
         clock: the monotonic clock the link's receive times are on (mapped to wall time here).
+        truth_in_W: ``(R, t)`` taking the simulator's frame into W, where they differ (an
+            evaluation that placed the drone's start), kept as metadata ``truth`` for scoring.
     """
 
     def __init__(self, path: str | Path, *, source: str, config: Config, target_corners_W: np.ndarray | None,
-                 clock=time.monotonic) -> None:
+                 clock=time.monotonic, truth_in_W: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.path = Path(path)
         self._source = source
         self._config = config
         self._target = target_corners_W
+        self._truth_in_W = truth_in_W
         self._clock = clock
         self._wall_offset_ns = time.time_ns() - int(clock() * 1e9)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -281,6 +284,10 @@ class FlightRecorder:
         self._writer.add_metadata("config", {"toml": tomli_w.dumps(dataclasses.asdict(self._config))})
         if self._target is not None:
             self._writer.add_metadata("target", {"corners_W_m": json.dumps(np.asarray(self._target).tolist())})
+        if self._truth_in_W is not None:
+            R, t = self._truth_in_W
+            self._writer.add_metadata("truth", {"R_W_sim": json.dumps(np.asarray(R).tolist()),
+                                                "t_W_sim_m": json.dumps(np.asarray(t).tolist())})
         self._writer.flush()
         self._thread = threading.Thread(target=self._run, name="gcs-recorder", daemon=True)
         self._thread.start()
@@ -320,9 +327,10 @@ class FlightRecorder:
         """``"video_connected"`` (a new stream starts) or ``"navdata_silent"`` (the link heard nothing)."""
         self._put(LINK_EVENTS, received_s, {"event": event})
 
-    def command(self, name: str, args: dict, source: str) -> None:
+    def command_message(self, command: Command, source: str) -> None:
         """A command sent now, by ``source`` (one of :data:`SOURCES`)."""
-        self._put(COMMANDS, self._clock(), {"command": name, "args": args, "source": source})
+        fields = dataclasses.asdict(command)
+        self._put(COMMANDS, self._clock(), {"command": type(command).__name__, "args": fields, "source": source})
 
     def snapshot(self, snapshot: Snapshot) -> None:
         """A frame through the estimators (a pipeline sink): stamped with the frame's receive time."""

@@ -26,7 +26,9 @@ from pydantic import BaseModel, Field
 
 from gcs import config as gcs_config
 from gcs.config import LaserConfig
+from gcs.errors import RecordingError
 from gcs.link import open_link
+from gcs.record.library import RecordingLibrary, default_directory
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
 from gcs.server.hub import Client
 from gcs.server.security import StationGuard, is_loopback, new_token
@@ -95,6 +97,46 @@ class LinkModel(BaseModel):
     reconnects: int
 
 
+class RecordingModel(BaseModel):
+    file: str
+    directory: str
+    messages: int
+    bytes_in: int
+    queued: int
+    error: str | None
+
+
+class ReplayModel(BaseModel):
+    file: str
+    position_s: float
+    duration_s: float
+    speed: float
+    achieved_speed: float
+    playing: bool
+    finished: bool
+    damage: str
+
+
+class SeekRequest(BaseModel):
+    t_s: Annotated[float, Field(ge=0.0)]
+
+
+class SpeedRequest(BaseModel):
+    speed: Annotated[float, Field(ge=0.25, le=10.0)]
+
+
+class RecordingFileModel(BaseModel):
+    name: str
+    bytes: int
+    modified: float
+
+
+class RecordingsModel(BaseModel):
+    directory: str | None
+    recording: RecordingModel | None
+    files: list[RecordingFileModel]
+
+
 class StatusModel(BaseModel):
     source: str
     simulated: bool
@@ -110,6 +152,8 @@ class StatusModel(BaseModel):
     viewers: dict[str, int]
     viser_port: int
     processes: dict[str, int | None]
+    recording: RecordingModel | None
+    replay: ReplayModel | None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -206,6 +250,90 @@ async def put_laser(body: LaserCalibration, station: StationDep) -> dict:
     """Use a new calibration from the next frame on (not written to the config file)."""
     station.set_laser(LaserConfig(**body.model_dump()))
     return dataclasses.asdict(station.pipeline.laser)
+
+
+recording_router = APIRouter(prefix="/api", tags=["recording"])
+
+
+@recording_router.get("/recordings", response_model=RecordingsModel)
+async def get_recordings(station: StationDep) -> dict:
+    """The recording in progress and the recordings in the station's folder, newest first."""
+    library = station.library
+    return {"directory": None if library is None else str(library.directory),
+            "recording": station.recording_status(),
+            "files": [] if library is None else [dataclasses.asdict(f) for f in library.files()]}
+
+
+@recording_router.post("/recording/start", response_model=RecordingModel,
+                       responses={409: {"description": "already recording, replaying, or recording off"}})
+async def start_recording(station: StationDep) -> dict:
+    """Start a new recording (one is started with the station unless ``--no-record``)."""
+    try:
+        await asyncio.to_thread(station.start_recording)
+    except (CommandRefused, RecordingError) as exc:
+        raise HTTPException(status_code=409, detail=str(exc)) from exc
+    return station.recording_status()
+
+
+@recording_router.post("/recording/stop", response_model=CommandResult, responses={409: {"description": "not recording"}})
+async def stop_recording(station: StationDep) -> CommandResult:
+    """Finish the recording in progress (its summary and index are written)."""
+    try:
+        path = await asyncio.to_thread(station.stop_recording)
+    except CommandRefused as exc:
+        raise HTTPException(status_code=409, detail=str(exc)) from exc
+    return CommandResult(command=f"recording stopped: {path.name}")
+
+
+replay_router = APIRouter(prefix="/api/replay", tags=["replay"])
+
+
+def _replay(station: Station):
+    if station.link.replay is None:
+        raise HTTPException(status_code=409, detail="not replaying: the source is a live drone")
+    return station.link.replay
+
+
+@replay_router.get("", response_model=ReplayModel, responses={409: {"description": "not replaying"}})
+async def get_replay(station: StationDep) -> dict:
+    """Where the replay is, how long the recording is, its speed."""
+    return _replay(station).status()
+
+
+@replay_router.post("/play", response_model=ReplayModel, responses={409: {"description": "not replaying"}})
+async def replay_play(station: StationDep) -> dict:
+    """Play (from the start again when it had finished)."""
+    replay = _replay(station)
+    replay.play()
+    return replay.status()
+
+
+@replay_router.post("/pause", response_model=ReplayModel, responses={409: {"description": "not replaying"}})
+async def replay_pause(station: StationDep) -> dict:
+    replay = _replay(station)
+    replay.pause()
+    return replay.status()
+
+
+@replay_router.post("/speed", response_model=ReplayModel, responses={409: {"description": "not replaying"}})
+async def replay_speed(body: SpeedRequest, station: StationDep) -> dict:
+    """Replay speed, 0.25 to 10× (the machine may achieve less: every frame is processed)."""
+    replay = _replay(station)
+    replay.set_speed(body.speed)
+    return replay.status()
+
+
+@replay_router.post("/seek", response_model=ReplayModel,
+                    responses={409: {"description": "not replaying"}, 422: {"description": "outside the recording"}})
+async def replay_seek(body: SeekRequest, station: StationDep) -> dict:
+    """Go to ``t_s`` seconds into the flight. The estimators restart there (the filter cannot jump
+    in time); the video resumes at the next keyframe."""
+    replay = _replay(station)
+    try:
+        replay.seek(body.t_s)
+    except RecordingError as exc:
+        raise HTTPException(status_code=422, detail=str(exc)) from exc
+    return replay.status()
 
 
 ekf_router = APIRouter(prefix="/api/ekf", tags=["ekf"])
@@ -344,7 +472,8 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
                   version="0.1.0", lifespan=lifespan)
     app.state.station = station
     app.add_exception_handler(RequestValidationError, _validation_error)
-    for router in (status_router, commands_router, settings_router, ekf_router, stream_router):
+    for router in (status_router, commands_router, settings_router, recording_router, replay_router, ekf_router,
+                   stream_router):
         app.include_router(router)
     if WEB_DIR.is_dir():
         app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="dashboard")
@@ -366,8 +495,15 @@ def main(args) -> int:
         print(f"gcs: bound to {args.host}: every /api and /ws request needs the token {token}\n"
               f"     open http://{args.host}:{args.port}/?token={token}", file=sys.stderr, flush=True)
     # viser has no authentication of its own: the 3D view stays on loopback whatever --host says.
-    link = open_link(args.source, config, sim_port_base=args.sim_port_base, config_path=args.config)
-    station = Station(config, link, StationSettings(source=args.source, viser_port=args.viser_port))
+    link = open_link(args.source, config, sim_port_base=args.sim_port_base, config_path=args.config,
+                     replay_speed=args.speed, replay_start_s=args.start)
+    library = None
+    if config.recording.enabled and not args.no_record and link.replay is None:
+        directory = Path(args.record) if args.record else (
+            Path(config.recording.directory) if config.recording.directory else default_directory())
+        library = RecordingLibrary(directory, config.recording.max_total_mb * 1_000_000)
+        print(f"gcs: recording to {directory}/ (--no-record to stop)", file=sys.stderr, flush=True)
+    station = Station(config, link, StationSettings(source=args.source, viser_port=args.viser_port), library)
     app = create_app(station, token=token, loopback_only=loopback)
     print(f"gcs: dashboard on http://{args.host}:{args.port}/  3D view on http://127.0.0.1:{args.viser_port}/",
           file=sys.stderr, flush=True)

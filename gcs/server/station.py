@@ -14,6 +14,7 @@ import logging
 import math
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -36,6 +37,8 @@ from gcs.messages import (
     TakeOff,
 )
 from gcs.pipeline import Pipeline
+from gcs.record.flight import FlightRecorder
+from gcs.record.library import RecordingLibrary
 from gcs.server.hub import Hub
 from gcs.server.scene import Scene
 
@@ -74,12 +77,17 @@ class Station:
         config: every component's options.
         link: the drone's link, not started (the station starts and stops it).
         settings: the 3D view's address and the command policy.
+        library: where recordings go; ``None`` records nothing. A live link is recorded from
+            start-up on (a replay never is).
     """
 
-    def __init__(self, config: Config, link: Link, settings: StationSettings) -> None:
+    def __init__(self, config: Config, link: Link, settings: StationSettings,
+                 library: RecordingLibrary | None = None) -> None:
         self.config = config
         self.link = link
         self.settings = settings
+        self.library = library
+        self.recorder: FlightRecorder | None = None
         self.simulated = link.simulated
         self.mode = "manual"
         self.pipeline: Pipeline | None = None
@@ -106,6 +114,12 @@ class Station:
         self.pipeline = Pipeline(self.config, sinks=[self._on_snapshot, self.scene.update],
                                  video_sinks=[self.hub.on_snapshot], target_corners_W=target, realtime=True)
         await asyncio.to_thread(self.pipeline.start)  # the estimator process takes a second to import
+        replay = self.link.replay
+        if replay is not None:
+            replay.frame_gate = self._pipeline_free
+            replay.on_restart = self._restart_estimators
+        elif self.library is not None:
+            self.start_recording()
         self._tasks = [
             asyncio.create_task(self._pump_frames(), name="station-frames"),
             asyncio.create_task(self._pump_imu(), name="station-imu"),
@@ -122,8 +136,59 @@ class Station:
         await self.link.stop()
         if self.pipeline is not None:
             await asyncio.to_thread(self.pipeline.stop)
+        if self.recorder is not None:
+            await asyncio.to_thread(self.stop_recording)
         if self.scene is not None:
             self.scene.stop()
+
+    # ---------------------------------------------------------------------------------------
+    # Recording and replay
+
+    def start_recording(self) -> Path:
+        """Start a new recording in the library; its path.
+
+        Raises:
+            CommandRefused: already recording, replaying, or no library.
+            RecordingError: the file cannot be created.
+        """
+        if self.link.replay is not None:
+            raise CommandRefused("replaying: a replay is not recorded again")
+        if self.library is None:
+            raise CommandRefused("recording is off (gcs serve --no-record)")
+        if self.recorder is not None:
+            raise CommandRefused(f"already recording to {self.recorder.path.name}")
+        path = self.library.new_path(self.settings.source)
+        recorder = FlightRecorder(path, source=self.settings.source, config=self.config,
+                                  target_corners_W=self.link.target_corners_W)
+        recorder.start()
+        self.library.enforce_cap(keep=path)
+        self.recorder = recorder
+        self.link.tap = recorder
+        return path
+
+    def stop_recording(self) -> Path:
+        """Finish the recording in progress; its path.
+
+        Raises:
+            CommandRefused: not recording.
+        """
+        recorder = self.recorder
+        if recorder is None:
+            raise CommandRefused("not recording")
+        self.link.tap = None
+        self.recorder = None
+        recorder.stop()
+        return recorder.path
+
+    async def _pipeline_free(self) -> None:
+        """The replay's frame gate: wait until a frame would be processed, not dropped."""
+        while not self.pipeline.ready_for_frame():
+            await asyncio.sleep(0.002)
+
+    def _restart_estimators(self, reason: str) -> None:
+        log.info("estimators restarted: %s", reason)
+        self.pipeline.restart()
+        self.scene.reset()
 
     # ---------------------------------------------------------------------------------------
     # Link → pipeline
@@ -150,6 +215,9 @@ class Station:
         if phase == EkfPhase.ACQUIRING and self._last_phase in (None, EkfPhase.ON_GROUND):
             self.scene.reset()
         self._last_phase = phase
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.snapshot(snapshot)
 
     @property
     def fps(self) -> float:
@@ -170,11 +238,17 @@ class Station:
     def state(self) -> DroneState | None:
         return self.link.state
 
-    def command(self, command: Command, duration_s: float | None = None) -> None:
-        """Send a command, or raise :class:`CommandRefused` saying why it cannot go now."""
+    def command(self, command: Command, duration_s: float | None = None, source: str = "operator") -> None:
+        """Send a command, or raise :class:`CommandRefused` saying why it cannot go now.
+
+        Args:
+            source: who sends it (recorded with it): ``operator``, ``timer``, ...
+        """
+        if self.link.replay is not None:
+            raise CommandRefused(f"replaying {self.settings.source}: commands reach no drone")
         if isinstance(command, Emergency):
             self._cancel_move_timer()
-            self.link.send(command)  # always, link up or not
+            self._send(command, source)  # always, link up or not
             return
         health = self.link.health()
         if not health.connected:
@@ -193,7 +267,13 @@ class Station:
             raise CommandRefused(f"flat trim needs the drone on the ground; it is {flight.value}")
         elif isinstance(command, (Hover, Land, TakeOff)):
             self._cancel_move_timer()
+        self._send(command, source)
+
+    def _send(self, command: Command, source: str) -> None:
         self.link.send(command)
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.command_message(command, source)
 
     def set_mode(self, mode: str) -> None:
         if mode == "autonomous":
@@ -213,7 +293,7 @@ class Station:
 
     def _arm_move_timer(self, seconds: float) -> None:
         self._cancel_move_timer()
-        self._move_timer = asyncio.get_running_loop().call_later(seconds, self.link.send, Hover())
+        self._move_timer = asyncio.get_running_loop().call_later(seconds, self._send, Hover(), "timer")
 
     def _cancel_move_timer(self) -> None:
         if self._move_timer is not None:
@@ -243,7 +323,16 @@ class Station:
             "viser_port": self.scene.port,
             "processes": {"station": os.getpid(), "estimators": self.pipeline.estimator_pid,
                           "simulator": self.link.child_pid},
+            "recording": self.recording_status(),
+            "replay": None if self.link.replay is None else self.link.replay.status(),
         })
+
+    def recording_status(self) -> dict | None:
+        recorder = self.recorder
+        if recorder is None:
+            return None
+        return {"file": recorder.path.name, "directory": str(recorder.path.parent), "messages": recorder.stats.messages,
+                "bytes_in": recorder.stats.bytes_in, "queued": recorder.stats.queued, "error": recorder.error}
 
     def telemetry(self) -> dict:
         """What the dashboard shows, 25 times a second. The poses (truth, IMU-only, EKF) are those

@@ -66,6 +66,7 @@ from gcs.link.ardrone.navdata import (
     encode_navdata,
 )
 from gcs.link.ardrone.pave import PaveFrameType, encode_pave, h264_pave_header
+from gcs.link.tap import RawTap
 from gcs.link.video import H264Encoder
 from gcs.messages import DroneState, FlightState, Frame, ImuSample, SimTruth
 from gcs.sim.dynamics import DroneDynamics
@@ -631,17 +632,23 @@ class Lockstep:
     Args:
         drone: a fresh simulated drone.
         video: encode and decode frames (``False`` skips the camera entirely: IMU-only runs).
+        tap: sees the bytes the drone sends, as a socket link's tap does (a recorder), on the
+            simulator's clock.
     """
 
-    def __init__(self, drone: SimDrone, video: bool = True) -> None:
+    def __init__(self, drone: SimDrone, video: bool = True, tap: RawTap | None = None) -> None:
         self.drone = drone
         self._video = video
+        self._tap = tap
+        self._tapped_camera: str | None = None
         self._encoder = VideoEncoder(drone.config)
         self.decoder = ArDroneDecoder(full_navdata=True)
         self._commander = ArDroneCommander(session_configs(full_navdata=True, sim_truth=True))
         self._ticks_per_keepalive = max(1, round(drone.config.ardrone.keepalive_s / TICK_S))
         drone.wake()
         self._transmit(urgent=False)
+        if tap is not None and video:
+            tap.link_event("video_connected", drone.t_s)
 
     def send(self, command) -> None:
         """Hand a station command (``gcs.messages``) to the commander; urgent ones go at once."""
@@ -659,13 +666,20 @@ class Lockstep:
         datagram = self.drone.tick()
         imu = state = None
         if datagram is not None:
+            if self._tap is not None:
+                self._tap.navdata(datagram, self.drone.t_s)
             decoded = self.decoder.navdata(datagram, self.drone.t_s)
             if decoded is not None:
                 state, imu = decoded.state, decoded.imu
         frame = render = None
         if self._video and self.drone.frame_due():
             t_s, frame_number, render = self.drone.render()
+            if self._tap is not None and self._commander.camera != self._tapped_camera:
+                self._tapped_camera = self._commander.camera
+                self._tap.link_event(f"camera:{self._tapped_camera}", self.drone.t_s)
             for data, _ in self._encoder.encode(t_s, frame_number, render.image):
+                if self._tap is not None:
+                    self._tap.video(data, self.drone.t_s)
                 for decoded_frame in self.decoder.video(data, self.drone.t_s, self._commander.camera):
                     frame = decoded_frame
         return LockstepStep(self.drone.t_s, imu, state, frame, render)

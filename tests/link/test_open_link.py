@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gcs.config import Config
-from gcs.errors import LinkError
+from gcs.errors import LinkError, RecordingError
 from gcs.eval.station import free_ports
 from gcs.link import Link, open_link
 from gcs.link.ardrone.client import ArDroneLink
@@ -22,12 +22,19 @@ from gcs.sim.world import make_world
     ("", "unknown source ''"),
     ("ardrone://", "needs a host"),
     ("ardrone:///", "needs a host"),
-    ("flight.mcap", "not supported yet"),
     ("SIM", "unknown source"),
 ])
 def test_unknown_sources_say_what_is_expected(source, message):
     with pytest.raises(LinkError, match=message):
         open_link(source, Config())
+
+
+def test_a_recording_that_is_not_there_is_a_clear_error(tmp_path):
+    with pytest.raises(RecordingError, match="No such file"):
+        open_link(str(tmp_path / "flight.mcap"), Config())
+    (tmp_path / "notes.mcap").write_text("not a recording")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        open_link(str(tmp_path / "notes.mcap"), Config())
 
 
 def test_each_source_is_a_link():

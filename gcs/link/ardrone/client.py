@@ -67,6 +67,7 @@ class ArDroneLink:
     simulated = False
     target_corners_W = None  # a real drone's source knows no target
     child_pid = None
+    replay = None
 
     def __init__(
         self,
@@ -273,6 +274,7 @@ class ArDroneLink:
                 log.debug("video connect failed: %s", exc)
                 continue
             self._decoder.new_video_stream()
+            tapped_camera = None
             if self.tap is not None:
                 self.tap.link_event("video_connected", self._clock())
             try:
@@ -282,6 +284,9 @@ class ArDroneLink:
                         break
                     now = self._clock()
                     if self.tap is not None:
+                        if self.camera != tapped_camera:  # a replay must know which camera it shows
+                            tapped_camera = self.camera
+                            self.tap.link_event(f"camera:{tapped_camera}", now)
                         self.tap.video(data, now)
                     frames = await loop.run_in_executor(
                         self._decoder_thread, self._decoder.video, data, now, self.camera)

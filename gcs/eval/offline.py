@@ -1,0 +1,145 @@
+"""``gcs eval FILE``: a recorded flight through the pipeline again, every frame, as fast as the CPU allows.
+
+The drone's recorded bytes are decoded again at their receive times
+(:class:`gcs.record.recording.RecordedDrone`) and fed to the station's own
+:class:`~gcs.pipeline.Pipeline` in lock-step, with the recording's own config unless another is
+given (to tune the filter on yesterday's flight) and the known target it recorded. Deterministic:
+the same recording and config give the same estimates bit for bit. A recording of a simulated
+drone carries the truth (in navdata), so it is scored as ``gcs eval`` scores a lock-step run, from
+the recorded take-off command on (or from the first frame, without one); a real drone's recording
+gets the EKF's figures without errors.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from gcs.config import Config
+from gcs.eval.run import EkfRow, EvalRun, Recorder, report, status_figures
+from gcs.messages import DroneState, Frame, ImuSample
+from gcs.pipeline import Pipeline
+from gcs.record.flight import COMMANDS
+from gcs.record.mcapfile import McapContents
+from gcs.record.recording import RecordedDrone, RecordingInfo, inspect_recording, raw_events
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[float, float], None]  # (seconds done, seconds in all)
+
+
+def evaluate_recording(path: str | Path, config: Config | None = None,
+                       progress: Progress | None = None) -> tuple[EvalRun | None, dict, RecordingInfo]:
+    """Run the pipeline over a recording.
+
+    Returns:
+        ``(run, figures, info)``: the scored run (``None`` for a recording without truth), what the
+        filter did (frames, phases, ok fraction, the final estimate) and what the file says of itself.
+
+    Raises:
+        RecordingError: not a recording (an MCAP file without drone data, or no MCAP at all).
+    """
+    info = inspect_recording(path)
+    config = config or info.config or Config()
+    pipeline = Pipeline(config, target_corners_W=info.target_corners_W)
+    drone = RecordedDrone(config.ardrone.full_navdata)
+    recorder = Recorder()
+    contents = McapContents()
+    takeoff_s = math.inf if info.counts.get(COMMANDS) else -math.inf
+    started = time.perf_counter()
+    frames = estimates = 0
+    last_ekf = None
+    for event in raw_events(path, contents):
+        if event.topic == COMMANDS:
+            if event.data.get("command") == "TakeOff" and takeoff_s == math.inf:
+                takeoff_s = event.t_s
+            continue
+        for item in drone.feed(event):
+            if isinstance(item, DroneState):
+                pipeline.feed_state(item)
+            elif isinstance(item, ImuSample):
+                pipeline.feed_imu(item)
+            elif isinstance(item, Frame):
+                frames += 1
+                snapshot = pipeline.feed_frame(item)
+                if snapshot is None:
+                    continue
+                estimates += 1
+                last_ekf = snapshot.ekf or last_ekf
+                state = snapshot.state
+                if item.received_s > takeoff_s and state is not None and state.truth is not None:
+                    recorder.add(snapshot.t_s, state.truth, snapshot.dead_reckoning,
+                                 None if snapshot.ekf is None else EkfRow.of(snapshot.ekf), snapshot.estimator_ms,
+                                 snapshot.estimator_cpu_ms)
+        if progress is not None:
+            progress(event.t_s - info.start_s, info.duration_s)
+    wall_s = time.perf_counter() - started
+    counters = pipeline.counters()
+    figures = {
+        "frames": frames, "frames_estimated": estimates, "wall_s": round(wall_s, 3),
+        "realtime_factor": round(info.duration_s / wall_s, 3) if wall_s > 0 else None,
+        "imu_samples": counters.imu_samples, "errors": counters.errors + counters.estimator_errors,
+        "damage": contents.stats.describe(),
+        "final_ekf": None if last_ekf is None else {
+            "p_m": [round(float(v), 6) for v in last_ekf.p_B_in_W_m], "phase": last_ekf.phase.value,
+            "status": last_ekf.status},
+    }
+    if not recorder.rows["t"]:
+        return None, figures, info
+    run = recorder.run(info.source, 0, info.duration_s, wall_s, _start(info), frames_in=counters.frames_in,
+                       frames_processed=counters.frames_processed, frames_estimated=counters.estimator_frames)
+    return run, figures, info
+
+
+def _start(info: RecordingInfo) -> tuple | None:
+    """The placement of a placed start in the recorder's ``(R, t, q)`` form, or ``None``."""
+    if info.truth_in_W is None:
+        return None
+    from gcs.geometry import rotation_to_quat
+
+    R, t = info.truth_in_W
+    return R, t, rotation_to_quat(R)
+
+
+def main(args, config: Config | None) -> int:
+    """``gcs eval FILE``: the report of a recording (one JSON object with ``--json``)."""
+    import json
+
+    shown = [-1]  # the last tenth shown (a terminal gets every whole percent)
+
+    def progress(done: float, total: float) -> None:
+        fraction = done / total if total > 0 else 1.0
+        step = int(100 * fraction) if sys.stderr.isatty() else int(10 * fraction)
+        if step != shown[0]:
+            shown[0] = step
+            start, end = ("\r", "") if sys.stderr.isatty() else ("", "\n")
+            print(f"{start}{args.file}: {done:6.1f} of {total:.1f} s ({100 * fraction:3.0f} %)", end=end,
+                  file=sys.stderr, flush=True)
+
+    run, figures, info = evaluate_recording(args.file, config, progress)
+    if sys.stderr.isatty():
+        print(file=sys.stderr)
+    result = {"recording": str(info.path), "source": info.source, "recorded_by": info.version,
+              "duration_s": round(info.duration_s, 3), **figures}
+    if run is not None:
+        result["report"] = report(run)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"{info.path}: {info.duration_s:.1f} s recorded by gcs {info.version} ({info.source}), {figures['frames']} "
+          f"frames, {figures['damage']}; replayed in {figures['wall_s']:.1f} s ({figures['realtime_factor']}× real time)")
+    if run is None:
+        final = figures["final_ekf"]
+        print(f"  no truth in it: the EKF ended {final['phase'] if final else 'never started'}"
+              + (f" at {final['p_m']} m" if final else ""))
+        return 0
+    e = result["report"]["ekf"]
+    lifecycle = status_figures(run)
+    print(f"  ekf: ATE {e['ate_rmse_m']} m, drift {e['drift_percent']} % over {result['report']['distance_m']} m, "
+          f"final error {e['final_error_m']} m; status ok in {lifecycle['ok_fraction_after_acquisition']} of the "
+          f"frames after the target's acquisition; {lifecycle['restarts']} restarts")
+    return 0

@@ -70,6 +70,7 @@ class ServeProcess:
         token: ``--token``; ``None`` lets the station generate one when ``host`` is not loopback,
             which :meth:`start` then reads from its stderr.
         config: TOML sections for the station's own config file (``{"sim": {"scenario": ...}}``).
+        source: ``--source``: the simulated drone (default) or a recording to replay.
         record: record the session (into :attr:`record_dir`), as ``gcs serve`` does by default.
         port, viser_port, sim_port_base: chosen free by :meth:`start`.
         home: the temporary home (removed by :meth:`stop`).
@@ -78,6 +79,7 @@ class ServeProcess:
     host: str = "127.0.0.1"
     token: str | None = None
     config: dict[str, Any] = dataclasses.field(default_factory=dict)
+    source: str = "sim"
     record: bool = True
     port: int = 0
     viser_port: int = 0
@@ -115,7 +117,7 @@ class ServeProcess:
         config_path.write_text(tomli_w.dumps(self.config))
         args = [sys.executable, "-m", "gcs", "serve", "--host", self.host, "--port", str(self.port),
                 "--viser-port", str(self.viser_port), "--sim-port-base", str(self.sim_port_base),
-                "--config", str(config_path)]
+                "--config", str(config_path), "--source", self.source]
         args += ["--record", str(self.record_dir)] if self.record else ["--no-record"]
         if self.token is not None:
             args += ["--token", self.token]

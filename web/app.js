@@ -224,7 +224,9 @@ async function pollStatus() {
   if (!result.ok) return;
   const s = result.data;
   $("st-camera").textContent = s.camera;
-  $("st-source").textContent = s.simulated ? "simulated drone" : s.source;
+  $("st-source").textContent = s.replay ? `replay of ${s.source.split("/").pop()}` : s.simulated ? "simulated drone" : s.source;
+  showRecording(s);
+  showReplay(s.replay);
   if (!cameraRequest) {
     const radio = document.querySelector(`input[name="camera"][value="${s.camera}"]`);
     if (radio) radio.checked = true;
@@ -236,6 +238,46 @@ async function pollStatus() {
     scene.src = sceneUrl;
     $("scene-link").href = sceneUrl;
   }
+}
+
+// A live session is recorded; a replay has play, pause, speed and a seek bar in the flight's time.
+let recording = null;
+function showRecording(s) {
+  recording = s.recording;
+  const rec = $("st-rec");
+  if (s.replay) {
+    setPill(rec, "replay", "");
+  } else if (s.recording) {
+    setPill(rec, s.recording.error ? "ERROR" : `● ${(s.recording.bytes_in / 1e6).toFixed(1)} MB`, s.recording.error ? "bad" : "ok");
+    rec.title = s.recording.error ?? `${s.recording.directory}/${s.recording.file}`;
+  } else {
+    setPill(rec, "off", "warn");
+  }
+  const button = $("btn-record");
+  button.hidden = Boolean(s.replay);
+  button.textContent = s.recording ? "Stop recording" : "Start recording";
+}
+
+let seeking = false;
+function showReplay(replay) {
+  $("replay").hidden = !replay;
+  document.body.dataset.replay = replay ? (replay.finished ? "finished" : replay.playing ? "playing" : "paused") : "";
+  if (!replay) return;
+  const seek = $("replay-seek");
+  seek.max = String(replay.duration_s);
+  if (!seeking) seek.value = String(replay.position_s);
+  $("replay-time").textContent = `${replay.position_s.toFixed(1)} / ${replay.duration_s.toFixed(1)} s`;
+  $("btn-replay-play").textContent = replay.playing ? "pause" : "play";
+  const select = $("replay-speed");
+  if (document.activeElement !== select) select.value = String(replay.speed);
+  const slow = replay.playing && replay.achieved_speed > 0 && replay.achieved_speed < 0.9 * replay.speed;
+  $("replay-note").textContent = replay.finished ? "finished" :
+    slow ? `running at ${replay.achieved_speed.toFixed(2)}× (every frame is processed)` : "";
+}
+
+async function replayControl(path, body, what) {
+  const result = report(await api("POST", `/api/replay/${path}`, body), what);
+  if (result.ok) showReplay(result.data);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -290,6 +332,30 @@ function bindButtons() {
     report(await api("POST", "/api/ekf/reset"), "EKF reset");
   });
   $("gain").addEventListener("input", () => { $("gain-value").textContent = Number($("gain").value).toFixed(2); });
+  $("btn-record").addEventListener("click", async (e) => {
+    e.currentTarget.blur();
+    const what = recording ? "stop" : "start";
+    report(await api("POST", `/api/recording/${what}`), `recording ${what}`);
+    pollStatus();
+  });
+  $("btn-replay-play").addEventListener("click", (e) => {
+    e.currentTarget.blur();
+    replayControl(e.currentTarget.textContent === "pause" ? "pause" : "play", undefined, "replay");
+  });
+  const seek = $("replay-seek");
+  seek.addEventListener("input", () => {
+    seeking = true;
+    $("replay-time").textContent = `${Number(seek.value).toFixed(1)} / ${Number(seek.max).toFixed(1)} s`;
+  });
+  seek.addEventListener("change", async () => {
+    await replayControl("seek", { t_s: Number(seek.value) }, "seek");
+    seeking = false;
+    seek.blur();
+  });
+  $("replay-speed").addEventListener("change", (e) => {
+    replayControl("speed", { speed: Number(e.target.value) }, "speed");
+    e.target.blur();
+  });
 }
 
 function showKey(key, down) {

@@ -135,6 +135,9 @@ def test_dashboard_loads_offline_and_video_keeps_arriving(dashboard: Dashboard, 
     assert page.get_attribute("body", "data-ekf") == "on_ground"
     assert page.inner_text("#ro-ekf") == "on the ground"
     assert "take-off" in page.inner_text("#ro-ekf-reason")
+    # the session is being recorded, and says so
+    page.wait_for_function("() => document.getElementById('st-rec').textContent.startsWith('●')", timeout=WAIT_MS)
+    assert page.inner_text("#btn-record") == "Stop recording"
     # no CDN, no fonts from elsewhere: every request went to the station (or its 3D view)
     hosts = {url.split("/")[2].split(":")[0] for url in dashboard.urls if not url.startswith("data:")}
     assert hosts == {"127.0.0.1"}, dashboard.urls

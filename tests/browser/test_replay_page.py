@@ -1,0 +1,61 @@
+"""The dashboard on a replay: the recording is shown, its controls move it, commands are refused."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+from playwright.sync_api import Page
+
+from gcs.config import Config
+from gcs.eval.run import fly
+from gcs.eval.station import ServeProcess
+
+WAIT_MS = 10000
+
+
+@pytest.fixture(scope="module")
+def replay_station(tmp_path_factory) -> Iterator[ServeProcess]:
+    path = tmp_path_factory.mktemp("replay") / "office-1.mcap"
+    fly(Config(), "office", 1, 8.0, record=path)
+    with ServeProcess(source=str(path)) as station:
+        yield station
+
+
+@pytest.fixture
+def page(browser_page: Page, replay_station: ServeProcess) -> Iterator[Page]:
+    errors: list[str] = []
+    browser_page.on("pageerror", lambda exc: errors.append(str(exc)))
+    browser_page.route(f"http://127.0.0.1:{replay_station.viser_port}/**", lambda route: route.abort())
+    browser_page.goto(replay_station.base_url + "/", timeout=WAIT_MS)
+    browser_page.wait_for_function("() => document.body.dataset.replay === 'playing'", timeout=WAIT_MS)
+    yield browser_page
+    assert errors == [], "uncaught exceptions in the page"
+
+
+def test_the_replay_bar_shows_the_flight_and_the_station_says_replay(page: Page) -> None:
+    assert page.is_visible("#replay") and page.inner_text("#st-rec") == "replay"
+    assert page.inner_text("#st-source").startswith("replay of office-1.mcap")
+    assert page.is_hidden("#btn-record")
+    assert float(page.get_attribute("#replay-seek", "max")) == pytest.approx(8.0, abs=0.1)
+    page.wait_for_function("() => Number(document.getElementById('video').dataset.frames) > 10", timeout=WAIT_MS)
+
+
+def test_pause_speed_and_seek_move_the_replay(page: Page) -> None:
+    page.click("#btn-replay-play")  # pause
+    page.wait_for_function("() => document.body.dataset.replay === 'paused'", timeout=WAIT_MS)
+    assert page.inner_text("#btn-replay-play") == "play"
+    page.select_option("#replay-speed", "2")
+    page.eval_on_selector("#replay-seek", "el => { el.value = '2.5'; el.dispatchEvent(new Event('input')); "
+                                          "el.dispatchEvent(new Event('change')); }")
+    page.wait_for_function("() => document.getElementById('replay-time').textContent.startsWith('2.5')",
+                           timeout=WAIT_MS)
+    page.click("#btn-replay-play")  # play, at 2×
+    page.wait_for_function("() => document.body.dataset.replay === 'playing'", timeout=WAIT_MS)
+    assert page.input_value("#replay-speed") == "2"
+
+
+def test_commands_are_refused_while_replaying(page: Page) -> None:
+    page.keyboard.press("t")  # take off
+    page.wait_for_selector("#toast", state="visible", timeout=WAIT_MS)
+    assert "replaying" in page.inner_text("#toast")

@@ -27,6 +27,7 @@ HANDLERS = {
     "bench vision": "gcs.eval.bench_vision:main",
     "bench slam": "gcs.eval.bench_slam:main",
     "bench serve": "gcs.eval.bench_serve:main",
+    "bench replay": "gcs.eval.bench_replay:main",
     "eval": "gcs.eval.run:main",
     "laser calibrate": "gcs.vision.calibrate:main",
 }
@@ -138,10 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
         ("vision", "flow, laser and overlay time per frame against bare OpenCV LK"),
         ("slam", "EKF time per frame for 10, 25, 50 and 100 features, beside the vision steps"),
         ("serve", "the station in flight: frames per stage, latency and CPU with 20 video viewers and REST polling"),
+        ("replay", "how much faster than real time a recording goes through the full pipeline"),
     ):
         target = targets.add_parser(name, help=text)
         # one EKF replay per feature count already takes minutes; a serve run is a whole flight
-        runs = {"slam": 1, "serve": 3}.get(name, 5)
+        runs = {"slam": 1, "serve": 3, "replay": 3}.get(name, 5)
         target.add_argument("--runs", type=int, default=runs, help=f"repetitions (default {runs})")
         _add_json(target, "the figures")
         _add_config(target)
@@ -155,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "serve":
             target.add_argument("--seconds", type=float, default=15.0, metavar="S",
                                 help="flight per run, from the take-off command to the landing (default 15)")
+        if name == "replay":
+            target.add_argument("--seconds", type=float, default=60.0, metavar="S",
+                                help="the recorded flight's length (default 60)")
 
     # gcs eval
     evaluate = commands.add_parser(

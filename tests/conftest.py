@@ -56,3 +56,18 @@ def ardrone_captures() -> dict[str, Path]:
         assert digest.startswith(prefix), f"{path}: sha256 {digest[:16]}, expected {prefix}…"
         paths[name] = path
     return paths
+
+
+def npm_packages(*specs: str) -> Path:
+    """The ``node_modules`` folder of the npm packages ``specs`` (``"@mcap/core@2"``, ...),
+    installed once into the test cache and reused."""
+    npm = shutil.which("npm")
+    if npm is None:
+        pytest.fail("npm is needed for the tests that read recordings with Foxglove's reader (apt-get install npm)")
+    folder = Path(_cache_dir()).parent / ("npm-" + hashlib.sha256(" ".join(sorted(specs)).encode()).hexdigest()[:12])
+    modules = folder / "node_modules"
+    if not all((modules / spec.rsplit("@", 1)[0]).is_dir() for spec in specs):
+        folder.mkdir(parents=True, exist_ok=True)
+        subprocess.run([npm, "install", "--prefix", str(folder), "--no-audit", "--no-fund", "--silent", *specs],
+                       check=True, capture_output=True, timeout=600)
+    return modules

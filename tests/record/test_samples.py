@@ -1,0 +1,27 @@
+"""The sample recordings shipped in recordings/ replay with the code as it is."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from gcs.eval.offline import evaluate_recording
+from gcs.eval.run import report
+
+SAMPLES = sorted((Path(__file__).resolve().parents[2] / "recordings").glob("*.mcap"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", SAMPLES, ids=[p.name for p in SAMPLES])
+def test_a_sample_recording_evaluates_intact(path):
+    assert path.stat().st_size < 6_000_000  # small enough to keep in git
+    run, figures, info = evaluate_recording(path)
+    assert info.simulated and figures["damage"] == "intact" and figures["errors"] == 0
+    ekf = report(run)["ekf"]
+    assert ekf["target_acquired_s"] is not None and ekf["ok_fraction_after_acquisition"] >= 0.9
+    assert ekf["final_error_m"] < 0.1
+
+
+def test_there_are_samples():
+    assert len(SAMPLES) >= 2

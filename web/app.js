@@ -272,7 +272,7 @@ function showReplay(replay) {
   if (document.activeElement !== select) select.value = String(replay.speed);
   const slow = replay.playing && replay.achieved_speed > 0 && replay.achieved_speed < 0.9 * replay.speed;
   $("replay-note").textContent = replay.finished ? "finished" :
-    slow ? `running at ${replay.achieved_speed.toFixed(2)}× (every frame is processed)` : "";
+    slow ? `running at ${replay.achieved_speed.toFixed(2)}× (every frame is processed)` : replay.note;
 }
 
 async function replayControl(path, body, what) {

@@ -66,6 +66,7 @@ class ReplayLink:
         self._position_s = self._check_time(start_s)
         self._playing = True
         self._finished = False
+        self._note = ""
         self._achieved_speed = 0.0
         self._frames: Broadcast[Frame] = Broadcast(1)
         self._imu: Broadcast[ImuSample] = Broadcast(IMU_BUFFER)
@@ -131,7 +132,7 @@ class ReplayLink:
         return {"file": str(self.path), "position_s": round(self._position_s, 3),
                 "duration_s": round(self.info.duration_s, 3), "speed": self._speed,
                 "achieved_speed": round(self._achieved_speed, 3), "playing": self._playing and not self._finished,
-                "finished": self._finished, "damage": self.info.stats.describe()}
+                "finished": self._finished, "damage": self.info.stats.describe(), "note": self._note}
 
     def play(self) -> None:
         if self._finished:
@@ -155,8 +156,10 @@ class ReplayLink:
             self._task.cancel()
         self._drone = RecordedDrone(self._full_navdata)
         self._position_s, self._finished = target, False
+        self._note = (f"moved to {target:.1f} s: the estimators started afresh there (a filter cannot jump in time), "
+                      "the video at the next keyframe")
         if self.on_restart is not None:
-            self.on_restart(f"the replay moved to {target:.1f} s")
+            self.on_restart(self._note)
         self._task = asyncio.get_running_loop().create_task(self._play(target), name="replay")
 
     def _check_speed(self, speed: float) -> None:

@@ -115,6 +115,7 @@ class ReplayModel(BaseModel):
     playing: bool
     finished: bool
     damage: str
+    note: str
 
 
 class SeekRequest(BaseModel):

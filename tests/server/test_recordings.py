@@ -11,7 +11,7 @@ from gcs.config import Config
 from gcs.eval.offline import evaluate_recording
 from gcs.eval.run import fly
 from gcs.eval.station import ServeProcess
-from gcs.record.flight import RAW_NAVDATA
+from gcs.record.flight import RAW_NAVDATA, VIDEO
 from gcs.record.mcapfile import McapContents, read_mcap
 from gcs.record.repair import repair
 from tests.server.conftest import wait_until
@@ -55,11 +55,14 @@ def test_a_station_killed_mid_flight_leaves_a_recording_that_replays():
         station.process.wait()
         path = station.record_dir / name
         contents = McapContents()
-        navdata = [m.log_time_ns for m in read_mcap(path, contents) if m.channel.topic == RAW_NAVDATA]
+        messages = [m for m in read_mcap(path, contents) if m.channel.topic in (RAW_NAVDATA, VIDEO)]
+        navdata = [m.log_time_ns for m in messages if m.channel.topic == RAW_NAVDATA]
+        shown = sum(m.channel.topic == VIDEO for m in messages)  # frames the station decoded live
         assert not contents.stats.complete
         assert killed_ns - max(navdata) <= 1.0e9, (killed_ns - max(navdata)) / 1e9  # ≤ 1 s lost
         run, figures, info = evaluate_recording(path)
-        assert run is not None and figures["frames"] > 100 and figures["errors"] == 0
+        # The raw bytes give every frame the station saw (how many depends on the machine's load).
+        assert run is not None and shown > 30 and figures["frames"] >= shown and figures["errors"] == 0
         assert run.target_acquired_s is not None  # the flight's EKF, again from the file
         repaired = repair(path)
         assert repaired["messages"] > 0 and not repaired["complete"]

@@ -33,10 +33,17 @@ def _focal_for_diagonal_fov(width: int, height: int, fov_deg: float) -> float:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """The AR.Drone 2.0 front camera: 640×360 at 30 fps, 93° diagonal field of view.
+    """The camera and where it sits on the body; by default the AR.Drone 2.0 front camera: 640×360
+    at 30 fps, 93° diagonal field of view, at the body origin looking along the body's x.
 
-    Projection is pinhole plus two-term radial distortion on normalised coordinates
-    ``(x, y) * (1 + k1 r² + k2 r⁴)``, OpenCV's convention.
+    Projection is pinhole plus OpenCV's radial-tangential distortion on normalised coordinates:
+    ``(x, y) (1 + k1 r² + k2 r⁴) + (2 p1 x y + p2 (r² + 2 x²), p1 (r² + 2 y²) + 2 p2 x y)``
+    (EuRoC's ``radial-tangential`` model; the AR.Drone's lens has no tangential term).
+
+    The mount: ``R_BC`` (rows of the 3 × 3 rotation; its columns are the camera's axes, OpenCV
+    x right, y down, z forward, in the body frame B) and ``p_C_in_B_m``, the camera centre in B
+    [m]. A dataset's ``T_BS`` of its camera is exactly these two. B is the IMU's frame: FLU on
+    the AR.Drone, whatever the IMU's axes are elsewhere (EuRoC's x points up).
     """
 
     width_px: int = 640
@@ -48,6 +55,10 @@ class CameraConfig:
     k1: float = -0.03
     k2: float = 0.0
     fps: float = 30.0
+    p1: float = 0.0
+    p2: float = 0.0
+    R_BC: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 1.0), (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0))
+    p_C_in_B_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)

@@ -6,13 +6,15 @@ frame A: ``v_A = R(q_AB) v_B``. Pure functions on numpy arrays.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
 from gcs.config import CameraConfig
 
-# Camera C (OpenCV: x right, y down, z forward) in body B (FLU): columns are C's axes in B.
+# The AR.Drone 2.0's front camera C (OpenCV: x right, y down, z forward) in its body B (FLU):
+# columns are C's axes in B. CameraConfig's default mount; the simulator renders with it.
 R_BC = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
@@ -125,6 +127,51 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+@functools.lru_cache(maxsize=16)
+def camera_mount(camera: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's mount on the body as arrays: ``(R_BC (3, 3), p_C_in_B_m (3,))``.
+
+    Read-only and cached per camera: the filter asks for them several times a frame.
+    """
+    R = np.array(camera.R_BC, dtype=float)
+    t = np.array(camera.p_C_in_B_m, dtype=float)
+    if R.shape != (3, 3) or t.shape != (3,):
+        raise ValueError(f"camera mount: expected a 3 × 3 R_BC and a 3-vector p_C_in_B_m, got {R.shape} and {t.shape}")
+    R.setflags(write=False)
+    t.setflags(write=False)
+    return R, t
+
+
+def level_attitude(f_B: np.ndarray, forward_B: np.ndarray) -> np.ndarray:
+    """``q_WB`` of a body at rest in the level frame W whose z is up and whose x is the horizontal
+    direction of ``forward_B``.
+
+    At rest the accelerometer reads gravity's reaction, so ``f_B`` is W's z (up) in B. W's x is
+    ``forward_B`` with its vertical part removed; when ``forward_B`` is (nearly) vertical, the
+    body axis nearest the horizontal is used instead.
+
+    Args:
+        f_B: (3,) specific force in B [m/s²], not zero.
+        forward_B: (3,) the direction in B that W's heading follows (the camera's optical axis).
+
+    Returns:
+        (4,) wxyz ``q_WB``.
+    """
+    f = np.asarray(f_B, dtype=float)
+    norm = float(np.linalg.norm(f))
+    if not (math.isfinite(norm) and norm > 0.0):
+        raise ValueError(f"level_attitude: expected a finite non-zero specific force, got {f_B!r}")
+    up = f / norm
+    ahead = np.asarray(forward_B, dtype=float)
+    horizontal = ahead - (ahead @ up) * up
+    if np.linalg.norm(horizontal) < 1e-6 * max(float(np.linalg.norm(ahead)), 1e-300):
+        axis = np.eye(3)[int(np.argmin(np.abs(up)))]
+        horizontal = axis - (axis @ up) * up
+    x = horizontal / np.linalg.norm(horizontal)
+    R_BW = np.column_stack([x, np.cross(up, x), up])  # W's axes in B
+    return rotation_to_quat(R_BW.T)
+
+
 def camera_matrix(camera: CameraConfig) -> np.ndarray:
     """3×3 intrinsic matrix K."""
     return np.array(
@@ -133,15 +180,25 @@ def camera_matrix(camera: CameraConfig) -> np.ndarray:
 
 
 def distortion_coefficients(camera: CameraConfig) -> np.ndarray:
-    """OpenCV ``(k1, k2, p1, p2, k3)`` for the camera's radial distortion."""
-    return np.array([camera.k1, camera.k2, 0.0, 0.0, 0.0])
+    """OpenCV ``(k1, k2, p1, p2, k3)`` for the camera's radial-tangential distortion."""
+    return np.array([camera.k1, camera.k2, camera.p1, camera.p2, 0.0])
+
+
+def _tangential(xy: np.ndarray, camera: CameraConfig) -> np.ndarray:
+    """(N, 2) the tangential part of the distortion at normalised ``xy`` (N, 2):
+    ``(2 p1 x y + p2 (r² + 2 x²), p1 (r² + 2 y²) + 2 p2 x y)``."""
+    x, y = xy[:, 0], xy[:, 1]
+    r2, xy2 = x * x + y * y, 2.0 * x * y
+    return np.column_stack([camera.p1 * xy2 + camera.p2 * (r2 + 2.0 * x * x),
+                            camera.p1 * (r2 + 2.0 * y * y) + camera.p2 * xy2])
 
 
 def project(p_C: np.ndarray, camera: CameraConfig) -> np.ndarray:
-    """Pixel coordinates of points in the camera frame, with radial distortion.
+    """Pixel coordinates of points in the camera frame, with radial-tangential distortion.
 
-    ``x = X/Z, y = Y/Z``, ``d = 1 + k1 r² + k2 r⁴`` with ``r² = x² + y²``, ``u = fx·d·x + cx``,
-    ``v = fy·d·y + cy`` (the paper's eq. 10 plus distortion).
+    ``x = X/Z, y = Y/Z``, ``d = 1 + k1 r² + k2 r⁴`` with ``r² = x² + y²``, ``u = fx·(d·x + t_x) + cx``,
+    ``v = fy·(d·y + t_y) + cy`` (the paper's eq. 10 plus distortion; ``t`` the tangential part,
+    :class:`gcs.config.CameraConfig`).
 
     Args:
         p_C: (N, 3) points in C [m]; Z must be > 0.
@@ -153,17 +210,23 @@ def project(p_C: np.ndarray, camera: CameraConfig) -> np.ndarray:
     xy = p_C[:, :2] / p_C[:, 2:3]
     r2 = np.sum(xy * xy, axis=1, keepdims=True)
     d = 1.0 + camera.k1 * r2 + camera.k2 * r2 * r2
-    return np.column_stack(
-        [camera.fx_px * d[:, 0] * xy[:, 0] + camera.cx_px, camera.fy_px * d[:, 0] * xy[:, 1] + camera.cy_px]
-    )
+    if camera.p1 == 0.0 and camera.p2 == 0.0:  # radial only (the AR.Drone): the fewer operations of old
+        return np.column_stack(
+            [camera.fx_px * d[:, 0] * xy[:, 0] + camera.cx_px, camera.fy_px * d[:, 0] * xy[:, 1] + camera.cy_px]
+        )
+    distorted = d * xy + _tangential(xy, camera)
+    return np.column_stack([camera.fx_px * distorted[:, 0] + camera.cx_px, camera.fy_px * distorted[:, 1] + camera.cy_px])
 
 
 def undistort_normalized(uv: np.ndarray, camera: CameraConfig, iterations: int = 8) -> np.ndarray:
     """Normalised undistorted coordinates ``(X/Z, Y/Z)`` of pixels: the inverse of :func:`project`.
 
+    Fixed-point iteration ``xy ← (x_d − t(xy)) / d(xy)`` from the distorted normalised point.
+
     Args:
         uv: (N, 2) pixel coordinates.
-        iterations: fixed-point steps; the lens's mild distortion converges in a few.
+        iterations: fixed-point steps; a lens's mild distortion converges in a few (the
+            AR.Drone's to 10⁻⁸ px in 8; EuRoC's cam0, k1 = −0.28, to 0.011 px, 10⁻⁴ px in 12).
 
     Returns:
         (N, 2) normalised coordinates.
@@ -171,7 +234,9 @@ def undistort_normalized(uv: np.ndarray, camera: CameraConfig, iterations: int =
     uv = np.atleast_2d(np.asarray(uv, dtype=float))
     xd = np.column_stack([(uv[:, 0] - camera.cx_px) / camera.fx_px, (uv[:, 1] - camera.cy_px) / camera.fy_px])
     xy = xd.copy()
+    tangential = camera.p1 != 0.0 or camera.p2 != 0.0
     for _ in range(iterations):
         r2 = np.sum(xy * xy, axis=1, keepdims=True)
-        xy = xd / (1.0 + camera.k1 * r2 + camera.k2 * r2 * r2)
+        radial = 1.0 + camera.k1 * r2 + camera.k2 * r2 * r2
+        xy = (xd - _tangential(xy, camera)) / radial if tangential else xd / radial
     return xy

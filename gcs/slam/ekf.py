@@ -50,8 +50,8 @@ from gcs.slam.state import (
     Feature, State, augment, covariance_times, ekf_update, remove_features, remove_prior, reparametrize,
 )
 from gcs.slam.update import (
-    Prediction, camera_rotation, in_image, innovation_covariances, measurement_fn, one_point_ransac, predict,
-    search_patches,
+    Prediction, camera_centre, camera_rotation, in_image, innovation_covariances, measurement_fn, one_point_ransac,
+    predict, search_patches,
 )
 
 log = logging.getLogger(__name__)
@@ -306,7 +306,7 @@ class Ekf:
         if not ekf_update(state, measurement_fn(indices, cam), px.reshape(-1), R, e.target_iterations):
             remove_features(state, {state.features[i].id for i in indices})
             return False
-        view_p, view_R = state.p_W.copy(), camera_rotation(state)
+        view_p, view_R = camera_centre(state, cam), camera_rotation(state, cam)
         for i, uv in zip(indices, px, strict=True):
             state.features[i].view = feat.patch_view(view_p, view_R, uv, cam)
         self._target_acquired = True
@@ -328,8 +328,8 @@ class Ekf:
 
     def _target_in_camera(self) -> np.ndarray:
         """(N, 3) the known target's corners in the camera frame of the current pose."""
-        state = self._state
-        return (self._target_W - state.p_W) @ camera_rotation(state)  # rows: R_CW (x − p)
+        state, cam = self._state, self._config.camera
+        return (self._target_W - camera_centre(state, cam)) @ camera_rotation(state, cam)  # rows: R_CW (x − c)
 
     # -------------------------------------------------------------------------------------------
     # Tracking
@@ -377,7 +377,8 @@ class Ekf:
         PHt = covariance_times(state, prediction.H)
         S = innovation_covariances(prediction.H, PHt, pixel_var)
         warps = feat.warp_templates(feat.feature_points_W(state.features, RHO_MIN_PER_M),
-                                    [f.view for f in state.features], state.p_W, camera_rotation(state), cam)
+                                    [f.view for f in state.features], camera_centre(state, cam),
+                                    camera_rotation(state, cam), cam)
         templates = feat.warped_templates([f.patch for f in state.features], warps)
         found = search_patches(grey, templates, prediction.uv, S, e)
         idx = np.flatnonzero(~np.isnan(found[:, 0]))
@@ -458,7 +459,8 @@ class Ekf:
             return
         rho_index = [f.offset + 5 for f in idp]
         sigma_rho = np.sqrt(np.clip(state.P[rho_index, rho_index], 0.0, None))
-        index = feat.linearity_index(np.array([f.value for f in idp]), sigma_rho, state.p_W)
+        index = feat.linearity_index(np.array([f.value for f in idp]), sigma_rho,
+                                     camera_centre(state, self._config.camera))
         for f in (f for f, linear in zip(idp, index < self._ekf.linearity_threshold, strict=True) if linear):
             xyz, J = feat.inverse_depth_to_xyz(f.value)
             reparametrize(state, f, XYZ, xyz, J)
@@ -484,7 +486,7 @@ class Ekf:
         corners = feat.detect_new_corners(grey, mask, count, e)
         R_WB = quat_to_rotation(state.q_WB)
         pixel_cov = np.eye(2) * e.pixel_sigma_px**2
-        view_p, view_R = state.p_W.copy(), camera_rotation(state)
+        view_p, view_R = camera_centre(state, cam), camera_rotation(state, cam)
         added = 0
         for uv in corners:
             patch = feat.extract_patch(grey, uv)

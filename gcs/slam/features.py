@@ -12,9 +12,12 @@ feature was first seen and ``m`` the unit ray (eq. 13)::
     m_c(θ, φ) = [cos φ sin θ, −sin φ, cos φ cos θ]
 
 The paper (and Civera) write eq. 13 in a camera-like world (x right, y down, z forward); our W is
-x forward, y left, z up, so the angles are taken in the camera frame of the start pose:
-``m_W = R_BC m_c``. θ is then the azimuth about the vertical and φ the elevation, and the
-parametrisation's singularity (φ = ±90°) is straight up or down, where the front camera never looks.
+x forward, y left, z up, so the angles are taken in the frame A of a level camera at W's origin
+looking along W's x: ``m_W = R_WA m_c`` (the AR.Drone's ``R_BC``: its camera starts level, looking
+along W's x). θ is then the azimuth about the vertical and φ the elevation, and the
+parametrisation's singularity (φ = ±90°) is straight up or down, where a forward camera never
+looks. A is fixed in W, not taken from the camera's mount: on a body whose x points up (EuRoC's),
+the mount's frame would put the singularity in the middle of the view.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import numpy as np
 from numba import njit
 
 from gcs.config import CameraConfig, EkfConfig
-from gcs.geometry import R_BC, project, skew, undistort_normalized
+from gcs.geometry import camera_mount, project, skew, undistort_normalized
 from gcs.slam.state import IMU_DIM, INVERSE_DEPTH, P_SLICE, THETA_SLICE, PatchView
 
 PATCH_HALF_PX = 7  # 15 × 15 templates (paper §4.6)...
@@ -37,9 +40,12 @@ REFINE_HALF_PX = 6  # a seed corner found at half resolution is refined within t
 # maximum of blurred texture can sit a few pixels off the fine one)
 
 
-# R_BC's rows as a tuple: numba compiles a tuple of floats in as constants, where a global array
+# The angles' frame A in W (module docstring): columns are A's axes (x right, y down, z forward).
+R_WA = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+R_WA.setflags(write=False)
+# R_WA's rows as a tuple: numba compiles a tuple of floats in as constants, where a global array
 # is unpickled at every call of a cached kernel that reads it (~2.5 µs each).
-_R_BC_ROWS = tuple(tuple(row) for row in R_BC.tolist())
+_R_WA_ROWS = tuple(tuple(row) for row in R_WA.tolist())
 
 
 def ray_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
@@ -52,8 +58,8 @@ def ray_direction_and_jacobian(theta: np.ndarray, phi: np.ndarray) -> tuple[np.n
     """``m_W(θ, φ)``, ``∂m_W/∂θ`` and ``∂m_W/∂φ``, each (N, 3), from one evaluation of the four
     sines and cosines per ray; compiled (numba), also called from the prediction's kernel.
 
-    In the start camera frame ``m_c = [cφ sθ, −sφ, cφ cθ]``, ``∂m_c/∂θ = [cφ cθ, 0, −cφ sθ]``,
-    ``∂m_c/∂φ = [−sφ sθ, −cφ, −sφ cθ]``; each is rotated to W by ``R_BC``.
+    In the angles' frame A ``m_c = [cφ sθ, −sφ, cφ cθ]``, ``∂m_c/∂θ = [cφ cθ, 0, −cφ sθ]``,
+    ``∂m_c/∂φ = [−sφ sθ, −cφ, −sφ cθ]``; each is rotated to W by ``R_WA``.
     """
     n = len(theta)
     m, d_theta, d_phi = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
@@ -63,7 +69,7 @@ def ray_direction_and_jacobian(theta: np.ndarray, phi: np.ndarray) -> tuple[np.n
         dt_c = (c_p * c_t, 0.0, -c_p * s_t)
         dp_c = (-s_p * s_t, -c_p, -s_p * c_t)
         for a in range(3):
-            r = _R_BC_ROWS[a]
+            r = _R_WA_ROWS[a]
             m[i, a] = r[0] * m_c[0] + r[1] * m_c[1] + r[2] * m_c[2]
             d_theta[i, a] = r[0] * dt_c[0] + r[1] * dt_c[1] + r[2] * dt_c[2]
             d_phi[i, a] = r[0] * dp_c[0] + r[1] * dp_c[1] + r[2] * dp_c[2]
@@ -73,15 +79,15 @@ def ray_direction_and_jacobian(theta: np.ndarray, phi: np.ndarray) -> tuple[np.n
 def ray_angles(d_W: np.ndarray) -> tuple[float, float, np.ndarray]:
     """Azimuth θ, elevation φ of a (not necessarily unit) direction in W, and ``∂(θ, φ)/∂d_W`` (2, 3).
 
-    In the start camera frame ``d_c = R_BCᵀ d_W = (x, y, z)``: ``θ = atan2(x, z)``,
+    In the angles' frame A ``d_c = R_WAᵀ d_W = (x, y, z)``: ``θ = atan2(x, z)``,
     ``φ = atan2(−y, √(x² + z²))``, both invariant to the length of ``d``.
     """
-    x, y, z = R_BC.T @ d_W
+    x, y, z = R_WA.T @ d_W
     rxz2 = x * x + z * z
     rxz = np.sqrt(rxz2)
     n2 = rxz2 + y * y
     J_c = np.array([[z / rxz2, 0.0, -x / rxz2], [y * x / (rxz * n2), -rxz / n2, y * z / (rxz * n2)]])
-    return float(np.arctan2(x, z)), float(np.arctan2(-y, rxz)), J_c @ R_BC.T
+    return float(np.arctan2(x, z)), float(np.arctan2(-y, rxz)), J_c @ R_WA.T
 
 
 def projection_jacobian_normalized(xy: np.ndarray, camera: CameraConfig) -> np.ndarray:
@@ -89,25 +95,29 @@ def projection_jacobian_normalized(xy: np.ndarray, camera: CameraConfig) -> np.n
     (:func:`projection_jacobian_at`)."""
     J = np.empty((len(xy), 2, 2))
     for i, (x, y) in enumerate(np.asarray(xy, dtype=float).tolist()):
-        J[i] = projection_jacobian_at(x, y, camera.fx_px, camera.fy_px, camera.k1, camera.k2)
+        J[i] = projection_jacobian_at(x, y, camera.fx_px, camera.fy_px, camera.k1, camera.k2, camera.p1, camera.p2)
     return J
 
 
 @njit(cache=True)
-def projection_jacobian_at(x: float, y: float, fx: float, fy: float, k1: float, k2: float) -> np.ndarray:
+def projection_jacobian_at(x: float, y: float, fx: float, fy: float, k1: float, k2: float, p1: float,
+                           p2: float) -> np.ndarray:
     """``∂(u, v)/∂(x, y)`` (2, 2) of the distorted projection at the normalised point ``(x, y)``.
 
-    ``u = fx d x + cx``, ``v = fy d y + cy``, ``d = 1 + k1 r² + k2 r⁴``, ``∂d/∂x = 2x (k1 + 2 k2 r²)``.
-    Compiled (numba): the prediction's kernel evaluates it for every feature.
+    ``u = fx (d x + 2 p1 x y + p2 (r² + 2 x²)) + cx``, ``v = fy (d y + p1 (r² + 2 y²) + 2 p2 x y) + cy``,
+    ``d = 1 + k1 r² + k2 r⁴``, ``∂d/∂x = 2x (k1 + 2 k2 r²)``. The tangential terms are added last,
+    so that without them (p1 = p2 = 0) the result is the radial one to the bit. Compiled (numba):
+    the prediction's kernel evaluates it for every feature.
     """
     r2 = x * x + y * y
     d = 1.0 + k1 * r2 + k2 * r2 * r2
     dd = 2.0 * (k1 + 2.0 * k2 * r2)
+    cross = 2.0 * p1 * x + 2.0 * p2 * y  # ∂t_x/∂y = ∂t_y/∂x
     J = np.empty((2, 2))
-    J[0, 0] = fx * (d + x * x * dd)
-    J[0, 1] = fx * x * y * dd
-    J[1, 0] = fy * x * y * dd
-    J[1, 1] = fy * (d + y * y * dd)
+    J[0, 0] = fx * (d + x * x * dd + (2.0 * p1 * y + 6.0 * p2 * x))
+    J[0, 1] = fx * x * y * dd + fx * cross
+    J[1, 0] = fy * x * y * dd + fy * cross
+    J[1, 1] = fy * (d + y * y * dd + (6.0 * p1 * y + 2.0 * p2 * x))
     return J
 
 
@@ -116,11 +126,13 @@ def inverse_depth_from_pixel(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A new inverse-depth feature seen at pixel ``uv`` from the body pose ``(p_W, R_WB)``.
 
-    The anchor is the camera centre (the body origin: the camera sits there, ``R_BC`` fixed), the
-    ray ``d_W = R_WB R_BC [x_n, y_n, 1]`` with ``(x_n, y_n)`` the undistorted normalised pixel, and
-    ``ρ`` the prior (its variance is added by the caller). Jacobians for :func:`gcs.slam.state.augment`:
-    ``∂anchor/∂δp = I``; ``∂d_W/∂δθ = −[d_W]×``; ``∂d_W/∂uv = R_WB R_BC [∂(x_n, y_n)/∂uv; 0]`` with
-    ``∂(x_n, y_n)/∂uv`` the inverse of the projection's Jacobian.
+    The anchor is the camera centre ``c_W = p_W + R_WB p_C_in_B`` (the camera's mount,
+    :func:`gcs.geometry.camera_mount`), the ray ``d_W = R_WB R_BC [x_n, y_n, 1]`` with ``(x_n, y_n)``
+    the undistorted normalised pixel, and ``ρ`` the prior (its variance is added by the caller).
+    Jacobians for :func:`gcs.slam.state.augment`: ``∂anchor/∂δp = I``,
+    ``∂anchor/∂δθ = −[R_WB p_C_in_B]×``; ``∂d_W/∂δθ = −[d_W]×``;
+    ``∂d_W/∂uv = R_WB R_BC [∂(x_n, y_n)/∂uv; 0]`` with ``∂(x_n, y_n)/∂uv`` the inverse of the
+    projection's Jacobian.
 
     Args:
         p_W: (3,) body position in W [m].
@@ -131,12 +143,16 @@ def inverse_depth_from_pixel(
     Returns:
         ``(y (6,), J_imu (6, 15), J_uv (6, 2))``.
     """
+    R_BC, p_C_in_B = camera_mount(camera)
+    lever_W = q_R_WB @ p_C_in_B
     xy = undistort_normalized(uv, camera)
     d_W = q_R_WB @ R_BC @ np.array([xy[0, 0], xy[0, 1], 1.0])
     theta, phi, J_ang = ray_angles(d_W)
-    y = np.array([*p_W, theta, phi, rho_per_m])
+    y = np.array([*(p_W + lever_W), theta, phi, rho_per_m])
     J_imu = np.zeros((6, IMU_DIM))
     J_imu[0:3, P_SLICE] = np.eye(3)
+    if np.any(p_C_in_B):  # a camera off the body origin swings round it with the attitude
+        J_imu[0:3, THETA_SLICE] = -skew(lever_W)
     J_imu[3:5, THETA_SLICE] = J_ang @ -skew(d_W)
     J_xy_uv = np.linalg.inv(projection_jacobian_normalized(xy, camera)[0])
     J_uv = np.zeros((6, 2))

@@ -42,7 +42,7 @@ from gcs.geometry import quat_to_rotation
 from gcs.messages import DroneState, EkfPhase, EkfSnapshot, FlightState, Frame, ImuSample
 from gcs.slam.ekf import Ekf
 from gcs.slam.target import find_target, pose_from_target, predicted_roi
-from gcs.slam.update import camera_rotation
+from gcs.slam.update import camera_centre, camera_rotation
 
 log = logging.getLogger(__name__)
 
@@ -179,7 +179,7 @@ class EkfLifecycle:
         cam, e, state = self._config.camera, self._config.ekf, self._ekf.state
         if state is None:
             return
-        corners_C = (self._target_W - state.p_W) @ camera_rotation(state)  # rows: R_CW (x − p)
+        corners_C = (self._target_W - camera_centre(state, cam)) @ camera_rotation(state, cam)  # rows: R_CW (x − c)
         roi = predicted_roi(corners_C, cam, self._life.target_search_margin)
         if roi is None:
             return

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from gcs.config import CameraConfig
-from gcs.geometry import R_BC, camera_matrix, distortion_coefficients, project, rotation_to_quat
+from gcs.geometry import camera_matrix, camera_mount, distortion_coefficients, project, rotation_to_quat
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
 
@@ -78,8 +78,9 @@ def pose_from_target(px: np.ndarray, corners_W: np.ndarray, camera: CameraConfig
     """The body pose in W that the detected corners give (PnP), with the order resolved.
 
     The detection's order is the board's or its reverse (:func:`find_target`); of the two PnP
-    solutions, the one that holds the body upright (its z axis up in W, as a flying multirotor's
-    is) is taken.
+    solutions, the one that holds the camera upright (its image's y axis pointing down in W, as
+    on a flying multirotor; for the AR.Drone's mount, the body's z up) is taken. The camera's
+    mount (``R_BC``, ``p_C_in_B_m``) takes its pose to the body's.
 
     Args:
         px: (N, 2) detected corners.
@@ -91,6 +92,7 @@ def pose_from_target(px: np.ndarray, corners_W: np.ndarray, camera: CameraConfig
         [px])``, or ``None`` when neither order gives an upright pose in front of the board.
     """
     K, dist = camera_matrix(camera), distortion_coefficients(camera)
+    R_BC, p_C_in_B = camera_mount(camera)
     best = None
     for ordered in (px, px[::-1]):
         ok, rvec, tvec = cv2.solvePnP(corners_W, ordered, K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
@@ -98,11 +100,12 @@ def pose_from_target(px: np.ndarray, corners_W: np.ndarray, camera: CameraConfig
             continue
         R_CW = cv2.Rodrigues(rvec)[0]
         R_WB = R_CW.T @ R_BC.T  # R_WC R_CB
-        p_W = (-R_CW.T @ tvec).ravel()  # the camera centre is the body origin
+        p_W = (-R_CW.T @ tvec).ravel() - R_WB @ p_C_in_B  # the camera centre, less the mount's lever
         p_C = corners_W @ R_CW.T + tvec.ravel()
-        if R_WB[2, 2] <= 0.0 or np.any(p_C[:, 2] <= 0.0):
+        upright = -R_CW[1, 2]  # the image's down axis (R_WC's column y) against W's down
+        if upright <= 0.0 or np.any(p_C[:, 2] <= 0.0):
             continue  # upside down, or the board behind the camera
         rms = float(np.sqrt(np.mean(np.sum((project(p_C, camera) - ordered) ** 2, axis=1))))
-        if best is None or R_WB[2, 2] > best[0]:
-            best = (R_WB[2, 2], p_W, rotation_to_quat(R_WB), np.ascontiguousarray(ordered), rms)
+        if best is None or upright > best[0]:
+            best = (upright, p_W, rotation_to_quat(R_WB), np.ascontiguousarray(ordered), rms)
     return None if best is None else best[1:]

@@ -1,16 +1,19 @@
 """The camera measurement: projection of map features (paper eq. 9–10), active search, 1-point RANSAC.
 
-Measurement model: the camera sits at the body origin with the fixed rotation ``R_BC``, so the
-ray to a feature in C is ``h_C = R_CW h_W`` with ``R_CW = (R_WB R_BC)ᵀ`` (eq. 9) and
+Measurement model: the camera is fixed on the body, its centre at ``p_C_in_B`` and its axes
+``R_BC`` in B (:class:`gcs.config.CameraConfig`; the AR.Drone's sits at the body origin), so it
+is at ``c_W = p_W + R_WB p_C_in_B`` and the ray to a feature in C is ``h_C = R_CW h_W`` with
+``R_CW = (R_WB R_BC)ᵀ`` (eq. 9) and
 
-- XYZ feature ``p``: ``h_W = p − p_W``;
-- inverse-depth feature ``[a θ φ ρ]``: ``h_W = ρ (a − p_W) + m(θ, φ)``, which is eq. 12's
-  ``p − p_W`` times ρ: the same direction, and finite for a point at infinity (ρ = 0).
+- XYZ feature ``p``: ``h_W = p − c_W``;
+- inverse-depth feature ``[a θ φ ρ]``: ``h_W = ρ (a − c_W) + m(θ, φ)``, which is eq. 12's
+  ``p − c_W`` times ρ: the same direction, and finite for a point at infinity (ρ = 0).
 
-The pixel is :func:`gcs.geometry.project` of ``h_C`` (eq. 10 with the lens's radial distortion).
-With ``R_WB = (I + [δθ]×) R̂_WB`` the Jacobians are ``∂h_C/∂δθ = R_CW [h_W]×``,
+The pixel is :func:`gcs.geometry.project` of ``h_C`` (eq. 10 with the lens's distortion).
+With ``R_WB = (I + [δθ]×) R̂_WB`` (so ``c_W`` moves by ``−[R̂_WB p_C_in_B]× δθ``) the Jacobians
+are ``∂h_C/∂δθ = R_CW [h_W + ρ R̂_WB p_C_in_B]×`` (ρ = 1 for XYZ),
 ``∂h_C/∂δp = −R_CW`` (XYZ) or ``−ρ R_CW`` (inverse depth), ``∂h_C/∂p = R_CW``,
-``∂h_C/∂a = ρ R_CW``, ``∂h_C/∂(θ, φ) = R_CW ∂m/∂(θ, φ)``, ``∂h_C/∂ρ = R_CW (a − p_W)``; chained with
+``∂h_C/∂a = ρ R_CW``, ``∂h_C/∂(θ, φ) = R_CW ∂m/∂(θ, φ)``, ``∂h_C/∂ρ = R_CW (a − c_W)``; chained with
 ``∂uv/∂h_C = ∂uv/∂(x, y) · ∂(x, y)/∂h_C``.
 """
 
@@ -24,7 +27,7 @@ import numpy as np
 from numba import njit
 
 from gcs.config import CameraConfig, EkfConfig
-from gcs.geometry import R_BC, project, quat_to_rotation
+from gcs.geometry import camera_mount, project, quat_to_rotation
 from gcs.slam.features import PATCH_HALF_PX, projection_jacobian_at, ray_direction_and_jacobian, stacked_features
 from gcs.slam.state import P_SLICE, THETA_SLICE, Feature, State, sparse_rows_dot
 
@@ -54,10 +57,14 @@ class Prediction:
         return Prediction(self.uv[keep], self.H[np.ix_(rows, columns)], self.in_front[keep])
 
 
-def camera_rotation(state: State) -> np.ndarray:
-    """``R_WC = R_WB R_BC``: the camera-to-world rotation of the state's pose (the camera centre is
-    the body origin, ``state.p_W``)."""
-    return quat_to_rotation(state.q_WB) @ R_BC
+def camera_rotation(state: State, camera: CameraConfig) -> np.ndarray:
+    """``R_WC = R_WB R_BC``: the camera-to-world rotation of the state's pose."""
+    return quat_to_rotation(state.q_WB) @ camera_mount(camera)[0]
+
+
+def camera_centre(state: State, camera: CameraConfig) -> np.ndarray:
+    """``c_W = p_W + R_WB p_C_in_B``: the camera centre of the state's pose in W [m] (3,)."""
+    return state.p_W + quat_to_rotation(state.q_WB) @ camera_mount(camera)[1]
 
 
 def predict(state: State, features: list[Feature], camera: CameraConfig, jacobian: bool = True) -> Prediction:
@@ -68,9 +75,12 @@ def predict(state: State, features: list[Feature], camera: CameraConfig, jacobia
     :func:`gcs.geometry.project`'s.
     """
     n = len(features)
-    R_WC = camera_rotation(state)
+    R_WB = quat_to_rotation(state.q_WB)
+    R_BC, p_C_in_B = camera_mount(camera)
+    R_WC, lever_W = R_WB @ R_BC, R_WB @ p_C_in_B
+    c_W = state.p_W + lever_W
     values, starts, idp = stacked_features(features)
-    h_W, dm = _rays_in_world(values, starts, idp, state.p_W)
+    h_W, dm = _rays_in_world(values, starts, idp, c_W)
     h_C = h_W @ R_WC  # rows: R_CW h_W
     norm = np.sqrt(np.add.reduce(h_C * h_C, axis=1))  # np.linalg.norm's own arithmetic, without its checks
     in_front = np.isfinite(norm) & (h_C[:, 2] > MIN_DEPTH_COSINE * np.maximum(norm, 1e-12))
@@ -82,8 +92,8 @@ def predict(state: State, features: list[Feature], camera: CameraConfig, jacobia
     uv[k] = project(h_C[k], camera)
     if jacobian:
         offsets = np.array([f.offset for f in features], dtype=np.int64)
-        _fill_jacobian(H, k, h_C, h_W, dm, idp, values, starts, offsets, state.p_W, R_WC,
-                       camera.fx_px, camera.fy_px, camera.k1, camera.k2)
+        _fill_jacobian(H, k, h_C, h_W, dm, idp, values, starts, offsets, c_W, R_WC, lever_W,
+                       camera.fx_px, camera.fy_px, camera.k1, camera.k2, camera.p1, camera.p2)
     return Prediction(uv, H, in_front)
 
 
@@ -96,7 +106,7 @@ def _rays_in_world(values: np.ndarray, starts: np.ndarray, idp: np.ndarray, p_W:
     Args:
         values: the features' parameters one after the other; feature ``i``'s start at ``starts[i]``.
         idp: (N,) inverse depth (else XYZ).
-        p_W: (3,) the camera centre in W [m].
+        p_W: (3,) the camera centre ``c_W`` in W [m].
     """
     n = len(starts)
     h_W, dm = np.empty((n, 3)), np.zeros((n, 2, 3))
@@ -116,13 +126,14 @@ def _rays_in_world(values: np.ndarray, starts: np.ndarray, idp: np.ndarray, p_W:
 @njit(cache=True)
 def _fill_jacobian(H: np.ndarray, front: np.ndarray, h_C: np.ndarray, h_W: np.ndarray, dm: np.ndarray,
                    idp: np.ndarray, values: np.ndarray, starts: np.ndarray, offsets: np.ndarray, p_W: np.ndarray,
-                   R_WC: np.ndarray, fx: float, fy: float, k1: float, k2: float) -> None:
+                   R_WC: np.ndarray, lever_W: np.ndarray, fx: float, fy: float, k1: float, k2: float, p1: float,
+                   p2: float) -> None:
     """The rows ``(2i, 2i + 1)`` of ``H`` of the features ``front`` (in front of the camera), in place.
 
     ``∂uv/∂h_W = ∂uv/∂(x, y) · ∂(x, y)/∂h_C · R_CW`` with ``∂(x, y)/∂h_C = [[1/z, 0, −x/z],
     [0, 1/z, −y/z]]``, then the module docstring's ``∂h_C`` terms: ``δp`` (−ρ, ρ = 1 for XYZ),
-    ``δθ`` (``[h_W]×``), and the feature's own block (``[ρ I, ∂m/∂θ, ∂m/∂φ, a − p_W]`` for inverse
-    depth, ``I`` for XYZ).
+    ``δθ`` (``[h_W + ρ lever_W]×``), and the feature's own block (``[ρ I, ∂m/∂θ, ∂m/∂φ, a − c_W]``
+    for inverse depth, ``I`` for XYZ).
 
     Args:
         H: (2N, dim) zeros, written here.
@@ -130,7 +141,9 @@ def _fill_jacobian(H: np.ndarray, front: np.ndarray, h_C: np.ndarray, h_W: np.nd
         h_C, h_W: (N, 3) rays in C and in W; dm: (N, 2, 3) ``∂m/∂(θ, φ)`` (:func:`_rays_in_world`).
         values, starts, idp: the features' parameters (:func:`_rays_in_world`); offsets: (N,) their
             first index in the error state.
-        fx, fy, k1, k2: the camera's focal lengths [px] and radial distortion.
+        p_W: (3,) the camera centre ``c_W`` [m]; R_WC: (3, 3) the camera's rotation;
+            lever_W: (3,) ``R_WB p_C_in_B``, the camera centre from the body origin in W [m].
+        fx, fy, k1, k2, p1, p2: the camera's focal lengths [px] and distortion.
     """
     J_xy_h = np.zeros((2, 3))
     for i in front:
@@ -138,20 +151,21 @@ def _fill_jacobian(H: np.ndarray, front: np.ndarray, h_C: np.ndarray, h_W: np.nd
         x, y = h_C[i, 0] / z, h_C[i, 1] / z
         J_xy_h[0, 0] = J_xy_h[1, 1] = 1.0 / z
         J_xy_h[0, 2], J_xy_h[1, 2] = -x / z, -y / z
-        J = projection_jacobian_at(x, y, fx, fy, k1, k2) @ J_xy_h @ R_WC.T  # ∂uv/∂h_W (2, 3)
-        hw = h_W[i]
+        J = projection_jacobian_at(x, y, fx, fy, k1, k2, p1, p2) @ J_xy_h @ R_WC.T  # ∂uv/∂h_W (2, 3)
         v = values[starts[i] : starts[i] + (6 if idp[i] else 3)]
         rho = v[5] if idp[i] else 1.0
+        # h_W + ρ lever_W: the ray from the body origin (the attitude turns the camera round it)
+        g0, g1, g2 = h_W[i, 0] + rho * lever_W[0], h_W[i, 1] + rho * lever_W[1], h_W[i, 2] + rho * lever_W[2]
         o = offsets[i]
         for r in range(2):
             row = 2 * i + r
             Jr = J[r]
             for a in range(3):
                 H[row, _P0 + a] = -Jr[a] * rho
-            # δθ: J [h_W]×, [h]× = [[0, −h2, h1], [h2, 0, −h0], [−h1, h0, 0]]
-            H[row, _TH0 + 0] = Jr[1] * hw[2] - Jr[2] * hw[1]
-            H[row, _TH0 + 1] = -Jr[0] * hw[2] + Jr[2] * hw[0]
-            H[row, _TH0 + 2] = Jr[0] * hw[1] - Jr[1] * hw[0]
+            # δθ: J [g]×, [g]× = [[0, −g2, g1], [g2, 0, −g0], [−g1, g0, 0]]
+            H[row, _TH0 + 0] = Jr[1] * g2 - Jr[2] * g1
+            H[row, _TH0 + 1] = -Jr[0] * g2 + Jr[2] * g0
+            H[row, _TH0 + 2] = Jr[0] * g1 - Jr[1] * g0
             if idp[i]:
                 for a in range(3):
                     H[row, o + a] = rho * Jr[a]

@@ -35,7 +35,7 @@ import numpy as np
 
 from gcs.config import CameraConfig, FlowConfig
 from gcs.errors import ConfigError, VisionError
-from gcs.geometry import R_BC, project, quat_multiply, quat_to_rotation, undistort_normalized
+from gcs.geometry import camera_mount, project, quat_multiply, quat_to_rotation, undistort_normalized
 from gcs.messages import FlowResult, ImuSample
 
 log = logging.getLogger(__name__)
@@ -170,8 +170,9 @@ def rotate_pixels(points_px: np.ndarray, R_B0B1: np.ndarray, camera: CameraConfi
     """Where a pure rotation of the body moves the image of distant points.
 
     A point seen along bearing ``f₀`` in C0 is seen along ``f₁ = R_C0C1ᵀ f₀`` in C1, with
-    ``R_C0C1 = R_BCᵀ R_B0B1 R_BC``; its rotational flow is ``project(f₁) − p₀`` whatever its
-    distance.
+    ``R_C0C1 = R_BCᵀ R_B0B1 R_BC`` (``R_BC``: the camera's mount); its rotational flow is
+    ``project(f₁) − p₀`` whatever its distance. (A camera off the body origin is also moved a
+    little by the rotation, which distant points do not show.)
 
     Args:
         points_px: (N, 2) pixel positions in the older frame.
@@ -184,6 +185,7 @@ def rotate_pixels(points_px: np.ndarray, R_B0B1: np.ndarray, camera: CameraConfi
     """
     if len(points_px) == 0:
         return _EMPTY, np.zeros(0, dtype=bool)
+    R_BC = camera_mount(camera)[0]
     R_C0C1 = R_BC.T @ R_B0B1 @ R_BC
     xy = undistort_normalized(points_px, camera, _UNDISTORT_ITERATIONS)
     f0 = np.column_stack([xy, np.ones(len(xy))])

@@ -39,7 +39,8 @@ import numpy as np
 
 from gcs.config import Config
 from gcs.errors import SlamError
-from gcs.geometry import project, quat_to_rotation
+from gcs.geometry import camera_mount, euler_zyx_to_quat, level_attitude, project, quat_to_rotation
+from gcs.inertial import GRAVITY_MPS2
 from gcs.messages import EkfSnapshot, Frame, ImuSample
 from gcs.slam import features as feat
 from gcs.slam.blas import single_threaded_blas
@@ -58,15 +59,23 @@ log = logging.getLogger(__name__)
 
 RHO_MIN_PER_M = 0.01  # inverse-depth features nearer infinity are drawn at 100 m
 SIGMA_CAP_M = 100.0
+LEVEL_TOLERANCE_SIGMAS = 5.0  # a first sample tilted beyond this × init_tilt_sigma_rad: the body is not level
+START_SAMPLES = 20  # ...and its attitude is that of the mean specific force of this many samples (0.1 s at 200 Hz)
 
 
 class Ekf:
     """MonoSLAM-style EKF visual-inertial odometry with the IMU as control input.
 
     W is fixed where the filter starts (at the first IMU sample, or :meth:`reset`): origin, level,
-    heading along x, at rest, as the drone sits before take-off. The known target's corners are given
-    in W, i.e. relative to where the drone was put before take-off, which is true only to within the
-    start prior (``EkfConfig.init_position_sigma_m``, ``init_yaw_sigma_rad``).
+    x along the camera's optical axis seen from above (the AR.Drone's: the body's x), at rest, as
+    the drone sits before take-off. A body that starts level (its first sample's specific force
+    within ``LEVEL_TOLERANCE_SIGMAS`` tilt priors of its z: the AR.Drone on the floor) is taken as
+    level, its tilt left to the prior ``EkfConfig.init_tilt_sigma_rad``; one that does not (EuRoC's
+    IMU has x up) takes its tilt from gravity: the mean specific force of its first
+    ``START_SAMPLES`` samples, which the filter waits for (never past a frame) before it starts at
+    the first one's time. The known target's corners are given in W, i.e. relative to where the
+    drone was put before take-off, which is true only to within the start prior
+    (``EkfConfig.init_position_sigma_m``, ``init_yaw_sigma_rad``).
 
     Args:
         config: uses ``config.ekf``, ``config.imu`` (noise densities) and ``config.camera``.
@@ -96,6 +105,7 @@ class Ekf:
             np.full(3, max(imu.gyro_turn_on_bias, 1e-9)),
         ])
         self._state: State | None = None
+        self._start_samples: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, f_B, ω_B) of a tilted start
         self._P0 = np.diag(sigmas**2)
         self._last_u: tuple[np.ndarray, np.ndarray] | None = None
         self._next_id = 0
@@ -161,6 +171,7 @@ class Ekf:
         if old is not None:
             state.b_a, state.b_g, state.omega_B = old.b_a.copy(), old.b_g.copy(), old.omega_B.copy()
         self._state = state
+        self._start_samples = []  # a start still waiting for gravity is overruled
         self._target_acquired = False
         self._waiting_for_target = False
         self._target_px = None
@@ -200,9 +211,13 @@ class Ekf:
             self._imu_dropped += 1
             return
         if self._state is None:
-            self._state = State(t, self._P0.copy())
-            self._last_u = (a, w)
+            self._start(t, a, w)
             return
+        self._propagate_sample(t, a, w)
+
+    def _propagate_sample(self, t: float, a: np.ndarray, w: np.ndarray) -> None:
+        """Propagate the state to ``t`` with a checked sample (:meth:`feed_imu`)."""
+        e = self._ekf
         dt = t - self._state.t_s
         if dt <= 0.0:
             self._imu_dropped += 1
@@ -215,6 +230,50 @@ class Ekf:
         propagate(self._state, a, w, dt, self._config.imu, e.imu_noise_scale)
         self._last_u = (a, w)
         self._imu_since_frame += 1
+
+    def _start(self, t: float, a: np.ndarray, w: np.ndarray) -> None:
+        """The first samples: a level start at once, a tilted one once ``START_SAMPLES`` are in
+        (class docstring)."""
+        if self._start_samples and t <= self._start_samples[-1][0]:
+            self._imu_dropped += 1
+            return
+        if self._start_samples or not self._starts_level(a):
+            self._start_samples.append((t, a, w))
+            if len(self._start_samples) >= START_SAMPLES:
+                self._start_from_gravity()
+            return
+        state = State(t, self._P0.copy())
+        yaw = self._camera_azimuth_rad()
+        if yaw != 0.0:  # W's x along the camera's axis; the AR.Drone's looks along the body's x
+            state.q_WB = euler_zyx_to_quat(0.0, 0.0, -yaw)
+        self._state = state
+        self._last_u = (a, w)
+
+    def _starts_level(self, f_B: np.ndarray) -> bool:
+        """The specific force ``f_B`` (3,) is within ``LEVEL_TOLERANCE_SIGMAS`` tilt priors of the
+        body's z; without gravity in it (under half a g) there is nothing to level by, as before."""
+        if float(np.linalg.norm(f_B)) < 0.5 * GRAVITY_MPS2:
+            return True
+        tilt = math.atan2(math.hypot(f_B[0], f_B[1]), f_B[2])
+        return tilt <= LEVEL_TOLERANCE_SIGMAS * self._ekf.init_tilt_sigma_rad
+
+    def _camera_azimuth_rad(self) -> float:
+        """The camera's optical axis seen from above the level body: its angle from the body's x [rad]
+        (0 when it looks straight up or down)."""
+        axis = camera_mount(self._config.camera)[0][:, 2]
+        return math.atan2(axis[1], axis[0]) if math.hypot(axis[0], axis[1]) > 1e-9 else 0.0
+
+    def _start_from_gravity(self) -> None:
+        """Start at the first waiting sample's time, level by the mean specific force of those
+        waiting (at rest: gravity's reaction), then propagate through the others."""
+        samples, self._start_samples = self._start_samples, []
+        f_B = np.mean([a for _, a, _ in samples], axis=0)
+        state = State(samples[0][0], self._P0.copy())
+        state.q_WB = level_attitude(f_B, camera_mount(self._config.camera)[0][:, 2])
+        self._state, self._last_u = state, samples[0][1:]
+        for t, a, w in samples[1:]:
+            self._propagate_sample(t, a, w)
+        log.info("EKF started tilted (%d samples of gravity): q_WB=%s", len(samples), np.round(state.q_WB, 4))
 
     def _bridge(self, duration_s: float) -> None:
         """Integrate ``duration_s`` with the last sample held, in steps of one IMU period."""
@@ -232,6 +291,8 @@ class Ekf:
     def feed_frame(self, frame: Frame) -> EkfSnapshot:
         """Run the filter loop on one frame (module docstring) and return the estimate."""
         start = time.perf_counter()
+        if self._start_samples:  # a tilted start waits for gravity, but not past a frame
+            self._start_from_gravity()
         if self._state is None:
             self._state = State(float(frame.t_s), self._P0.copy())
         state = self._state

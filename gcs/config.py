@@ -364,12 +364,29 @@ def _apply(section: Any, values: dict[str, Any], where: str) -> Any:
             raise ConfigError(f"{where}.{name}: expected {type(current).__name__}, got {value!r}")
         if isinstance(current, float) and isinstance(value, int):
             value = float(value)
+        if isinstance(current, tuple):
+            value = _numbers_like(current, value, f"{where}.{name}")
         if type(value) is not type(current):
             raise ConfigError(f"{where}.{name}: expected {type(current).__name__}, got {value!r}")
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(f"{where}.{name}: expected a finite number, got {value!r}")
         changes[name] = value
     return dataclasses.replace(section, **changes)
+
+
+def _numbers_like(current: tuple, value: Any, where: str) -> tuple:
+    """A TOML array as a tuple of finite numbers shaped like ``current`` (a vector or a matrix's rows)."""
+    if not isinstance(value, (list, tuple)) or len(value) != len(current):
+        raise ConfigError(f"{where}: expected {len(current)} entries, got {value!r}")
+    out = []
+    for old, new in zip(current, value):
+        if isinstance(old, tuple):
+            out.append(_numbers_like(old, new, where))
+        elif isinstance(new, bool) or not isinstance(new, (int, float)) or not math.isfinite(new):
+            raise ConfigError(f"{where}: expected finite numbers, got {value!r}")
+        else:
+            out.append(float(new))
+    return tuple(out)
 
 
 def from_dict(data: dict[str, Any], where: str = "config") -> Config:

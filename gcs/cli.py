@@ -29,6 +29,7 @@ HANDLERS = {
     "bench serve": "gcs.eval.bench_serve:main",
     "bench replay": "gcs.eval.bench_replay:main",
     "eval": "gcs.eval.run:main",
+    "export": "gcs.eval.euroc:export_main",
     "laser calibrate": "gcs.vision.calibrate:main",
 }
 
@@ -72,15 +73,17 @@ def build_parser() -> argparse.ArgumentParser:
         "vision pipeline and serve the operator dashboard and the viser 3D view. Live flights are recorded.",
     )
     serve.add_argument("--source", default="sim", metavar="SOURCE",
-                       help="sim (default: a simulated AR.Drone 2.0 in a child process), ardrone://HOST, or a "
-                       "recording FILE.mcap to replay")
+                       help="sim (default: a simulated AR.Drone 2.0 in a child process), ardrone://HOST, a "
+                       "recording FILE.mcap to replay, or euroc:DIR, a EuRoC MAV dataset folder to replay")
     replay = commands.add_parser(
         "replay",
-        help="replay a flight recording through the station (the same as serve --source FILE)",
-        description="Replay a recorded flight through the station's pipeline at its own pace (or faster), "
-        "with the dashboard's play, pause, speed and seek controls. Drone commands answer 409.",
+        help="replay a flight recording or a EuRoC dataset through the station (serve --source FILE)",
+        description="Replay a recorded flight (or a EuRoC MAV dataset folder) through the station's pipeline at "
+        "its own pace (or faster), with the dashboard's play, pause, speed and seek controls. Drone commands "
+        "answer 409.",
     )
-    replay.add_argument("source", metavar="FILE", help="the recording (.mcap)")
+    replay.add_argument("file", nargs="?", metavar="FILE", help="the recording (.mcap)")
+    replay.add_argument("--euroc", metavar="DIR", help="replay a EuRoC MAV dataset folder (DIR/mav0/...) instead")
     for station in (serve, replay):
         station.add_argument("--host", default="127.0.0.1",
                             help="address to serve the dashboard on (default 127.0.0.1; any other needs a token)")
@@ -197,8 +200,36 @@ def build_parser() -> argparse.ArgumentParser:
                           "station records its flights")
     evaluate.add_argument("--tum", metavar="FILE", help="write the EKF trajectory to FILE in TUM format, "
                           "the truth and IMU-only beside it (FILE's stem + .truth / .imu)")
+    evaluate.add_argument("--no-target", action="store_true",
+                          help="do not give the EKF the known target: monocular VIO from take-off, scored also "
+                          "after a Sim(3) alignment (the board stays on the wall as texture)")
+    evaluate.add_argument("--euroc", metavar="DIR",
+                          help="replay a EuRoC MAV dataset folder (DIR/mav0/...) through the station's pipeline "
+                          "instead of flying the simulator: monocular VIO, scored against its ground truth "
+                          "unaligned and after a Sim(3) alignment (--duration S: its first S seconds)")
     _add_json(evaluate, "the metrics")
     _add_config(evaluate)
+
+    # gcs export --euroc DIR [FILE]
+    export = commands.add_parser(
+        "export",
+        help="write a flight (flown now in lock-step, or a recording) as a EuRoC MAV dataset folder",
+        description="Write what the station received, from the first state in the air on, in the EuRoC MAV "
+        "dataset's layout: grey PNG frames, the IMU, the simulator's truth as ground truth and sensor.yaml files "
+        "with the camera's calibration and mount. Without FILE, fly a scenario in lock-step first, as gcs eval "
+        "--no-target --exact-start does.",
+    )
+    export.add_argument("file", nargs="?", metavar="FILE", help="a recording (.mcap) to export instead of flying")
+    export.add_argument("--euroc", metavar="DIR", required=True, help="the folder to write (DIR/mav0/...); "
+                        "it must not exist or be empty")
+    export.add_argument("--scenario", help="scenario name (default from config: corridor)")
+    export.add_argument("--seed", type=int, help="random seed (default from config: 0)")
+    export.add_argument("--duration", type=float, default=60.0, metavar="S",
+                        help="seconds from the take-off command (default 60)")
+    export.add_argument("--wait", type=float, default=0.0, metavar="S",
+                        help="seconds on the ground before the take-off, not written (default 0)")
+    _add_json(export, "what was written")
+    _add_config(export)
 
     # gcs laser calibrate SAMPLES.csv
     laser = commands.add_parser("laser", help="the laser range finder")

@@ -45,54 +45,78 @@ def evaluate_recording(path: str | Path, config: Config | None = None,
     """
     info = inspect_recording(path)
     config = config or info.config or Config()
-    pipeline = Pipeline(config, target_corners_W=info.target_corners_W)
     drone = RecordedDrone(config.ardrone.full_navdata)
-    recorder = Recorder()
+    feed = LockstepFeed(Pipeline(config, target_corners_W=info.target_corners_W))
     contents = McapContents()
     takeoff_s = math.inf if info.counts.get(COMMANDS) else -math.inf
-    started = time.perf_counter()
-    frames = estimates = 0
-    last_ekf = None
     for event in raw_events(path, contents):
         if event.topic == COMMANDS:
             if event.data.get("command") == "TakeOff" and takeoff_s == math.inf:
                 takeoff_s = event.t_s
             continue
         for item in drone.feed(event):
-            if isinstance(item, DroneState):
-                pipeline.feed_state(item)
-            elif isinstance(item, ImuSample):
-                pipeline.feed_imu(item)
-            elif isinstance(item, Frame):
-                frames += 1
-                snapshot = pipeline.feed_frame(item)
-                if snapshot is None:
-                    continue
-                estimates += 1
-                last_ekf = snapshot.ekf or last_ekf
-                state = snapshot.state
-                if item.received_s > takeoff_s and state is not None and state.truth is not None:
-                    recorder.add(snapshot.t_s, state.truth, snapshot.dead_reckoning,
-                                 None if snapshot.ekf is None else EkfRow.of(snapshot.ekf), snapshot.estimator_ms,
-                                 snapshot.estimator_cpu_ms)
+            feed.feed(item, scored=isinstance(item, Frame) and item.received_s > takeoff_s)
         if progress is not None:
             progress(event.t_s - info.start_s, info.duration_s)
-    wall_s = time.perf_counter() - started
-    counters = pipeline.counters()
-    figures = {
-        "frames": frames, "frames_estimated": estimates, "wall_s": round(wall_s, 3),
-        "realtime_factor": round(info.duration_s / wall_s, 3) if wall_s > 0 else None,
-        "imu_samples": counters.imu_samples, "errors": counters.errors + counters.estimator_errors,
-        "damage": contents.stats.describe(),
-        "final_ekf": None if last_ekf is None else {
-            "p_m": [round(float(v), 6) for v in last_ekf.p_B_in_W_m], "phase": last_ekf.phase.value,
-            "status": last_ekf.status},
-    }
-    if not recorder.rows["t"]:
+    figures = feed.figures(info.duration_s, contents.stats.describe())
+    if not feed.recorder.rows["t"]:
         return None, figures, info
-    run = recorder.run(info.source, 0, info.duration_s, wall_s, _start(info), frames_in=counters.frames_in,
-                       frames_processed=counters.frames_processed, frames_estimated=counters.estimator_frames)
-    return run, figures, info
+    return (feed.run(info.source, info.duration_s, _start(info), known_target=info.target_corners_W is not None),
+            figures, info)
+
+
+class LockstepFeed:
+    """The station's inputs into a lock-step :class:`Pipeline`, one at a time, and each scored
+    frame's row (its truth and both estimates) for the report."""
+
+    def __init__(self, pipeline: Pipeline) -> None:
+        self.pipeline = pipeline
+        self.recorder = Recorder()
+        self.frames = self.estimates = 0
+        self.last_ekf = None
+        self._started = time.perf_counter()
+
+    def feed(self, item: DroneState | ImuSample | Frame, scored: bool = True) -> None:
+        """One input; a frame that ``scored`` and has truth in its state gets a row."""
+        pipeline = self.pipeline
+        if isinstance(item, DroneState):
+            pipeline.feed_state(item)
+        elif isinstance(item, ImuSample):
+            pipeline.feed_imu(item)
+        else:
+            self.frames += 1
+            snapshot = pipeline.feed_frame(item)
+            if snapshot is None:
+                return
+            self.estimates += 1
+            self.last_ekf = snapshot.ekf or self.last_ekf
+            state = snapshot.state
+            if scored and state is not None and state.truth is not None:
+                self.recorder.add(snapshot.t_s, state.truth, snapshot.dead_reckoning,
+                                  None if snapshot.ekf is None else EkfRow.of(snapshot.ekf), snapshot.estimator_ms,
+                                  snapshot.estimator_cpu_ms)
+
+    def figures(self, duration_s: float, damage: str) -> dict:
+        """What the filter did: frames, time, errors, the final estimate."""
+        wall_s = time.perf_counter() - self._started
+        counters = self.pipeline.counters()
+        last = self.last_ekf
+        return {
+            "frames": self.frames, "frames_estimated": self.estimates, "wall_s": round(wall_s, 3),
+            "realtime_factor": round(duration_s / wall_s, 3) if wall_s > 0 else None,
+            "imu_samples": counters.imu_samples, "errors": counters.errors + counters.estimator_errors,
+            "damage": damage,
+            "final_ekf": None if last is None else {
+                "p_m": [round(float(v), 6) for v in last.p_B_in_W_m], "phase": last.phase.value,
+                "status": last.status},
+        }
+
+    def run(self, name: str, duration_s: float, start: tuple | None, **extra) -> EvalRun:
+        """The scored run (there must be rows)."""
+        counters = self.pipeline.counters()
+        return self.recorder.run(name, 0, duration_s, time.perf_counter() - self._started, start,
+                                 frames_in=counters.frames_in, frames_processed=counters.frames_processed,
+                                 frames_estimated=counters.estimator_frames, **extra)
 
 
 def _start(info: RecordingInfo) -> tuple | None:
@@ -105,22 +129,27 @@ def _start(info: RecordingInfo) -> tuple | None:
     return R, t, rotation_to_quat(R)
 
 
-def main(args, config: Config | None) -> int:
-    """``gcs eval FILE``: the report of a recording (one JSON object with ``--json``)."""
-    import json
-
-    shown = [-1]  # the last tenth shown (a terminal gets every whole percent)
+def progress_printer(name: str) -> Progress:
+    """Progress on stderr: every whole percent on a terminal, every tenth as lines otherwise."""
+    shown = [-1]
 
     def progress(done: float, total: float) -> None:
-        fraction = done / total if total > 0 else 1.0
+        fraction = min(1.0, done / total) if total > 0 else 1.0
         step = int(100 * fraction) if sys.stderr.isatty() else int(10 * fraction)
         if step != shown[0]:
             shown[0] = step
             start, end = ("\r", "") if sys.stderr.isatty() else ("", "\n")
-            print(f"{start}{args.file}: {done:6.1f} of {total:.1f} s ({100 * fraction:3.0f} %)", end=end,
+            print(f"{start}{name}: {done:6.1f} of {total:.1f} s ({100 * fraction:3.0f} %)", end=end,
                   file=sys.stderr, flush=True)
 
-    run, figures, info = evaluate_recording(args.file, config, progress)
+    return progress
+
+
+def main(args, config: Config | None) -> int:
+    """``gcs eval FILE``: the report of a recording (one JSON object with ``--json``)."""
+    import json
+
+    run, figures, info = evaluate_recording(args.file, config, progress_printer(args.file))
     if sys.stderr.isatty():
         print(file=sys.stderr)
     result = {"recording": str(info.path), "source": info.source, "recorded_by": info.version,

@@ -22,7 +22,9 @@ for that (the office) are flown out and back; ``legs`` in the report says so, an
 is there for that case.
 
 The metrics (:mod:`gcs.eval.metrics`) are unaligned, since W is fixed at take-off; the report
-adds the SE(3)-aligned ATE for the shape alone. Both estimators start at W's origin, heading along
+adds the SE(3)-aligned ATE for the shape alone. Without the known target (``target=False``,
+``--no-target``) the EKF is monocular VIO whose scale only the IMU gives; the report then adds the
+Sim(3)-aligned ATE and its scale, as the VIO literature scores such an estimator. Both estimators start at W's origin, heading along
 x, and the EKF believes that to within its prior (``EkfConfig.init_position_sigma_m`` and
 ``init_yaw_sigma_rad``); the operator who puts a real drone on its mark before take-off gets that
 right only to within the same error. So a run draws where the drone truly sits from that prior
@@ -233,6 +235,8 @@ class EvalRun:
             went through the estimators (all of them, in lock-step; the live harness counts drops).
         start: ``"drawn"`` (the true start drawn from the filter's start prior) or ``"exact"``
             (at W's origin, as ``gcs serve``'s simulated drone starts).
+        known_target: the EKF was given the known target; without it, it is monocular VIO
+            whose scale only the IMU gives, and :func:`score` adds the Sim(3)-aligned figures.
     """
 
     scenario: str
@@ -257,6 +261,7 @@ class EvalRun:
     frames_processed: int = 0
     frames_estimated: int = 0
     start: str = "exact"
+    known_target: bool = True
 
 
 @dataclass(frozen=True)
@@ -337,7 +342,8 @@ class Recorder:
 
 
 def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: PilotConfig | None = None,
-        wait_s: float = 0.0, place_start: bool = True, record: str | Path | None = None) -> EvalRun:
+        wait_s: float = 0.0, place_start: bool = True, target: bool = True,
+        record: str | Path | None = None) -> EvalRun:
     """Fly one evaluation run in lock-step through the station's pipeline (module doc).
 
     Args:
@@ -353,6 +359,9 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         record: write the flight to this MCAP file as the station records one (the drone's bytes,
             the commands, what the pipeline made of each frame), on the simulator's clock; the
             start placement goes into its metadata, so that ``gcs eval FILE`` scores it alike.
+        target: give the EKF the known target's corners; False runs it as monocular VIO (the
+            board is still on the wall, as texture), and the pilot leaves the hover after
+            ``PilotConfig.hover_s`` with nothing to wait for.
 
     Raises:
         EvalError: a non-positive duration or a negative wait, or a run without a single frame.
@@ -370,17 +379,18 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     navigator = PathPilot(drone.world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
                           cruise_speed_mps(path_length, duration_s, pilot))
     start = start_placement(config, drone.seed) if place_start else None
-    target = drone.world.target_corners_W
-    target = target if start is None else metrics.apply_alignment(target, *start[:2])
+    corners = drone.world.target_corners_W
+    target_W = corners if start is None else metrics.apply_alignment(corners, *start[:2])
     flight = None
     if record is not None:
         from gcs.record.flight import FlightRecorder  # only when recording
 
-        flight = FlightRecorder(record, source="sim", config=config, target_corners_W=target, clock=lambda: drone.t_s,
-                                truth_in_W=None if start is None else start[:2])
+        flight = FlightRecorder(record, source="sim", config=config, target_corners_W=target_W if target else None,
+                                clock=lambda: drone.t_s, truth_in_W=None if start is None else start[:2])
         flight.start()
     lockstep = Lockstep(drone, video=True, tap=flight)
-    pipeline = Pipeline(config, target_corners_W=target, sinks=[] if flight is None else [flight.snapshot])
+    pipeline = Pipeline(config, target_corners_W=target_W if target else None,
+                        sinks=[] if flight is None else [flight.snapshot])
     recorder = Recorder()
 
     def send(command) -> None:
@@ -408,7 +418,7 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
                      snapshot.estimator_ms, snapshot.estimator_cpu_ms)
         if hover_since is None and state.flight_state == FlightState.HOVERING:
             hover_since = snapshot.t_s
-        ready = recorder.target_acquired_s is not None
+        ready = recorder.target_acquired_s is not None or not target
         hovered = -1.0 if hover_since is None else snapshot.t_s - hover_since
         if recorder.collided:
             send(Hover())
@@ -416,20 +426,23 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
             send(navigator.command(truth))
     if flight is not None:
         flight.stop()
-    if recorder.target_acquired_s is None:
+    if target and recorder.target_acquired_s is None:
         log.warning("%s seed %d: the EKF never acquired the known target", scenario, seed)
     counters = pipeline.counters()
     return recorder.run(drone.scenario, drone.seed, duration_s, time.perf_counter() - started, start,
                         legs=navigator.legs, cruise_mps=navigator.cruise_mps, frames_in=counters.frames_in,
-                        frames_processed=counters.frames_processed, frames_estimated=counters.estimator_frames)
+                        frames_processed=counters.frames_processed, frames_estimated=counters.estimator_frames,
+                        known_target=target)
 
 
 def score(run: EvalRun, track: Track, rpe_delta_s: float = RPE_DELTA_S) -> dict[str, float | int | list | None]:
     """The metrics of one estimator's track against the run's truth, over its valid rows.
 
     Returns:
-        ``ate_rmse_m`` (unaligned), ``ate_rmse_se3_m`` (after the SE(3) Umeyama alignment),
-        ``rpe_m`` and ``rpe_deg`` (RMSE over ``rpe_delta_s``), ``drift_percent`` (final error over
+        ``ate_rmse_m`` (unaligned), ``ate_rmse_se3_m`` (after the SE(3) Umeyama alignment), for a
+        run without the known target also ``ate_rmse_sim3_m`` and ``sim3_scale`` (after the
+        Sim(3) Umeyama alignment, with the scale that takes the estimate to the truth, as monocular
+        VIO is scored), ``rpe_m`` and ``rpe_deg`` (RMSE over ``rpe_delta_s``), ``drift_percent`` (final error over
         the whole run's distance), ``final_error_m``, ``max_error_m``, ``nees_mean`` (6-DoF pose NEES of
         ``[δp, δθ]``; its consistent value is 6), ``nees_position_mean`` and
         ``nees_attitude_mean`` (3 each), ``nees_bounds95`` (χ² bounds of the 6-DoF mean) and
@@ -452,9 +465,16 @@ def score(run: EvalRun, track: Track, rpe_delta_s: float = RPE_DELTA_S) -> dict[
                 nees[key] = _round(float(finite.mean()))
                 if key == "nees_mean":
                     nees["nees_bounds95"] = [round(b, 4) for b in metrics.nees_bounds(len(finite), 6)]
-    return {
+    figures = {
         "ate_rmse_m": _round(metrics.ate_rmse_m(p, p_ref)),
         "ate_rmse_se3_m": _round(metrics.ate_rmse_m(metrics.apply_alignment(p, R, t_align), p_ref)),
+    }
+    if not run.known_target:
+        R3, t3, s3 = metrics.align_umeyama(p, p_ref, with_scale=True) if len(p) >= 3 else (np.eye(3), np.zeros(3), 1.0)
+        figures["ate_rmse_sim3_m"] = _round(metrics.ate_rmse_m(metrics.apply_alignment(p, R3, t3, s3), p_ref))
+        figures["sim3_scale"] = _round(s3)
+    return {
+        **figures,
         "rpe_m": _round(rpe.translation_rmse_m),
         "rpe_deg": _round(rpe.rotation_rmse_deg),
         "drift_percent": _round(metrics.final_drift_percent(p, p_ref, distance)),
@@ -536,7 +556,8 @@ def report(run: EvalRun, rpe_delta_s: float = RPE_DELTA_S) -> dict:
         "legs": run.legs,
         "cruise_mps": round(run.cruise_mps, 3),
         "rpe_delta_s": rpe_delta_s,
-        "alignment": "none (W fixed at take-off); ate_rmse_se3_m after SE(3) Umeyama",
+        "alignment": "none (W fixed at take-off); ate_rmse_se3_m after SE(3) Umeyama"
+                     + ("" if run.known_target else ", ate_rmse_sim3_m after Sim(3) Umeyama (sim3_scale)"),
         "start": run.start,
         "wall_s": round(run.wall_s, 3),
         "imu": score(run, run.imu, rpe_delta_s),
@@ -627,15 +648,15 @@ def parse_scenarios(text: str) -> list[str]:
 
 
 def _fly_and_report(config: Config, scenario: str, seed: int, duration_s: float, wait_s: float = 0.0,
-                    place_start: bool = True) -> tuple[dict, np.ndarray]:
+                    place_start: bool = True, target: bool = True) -> tuple[dict, np.ndarray]:
     """One run of a table (module level, so that a worker process can run it): its report and
     the EKF's per-frame pose NEES."""
-    run = fly(config, scenario, seed, duration_s, wait_s=wait_s, place_start=place_start)
+    run = fly(config, scenario, seed, duration_s, wait_s=wait_s, place_start=place_start, target=target)
     return report(run), frame_nees(run, run.ekf)["nees_mean"]
 
 
 def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s: float, jobs: int = 1,
-              progress=None, wait_s: float = 0.0, place_start: bool = True) -> dict:
+              progress=None, wait_s: float = 0.0, place_start: bool = True, target: bool = True) -> dict:
     """Every scenario × seed (:func:`fly` and :func:`report` each), ``jobs`` at a time in worker
     processes, and their summary (:func:`summarize`): ``{"runs": [...], "summary": {...}}``.
 
@@ -646,7 +667,7 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
     results: list[tuple[dict, np.ndarray] | None] = [None] * len(work)
     if jobs <= 1:
         for i, (scenario, seed) in enumerate(work):
-            results[i] = _fly_and_report(config, scenario, seed, duration_s, wait_s, place_start)
+            results[i] = _fly_and_report(config, scenario, seed, duration_s, wait_s, place_start, target)
             if progress:
                 progress(i + 1, len(work), results[i][0])
     else:
@@ -655,7 +676,7 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
 
         # spawn, not fork: a forked child of a process with threads (OpenCV's, a server's) can hang
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s, wait_s, place_start): i
+            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s, wait_s, place_start, target): i
                        for i, (scenario, seed) in enumerate(work)}
             for done, future in enumerate(as_completed(futures), start=1):
                 results[futures[future]] = future.result()
@@ -727,10 +748,14 @@ def main(args: argparse.Namespace) -> int:
         # The recording's own config unless another is named: it is what was in force in flight.
         return offline_main(args, gcs_config.load(args.config) if args.config else None)
     config = gcs_config.load(getattr(args, "config", None))
+    if args.euroc is not None:
+        from gcs.eval.euroc import main as euroc_main  # a dataset replayed: no simulator, no known target
+
+        return euroc_main(args, config)
     if args.live:
-        if args.plot or args.tum or args.jobs is not None or args.record:
-            raise EvalError("--plot, --tum, --record and --jobs are for lock-step runs, not --live (the live "
-                            "station records its flights itself)")
+        if args.plot or args.tum or args.jobs is not None or args.record or args.no_target:
+            raise EvalError("--plot, --tum, --record, --jobs and --no-target are for lock-step runs, not --live "
+                            "(the live station records its flights itself)")
         from gcs.eval.live import main as live_main
 
         return live_main(args, config)
@@ -753,14 +778,16 @@ def main(args: argparse.Namespace) -> int:
             print(f"[{done}/{total}] {r['scenario']} seed {r['seed']}: EKF drift {_text(e['drift_percent'], 2)} %, "
                   f"NEES {_text(e['nees_mean'], 1)} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
 
-        result = fly_table(config, scenarios, seeds, duration, jobs, progress, wait, not args.exact_start)
+        result = fly_table(config, scenarios, seeds, duration, jobs, progress, wait, not args.exact_start,
+                           not args.no_target)
         if args.json:
             print(json.dumps(result))
         else:
             _print_table(result)
         return 0
     scenario, seed = scenarios[0], seeds[0]
-    run = fly(config, scenario, seed, duration, wait_s=wait, place_start=not args.exact_start, record=args.record)
+    run = fly(config, scenario, seed, duration, wait_s=wait, place_start=not args.exact_start,
+              target=not args.no_target, record=args.record)
     result = report(run)
     if args.plot:
         from gcs.eval.plots import write_figures  # matplotlib only when plotting
@@ -771,19 +798,29 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"{scenario} seed {seed}: {result['duration_s']:g} s, {result['frames']} frames, "
-              f"{result['distance_m']:.2f} m travelled")
-        for name in ("ekf", "imu"):
-            m = result[name]
-            nees = "" if m["nees_mean"] is None else (f", NEES {_text(m['nees_mean'], 2)} "
-                                                      f"(95 % bounds {m['nees_bounds95']})")
-            print(f"  {name}: ATE {_text(m['ate_rmse_m'], 3)} m, RPE({RPE_DELTA_S:.0f} s) {_text(m['rpe_m'], 3)} m, "
-                  f"drift {_text(m['drift_percent'], 2)} %{nees}")
-        e = result["ekf"]
-        print(f"  ekf status ok in {_text(_percent(e['ok_fraction_after_acquisition']), 0)} % of the frames after "
-              f"the target's acquisition at {_text(e['target_acquired_s'], 1)} s; {e['restarts']} restarts; "
-              f"phases {', '.join(f'{k} {100 * v:.0f} %' for k, v in e['phase_fraction'].items())}")
+        print_report(result, f"{scenario} seed {seed}")
     return 0
+
+
+def print_report(result: dict, title: str) -> None:
+    """One run's :func:`report` as a few lines of text."""
+    print(f"{title}: {result['duration_s']:g} s, {result['frames']} frames, {result['distance_m']:.2f} m travelled")
+    for name in ("ekf", "imu"):
+        m = result[name]
+        nees = "" if m["nees_mean"] is None else (f", NEES {_text(m['nees_mean'], 2)} "
+                                                  f"(95 % bounds {m['nees_bounds95']})")
+        sim3 = "" if "sim3_scale" not in m else (f", Sim(3) ATE {_text(m['ate_rmse_sim3_m'], 3)} m "
+                                                 f"at scale {_text(m['sim3_scale'], 3)}")
+        print(f"  {name}: ATE {_text(m['ate_rmse_m'], 3)} m{sim3}, RPE({result['rpe_delta_s']:g} s) "
+              f"{_text(m['rpe_m'], 3)} m, drift {_text(m['drift_percent'], 2)} %{nees}")
+    e = result["ekf"]
+    if "sim3_scale" in e:  # no known target: nothing to acquire
+        ok = f"  ekf vision updates in {_text(_percent(e['vision_ok_fraction']), 0)} % of the frames"
+    else:
+        ok = (f"  ekf status ok in {_text(_percent(e['ok_fraction_after_acquisition']), 0)} % of the frames after "
+              f"the target's acquisition at {_text(e['target_acquired_s'], 1)} s")
+    print(f"{ok}; {e['restarts']} restarts; "
+          f"phases {', '.join(f'{k} {100 * v:.0f} %' for k, v in e['phase_fraction'].items())}")
 
 
 def _percent(fraction: float | None) -> float | None:
@@ -800,4 +837,4 @@ def _digits(value: float | None) -> int:
 
 
 __all__ = ["EvalRun", "PathPilot", "PilotConfig", "Track", "fly", "fly_table", "frame_nees", "main", "parse_seeds",
-           "parse_scenarios", "report", "score", "summarize", "tum_paths", "write_tum_files"]
+           "parse_scenarios", "print_report", "report", "score", "summarize", "tum_paths", "write_tum_files"]

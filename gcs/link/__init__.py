@@ -8,7 +8,8 @@ where the bytes came from. Sources (:func:`open_link`):
 - ``sim``: the simulated AR.Drone 2.0, ``gcs sim`` in a child process on loopback
   (:class:`gcs.link.sim.SimulatedArDrone`);
 - ``ardrone://HOST``: a real AR.Drone 2.0 (:class:`gcs.link.ardrone.client.ArDroneLink`);
-- ``FILE.mcap``: a flight recording, replayed (:class:`gcs.record.replay.ReplayLink`).
+- ``FILE.mcap``: a flight recording, replayed (:class:`gcs.record.replay.ReplayLink`);
+- ``euroc:DIR``: a EuRoC MAV dataset folder, replayed the same way (:mod:`gcs.record.euroc`).
 """
 
 from __future__ import annotations
@@ -74,17 +75,21 @@ class Link(Protocol):
         """The camera the video comes from."""
 
 
+EUROC = "euroc:"  # a EuRoC MAV dataset folder, replayed
+
+
 def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
               config_path: str | None = None, replay_speed: float = 1.0, replay_start_s: float = 0.0) -> Link:
     """The link for a source string (module docstring); not started yet.
 
     Args:
-        source: ``sim``, ``ardrone://HOST`` or a recording's path.
+        source: ``sim``, ``ardrone://HOST``, a recording's path or ``euroc:DIR`` (a EuRoC MAV
+            dataset folder).
         config: the options (the AR.Drone link's timing, the simulator's scenario and ports).
         sim_port_base: move the simulated drone's ports (navdata B, video B+1, AT B+2, control
             B+5); ``None``: the standard ones.
         config_path: the config file in force, handed on to the simulated drone.
-        replay_speed, replay_start_s: for a recording, its speed and where to start [s].
+        replay_speed, replay_start_s: for a recording or a dataset, its speed and where to start [s].
 
     Raises:
         LinkError: an unknown source or a malformed address.
@@ -105,10 +110,16 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
         except OSError as exc:
             raise LinkError(f"--source {source}: cannot resolve {host!r}: {exc}") from exc
     if source.endswith(".mcap"):
+        from gcs.record.replay import RecordingTape, ReplayLink
+
+        return ReplayLink(RecordingTape(source, config), speed=replay_speed, start_s=replay_start_s)
+    if source.startswith(EUROC):
+        from gcs.record.euroc import EurocTape, open_euroc
         from gcs.record.replay import ReplayLink
 
-        return ReplayLink(source, config, speed=replay_speed, start_s=replay_start_s)
-    raise LinkError(f"unknown source {source!r}: expected sim, ardrone://HOST or FILE.mcap")
+        tape = EurocTape(open_euroc(source.removeprefix(EUROC)))
+        return ReplayLink(tape, speed=replay_speed, start_s=replay_start_s)
+    raise LinkError(f"unknown source {source!r}: expected sim, ardrone://HOST, FILE.mcap or euroc:DIR")
 
 
 __all__ = ["Link", "open_link"]

@@ -12,6 +12,10 @@ every frame is processed as in flight: a speed the machine cannot keep up with s
 of dropping frames, and the status says what speed it achieves. A seek starts the decoder afresh
 (the video resumes at the next keyframe) and asks the station to restart its estimators, which it
 must: the filter cannot jump across time.
+
+What plays is a tape: a recording (:class:`RecordingTape`, the drone's bytes through the
+decoder) or a EuRoC dataset folder (:class:`gcs.record.euroc.EurocTape`, its rows as the
+station's inputs).
 """
 
 from __future__ import annotations
@@ -19,9 +23,13 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import functools
 import logging
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
+from typing import Protocol
+
+import numpy as np
 
 from gcs.config import Config
 from gcs.errors import LinkError, RecordingError
@@ -38,29 +46,99 @@ IMU_BUFFER = 4000
 STATE_BUFFER = 400
 
 
+class Tape(Protocol):
+    """What a replay plays: timed steps that each give some of the station's inputs."""
+
+    name: str
+    duration_s: float
+    simulated: bool
+    target_corners_W: np.ndarray | None
+    damage: str
+
+    def steps(self, from_s: float) -> Iterator[tuple[float, bool, Callable[[], list]]]:
+        """From ``from_s`` on: ``(seconds into the tape, costly, inputs)``; a costly step (a video
+        decode, an image read) runs off the event loop. Each call starts afresh (a seek)."""
+
+    def config(self, base: Config) -> Config:
+        """The station's config for this tape (a dataset brings its own camera)."""
+
+    def health(self, position_s: float, frames_dropped: int) -> LinkHealth:
+        """The channels' counters and ages as the tape had them there."""
+
+    @property
+    def state(self) -> DroneState | None:
+        """The latest drone state played."""
+
+    @property
+    def camera(self) -> Camera:
+        """The camera the video comes from."""
+
+
+class RecordingTape:
+    """A flight recording as a :class:`Tape`: its raw events through a fresh :class:`RecordedDrone`.
+
+    Raises:
+        RecordingError: not a recording.
+    """
+
+    def __init__(self, path: str | Path, config: Config) -> None:
+        self.info = inspect_recording(path)
+        self.path = Path(path)
+        self.name = str(self.path)
+        self.duration_s = self.info.duration_s
+        self.simulated = self.info.simulated
+        self.target_corners_W = self.info.target_corners_W
+        self.damage = self.info.stats.describe()
+        self._full_navdata = config.ardrone.full_navdata
+        self._drone = RecordedDrone(self._full_navdata)
+
+    def steps(self, from_s: float) -> Iterator[tuple[float, bool, Callable[[], list]]]:
+        self._drone = drone = RecordedDrone(self._full_navdata)
+        t0 = self.info.start_s
+        for event in raw_events(self.path):
+            offset_s = event.t_s - t0
+            if offset_s < from_s and event.topic in (RAW_NAVDATA, RAW_VIDEO):
+                continue  # before the start: not decoded (the decoder starts at the first keyframe after it)
+            yield offset_s, event.topic == RAW_VIDEO, functools.partial(drone.feed, event)
+
+    def config(self, base: Config) -> Config:
+        return base
+
+    def health(self, position_s: float, frames_dropped: int) -> LinkHealth:
+        now = self.info.start_s + position_s
+        decoder = self._drone.decoder
+        nav = decoder.navdata_health(now)
+        return LinkHealth(connected=nav.age_s < 1.0, navdata=nav, video=decoder.video_health(now, frames_dropped),
+                          commands=ChannelHealth(), checksum_failures=decoder.checksum_failures, reconnects=0)
+
+    @property
+    def state(self) -> DroneState | None:
+        return self._drone.decoder.state
+
+    @property
+    def camera(self) -> Camera:
+        return self._drone.camera
+
+
 class ReplayLink:
-    """A :class:`gcs.link.Link` whose drone is a recording (module docstring).
+    """A :class:`gcs.link.Link` whose drone is a tape (module docstring).
 
     Args:
-        path: the recording.
-        config: the link's options (how the drone was configured: full navdata or not).
+        tape: what plays: a recording or a dataset.
         speed: replay speed, within :data:`SPEEDS`.
         start_s: where to start, seconds into the flight.
 
     Raises:
-        RecordingError: not a recording, or a speed or start outside the recording's range.
+        RecordingError: a speed or start outside the tape's range.
     """
 
-    simulated = False
     child_pid = None
     tap: RawTap | None = None  # a replay is not recorded again
 
-    def __init__(self, path: str | Path, config: Config, *, speed: float = 1.0, start_s: float = 0.0) -> None:
-        self.info = inspect_recording(path)
-        self.path = Path(path)
-        self.simulated = self.info.simulated
-        self.target_corners_W = self.info.target_corners_W
-        self._full_navdata = config.ardrone.full_navdata
+    def __init__(self, tape: Tape, *, speed: float = 1.0, start_s: float = 0.0) -> None:
+        self.tape = tape
+        self.simulated = tape.simulated
+        self.target_corners_W = tape.target_corners_W
         self._check_speed(speed)
         self._speed = speed
         self._position_s = self._check_time(start_s)
@@ -71,19 +149,22 @@ class ReplayLink:
         self._frames: Broadcast[Frame] = Broadcast(1)
         self._imu: Broadcast[ImuSample] = Broadcast(IMU_BUFFER)
         self._states: Broadcast[DroneState] = Broadcast(STATE_BUFFER)
-        self._drone = RecordedDrone(self._full_navdata)
         self._task: asyncio.Task | None = None
         self._resume = asyncio.Event()
-        self._decoder_thread: concurrent.futures.ThreadPoolExecutor | None = None
+        self._worker: concurrent.futures.ThreadPoolExecutor | None = None
         self.frame_gate: Callable[[], Awaitable[None]] | None = None  # the station: wait until the pipeline is free
         self.on_restart: Callable[[str], None] | None = None  # the station: restart the estimators (reason)
         self.replay = self
+
+    def config(self, base: Config) -> Config:
+        """The station's config for this replay (:meth:`Tape.config`)."""
+        return self.tape.config(base)
 
     # ---------------------------------------------------------------------------------------
     # The Link
 
     async def start(self) -> None:
-        self._decoder_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replay-h264")
+        self._worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replay-decode")
         self._resume.set()
         self._task = asyncio.create_task(self._play(self._position_s), name="replay")
 
@@ -92,8 +173,8 @@ class ReplayLink:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
-        if self._decoder_thread is not None:
-            self._decoder_thread.shutdown(wait=True, cancel_futures=True)
+        if self._worker is not None:
+            self._worker.shutdown(wait=True, cancel_futures=True)
         for stream in (self._frames, self._imu, self._states):
             stream.close()
 
@@ -107,32 +188,28 @@ class ReplayLink:
         return self._states.subscribe()
 
     def send(self, command: Command) -> None:
-        raise LinkError(f"replaying {self.path.name}: there is no drone to take {type(command).__name__}")
+        raise LinkError(f"replaying {Path(self.tape.name).name}: there is no drone to take {type(command).__name__}")
 
     def health(self) -> LinkHealth:
-        """The channels as the recording had them, at the replay's position."""
-        now = self.info.start_s + self._position_s
-        decoder = self._drone.decoder
-        nav = decoder.navdata_health(now)
-        return LinkHealth(connected=nav.age_s < 1.0, navdata=nav, video=decoder.video_health(now, self._frames.dropped),
-                          commands=ChannelHealth(), checksum_failures=decoder.checksum_failures, reconnects=0)
+        """The channels as the tape had them, at the replay's position."""
+        return self.tape.health(self._position_s, self._frames.dropped)
 
     @property
     def state(self) -> DroneState | None:
-        return self._drone.decoder.state
+        return self.tape.state
 
     @property
     def camera(self) -> Camera:
-        return self._drone.camera
+        return self.tape.camera
 
     # ---------------------------------------------------------------------------------------
     # The control
 
     def status(self) -> dict:
-        return {"file": str(self.path), "position_s": round(self._position_s, 3),
-                "duration_s": round(self.info.duration_s, 3), "speed": self._speed,
+        return {"file": self.tape.name, "position_s": round(self._position_s, 3),
+                "duration_s": round(self.tape.duration_s, 3), "speed": self._speed,
                 "achieved_speed": round(self._achieved_speed, 3), "playing": self._playing and not self._finished,
-                "finished": self._finished, "damage": self.info.stats.describe(), "note": self._note}
+                "finished": self._finished, "damage": self.tape.damage, "note": self._note}
 
     def play(self) -> None:
         if self._finished:
@@ -154,10 +231,9 @@ class ReplayLink:
         target = self._check_time(t_s)
         if self._task is not None:
             self._task.cancel()
-        self._drone = RecordedDrone(self._full_navdata)
         self._position_s, self._finished = target, False
-        self._note = (f"moved to {target:.1f} s: the estimators started afresh there (a filter cannot jump in time), "
-                      "the video at the next keyframe")
+        video = ", the video at the next keyframe" if isinstance(self.tape, RecordingTape) else ""
+        self._note = f"moved to {target:.1f} s: the estimators started afresh there (a filter cannot jump in time){video}"
         if self.on_restart is not None:
             self.on_restart(self._note)
         self._task = asyncio.get_running_loop().create_task(self._play(target), name="replay")
@@ -167,8 +243,8 @@ class ReplayLink:
             raise RecordingError(f"replay speed {speed:g}: expected {SPEEDS[0]:g} to {SPEEDS[1]:g}")
 
     def _check_time(self, t_s: float) -> float:
-        if not 0.0 <= t_s <= self.info.duration_s:
-            raise RecordingError(f"{t_s:g} s is outside the recording (0 to {self.info.duration_s:.1f} s)")
+        if not 0.0 <= t_s <= self.tape.duration_s:
+            raise RecordingError(f"{t_s:g} s is outside the recording (0 to {self.tape.duration_s:.1f} s)")
         return float(t_s)
 
     # ---------------------------------------------------------------------------------------
@@ -176,23 +252,16 @@ class ReplayLink:
 
     async def _play(self, from_s: float) -> None:
         loop = asyncio.get_running_loop()
-        drone, t0 = self._drone, self.info.start_s
         anchor_wall, anchor_s = loop.time(), from_s
         speed = self._speed
-        for event in raw_events(self.path):
-            offset_s = event.t_s - t0
-            if offset_s < from_s and event.topic in (RAW_NAVDATA, RAW_VIDEO):
-                continue  # before the start: not decoded (the decoder starts at the first keyframe after it)
+        for offset_s, costly, inputs in self.tape.steps(from_s):
             if not self._resume.is_set() or speed != self._speed:
                 await self._resume.wait()
                 anchor_wall, anchor_s, speed = loop.time(), self._position_s, self._speed
             delay = anchor_wall + (offset_s - anchor_s) / speed - loop.time()
             if delay > 0:
                 await asyncio.sleep(delay)
-            if event.topic == RAW_VIDEO:
-                items = await loop.run_in_executor(self._decoder_thread, drone.feed, event)
-            else:
-                items = drone.feed(event)
+            items = await loop.run_in_executor(self._worker, inputs) if costly else inputs()
             for item in items:
                 if isinstance(item, Frame):
                     if self.frame_gate is not None:
@@ -207,4 +276,4 @@ class ReplayLink:
             if played_wall > 0.5:
                 self._achieved_speed = (offset_s - anchor_s) / played_wall
         self._finished = True
-        log.info("replay of %s finished", self.path.name)
+        log.info("replay of %s finished", self.tape.name)

@@ -26,8 +26,8 @@ from pydantic import BaseModel, Field
 
 from gcs import config as gcs_config
 from gcs.config import LaserConfig
-from gcs.errors import RecordingError
-from gcs.link import open_link
+from gcs.errors import LinkError, RecordingError
+from gcs.link import EUROC, open_link
 from gcs.record.library import RecordingLibrary, default_directory
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
 from gcs.server.hub import Client
@@ -489,6 +489,10 @@ def main(args) -> int:
     import uvicorn
 
     config = gcs_config.load(args.config)
+    if args.command == "replay":
+        if (args.file is None) == (args.euroc is None):
+            raise LinkError("gcs replay takes a recording FILE or --euroc DIR (one of them)")
+        args.source = args.file if args.euroc is None else EUROC + args.euroc
     loopback = is_loopback(args.host)
     token = args.token
     if token is None and not loopback:
@@ -498,6 +502,8 @@ def main(args) -> int:
     # viser has no authentication of its own: the 3D view stays on loopback whatever --host says.
     link = open_link(args.source, config, sim_port_base=args.sim_port_base, config_path=args.config,
                      replay_speed=args.speed, replay_start_s=args.start)
+    if link.replay is not None:
+        config = link.replay.config(config)  # a dataset brings its own camera
     library = None
     if config.recording.enabled and not args.no_record and link.replay is None:
         directory = Path(args.record) if args.record else (

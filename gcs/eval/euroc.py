@@ -30,8 +30,8 @@ import numpy as np
 
 from gcs.config import Config
 from gcs.errors import EvalError
-from gcs.eval.offline import LockstepFeed, Progress, progress_printer
-from gcs.eval.run import EvalRun, print_report, report
+from gcs.eval.offline import LockstepFeed, Progress, print_result, progress_printer
+from gcs.eval.run import EvalRun, report
 from gcs.geometry import quat_to_rotation, rotation_to_quat
 from gcs.messages import DroneState
 from gcs.pipeline import Pipeline
@@ -98,18 +98,9 @@ def main(args, config: Config) -> int:
               **figures}
     if run is not None:
         result["report"] = report(run)
-    if args.json:
-        print(json.dumps(result))
-        return 0
-    print(f"{dataset.root}: {until:.1f} of {dataset.duration_s:.1f} s, {figures['frames']} frames, "
-          f"{dataset.stats.describe()}; "
-          f"replayed in {figures['wall_s']:.1f} s ({figures['realtime_factor']}× real time)")
-    if run is None:
-        final = figures["final_ekf"]
-        print("  no ground truth in it: the EKF ended " + (f"{final['phase']} at {final['p_m']} m" if final else
-                                                          "without an estimate"))
-        return 0
-    print_report(result["report"], f"  {run.scenario}")
+    print_result(result, run, f"{dataset.root}: {until:.1f} of {dataset.duration_s:.1f} s, {figures['frames']} frames, "
+                 f"{figures['damage']}; replayed in {figures['wall_s']:.1f} s ({figures['realtime_factor']}× real time)",
+                 args.json)
     return 0
 
 
@@ -170,4 +161,4 @@ def export_main(args) -> int:
     return 0
 
 
-__all__ = ["evaluate_euroc", "export_recording", "main", "export_main"]
+__all__ = ["evaluate_euroc", "export_main", "export_recording", "main"]

@@ -12,6 +12,7 @@ gets the EKF's figures without errors.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import sys
@@ -20,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from gcs.config import Config
-from gcs.eval.run import EkfRow, EvalRun, Recorder, report, status_figures
+from gcs.eval.run import EkfRow, EvalRun, Recorder, print_report, report
 from gcs.messages import DroneState, Frame, ImuSample
 from gcs.pipeline import Pipeline
 from gcs.record.flight import COMMANDS
@@ -145,30 +146,30 @@ def progress_printer(name: str) -> Progress:
     return progress
 
 
+def print_result(result: dict, run: EvalRun | None, header: str, as_json: bool) -> None:
+    """An offline evaluation's result: one JSON object, or the header and the report as text."""
+    if sys.stderr.isatty():
+        print(file=sys.stderr)  # after the progress line
+    if as_json:
+        print(json.dumps(result))
+        return
+    print(header)
+    if run is None:
+        final = result["final_ekf"]
+        print("  no truth in it: the EKF ended " + (f"{final['phase']} at {final['p_m']} m" if final else
+                                                   "without an estimate"))
+        return
+    print_report(result["report"], f"  {run.scenario}")
+
+
 def main(args, config: Config | None) -> int:
     """``gcs eval FILE``: the report of a recording (one JSON object with ``--json``)."""
-    import json
-
     run, figures, info = evaluate_recording(args.file, config, progress_printer(args.file))
-    if sys.stderr.isatty():
-        print(file=sys.stderr)
     result = {"recording": str(info.path), "source": info.source, "recorded_by": info.version,
               "duration_s": round(info.duration_s, 3), **figures}
     if run is not None:
         result["report"] = report(run)
-    if args.json:
-        print(json.dumps(result))
-        return 0
-    print(f"{info.path}: {info.duration_s:.1f} s recorded by gcs {info.version} ({info.source}), {figures['frames']} "
-          f"frames, {figures['damage']}; replayed in {figures['wall_s']:.1f} s ({figures['realtime_factor']}× real time)")
-    if run is None:
-        final = figures["final_ekf"]
-        print(f"  no truth in it: the EKF ended {final['phase'] if final else 'never started'}"
-              + (f" at {final['p_m']} m" if final else ""))
-        return 0
-    e = result["report"]["ekf"]
-    lifecycle = status_figures(run)
-    print(f"  ekf: ATE {e['ate_rmse_m']} m, drift {e['drift_percent']} % over {result['report']['distance_m']} m, "
-          f"final error {e['final_error_m']} m; status ok in {lifecycle['ok_fraction_after_acquisition']} of the "
-          f"frames after the target's acquisition; {lifecycle['restarts']} restarts")
+    print_result(result, run, f"{info.path}: {info.duration_s:.1f} s recorded by gcs {info.version} ({info.source}), "
+                 f"{figures['frames']} frames, {figures['damage']}; replayed in {figures['wall_s']:.1f} s "
+                 f"({figures['realtime_factor']}× real time)", args.json)
     return 0

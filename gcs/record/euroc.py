@@ -480,7 +480,7 @@ class EurocWriter:
 
 
 def _ns(t_s: float) -> int:
-    return int(round(t_s * 1e9))
+    return round(t_s * 1e9)
 
 
 def _row(ns: int, values) -> str:
@@ -491,4 +491,4 @@ def _list(values) -> str:
     return "[" + ", ".join(repr(float(v)) for v in values) + "]"
 
 
-__all__ = ["EurocDataset", "EurocStats", "EurocTape", "EurocWriter", "Entry", "open_euroc", "read_sensor_yaml"]
+__all__ = ["Entry", "EurocDataset", "EurocStats", "EurocTape", "EurocWriter", "open_euroc", "read_sensor_yaml"]

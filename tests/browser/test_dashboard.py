@@ -126,6 +126,7 @@ def test_dashboard_loads_offline_and_video_keeps_arriving(dashboard: Dashboard, 
     assert counts[1] > counts[0] and counts[2] > counts[1], f"frames drawn at 0, 1, 2 s: {counts}"
     assert page.get_attribute("#video-box", "class") != "stale"
     assert page.is_hidden("#lost-link")
+    assert page.is_hidden("#replay")  # a live session has no replay bar
     assert page.inner_text("#st-link").startswith("connected")
     assert page.inner_text("#st-battery").endswith("%")
     assert page.inner_text("#st-flight") == "landed"

@@ -394,6 +394,7 @@ class Pipeline:
         self._lock = threading.Condition()
         # Waiting for vision: the newest frame, and every state and IMU sample not yet taken.
         self._pending: Frame | None = None
+        self._in_vision = False  # a frame is in the vision stage (real time)
         self._imu: collections.deque[ImuSample] = collections.deque()
         self._states: collections.deque[DroneState] = collections.deque()
         self._latest_state: DroneState | None = None
@@ -471,7 +472,7 @@ class Pipeline:
         """No frame waits for either stage: a frame fed now is processed, not dropped (a replay
         feeds every frame this way)."""
         with self._lock:
-            return self._pending is None and self._seen is None
+            return self._pending is None and not self._in_vision and self._seen is None
 
     @property
     def laser(self) -> LaserConfig:
@@ -606,8 +607,10 @@ class Pipeline:
                     return
                 frame, self._pending = self._pending, None
                 work = self._take_for_vision(frame)
+                self._in_vision = True
             seen = self._see(*work)
             with self._lock:
+                self._in_vision = False
                 self._hand_to_estimators(seen, work[1], work[2])
 
     def _estimator_loop(self) -> None:

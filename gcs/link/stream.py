@@ -38,6 +38,15 @@ class Broadcast(Generic[T]):
         """Items dropped so far across the current subscribers."""
         return sum(s.dropped for s in self._subscribers)
 
+    @property
+    def subscribers(self) -> int:
+        return len(self._subscribers)
+
+    @property
+    def backlog(self) -> int:
+        """Items published and not yet taken by the slowest subscriber."""
+        return max((len(s.items) for s in self._subscribers), default=0)
+
     def publish(self, item: T) -> None:
         for sub in self._subscribers:
             if len(sub.items) == self._capacity:

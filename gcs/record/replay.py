@@ -7,8 +7,9 @@ behind it — the pipeline, the dashboard, the 3D view — is the station's own.
 (there is no drone to take one). Its control (:meth:`ReplayLink.play`, :meth:`~ReplayLink.pause`,
 :meth:`~ReplayLink.set_speed`, :meth:`~ReplayLink.seek`) moves in the flight's own time.
 
-Before each frame the replay waits for the station's frame gate (the pipeline is free), so that
-every frame is processed as in flight: a speed the machine cannot keep up with slows down instead
+Nothing plays before the station listens, and before each frame the replay waits until the
+station has taken every state and IMU sample before it and its frame gate says the pipeline is
+free, so that every frame is processed, after what precedes it, as in flight: a speed the machine cannot keep up with slows down instead
 of dropping frames, and the status says what speed it achieves. A seek starts the decoder afresh
 (the video resumes at the next keyframe) and asks the station to restart its estimators, which it
 must: the filter cannot jump across time.
@@ -252,6 +253,9 @@ class ReplayLink:
 
     async def _play(self, from_s: float) -> None:
         loop = asyncio.get_running_loop()
+        streams = (self._states, self._imu, self._frames)
+        while not all(stream.subscribers for stream in streams):  # nothing played before the station listens
+            await asyncio.sleep(0.01)
         anchor_wall, anchor_s = loop.time(), from_s
         speed = self._speed
         for offset_s, costly, inputs in self.tape.steps(from_s):
@@ -264,6 +268,10 @@ class ReplayLink:
             items = await loop.run_in_executor(self._worker, inputs) if costly else inputs()
             for item in items:
                 if isinstance(item, Frame):
+                    # Every state, sample and frame before it taken by the station, and the pipeline
+                    # free: the frame is processed after what precedes it, never dropped.
+                    while any(stream.backlog for stream in streams):
+                        await asyncio.sleep(0.001)
                     if self.frame_gate is not None:
                         await self.frame_gate()
                     self._frames.publish(item)

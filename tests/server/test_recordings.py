@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import httpx
 import pytest
+from websockets.sync.client import connect
 
 from gcs.config import Config
 from gcs.eval.offline import evaluate_recording
@@ -86,6 +88,18 @@ def test_a_replay_shows_the_recorded_flight_and_refuses_commands(replaying):
     assert api.post("/api/commands/emergency").status_code == 409  # there is no drone to cut
     assert api.post("/api/recording/start").status_code == 409
     wait_until(lambda: _status(api)["counters"]["estimator_frames"] > 60, 20.0, "the flight through the pipeline")
+
+
+def test_a_replay_at_its_pace_processes_every_frame_and_ends_where_offline_does(replaying):
+    station, api = replaying
+    wait_until(lambda: api.get("/api/replay").json()["finished"], 20.0, "the end of the recording")
+    counters = _status(api)["counters"]
+    _, offline, _ = evaluate_recording(station.source)
+    assert counters["frames_in"] == counters["estimator_frames"] == offline["frames"]  # nothing lost, nothing skipped
+    assert counters["imu_samples"] == offline["imu_samples"]
+    with connect(f"{station.ws_url}/ws/telemetry") as ws:
+        p_m = json.loads(ws.recv())["pose"]["ekf"]["p_m"]
+    assert p_m == pytest.approx(offline["final_ekf"]["p_m"], abs=1e-6)  # the same inputs in the same order
 
 
 def test_a_replay_pauses_changes_speed_and_seeks(replaying):

@@ -24,8 +24,10 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import dataclasses
 import functools
 import logging
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Protocol
@@ -274,7 +276,8 @@ class ReplayLink:
                         await asyncio.sleep(0.001)
                     if self.frame_gate is not None:
                         await self.frame_gate()
-                    self._frames.publish(item)
+                    # received now, as far as the station's latency goes (the tape's times are its own)
+                    self._frames.publish(dataclasses.replace(item, received_s=time.monotonic()))
                 elif isinstance(item, ImuSample):
                     self._imu.publish(item)
                 else:

@@ -88,6 +88,10 @@ def test_a_replay_shows_the_recorded_flight_and_refuses_commands(replaying):
     assert api.post("/api/commands/emergency").status_code == 409  # there is no drone to cut
     assert api.post("/api/recording/start").status_code == 409
     wait_until(lambda: _status(api)["counters"]["estimator_frames"] > 60, 20.0, "the flight through the pipeline")
+    with connect(f"{station.ws_url}/ws/video") as viewer:
+        for _ in range(5):
+            viewer.recv()
+        assert 0 < _status(api)["latency_ms"] < 1000  # frame handed over to JPEG out, on the station's clock
 
 
 def test_a_replay_at_its_pace_processes_every_frame_and_ends_where_offline_does(replaying):

@@ -143,10 +143,11 @@ function onTelemetry(event) {
   $("st-fps").textContent = `${fixed(m.fps, 1)} (view ${viewFps.toFixed(1)})`;
   $("st-latency").textContent = fixed(m.latency_ms, 1, " ms");
 
-  const att = m.attitude;
-  $("ro-roll").textContent = fixed(att && att.roll_rad * DEG_PER_RAD, 1, "°");
-  $("ro-pitch").textContent = fixed(att && att.pitch_rad * DEG_PER_RAD, 1, "°");
-  $("ro-yaw").textContent = fixed(att && att.yaw_rad * DEG_PER_RAD, 1, "°");
+  const att = m.attitude || {};
+  for (const axis of ["roll", "pitch", "yaw"]) {
+    const rad = att[`${axis}_rad`];  // null when the source does not report it (a dataset)
+    $(`ro-${axis}`).textContent = rad == null ? "—" : fixed(rad * DEG_PER_RAD, 1, "°");
+  }
   $("ro-alt").textContent = fixed(m.altitude_m, 2, " m");
   const laser = m.laser, flow = m.flow;
   $("ro-range").textContent = laser ? (laser.valid ? fixed(laser.range_m, 2, " m") : laser.reason || "invalid") : "—";

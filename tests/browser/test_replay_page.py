@@ -8,6 +8,7 @@ import pytest
 from playwright.sync_api import Page
 
 from gcs.config import Config
+from gcs.eval.euroc import export_recording
 from gcs.eval.run import fly
 from gcs.eval.station import ServeProcess
 
@@ -59,3 +60,18 @@ def test_commands_are_refused_while_replaying(page: Page) -> None:
     page.keyboard.press("t")  # take off
     page.wait_for_selector("#toast", state="visible", timeout=WAIT_MS)
     assert "replaying" in page.inner_text("#toast")
+
+
+def test_a_euroc_dataset_replays_with_what_it_does_not_say_left_blank(browser_page: Page, tmp_path) -> None:
+    recording = tmp_path / "corridor.mcap"
+    fly(Config(), "corridor", 0, 4.0, place_start=False, target=False, record=recording)
+    export_recording(recording, tmp_path / "dataset")
+    with ServeProcess(source=f"euroc:{tmp_path / 'dataset'}") as station:
+        browser_page.route(f"http://127.0.0.1:{station.viser_port}/**", lambda route: route.abort())
+        browser_page.goto(station.base_url + "/", timeout=WAIT_MS)
+        browser_page.wait_for_function("() => document.body.dataset.replay === 'playing'", timeout=WAIT_MS)
+        browser_page.wait_for_function("() => document.getElementById('ro-ekf').textContent.includes('no target')",
+                                       timeout=WAIT_MS)
+        # a dataset has no attitude, altitude or battery of the drone's own: shown as unknown, not as zero
+        assert [browser_page.inner_text(f"#ro-{name}") for name in ("roll", "pitch", "yaw", "alt")] == ["—"] * 4
+        assert browser_page.inner_text("#st-battery") == "—"

@@ -31,7 +31,7 @@ import numpy as np
 from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval.offline import LockstepFeed, Progress, print_result, progress_printer
-from gcs.eval.run import EvalRun, report
+from gcs.eval.scoring import EvalRun, report
 from gcs.geometry import quat_to_rotation, rotation_to_quat
 from gcs.messages import DroneState
 from gcs.pipeline import Pipeline

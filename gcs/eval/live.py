@@ -36,7 +36,8 @@ import websockets
 from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval import metrics
-from gcs.eval.run import EkfRow, EvalRun, PathPilot, PilotConfig, Recorder, cruise_speed_mps, report
+from gcs.eval.pilot import PathPilot, PilotConfig, cruise_speed_mps
+from gcs.eval.scoring import EkfRow, EvalRun, Recorder, report
 from gcs.eval.station import ServeProcess
 from gcs.messages import PoseEstimate, SimTruth
 from gcs.sim.world import World, make_world
@@ -239,7 +240,8 @@ async def _fly(station: ServeProcess, options: LiveOptions, config: Config, worl
             "viewer_frames": viewer_frames, "legs": navigator.legs, "cruise_mps": navigator.cruise_mps}
 
 
-def _median(values) -> float | None:
+def finite_median(values) -> float | None:
+    """The median of the finite values, to 3 decimals; ``None`` when there are none."""
     values = [v for v in values if v is not None and math.isfinite(v)]
     return round(statistics.median(values), 3) if values else None
 
@@ -268,12 +270,12 @@ def _station_figures(raw: dict, camera_fps: float) -> dict:
         "vision_fraction": round(delta["frames_processed"] / frames_in, 4),
         "estimator_fraction": round(delta["estimator_frames"] / frames_in, 4),
         "estimator_fps": round(delta["estimator_frames"] / dt, 2),
-        "latency_ms_median": _median(s["latency_ms"] for _, _, s in polls),
-        "vision_ms_median": _median(s["counters"]["processing_ms_median"] for _, _, s in polls),
-        "estimator_ms_median": _median(s["counters"]["estimator_ms_median"] for _, _, s in polls),
-        "rest_ms_median": _median(1000.0 * answer for _, answer, _ in polls),
+        "latency_ms_median": finite_median(s["latency_ms"] for _, _, s in polls),
+        "vision_ms_median": finite_median(s["counters"]["processing_ms_median"] for _, _, s in polls),
+        "estimator_ms_median": finite_median(s["counters"]["estimator_ms_median"] for _, _, s in polls),
+        "rest_ms_median": finite_median(1000.0 * answer for _, answer, _ in polls),
         "viewers": len(raw["viewer_frames"]),
-        "viewer_fps_median": _median(n / (t1 - t0) for n in raw["viewer_frames"]) if raw["viewer_frames"] else None,
+        "viewer_fps_median": finite_median(n / (t1 - t0) for n in raw["viewer_frames"]) if raw["viewer_frames"] else None,
         "cpu_percent": cpu,
         "commands": flight.commands,
         "commands_refused": flight.refused,
@@ -333,7 +335,7 @@ def _timeline(run: EvalRun) -> list[list]:
 def summarize_live(reports: list[dict]) -> dict:
     """Medians over live flights of what the live goals are about."""
     def med(get) -> float | None:
-        return _median(get(r) for r in reports)
+        return finite_median(get(r) for r in reports)
 
     return {
         "runs": len(reports),

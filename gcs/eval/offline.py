@@ -21,7 +21,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from gcs.config import Config
-from gcs.eval.run import EkfRow, EvalRun, Recorder, print_report, report
+from gcs.eval.scoring import EkfRow, EvalRun, Recorder, report
+from gcs.eval.text import print_report
 from gcs.messages import DroneState, Frame, ImuSample
 from gcs.pipeline import Pipeline
 from gcs.record.flight import COMMANDS

@@ -16,7 +16,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from gcs.eval.metrics import attitude_errors_rad
-from gcs.eval.run import EvalRun, Track
+from gcs.eval.scoring import EvalRun, Track
 
 POSITION_FIGURES = (("fig06_x.png", 0, "X"), ("fig07_y.png", 1, "Y"), ("fig08_z.png", 2, "Z"))
 ATTITUDE_FIGURES = (("fig09_roll_error.png", 0, "roll (φ)"), ("fig10_pitch_error.png", 1, "pitch (θ)"),

@@ -8,12 +8,14 @@ import math
 import numpy as np
 import pytest
 
+from gcs.cli import main
 from gcs.config import Config
 from gcs.errors import EvalError, SimError
-from gcs.eval.plots import ATTITUDE_FIGURES, POSITION_FIGURES
-from gcs.cli import main
 from gcs.eval import metrics
-from gcs.eval.run import PilotConfig, cruise_speed_mps, fly, parse_scenarios, parse_seeds, report, start_placement
+from gcs.eval.pilot import PilotConfig, cruise_speed_mps, start_placement
+from gcs.eval.plots import ATTITUDE_FIGURES, POSITION_FIGURES
+from gcs.eval.run import fly, parse_scenarios, parse_seeds
+from gcs.eval.scoring import report
 from gcs.geometry import quat_to_euler_zyx
 
 from .conftest import EVAL_SECONDS

@@ -17,7 +17,8 @@ from gcs.config import Config
 from gcs.errors import RecordingError
 from gcs.eval.euroc import evaluate_euroc, export_recording
 from gcs.eval.offline import evaluate_recording
-from gcs.eval.run import fly, report
+from gcs.eval.run import fly
+from gcs.eval.scoring import report
 from gcs.eval.station import ServeProcess
 from gcs.messages import DroneState, Frame, ImuSample
 from gcs.record.euroc import open_euroc, read_sensor_yaml

@@ -14,7 +14,8 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from gcs.config import Config
 from gcs.eval.offline import evaluate_recording
-from gcs.eval.run import fly, report
+from gcs.eval.run import fly
+from gcs.eval.scoring import report
 from gcs.link.video import NalType, annexb_nal_units
 from gcs.messages import DroneState, Frame, ImuSample, TakeOff
 from gcs.record.flight import FLUSH_S, FlightRecorder

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from gcs.eval.offline import evaluate_recording
-from gcs.eval.run import report
+from gcs.eval.scoring import report
 
 SAMPLES = sorted((Path(__file__).resolve().parents[2] / "recordings").glob("*.mcap"))
 

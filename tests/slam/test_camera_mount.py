@@ -11,8 +11,15 @@ import pytest
 
 from gcs.config import CameraConfig, Config
 from gcs.geometry import (
-    camera_matrix, camera_mount, distortion_coefficients, level_attitude, project, quat_from_rotvec, quat_multiply,
-    quat_to_rotation, undistort_normalized,
+    camera_matrix,
+    camera_mount,
+    distortion_coefficients,
+    level_attitude,
+    project,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_to_rotation,
+    undistort_normalized,
 )
 from gcs.slam.features import inverse_depth_from_pixel, inverse_depth_to_xyz, projection_jacobian_normalized, ray_angles
 from gcs.slam.state import IMU_DIM, INVERSE_DEPTH, XYZ, Feature, State, augment
@@ -170,7 +177,8 @@ BEFORE_IMU = {"ate_rmse_m": 0.228505, "final_error_m": 0.520595}
 
 @pytest.mark.slow
 def test_the_default_camera_gives_todays_figures():
-    from gcs.eval.run import fly, report
+    from gcs.eval.run import fly
+    from gcs.eval.scoring import report
 
     result = report(fly(Config(), "corridor", 0, 3.0))
     assert {k: result["ekf"][k] for k in BEFORE_EKF} == BEFORE_EKF

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -31,6 +30,7 @@ from typing import Any, TypeVar
 import cv2
 import numpy as np
 
+from gcs.bench.common import cpu_name
 from gcs.config import CameraConfig, Config, FlowConfig, load
 from gcs.errors import VideoError, VisionError
 from gcs.geometry import euler_zyx_to_quat
@@ -234,18 +234,6 @@ def _timed(function: Callable[..., T], *args: Any, **kwargs: Any) -> tuple[T, fl
     start = time.perf_counter()
     result = function(*args, **kwargs)
     return result, time.perf_counter() - start
-
-
-def cpu_name() -> str:
-    """The CPU's model name (``/proc/cpuinfo``); machines of one kind differ by 2× in speed."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as file:
-            for line in file:
-                if line.startswith("model name"):
-                    return line.partition(":")[2].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def measure(config: Config, runs: int, sequence: Frames | None = None) -> dict:

@@ -35,15 +35,15 @@ import argparse
 import dataclasses
 import json
 import math
-import platform
 import statistics
 import time
 
 import cv2
 import numpy as np
 
+from gcs.bench.common import cpu_name
 from gcs.config import Config, load
-from gcs.eval.run import PathPilot, PilotConfig
+from gcs.eval.pilot import PathPilot, PilotConfig
 from gcs.messages import FlightState, Frame, ImuSample, TakeOff
 from gcs.sim.firmware import Lockstep, SimDrone
 from gcs.sim.world import World
@@ -176,18 +176,6 @@ def time_ekf(config: Config, recorded: list[RecordedFrame], target_corners_W: np
     return timings
 
 
-def cpu_model() -> str:
-    """The processor's model name (``/proc/cpuinfo``; ``platform.processor()`` elsewhere)."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
-            for line in cpuinfo:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def time_vision(config: Config, recorded: list[RecordedFrame], timed: int) -> tuple[list[float], list[float]]:
     """Flow + laser (wall ms, CPU ms) per frame on the last ``timed`` frames (flow tracks from the one before)."""
     flow = FlowBalancer(config.camera, config.flow)
@@ -301,7 +289,7 @@ def bench_slam(config: Config, frames: int, runs: int = 1, lead_in_s: float = LE
         "meets_ratio_goal": cpu_ratio <= GOAL_RATIO,
         "vision_ms_median": round(statistics.median(vision_wall), 3),
         "vision_cpu_ms_median": round(statistics.median(vision_cpu), 3),
-        "cpu_model": cpu_model(),
+        "cpu_model": cpu_name(),
         "frames": timed,
         "runs": runs,
         "goal_ms": GOAL_MS,

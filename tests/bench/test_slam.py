@@ -6,9 +6,9 @@ import math
 
 import pytest
 
+from gcs.bench.slam import CAP_TRIES, bench_slam, ekf_config_for, search_cap
 from gcs.cli import build_parser
 from gcs.config import Config
-from gcs.eval.bench_slam import CAP_TRIES, bench_slam, ekf_config_for, search_cap
 
 
 def test_feature_cap_and_seeding_grid_come_from_the_ekf_config():
@@ -56,7 +56,7 @@ def test_the_bare_lk_pairs_are_the_flow_steps_calls():
     import cv2
     import numpy as np
 
-    from gcs.eval.bench_slam import lk_pairs, record_flight, time_bare_lk
+    from gcs.bench.slam import lk_pairs, record_flight, time_bare_lk
     from gcs.vision.flow import FlowBalancer
 
     config = Config()

@@ -6,7 +6,7 @@ import json
 import subprocess
 import sys
 
-from gcs.eval.bench_link import full_navdata_packet, pave_test_stream
+from gcs.bench.link import full_navdata_packet, pave_test_stream
 from gcs.link.ardrone.navdata import decode_navdata
 from gcs.link.ardrone.pave import PaveSplitter
 from gcs.link.video import H264Decoder

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
+from gcs.bench.serve import VIEWERS
 from gcs.cli import main
-from gcs.eval.bench_serve import VIEWERS
 
 
 @pytest.mark.slow

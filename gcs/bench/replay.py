@@ -16,8 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from gcs.bench.common import cpu_name
 from gcs.config import load
-from gcs.eval.bench_vision import cpu_name
 from gcs.eval.offline import evaluate_recording
 from gcs.eval.run import fly
 

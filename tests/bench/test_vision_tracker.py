@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 
+from gcs.bench.vision import PlainTracker
 from gcs.cli import main
 from gcs.config import FlowConfig
-from gcs.eval.bench_vision import PlainTracker
 from gcs.link.ardrone.pave import PaveSplitter
 from tests.vision.conftest import make_texture, shifted
 

@@ -25,9 +25,9 @@ from __future__ import annotations
 import argparse
 import json
 
+from gcs.bench.common import cpu_name
 from gcs.config import load
-from gcs.eval.bench_vision import cpu_name
-from gcs.eval.live import LiveOptions, _median, fly_live, live_report
+from gcs.eval.live import LiveOptions, finite_median, fly_live, live_report
 from gcs.sim.world import make_world
 
 VIEWERS = 20
@@ -47,11 +47,11 @@ def bench_serve(runs: int, seconds: float, config) -> dict:
     for _ in range(runs):
         run, figures = fly_live(options, config)
         reports.append(live_report(run, figures, options, make_world(options.scenario, options.seed)))
-    result = {key: _median(r["station"][key] for r in reports) for key in FIGURES}
-    result["cpu_percent"] = {name: _median(r["station"]["cpu_percent"][name] for r in reports)
+    result = {key: finite_median(r["station"][key] for r in reports) for key in FIGURES}
+    result["cpu_percent"] = {name: finite_median(r["station"]["cpu_percent"][name] for r in reports)
                              for name in reports[0]["station"]["cpu_percent"]}
-    result["ekf_final_error_m"] = _median(r["ekf"]["final_error_m"] for r in reports)
-    result["ekf_ok_fraction_after_acquisition"] = _median(r["ekf"]["ok_fraction_after_acquisition"] for r in reports)
+    result["ekf_final_error_m"] = finite_median(r["ekf"]["final_error_m"] for r in reports)
+    result["ekf_ok_fraction_after_acquisition"] = finite_median(r["ekf"]["ok_fraction_after_acquisition"] for r in reports)
     result.update(viewers=VIEWERS, poll_hz=POLL_HZ, flight_s=seconds, runs=runs, camera_fps=config.camera.fps,
                   cpu=cpu_name(), goal_vision_fraction=GOAL_VISION_FRACTION, goal_latency_ms=GOAL_LATENCY_MS)
     return result

@@ -3,7 +3,7 @@
 import argparse
 import json
 
-from gcs.eval.bench_sim import main
+from gcs.bench.sim import main
 
 
 def test_bench_sim_reports_positive_medians(capsys, tmp_path):

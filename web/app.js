@@ -126,6 +126,45 @@ const FLIGHT_LEVEL = {
   emergency: "bad", unknown: "bad", init: "warn",
 };
 
+// Every telemetry field this page reads; checked against the station's schema of the message
+// (GET /api/telemetry/schema) at start-up, so that a renamed field is an error, not a blank.
+const TELEMETRY_FIELDS = [
+  "flight_state", "mode", "battery_percent", "fps", "latency_ms", "altitude_m",
+  "attitude.roll_rad", "attitude.pitch_rad", "attitude.yaw_rad",
+  "laser.valid", "laser.range_m", "laser.reason", "laser.ttc_s",
+  "flow.ttc_s", "flow.omega", "flow.confidence", "flow.features", "flow.sum_left", "flow.sum_right",
+  "ekf_phase.phase", "ekf_phase.reason",
+  "pose.ekf.p_m", "pose.ekf.position_sigma_m", "pose.ekf.vision_ok", "pose.ekf.target_acquired",
+  "pose.ekf.matched", "pose.ekf.in_view", "pose.ekf.features",
+  "link.connected", "link.navdata_age_s", "link.video_age_s",
+];
+
+/** The fields of TELEMETRY_FIELDS that the schema does not have. */
+function missingFields(schema) {
+  const resolve = (node) => {
+    if (node && node.$ref) return resolve(schema.$defs[node.$ref.split("/").pop()]);
+    const object = node && node.anyOf ? node.anyOf.find((n) => n.$ref || n.properties) : node;
+    return object && object.$ref ? resolve(object) : object;
+  };
+  return TELEMETRY_FIELDS.filter((path) => {
+    let node = schema;
+    for (const key of path.split(".")) {
+      node = resolve(node);
+      node = node && node.properties ? node.properties[key] : undefined;
+      if (!node) return true;
+    }
+    return false;
+  });
+}
+
+async function checkTelemetrySchema() {
+  const result = await api("GET", "/api/telemetry/schema");
+  if (!result.ok) return;  // the station is not there yet: the link banner says so
+  const missing = missingFields(result.data);
+  document.body.dataset.telemetrySchema = missing.length ? "missing" : "ok";
+  if (missing.length) console.error(`telemetry fields this page reads are not in the station's schema: ${missing}`);
+}
+
 function onTelemetry(event) {
   const m = JSON.parse(event.data);
   link.last = m;
@@ -378,6 +417,7 @@ function start() {
   setInterval(checkLink, 250);
   setInterval(pollStatus, STATUS_POLL_MS);
   pollStatus();
+  checkTelemetrySchema();
   const drawPlots = () => {
     for (const plot of Object.values(plots)) plot.draw();
     requestAnimationFrame(drawPlots);

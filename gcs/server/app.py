@@ -32,7 +32,9 @@ from gcs.record.library import RecordingLibrary, default_directory
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
 from gcs.server.hub import Client
 from gcs.server.security import StationGuard, is_loopback, new_token
-from gcs.server.station import CommandRefused, Station, StationSettings
+from gcs.server.commands import CommandRefused
+from gcs.server.station import Station, StationSettings
+from gcs.server.telemetry import Telemetry
 from gcs.vision.overlay import LAYERS, layers_of
 
 log = logging.getLogger(__name__)
@@ -185,6 +187,12 @@ settings_router = APIRouter(prefix="/api", tags=["settings"])
 stream_router = APIRouter(tags=["streams"])
 
 
+@status_router.get("/telemetry/schema")
+async def telemetry_schema() -> dict:
+    """The JSON schema of ``/ws/telemetry``'s messages (the dashboard checks its fields against it)."""
+    return Telemetry.model_json_schema()
+
+
 @status_router.get("/status", response_model=StatusModel)
 async def get_status(station: StationDep) -> dict:
     """Link health per channel, flight state, battery, mode, fps, latency, counters."""
@@ -224,10 +232,10 @@ async def command_move(body: MoveRequest, station: StationDep) -> CommandResult:
 async def set_mode(body: ModeRequest, station: StationDep) -> dict:
     """Manual (the operator flies) or autonomous (the autopilot flies, the operator may override)."""
     try:
-        station.set_mode(body.mode)
+        station.commands.set_mode(body.mode)
     except CommandRefused as exc:
         raise HTTPException(status_code=409, detail=str(exc)) from exc
-    return {"mode": station.mode}
+    return {"mode": station.commands.mode}
 
 
 @settings_router.post("/camera", response_model=CommandResult, responses={409: {"description": "link down"}})

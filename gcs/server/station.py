@@ -9,48 +9,27 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import json
 import logging
 import math
 import os
 import time
 from pathlib import Path
 
-import numpy as np
-
 from gcs.config import Config, LaserConfig
-from gcs.errors import GcsError
 from gcs.link import Link
-from gcs.messages import (
-    Command,
-    DroneState,
-    EkfPhase,
-    EkfSnapshot,
-    Emergency,
-    FlatTrim,
-    FlightState,
-    Hover,
-    ImuSample,
-    Land,
-    Move,
-    SelectCamera,
-    TakeOff,
-)
+from gcs.messages import Command, DroneState, EkfPhase, FlightState, ImuSample, SelectCamera
 from gcs.pipeline import Pipeline
 from gcs.record.flight import FlightRecorder
 from gcs.record.library import RecordingLibrary
+from gcs.server.commands import CommandPath, CommandRefused
 from gcs.server.hub import Hub
 from gcs.server.scene import Scene
+from gcs.server.telemetry import Telemetry, telemetry
 
 log = logging.getLogger(__name__)
 
 TELEMETRY_HZ = 25.0
 FPS_WINDOW_S = 2.0
-ON_THE_GROUND = frozenset({FlightState.LANDED, FlightState.EMERGENCY, FlightState.UNKNOWN, FlightState.INIT})
-
-
-class CommandRefused(GcsError):
-    """The drone cannot take this command now (HTTP 409)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,13 +68,13 @@ class Station:
         self.library = library
         self.recorder: FlightRecorder | None = None
         self.simulated = link.simulated
-        self.mode = "manual"
+        self.commands = CommandPath(link, lambda: self.recorder, settings.move_timeout_s,
+                                    replaying=None if link.replay is None else settings.source)
         self.pipeline: Pipeline | None = None
         self.scene: Scene | None = None
         self.hub: Hub | None = None
         self.last_imu: ImuSample | None = None
         self._tasks: list[asyncio.Task] = []
-        self._move_timer: asyncio.TimerHandle | None = None
         self._frame_times: list[float] = []
         self._last_phase: EkfPhase | None = None
         self.started_s = time.monotonic()
@@ -226,10 +205,19 @@ class Station:
         return len(recent) / FPS_WINDOW_S
 
     async def _telemetry(self) -> None:
+        """Telemetry at a steady rate: ticks on a fixed grid, so that the time a tick takes and
+        the loop's lag do not slow it; a tick missed entirely is skipped, not sent in a burst."""
+        loop = asyncio.get_running_loop()
+        period = 1.0 / TELEMETRY_HZ
+        due = loop.time()
         while True:
-            await asyncio.sleep(1.0 / TELEMETRY_HZ)
+            due += period
+            now = loop.time()
+            if due < now - period:
+                due = now
+            await asyncio.sleep(max(0.0, due - now))
             if self.hub.telemetry_clients:
-                self.hub.publish_telemetry(json.dumps(self.telemetry(), allow_nan=False))
+                self.hub.publish_telemetry(self.telemetry().model_dump_json())
 
     # ---------------------------------------------------------------------------------------
     # Commands
@@ -239,46 +227,8 @@ class Station:
         return self.link.state
 
     def command(self, command: Command, duration_s: float | None = None, source: str = "operator") -> None:
-        """Send a command, or raise :class:`CommandRefused` saying why it cannot go now.
-
-        Args:
-            source: who sends it (recorded with it): ``operator``, ``timer``, ...
-        """
-        if self.link.replay is not None:
-            raise CommandRefused(f"replaying {self.settings.source}: commands reach no drone")
-        if isinstance(command, Emergency):
-            self._cancel_move_timer()
-            self._send(command, source)  # always, link up or not
-            return
-        health = self.link.health()
-        if not health.connected:
-            raise CommandRefused(f"link down: no navdata for {health.navdata.age_s:.1f} s")
-        state = self.state
-        flight = state.flight_state if state is not None else FlightState.UNKNOWN
-        if isinstance(command, Move):
-            if flight in ON_THE_GROUND:
-                raise CommandRefused(f"the drone is {flight.value}: take off first")
-            if flight in (FlightState.TAKING_OFF, FlightState.LANDING):
-                raise CommandRefused(f"the drone is {flight.value}: it takes sticks once hovering")
-            if self.mode == "autonomous":
-                self.mode = "manual"  # the operator's hand on the sticks overrides the autopilot
-            self._arm_move_timer(duration_s if duration_s is not None else self.settings.move_timeout_s)
-        elif isinstance(command, FlatTrim) and flight not in ON_THE_GROUND:
-            raise CommandRefused(f"flat trim needs the drone on the ground; it is {flight.value}")
-        elif isinstance(command, (Hover, Land, TakeOff)):
-            self._cancel_move_timer()
-        self._send(command, source)
-
-    def _send(self, command: Command, source: str) -> None:
-        self.link.send(command)
-        recorder = self.recorder
-        if recorder is not None:
-            recorder.command_message(command, source)
-
-    def set_mode(self, mode: str) -> None:
-        if mode == "autonomous":
-            raise CommandRefused("autonomous flight needs the autopilot, which this build does not have yet")
-        self.mode = mode
+        """Send a command through the one command path (:class:`gcs.server.commands.CommandPath`)."""
+        self.commands.command(command, duration_s, source)
 
     def select_camera(self, camera: str) -> None:
         self.command(SelectCamera(camera))
@@ -291,15 +241,6 @@ class Station:
         says what it does)."""
         self.pipeline.reset_ekf()
 
-    def _arm_move_timer(self, seconds: float) -> None:
-        self._cancel_move_timer()
-        self._move_timer = asyncio.get_running_loop().call_later(seconds, self._send, Hover(), "timer")
-
-    def _cancel_move_timer(self) -> None:
-        if self._move_timer is not None:
-            self._move_timer.cancel()
-            self._move_timer = None
-
     # ---------------------------------------------------------------------------------------
     # What the browsers see
 
@@ -310,7 +251,7 @@ class Station:
         return _finite({
             "source": self.settings.source,
             "simulated": self.simulated,
-            "mode": self.mode,
+            "mode": self.commands.mode,
             "flight_state": state.flight_state.value if state else FlightState.UNKNOWN.value,
             "battery_percent": state.battery_percent if state else None,
             "camera": self.link.camera,
@@ -334,74 +275,11 @@ class Station:
         return {"file": recorder.path.name, "directory": str(recorder.path.parent), "messages": recorder.stats.messages,
                 "bytes_in": recorder.stats.bytes_in, "queued": recorder.stats.queued, "error": recorder.error}
 
-    def telemetry(self) -> dict:
-        """What the dashboard shows, 25 times a second. The poses (truth, IMU-only, EKF) are those
-        of the newest frame through the estimators, so that they compare at one time."""
-        state, snap, seen, imu = self.state, self.pipeline.latest, self.pipeline.latest_vision, self.last_imu
-        health = self.link.health()
-        at_frame = snap.state if snap is not None and snap.state is not None else state
-        truth = None if at_frame is None else at_frame.truth
-        message: dict = {
-            "t_s": state.t_s if state else None,
-            "flight_state": state.flight_state.value if state else FlightState.UNKNOWN.value,
-            "mode": self.mode,
-            "camera": self.link.camera,
-            "battery_percent": state.battery_percent if state else None,
-            "attitude": None if state is None else {
-                "roll_rad": state.roll_rad, "pitch_rad": state.pitch_rad, "yaw_rad": state.yaw_rad},
-            "altitude_m": state.altitude_m if state else None,
-            "velocity_mps": state.velocity_mps if state else None,
-            "imu": None if imu is None else {"accel_mps2": imu.accel_mps2, "gyro_rad_s": imu.gyro_rad_s},
-            "flow": None,
-            "laser": None,
-            "pose": {
-                "t_s": None if snap is None else snap.t_s,
-                "imu": None,
-                "truth": None if truth is None else {
-                    "p_m": truth.p_B_in_W_m, "q_wxyz": truth.q_WB, "v_mps": truth.v_B_in_W_mps,
-                    "collided": truth.collided},
-                "ekf": None,
-            },
-            "ekf_phase": {"phase": EkfPhase.ON_GROUND.value, "reason": "on the ground: the filter starts at take-off"},
-            "link": {"connected": health.connected, "navdata_age_s": health.navdata.age_s,
-                     "video_age_s": health.video.age_s},
-            "fps": self.fps,
-            "latency_ms": self.hub.latency_ms_median(),
-            "counters": dataclasses.asdict(self.pipeline.counters()),
-        }
-        if snap is not None and snap.ekf is not None:
-            message["ekf_phase"] = {"phase": snap.ekf.phase.value, "reason": snap.ekf.phase_reason}
-        if seen is not None:
-            message["flow"] = {
-                "sum_left": seen.flow.sum_left, "sum_right": seen.flow.sum_right, "omega": seen.flow.omega,
-                "yaw_command": seen.flow.yaw_command, "confidence": seen.flow.confidence,
-                "ttc_s": seen.flow.ttc_s, "features": len(seen.flow.points_left) + len(seen.flow.points_right)}
-            message["laser"] = {"valid": seen.laser.valid, "range_m": seen.laser.range_m,
-                                "ttc_s": seen.laser.ttc_s, "reason": seen.laser.reason}
-        if snap is not None:
-            if snap.dead_reckoning is not None:
-                message["pose"]["imu"] = {"p_m": snap.dead_reckoning.p_B_in_W_m,
-                                          "q_wxyz": snap.dead_reckoning.q_WB}
-            if snap.ekf is not None:
-                message["pose"]["ekf"] = _ekf_telemetry(snap.ekf)
-        return _finite(message)
-
-
-def _ekf_telemetry(ekf: EkfSnapshot) -> dict:
-    """The EKF's pose, its uncertainty and the state of its map, for the browsers."""
-    P = np.asarray(ekf.pose_covariance, dtype=float)
-    return {
-        "p_m": ekf.p_B_in_W_m, "q_wxyz": ekf.q_WB, "v_mps": ekf.v_B_in_W_mps,
-        "position_sigma_m": np.sqrt(np.clip(np.diag(P)[:3], 0.0, None)),
-        "attitude_sigma_rad": np.sqrt(np.clip(np.diag(P)[3:6], 0.0, None)),
-        "position_covariance": P[:3, :3],
-        "accel_bias_mps2": ekf.accel_bias_mps2, "gyro_bias_rad_s": ekf.gyro_bias_rad_s,
-        "pose_covariance": P,
-        "status": ekf.status, "vision_ok": ekf.vision_ok, "target_acquired": ekf.target_acquired,
-        "phase": ekf.phase.value, "phase_reason": ekf.phase_reason,
-        "features": len(ekf.feature_ids), "in_view": ekf.n_in_view, "matched": ekf.n_matched,
-        "processing_ms": ekf.processing_ms,
-    }
+    def telemetry(self) -> Telemetry:
+        """What the dashboard shows, 25 times a second (:mod:`gcs.server.telemetry`)."""
+        return telemetry(self.state, self.pipeline.latest, self.pipeline.latest_vision, self.last_imu,
+                         self.link.health(), mode=self.commands.mode, camera=self.link.camera, fps=self.fps,
+                         latency_ms=self.hub.latency_ms_median(), counters=dataclasses.asdict(self.pipeline.counters()))
 
 
 def _finite(value):

@@ -127,6 +127,8 @@ def test_dashboard_loads_offline_and_video_keeps_arriving(dashboard: Dashboard, 
     assert page.get_attribute("#video-box", "class") != "stale"
     assert page.is_hidden("#lost-link")
     assert page.is_hidden("#replay")  # a live session has no replay bar
+    # every telemetry field the page reads is in the station's schema of the message
+    page.wait_for_function("() => document.body.dataset.telemetrySchema === 'ok'", timeout=WAIT_MS)
     assert page.inner_text("#st-link").startswith("connected")
     assert page.inner_text("#st-battery").endswith("%")
     assert page.inner_text("#st-flight") == "landed"

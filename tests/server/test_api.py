@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import websockets
 
+from gcs.server.telemetry import Telemetry
 from gcs.vision.overlay import LAYERS
 from tests.server.conftest import wait_until
 
@@ -336,7 +337,7 @@ def test_video_viewers_are_counted(station, api):
     asyncio.run(run())
 
 
-def test_telemetry_arrives_at_20_hz_or_more(station):
+def test_telemetry_arrives_at_20_hz_or_more(api, station):
     async def run() -> list[dict]:
         async with websockets.connect(f"{station.ws_url}/ws/telemetry") as ws:
             await asyncio.wait_for(ws.recv(), 10.0)
@@ -349,6 +350,9 @@ def test_telemetry_arrives_at_20_hz_or_more(station):
 
     messages = asyncio.run(run())
     assert len(messages) >= 40, f"{len(messages) / 2.0:.1f} Hz"
+    for message in messages:  # the typed model, whose schema the station serves, is what goes out
+        Telemetry.model_validate(message)
+    assert api.get("/api/telemetry/schema").json() == Telemetry.model_json_schema()
     last = messages[-1]
     for key in ("t_s", "flight_state", "mode", "attitude", "altitude_m", "imu", "flow", "laser", "pose", "link",
                 "fps", "latency_ms", "counters"):

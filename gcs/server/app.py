@@ -29,6 +29,7 @@ from gcs.config import LaserConfig
 from gcs.errors import LinkError, RecordingError
 from gcs.link import EUROC, open_link
 from gcs.record.library import RecordingLibrary, default_directory
+from gcs.resources import web_dir
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
 from gcs.server.hub import Client
 from gcs.server.security import StationGuard, is_loopback, new_token
@@ -37,7 +38,6 @@ from gcs.vision.overlay import LAYERS, layers_of
 
 log = logging.getLogger(__name__)
 
-WEB_DIR = Path(__file__).resolve().parents[2] / "web"
 MAX_WS_MESSAGE = 4096  # a layer toggle is a few dozen bytes
 
 Stick = Annotated[float, Field(ge=-1.0, le=1.0)]
@@ -476,10 +476,11 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
     for router in (status_router, commands_router, settings_router, recording_router, replay_router, ekf_router,
                    stream_router):
         app.include_router(router)
-    if WEB_DIR.is_dir():
-        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="dashboard")
+    web = web_dir()
+    if web.is_dir():
+        app.mount("/", StaticFiles(directory=web, html=True), name="dashboard")
     else:
-        log.warning("dashboard files not found in %s: serving the API only", WEB_DIR)
+        log.warning("dashboard files not found in %s: serving the API only", web)
     app.add_middleware(StationGuard, token=token, loopback_only=loopback_only)
     return app
 

@@ -13,6 +13,7 @@ import sys
 
 from gcs import __version__
 from gcs.errors import GcsError
+from gcs.resources import recording_argument, sample_names
 
 # command path -> "module:function"; the function takes the parsed args and returns an exit code.
 HANDLERS = {
@@ -82,7 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
         "its own pace (or faster), with the dashboard's play, pause, speed and seek controls. Drone commands "
         "answer 409.",
     )
-    replay.add_argument("file", nargs="?", metavar="FILE", help="the recording (.mcap)")
+    samples = ", ".join(sample_names())
+    replay.add_argument("file", nargs="?", metavar="FILE", type=recording_argument,
+                        help=f"the recording (.mcap), or the name of a sample recording: {samples}")
     replay.add_argument("--euroc", metavar="DIR", help="replay a EuRoC MAV dataset folder (DIR/mav0/...) instead")
     for station in (serve, replay):
         station.add_argument("--host", default="127.0.0.1",
@@ -174,9 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
         "and the EKF's lifecycle. Several scenarios or seeds: one run each, the table of them and "
         "its summary (median drift, IMU-only ratio, NEES, Monte Carlo NEES).",
     )
-    evaluate.add_argument("file", nargs="?", metavar="FILE",
-                          help="a flight recording (.mcap): run the pipeline over it again, every frame, and score "
-                          "it when it has the truth (a simulated drone's)")
+    evaluate.add_argument("file", nargs="?", metavar="FILE", type=recording_argument,
+                          help="a flight recording (.mcap) or a sample's name (" + samples + "): run the pipeline "
+                          "over it again, every frame, and score it when it has the truth (a simulated drone's)")
     evaluate.add_argument("--scenario", help="scenario name, or a comma list: one run per scenario and seed "
                           "(default from config: corridor)")
     evaluate.add_argument("--seed", help="random seed, a range 0-4 or a comma list (default from config: 0)")
@@ -219,7 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
         "with the camera's calibration and mount. Without FILE, fly a scenario in lock-step first, as gcs eval "
         "--no-target --exact-start does.",
     )
-    export.add_argument("file", nargs="?", metavar="FILE", help="a recording (.mcap) to export instead of flying")
+    export.add_argument("file", nargs="?", metavar="FILE", type=recording_argument,
+                        help=f"a recording (.mcap) or a sample's name ({samples}) to export instead of flying")
     export.add_argument("--euroc", metavar="DIR", required=True, help="the folder to write (DIR/mav0/...); "
                         "it must not exist or be empty")
     export.add_argument("--scenario", help="scenario name (default from config: corridor)")

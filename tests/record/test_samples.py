@@ -1,15 +1,14 @@
-"""The sample recordings shipped in recordings/ replay with the code as it is."""
+"""The sample recordings shipped in gcs/recordings replay with the code as it is."""
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import pytest
 
 from gcs.eval.offline import evaluate_recording
 from gcs.eval.run import report
+from gcs.resources import sample_names, sample_path
 
-SAMPLES = sorted((Path(__file__).resolve().parents[2] / "recordings").glob("*.mcap"))
+SAMPLES = [sample_path(name) for name in sample_names()]
 
 
 @pytest.mark.slow

@@ -33,8 +33,11 @@ def web_dir() -> Path:
 
 
 def sample_names() -> list[str]:
-    """The names of the sample recordings (``corridor``, ``office``), sorted."""
+    """The names of the sample recordings (``corridor``, ``office``), sorted; none when the
+    installation lacks them (every command still works)."""
     folder = files("gcs").joinpath("recordings")
+    if not folder.is_dir():
+        return []
     return sorted(entry.name.removesuffix(SAMPLE_SUFFIX) for entry in folder.iterdir()
                   if entry.name.endswith(SAMPLE_SUFFIX))
 

@@ -71,6 +71,9 @@ class ServeProcess:
             which :meth:`start` then reads from its stderr.
         config: TOML sections for the station's own config file (``{"sim": {"scenario": ...}}``).
         source: ``--source``: the simulated drone (default) or a recording to replay.
+        program: the ``gcs`` to run, as a command line (another installation's console script);
+            empty: this interpreter's ``python -m gcs``. Another program runs with ``PYTHONPATH``
+            unset and its home as the working folder, so that it sees its own installation only.
         record: record the session (into :attr:`record_dir`), as ``gcs serve`` does by default.
         port, viser_port, sim_port_base: chosen free by :meth:`start`.
         home: the temporary home (removed by :meth:`stop`).
@@ -80,6 +83,7 @@ class ServeProcess:
     token: str | None = None
     config: dict[str, Any] = dataclasses.field(default_factory=dict)
     source: str = "sim"
+    program: tuple[str, ...] = ()
     record: bool = True
     port: int = 0
     viser_port: int = 0
@@ -115,7 +119,8 @@ class ServeProcess:
         self.home = Path(tempfile.mkdtemp(prefix="gcs-serve-"))
         config_path = self.home / "config.toml"
         config_path.write_text(tomli_w.dumps(self.config))
-        args = [sys.executable, "-m", "gcs", "serve", "--host", self.host, "--port", str(self.port),
+        program = self.program or (sys.executable, "-m", "gcs")
+        args = [*program, "serve", "--host", self.host, "--port", str(self.port),
                 "--viser-port", str(self.viser_port), "--sim-port-base", str(self.sim_port_base),
                 "--config", str(config_path), "--source", self.source]
         args += ["--record", str(self.record_dir)] if self.record else ["--no-record"]
@@ -124,9 +129,12 @@ class ServeProcess:
         env = {**os.environ, "HOME": str(self.home), "XDG_CONFIG_HOME": str(self.home / ".config"),
                "XDG_DATA_HOME": str(self.home / ".local" / "share")}
         env.pop("GCS_CONFIG", None)
+        if self.program:
+            env.pop("PYTHONPATH", None)
         with open(self.log_path, "w") as log_file:
             self.process = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=log_file,
-                                            stderr=subprocess.STDOUT, env=env)
+                                            stderr=subprocess.STDOUT, env=env,
+                                            cwd=self.home if self.program else None)
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self.process.poll() is not None:

@@ -1,4 +1,5 @@
-"""The ``gcs`` command line: the contract users and tests rely on (DESIGN §4).
+"""The ``gcs`` command line: the contract users and tests rely on (docs/architecture.md,
+"Command line").
 
 Parsers are built here, cheaply; each command's work lives in the module that owns it and is
 imported only when that command runs, so ``gcs --help`` stays fast.

@@ -1,7 +1,7 @@
 """The messages that flow between the parts of the station.
 
 Every message is a frozen dataclass carrying ``t_s`` (seconds on the drone's clock where the drone
-gives one, else the receive clock) and SI units, in the frames of DESIGN §4:
+gives one, else the receive clock) and SI units, in these frames:
 
 - world ``W``: fixed at take-off, x forward (initial heading), y left, z up;
 - body ``B``: FLU (x forward, y left, z up);

@@ -1,7 +1,7 @@
 """``gcs bench link``: how fast the link decodes navdata and video, on generated data (no network).
 
 - Navdata: full-mode packets (demo off: every option of the real capture's firmware, tags 0–27 with
-  the sizes of protocols/ardrone2.md §4, 2120 bytes like ``navdata.bin``) built with the gcs
+  the SDK's option sizes, 2120 bytes like ``navdata.bin``) built with the gcs
   encoder and decoded with :func:`gcs.link.ardrone.navdata.decode_navdata`. The packet is always
   generated, so the bench needs neither the npm capture nor a network.
 - Video: a moving textured scene encoded once with libx264 as the drone streams it (640×360
@@ -83,7 +83,7 @@ def bench_link(runs: int) -> dict[str, float | int]:
     }
 
 
-# Option sizes of the real capture's firmware (protocols/ardrone2.md §4), tag 27 as 2.4.1's gps.
+# Option sizes of the real capture's firmware, tag 27 as 2.4.1's gps.
 _FULL_OPTION_SIZES = (148, 8, 52, 46, 16, 12, 88, 16, 24, 76, 56, 16, 44, 92, 108, 364, 328, 8, 40,
                       65, 12, 18, 75, 56, 72, 32, 8, 216)
 

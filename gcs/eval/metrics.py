@@ -6,8 +6,8 @@ association here. Positions are ``(N, 3)`` [m] in W, orientations ``(N, 4)`` wxy
 
 Choices, and why:
 
-- **No alignment for the headline numbers.** W is fixed at take-off (DESIGN §4) and the EKF's
-  scale comes from the known target (§4.2), so an estimate has no freedom that an alignment should
+- **No alignment for the headline numbers.** W is fixed at take-off and the EKF's
+  scale comes from the known target (paper §4.2), so an estimate has no freedom that an alignment should
   remove: any offset, rotation or scale error *is* the estimator's error (drift is exactly what
   the paper's Figs 6–8 show). evo's ``evo_ape`` also aligns nothing unless asked, so its ATE of
   our TUM files is ours. :func:`align_umeyama` (Umeyama 1991; SE(3) when ``with_scale`` is False,

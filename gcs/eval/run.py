@@ -687,7 +687,7 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
 
 
 def summarize(reports: list[dict], ekf_nees: list[np.ndarray]) -> dict:
-    """The figures of issue 6 over a table of runs: the EKF's drift (median, mean, range, how many
+    """The summary of a table of runs: the EKF's drift (median, mean, range, how many
     runs ≤ 1 %), IMU-only's median drift and its ratio to the EKF's, the runs' mean NEES, and the
     Monte Carlo NEES across runs (:func:`gcs.eval.metrics.monte_carlo_nees`; ``ekf_nees``: each
     run's per-frame NEES)."""

@@ -7,7 +7,7 @@ it keeps: the drone's pose, the camera thumbnail, and the last chunk of each tra
 is never rebuilt, so a push stays small however long the flight. Viser sends the pushes from its
 own thread, and a newer update of a property replaces an older one still queued.
 
-Frames (DESIGN §4): W is x forward, y left, z up (viser's default up); the drone's frame is B (FLU)
+Frames: W is x forward, y left, z up (viser's default up); the drone's frame is B (FLU)
 at ``q_WB``; the frustum is the camera C (OpenCV, as viser's frustums are) at ``R_BC`` in B.
 
 Scene tree::

@@ -2,8 +2,9 @@
 
 :class:`SimDrone` is the drone without I/O: AT datagrams in, navdata datagrams and video frames
 out, time advanced only by :meth:`SimDrone.tick` (5 ms). :class:`SimServer` runs it in real time
-on the AR.Drone's ports (``shared/protocols/ardrone2.md``); :class:`Lockstep` runs it as fast as
-the CPU allows and hands over exactly what the link would deliver, for evaluation.
+on the AR.Drone's ports (navdata UDP 5554, video TCP 5555, AT UDP 5556, control TCP 5559);
+:class:`Lockstep` runs it as fast as the CPU allows and hands over exactly what the link would
+deliver, for evaluation.
 
 What the firmware does, as the real one does:
 

@@ -1,7 +1,7 @@
 """Indoor scenes as data: textured rectangles, the known target, and fast geometric queries.
 
 Every scenario is built by :func:`make_world` from a name and a seed, deterministically. The world
-frame W follows DESIGN §4: origin at the take-off point on the floor (floor at ``z = 0``), x
+frame W is the station's: origin at the take-off point on the floor (floor at ``z = 0``), x
 forward along the start heading, y left, z up; ceilings are 2.5 m high.
 
 All scenarios start the same way, as the paper's strategy (§7) does: the drone takes off *facing

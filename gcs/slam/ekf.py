@@ -1,12 +1,12 @@
 """The EKF manager: ``feed_imu`` for every IMU sample, ``feed_frame`` for every frame (paper §5).
 
-Per frame (the filter loop of §5, with Civera 2010's 1-point RANSAC):
+Per frame (the paper's filter loop, with Civera 2010's 1-point RANSAC):
 
 1. propagate to the frame time (the last IMU sample held over the remainder);
 2. before the known target is acquired (when one was given with :meth:`Ekf.init_target`): look for
    the checkerboard; once found, its corners enter the map as XYZ features at their known
    positions and the detected pixels update the state (iterated, since the pose may have drifted
-   while only the IMU was integrated), which fixes position, attitude and scale (§4.2);
+   while only the IMU was integrated), which fixes position, attitude and scale (paper §4.2);
 3. predict every feature; those out of view are deleted (only visible features are kept);
 4. active search of each one's patch inside its innovation ellipse (NCC ≥ 0.80), the patch first
    warped from the view it was cut in to the predicted view (MonoSLAM; without it, patches stop
@@ -118,7 +118,7 @@ class Ekf:
         self._last: EkfSnapshot | None = None
 
     def init_target(self, target_corners_W: np.ndarray, corners_px: np.ndarray | None = None) -> None:
-        """Give the known target (§4.2): its inner corners' positions in W, row by row.
+        """Give the known target (paper §4.2): its inner corners' positions in W, row by row.
 
         Until the target is acquired the filter only propagates and looks for it (a
         ``target_cols × target_rows`` checkerboard) in every frame; ``corners_px`` (N, 2), when
@@ -344,7 +344,7 @@ class Ekf:
         return image
 
     # -------------------------------------------------------------------------------------------
-    # Known target (§4.2)
+    # Known target (paper §4.2)
 
     def _acquire_target(self, grey: np.ndarray) -> bool:
         e, cam, state = self._ekf, self._config.camera, self._state

@@ -88,7 +88,7 @@ class Feature:
         patch: uint8 grey reference patch (odd size, at least 15 × 15) centred on the corner
             where it was first seen.
         confidence: in [0, 1]; up on a match, down on a miss (paper §5).
-        is_target: a corner of the known target (known position, fixes the scale, §4.2).
+        is_target: a corner of the known target (known position, fixes the scale, paper §4.2).
         offset: first index of the feature's error in ``P`` (kept up to date by :class:`State`).
         view: where the patch was seen from, to warp it to the current view
             (:func:`gcs.slam.features.warp_templates`); ``None``: matched unwarped.

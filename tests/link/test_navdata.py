@@ -41,7 +41,7 @@ from gcs.link.ardrone.navdata import (
 )
 from gcs.messages import FlightState, SimTruth
 
-# A bootstrap packet from Parrot's forum (ardrone2.md §4): header + checksum only.
+# A bootstrap packet from Parrot's forum: header + checksum only.
 BOOTSTRAP = bytes.fromhex("88776655100c804f0100000000000000ffff0800a6020000")
 MILLIDEG = math.pi / 180_000
 
@@ -235,7 +235,7 @@ def test_sim_truth_travels_in_its_option():
 
 
 # --------------------------------------------------------------------------------------------
-# Round trips (hypothesis). Wire values are drawn per the layouts of ardrone2.md §4, packed here
+# Round trips (hypothesis). Wire values are drawn per the SDK 2.0 option layouts, packed here
 # with formats written out independently of the codec.
 
 f32 = st.floats(width=32, allow_nan=False)

@@ -39,7 +39,7 @@ from gcs.link.video import H264Decoder, NalType, annexb_nal_units
 from gcs.messages import FlightState, TakeOff
 from gcs.sim.firmware import TICK_S, Lockstep, SimDrone, SimServer
 
-# SDK 2.0 block sizes of the options the simulator sends (protocols/ardrone2.md §4): pyardrone
+# SDK 2.0 block sizes of the options the simulator sends: pyardrone
 # refuses a packet whose block differs from its struct by one byte.
 SDK_OPTION_SIZES = {0: 148, 1: 8, 2: 52, 3: 46, 5: 12, 10: 56, CHECKSUM_TAG: 8}
 FULL_OPTIONS = [DemoOption, TimeOption, RawMeasuresOption, PhysMeasuresOption, EulerAnglesOption,

@@ -1,4 +1,4 @@
-"""gcs.slam is math: numpy, scipy, OpenCV and gcs's shared pieces, no I/O (STYLE §1)."""
+"""gcs.slam is math: numpy, scipy, OpenCV and gcs's shared pieces, no I/O."""
 
 from __future__ import annotations
 

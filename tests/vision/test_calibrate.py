@@ -10,7 +10,7 @@ import pytest
 from gcs.cli import main
 from gcs.config import load
 
-# Paper Table 1 (seed §3.1): δy [px], actual range [m], and the paper's own error [%] per row.
+# The paper's Table 1 (§3.1): δy [px], actual range [m], and the paper's own error [%] per row.
 TABLE_1_DELTA_Y = [42.1337, 32.8504, 30.2158, 28.4795, 27.9755, 27.5344, 27.1918]
 TABLE_1_RANGE_M = [0.25, 0.55, 0.85, 1.15, 1.45, 1.75, 2.0]
 TABLE_1_PAPER_ERROR_PERCENT = [-1.7, -0.18, 3.14, -6.16, 2.08, 5.37, 4.91]

@@ -1,4 +1,4 @@
-"""The Parrot AR.Drone 2.0 link (protocols/ardrone2.md): navdata, PaVE video, AT commands."""
+"""The Parrot AR.Drone 2.0 link: navdata, PaVE video, AT commands, as its SDK 2.0 firmware speaks them."""
 
 from gcs.link.ardrone.at import (
     CTRL_ACK,

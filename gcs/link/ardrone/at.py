@@ -1,6 +1,6 @@
 """AR.Drone 2.0 AT commands (UDP 5556): encode and decode, both directions.
 
-A command is ``AT*NAME=<seq>[,arg…]`` and a terminator (``protocols/ardrone2.md`` §2). Arguments
+A command is ``AT*NAME=<seq>[,arg…]`` and a terminator (CR; LF is accepted too). Arguments
 are decimal integers, ``"quoted"`` strings, or floats sent as the signed decimal of their IEEE-754
 float32 bit pattern (−0.8 → ``-1085485875``). Several commands share one datagram, none spans two,
 and a datagram over 1024 bytes is rejected whole.

@@ -1,6 +1,6 @@
 """AR.Drone 2.0 navdata (UDP 5554): decode and encode, both directions.
 
-A navdata packet (``protocols/ardrone2.md`` §4) is a 16-byte header (magic, 32 state bits,
+A navdata packet (SDK 2.0) is a 16-byte header (magic, 32 state bits,
 sequence, vision flag) followed by option blocks ``u16 tag, u16 size, payload`` (``size`` counts
 the 4 header bytes) and ends with the checksum option (tag 0xFFFF, size 8, u32 sum of every
 preceding byte). All fields are little-endian and packed.
@@ -122,7 +122,7 @@ class TrailingDataError(NavdataError):
 
 
 class DroneFlags(enum.IntFlag):
-    """The 32 bits of the navdata state word (ardrone2.md §4)."""
+    """The 32 bits of the navdata state word."""
 
     FLYING = 1 << 0
     VIDEO_ON = 1 << 1

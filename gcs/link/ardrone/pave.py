@@ -1,4 +1,4 @@
-"""PaVE, the AR.Drone 2.0's video framing on TCP 5555 (protocols/ardrone2.md §5), both directions.
+"""PaVE, the AR.Drone 2.0's video framing on TCP 5555, both directions.
 
 The drone writes ``[PaVE header][payload]`` back to back; each payload is one H.264 access unit in
 Annex-B form. :func:`encode_pave` and :func:`decode_pave_header` convert one header;
@@ -31,7 +31,7 @@ PAVE_CODEC_H264 = 4
 MAX_PAYLOAD_SIZE = 2 * 1024 * 1024
 MAX_HEADER_SIZE = 1024
 
-# §5 layout, little-endian, 64 bytes: signature, version, codec, header_size, payload_size,
+# The header, little-endian, 64 bytes: signature, version, codec, header_size, payload_size,
 # encoded w/h, display w/h, frame_number, timestamp, total_chunks, chunk_index, frame_type,
 # control, stream position low/high, stream_id, total_slices, slice_index, header1/2 sizes,
 # 2 reserved, advertised_size, 12 reserved.
@@ -54,7 +54,7 @@ class PaveFrameType(enum.IntEnum):
 
 @dataclass(frozen=True, slots=True)
 class PaveHeader:
-    """One PaVE header; every field of protocols/ardrone2.md §5 (reserved bytes aside).
+    """One PaVE header; every field of the 64-byte layout (reserved bytes aside).
 
     Attributes:
         version: header version (2 on the AR.Drone 2.0).

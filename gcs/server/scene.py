@@ -18,6 +18,7 @@ Scene tree::
     /drone/camera                  camera frustum with the live image
     /<name>/line/<k>               chunk k of trajectory <name> (``TRAJECTORIES``)
     /ekf/map/{precise,rough,vague} the EKF's map features, binned by σ, coloured by confidence
+                                   (a bin without features has no node)
     /ekf/covariance                ±3σ principal axes of the EKF's position covariance
 
 Each of ``/grid``, ``/target``, ``/drone/camera`` and ``/<name>`` is one layer with a checkbox;
@@ -356,6 +357,7 @@ class Scene:
         self._server: viser.ViserServer | None = None
         self._layers: dict[str, viser.GuiCheckboxHandle] = {}
         self._trajectories: dict[str, _TrajectoryLayer] = {}
+        self._map_clouds: dict[str, viser.PointCloudHandle] = {}  # the map's bins that hold features
         self.updates = 0
         self.publishes = 0
         self.last_publish_ms = math.nan
@@ -443,6 +445,7 @@ class Scene:
             format="jpeg", wxyz=rotation_to_quat(R_BC))
         self._trajectories = {name: _TrajectoryLayer(api, name, spec)
                               for name, spec in self.TRAJECTORIES.items()}
+        self._map_clouds = {}
         layers: list[tuple[str, str, viser.SceneNodeHandle]] = [("grid", "grid", grid)]
         layers += [(name, layer.spec.label, layer.root) for name, layer in self._trajectories.items()]
         layers.append(("camera", "camera image", self._frustum))
@@ -508,11 +511,18 @@ class Scene:
                     layer.buffer.append(p_W_m)
 
     def _publish_ekf(self, ekf: EkfSnapshot) -> None:
-        """The map and the pose covariance under ``/ekf`` (re-added: a few dozen points)."""
+        """The map and the pose covariance under ``/ekf`` (re-added: a few dozen points).
+
+        A bin with no feature is not sent: its node is removed until features fall in it again
+        (viser's client rejects a point cloud without points, "Invalid color buffer length, got 0").
+        """
         api = self._server.scene
         for name, points, colours, size in map_point_clouds(ekf):
-            api.add_point_cloud(f"/ekf/{name}", points, colours, point_size=size, point_shape="circle",
-                                precision="float32")
+            if len(points):
+                self._map_clouds[name] = api.add_point_cloud(
+                    f"/ekf/{name}", points, colours, point_size=size, point_shape="circle", precision="float32")
+            elif (cloud := self._map_clouds.pop(name, None)) is not None:
+                cloud.remove()
         p = np.asarray(ekf.p_B_in_W_m, dtype=float)
         P = np.asarray(ekf.pose_covariance, dtype=float)[:3, :3]
         if np.all(np.isfinite(p)) and np.all(np.isfinite(P)):

@@ -409,3 +409,36 @@ def test_ekf_trajectory_map_and_covariance_are_drawn(scene: Scene) -> None:
                        np.array([0.5, 0.5]), np.array([np.nan, 0.01]))
     assert sum(len(points) for _, points, _, _ in map_point_clouds(bad)) == 1
     assert covariance_axes_W(np.zeros(3), np.diag([4.0, 1.0, 0.0])).shape == (3, 2, 3)
+
+
+def test_an_empty_map_bin_is_not_sent(scene: Scene) -> None:
+    """A σ bin without features has no node (viser's client rejects a cloud of no points); it
+    comes back when features fall in it again, and goes when they leave."""
+    import dataclasses
+
+    from tests.server.snapshots import ekf_snapshot
+
+    features = np.array([[3.0, 1.0, 1.0], [3.0, -1.0, 1.5], [4.0, 0.0, 0.5]])
+
+    def bins() -> dict[str, int]:
+        assert scene.server is not None
+        nodes = {name: scene.server.scene.get_handle_by_name(f"/ekf/map/{name}")
+                 for name in ("precise", "rough", "vague")}
+        return {name: len(node.points) for name, node in nodes.items() if node is not None}
+
+    steps = [
+        (np.array([0.01, 0.02]), {"precise": 2}),  # only precise features: no other bin is sent
+        (np.array([0.01, 0.2, 2.0]), {"precise": 1, "rough": 1, "vague": 1}),  # one in each
+        (np.array([2.0]), {"vague": 1}),  # the bins that emptied are removed
+    ]
+    for snapshot, (sigma, expected) in zip(flight(len(steps)), steps, strict=True):
+        n = len(sigma)
+        ekf = ekf_snapshot(snapshot.t_s, snapshot.state.truth.p_B_in_W_m, snapshot.state.truth.q_WB, features[:n],
+                           np.full(n, 0.5), sigma)
+        scene.update(dataclasses.replace(snapshot, ekf=ekf))
+
+        def published() -> bool:
+            """the map's bins as expected"""
+            return bins() == expected
+
+        wait_for(published)

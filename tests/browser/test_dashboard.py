@@ -25,6 +25,7 @@ from playwright.sync_api import Page
 from websockets.sync.client import connect
 
 from gcs.eval.station import ServeProcess
+from tests.browser.conftest import PageProblems
 
 WAIT_MS = 8000  # any state the page should reach
 TOKEN = "browser-test-token"
@@ -69,7 +70,6 @@ def station() -> Iterator[Station]:
 @dataclass
 class Dashboard:
     page: Page
-    errors: list[str]  # uncaught exceptions in the page
     urls: list[str]  # every URL the page requested
 
     def frames(self) -> int:
@@ -87,8 +87,7 @@ class Dashboard:
 
 
 def _open(page: Page, station: Station, url: str | None = None, *, block_viser: bool = True) -> Dashboard:
-    dashboard = Dashboard(page, [], [])
-    page.on("pageerror", lambda exc: dashboard.errors.append(str(exc)))
+    dashboard = Dashboard(page, [])
     page.on("request", lambda request: dashboard.urls.append(request.url))
     if block_viser:
         page.route(f"http://127.0.0.1:{station.viser_port}/**", lambda route: route.abort())
@@ -98,12 +97,11 @@ def _open(page: Page, station: Station, url: str | None = None, *, block_viser: 
 
 
 @pytest.fixture
-def dashboard(browser_page: Page, station: Station) -> Iterator[Dashboard]:
+def dashboard(browser_page: Page, station: Station) -> Dashboard:
     """The dashboard with a live link (telemetry flowing, drone connected)."""
     dashboard = _open(browser_page, station)
     browser_page.wait_for_function("() => document.body.dataset.link === 'ok'", timeout=WAIT_MS)
-    yield dashboard
-    assert dashboard.errors == [], "uncaught exceptions in the page"
+    return dashboard
 
 
 def _wait_truth_y_m(station: Station, below_m: float | None = None) -> float:
@@ -144,7 +142,14 @@ def test_dashboard_loads_offline_and_video_keeps_arriving(dashboard: Dashboard, 
     assert hosts == {"127.0.0.1"}, dashboard.urls
 
 
-def test_page_without_the_token_shows_the_link_lost(browser_page: Page, station: Station) -> None:
+def test_page_without_the_token_shows_the_link_lost(browser_page: Page, station: Station,
+                                                     page_problems: PageProblems) -> None:
+    # Chromium logs the station's refusals of the page's requests without the token
+    page_problems.expect(r"/api/status:0: Failed to load resource: .* status of 401 \(Unauthorized\)$",
+                         "the status is refused without the token")
+    page_problems.expect(r"WebSocket connection to 'ws://[^']*/ws/(video|telemetry)' failed: "
+                         r"Error during WebSocket handshake: Unexpected response code: 403$",
+                         "the streams are refused without the token")
     page = _open(browser_page, station, station.url.split("?")[0]).page
     page.wait_for_function("() => document.getElementById('lost-link-reason').textContent.includes('token')",
                            timeout=WAIT_MS)
@@ -170,7 +175,9 @@ def test_layer_toggle_changes_what_is_drawn(dashboard: Dashboard) -> None:
     assert on > 2 * max(off, off_again) + 300, f"blue pixels: off {off}, corners+flow {on}, off {off_again}"
 
 
-def test_refused_command_is_shown(dashboard: Dashboard) -> None:
+def test_refused_command_is_shown(dashboard: Dashboard, page_problems: PageProblems) -> None:
+    page_problems.expect(r"/api/commands/move:0: Failed to load resource: .* status of 409 \(Conflict\)$",
+                         "the station refuses the move with 409; Chromium logs every 4xx response")
     page = dashboard.page
     page.keyboard.down("w")  # flying forward while landed: the station answers 409
     page.wait_for_selector("#toast", state="visible", timeout=WAIT_MS)
@@ -203,7 +210,9 @@ def test_takeoff_changes_the_flight_state_and_the_keyboard_flies(dashboard: Dash
     assert "target" in page.inner_text("#ro-ekf-reason")
 
 
-def test_autonomous_switch_shows_why_it_is_refused(dashboard: Dashboard) -> None:
+def test_autonomous_switch_shows_why_it_is_refused(dashboard: Dashboard, page_problems: PageProblems) -> None:
+    page_problems.expect(r"/api/mode:0: Failed to load resource: .* status of 409 \(Conflict\)$",
+                         "the station refuses the autonomous mode with 409; Chromium logs every 4xx response")
     page = dashboard.page
     page.click("#autonomous")
     page.wait_for_function("() => document.getElementById('mode-reason').textContent.length > 0", timeout=WAIT_MS)

@@ -11,6 +11,7 @@ from gcs.config import Config
 from gcs.eval.euroc import export_recording
 from gcs.eval.run import fly
 from gcs.eval.station import ServeProcess
+from tests.browser.conftest import PageProblems
 
 WAIT_MS = 10000
 
@@ -24,14 +25,11 @@ def replay_station(tmp_path_factory) -> Iterator[ServeProcess]:
 
 
 @pytest.fixture
-def page(browser_page: Page, replay_station: ServeProcess) -> Iterator[Page]:
-    errors: list[str] = []
-    browser_page.on("pageerror", lambda exc: errors.append(str(exc)))
+def page(browser_page: Page, replay_station: ServeProcess) -> Page:
     browser_page.route(f"http://127.0.0.1:{replay_station.viser_port}/**", lambda route: route.abort())
     browser_page.goto(replay_station.base_url + "/", timeout=WAIT_MS)
     browser_page.wait_for_function("() => document.body.dataset.replay === 'playing'", timeout=WAIT_MS)
-    yield browser_page
-    assert errors == [], "uncaught exceptions in the page"
+    return browser_page
 
 
 def test_the_replay_bar_shows_the_flight_and_the_station_says_replay(page: Page) -> None:
@@ -56,7 +54,9 @@ def test_pause_speed_and_seek_move_the_replay(page: Page) -> None:
     assert page.input_value("#replay-speed") == "2"
 
 
-def test_commands_are_refused_while_replaying(page: Page) -> None:
+def test_commands_are_refused_while_replaying(page: Page, page_problems: PageProblems) -> None:
+    page_problems.expect(r"/api/commands/takeoff:0: Failed to load resource: .* status of 409 \(Conflict\)$",
+                         "the station refuses commands during a replay with 409; Chromium logs every 4xx response")
     page.keyboard.press("t")  # take off
     page.wait_for_selector("#toast", state="visible", timeout=WAIT_MS)
     assert "replaying" in page.inner_text("#toast")
@@ -75,3 +75,4 @@ def test_a_euroc_dataset_replays_with_what_it_does_not_say_left_blank(browser_pa
         # a dataset has no attitude, altitude or battery of the drone's own: shown as unknown, not as zero
         assert [browser_page.inner_text(f"#ro-{name}") for name in ("roll", "pitch", "yaw", "alt")] == ["—"] * 4
         assert browser_page.inner_text("#st-battery") == "—"
+        browser_page.goto("about:blank")  # leave before the station stops: the page would poll a closed port

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Iterator
 
@@ -12,19 +13,28 @@ from playwright.sync_api import Page
 
 from gcs.config import CameraConfig
 from gcs.server.scene import Scene
-from tests.server.snapshots import flight, target_grid_W
+from tests.server.snapshots import ekf_snapshot, flight, target_grid_W
 
 RENDER_TIMEOUT_S = 30.0  # software WebGL is slow; bounded all the same
 
 
+# The EKF's map: precise features only, so two of its three σ bins are empty (they once went to
+# the browser as clouds of no points, and viser's client logged an error for each).
+MAP_W_M = np.array([[3.0, 1.0, 1.0], [3.0, -1.0, 1.5], [4.0, 0.0, 0.5]])
+
+
 @pytest.fixture
 def flown_scene() -> Iterator[Scene]:
-    """A scene on a free port after a 50-frame flight, everything published."""
+    """A scene on a free port after a 50-frame flight with an EKF estimate and map, everything
+    published."""
     scene = Scene(CameraConfig(), port=0, target_corners_W=target_grid_W())
     scene.start()
     snapshots = flight(50)
     for snapshot in snapshots:
-        scene.update(snapshot)
+        truth = snapshot.state.truth
+        ekf = ekf_snapshot(snapshot.t_s, truth.p_B_in_W_m + np.array([0.0, 0.0, 0.6]), truth.q_WB, MAP_W_M,
+                           np.full(len(MAP_W_M), 0.9), np.full(len(MAP_W_M), 0.01))
+        scene.update(dataclasses.replace(snapshot, ekf=ekf))
     deadline = time.monotonic() + 5.0
     while len(scene.trajectory_points_W_m("truth")) < len(snapshots):
         assert time.monotonic() < deadline, "the flight was not published"

@@ -17,4 +17,7 @@ def test_bench_replay_prints_its_factor(capsys):
     # the factor is the recording's length over the wall time of its evaluation, as stated
     assert result["realtime_factor"] == pytest.approx(result["recording_s"] / result["wall_s_median"], rel=0.01)
     assert result["ms_per_frame"] == pytest.approx(1000 * result["wall_s_median"] / result["frames"], rel=0.01)
+    assert result["cpu_realtime_factor"] == pytest.approx(result["recording_s"] / result["cpu_s_median"], rel=0.01)
+    assert abs(result["frames"] - 30 * result["recording_s"]) <= 2  # every frame of the 30 fps recording
+    assert (result["runs"], result["goal_factor"], result["aim_factor"]) == (1, 2.0, 5.0)
     assert 0 < result["recording_mb"] < 5 and result["cpu"]

@@ -1,4 +1,5 @@
-"""``gcs bench serve --json``: a short loaded flight prints its figures (no timing is asserted)."""
+"""``gcs bench serve --json``: a short loaded flight prints its figures, consistent with each other
+(no timing is asserted)."""
 
 from __future__ import annotations
 
@@ -28,4 +29,11 @@ def test_bench_serve_flies_and_prints_the_figures(capsys):
     assert all(v is not None and v > 0 for v in result["cpu_percent"].values())
     assert result["ekf_final_error_m"] is not None  # it flew, and the EKF followed
     assert (result["viewers"], result["runs"], result["flight_s"], result["camera_fps"]) == (VIEWERS, 1, 6.0, 30.0)
+    # one flight: the fractions are of its own counters (rounded to 4 digits, then to 3 by the median)
+    frames_in = result["frames_in"]
+    assert result["vision_fraction"] == pytest.approx(result["frames_processed"] / frames_in, abs=1e-3)
+    assert result["estimator_fraction"] == pytest.approx(result["estimator_frames"] / frames_in, abs=1e-3)
+    # every frame that arrived is processed or dropped (replaced while vision was busy), give or take
+    # the few in the stages when the window opened and closed
+    assert abs(frames_in - result["frames_processed"] - result["frames_dropped"]) <= 3, result
     assert result["cpu"]

@@ -1,4 +1,4 @@
-"""``gcs bench vision``'s plain-tracker baseline and ``--video`` (no timing is asserted)."""
+"""``gcs bench vision``'s plain-tracker baseline and ``--video`` (no absolute timing is asserted)."""
 
 from __future__ import annotations
 
@@ -59,20 +59,6 @@ def test_the_tracker_redetects_like_the_flow_step(texture):
     assert len(tracker.tracks) == 100
 
 
-def test_bench_vision_reports_the_flow_step_against_the_tracker(capsys):
-    assert main(["bench", "vision", "--runs", "1", "--json"]) == 0
-    result = json.loads(capsys.readouterr().out)
-    for key in ("flow_ms_median", "tracker_ms_median", "lk_ms_median", "flow_to_tracker_ratio"):
-        assert result[key] > 0, key
-    assert result["flow_to_tracker_ratio"] == pytest.approx(result["flow_ms_median"] / result["tracker_ms_median"])
-    assert result["goal_flow_to_tracker_ratio"] == 1.2
-    assert isinstance(result["meets_flow_to_tracker_goal"], bool)
-    assert result["source"] == "simulated corridor" and result["derotated_fraction"] == 1.0
-    assert result["cpu"]
-    # the same job: about as many features as the flow step
-    assert 0.8 < result["tracker_features_median"] / result["features_median"] < 1.25
-
-
 def test_bench_vision_runs_on_the_real_capture(ardrone_captures, capsys):
     path = ardrone_captures["pave.bin"]
     assert main(["bench", "vision", "--video", str(path), "--runs", "1", "--json"]) == 0
@@ -83,6 +69,10 @@ def test_bench_vision_runs_on_the_real_capture(ardrone_captures, capsys):
     assert result["features_median"] > 200 and result["tracker_features_median"] > 200
     for key in ("flow_ms_median", "tracker_ms_median", "lk_ms_median", "flow_to_tracker_ratio", "vision_to_lk_ratio"):
         assert result[key] > 0, key
+    # the same relations as on the simulated frames (test_bench_vision.py), on 16 frame pairs
+    assert result["flow_to_tracker_ratio"] == pytest.approx(result["flow_ms_median"] / result["tracker_ms_median"])
+    assert result["vision_to_lk_ratio"] == pytest.approx(result["vision_ms_median"] / result["lk_ms_median"])
+    assert 1.0 < result["vision_to_lk_ratio"] < 20.0 and 0.25 < result["flow_to_tracker_ratio"] < 4.0, result
     assert main(["bench", "vision", "--video", str(path), "--runs", "1"]) == 0
     text = capsys.readouterr().out
     assert "not de-rotated" in text and "plain tracker" in text and "flow / plain tracker" in text

@@ -151,15 +151,18 @@ def test_monte_carlo_nees_of_honest_runs_is_inside_its_band_at_95_percent_of_fra
     """Each run's errors correlated in time (AR(1), 0.9 from frame to frame, unit variance), runs
     independent: the mean across runs is χ²(M·d)/M frame by frame, where one run's time average
     would be far outside its (independent-sample) bounds half the time."""
+    from scipy.signal import lfilter
+
     rng = np.random.default_rng(3)
     runs, frames, d, rho = 20, 4000, 6, 0.9
-    per_run = []
-    for _ in range(runs):
-        e = np.empty((frames, d))
-        e[0] = rng.normal(size=d)
-        for k in range(1, frames):
-            e[k] = rho * e[k - 1] + np.sqrt(1.0 - rho**2) * rng.normal(size=d)
-        per_run.append(metrics.nees(e, np.broadcast_to(np.eye(d), (frames, d, d))))
+    # e[k] = ρ e[k−1] + √(1−ρ²) w[k] along each run, e[0] = w[0] (all runs at once: a linear filter)
+    w = rng.normal(size=(runs, frames, d))
+    w[:, 0] /= np.sqrt(1.0 - rho**2)
+    errors = lfilter([np.sqrt(1.0 - rho**2)], [1.0, -rho], w, axis=1)
+    # the NEES of a unit covariance is the squared norm (metrics.nees, checked on one run, loops per frame)
+    per_run = list((errors**2).sum(axis=2))
+    np.testing.assert_allclose(metrics.nees(errors[0], np.broadcast_to(np.eye(d), (frames, d, d))), per_run[0],
+                               rtol=1e-12)
     result = metrics.monte_carlo_nees(per_run, d)
     assert result["runs"] == runs and result["frames"] == frames
     assert result["bounds95"] == list(metrics.nees_bounds(runs, d))

@@ -15,7 +15,7 @@ from gcs.record.mcapfile import MAGIC, MAX_RECORD_BYTES, McapContents, McapWrite
 MESSAGES = 6000
 
 
-def _write(path, flush_every: int = 500, finish: bool = True) -> None:
+def _write(path, flush_every: int = 500, finish: bool = True, messages: int = MESSAGES) -> None:
     with open(path, "wb") as file:
         writer = McapWriter(file, profile="test")
         schema = writer.add_schema("test.Counter", "jsonschema", b'{"type": "object"}')
@@ -23,7 +23,7 @@ def _write(path, flush_every: int = 500, finish: bool = True) -> None:
         noise = writer.add_channel("/noise", "application/octet-stream")
         writer.add_metadata("about", {"what": "a test"})
         rng = random.Random(0)
-        for k in range(MESSAGES):
+        for k in range(messages):
             if k % 2:
                 writer.add_message(counter, 1_000_000 * k, b'{"k": %d}' % k)
             else:
@@ -88,7 +88,10 @@ def test_every_chunk_reads_without_the_others(complete):
 
 def test_a_file_cut_anywhere_gives_what_it_holds(tmp_path):
     path = tmp_path / "unfinished.mcap"
-    _write(path, finish=False)  # as a killed station leaves it: no summary, no footer
+    # as a killed station leaves it: no summary, no footer; the usual 12 chunks, of 50 messages
+    # each (not 500: each of the ~125 cuts is read whole)
+    messages_written = MESSAGES // 10
+    _write(path, flush_every=50, finish=False, messages=messages_written)
     data = path.read_bytes()
     previous = 0
     cut = tmp_path / "cut.mcap"
@@ -99,7 +102,7 @@ def test_a_file_cut_anywhere_gives_what_it_holds(tmp_path):
         assert [m.log_time_ns for m in messages] == sorted(m.log_time_ns for m in messages)
         previous = len(messages)
         assert not contents.stats.complete
-    assert previous == MESSAGES  # all of it, though the file was never finished
+    assert previous == messages_written  # all of it, though the file was never finished
 
 
 def test_flipped_bytes_lose_their_chunks_only(complete):

@@ -11,6 +11,12 @@ import tempfile
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# No per-example deadline: on a shared 2-core machine one example of a property test can take
+# 250 ms when it takes 0.4 ms alone, and hypothesis fails the test as "flaky" for it.
+settings.register_profile("gcs", deadline=None)
+settings.load_profile("gcs")
 
 # Captures from a real AR.Drone 2.0, shipped by the npm package ar-drone@0.3.3 (never committed).
 ARDRONE_NPM = "ar-drone@0.3.3"

@@ -18,6 +18,21 @@ from hypothesis import settings
 settings.register_profile("gcs", deadline=None)
 settings.load_profile("gcs")
 
+# A test that uses one of these fixtures is marked slow (``pytest -m "not slow"`` leaves it out):
+# each starts a real ``gcs serve`` with its simulated drone (``station``, ``network_station``,
+# ``start_station``, the browser tests' ``replay_station``) or headless Chromium, which take
+# seconds to start, and a station keeps its simulator rendering and encoding video on the other
+# core for as long as it runs, slowing every test after it.
+SLOW_FIXTURES = frozenset({"station", "network_station", "start_station", "replay_station", "chromium_browser"})
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest's own -m deselection looks at the marks
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 # Captures from a real AR.Drone 2.0, shipped by the npm package ar-drone@0.3.3 (never committed).
 ARDRONE_NPM = "ar-drone@0.3.3"
 ARDRONE_CAPTURES = {

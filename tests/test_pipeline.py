@@ -49,10 +49,17 @@ def _feed(pipeline: Pipeline, events) -> list:
 
 @pytest.fixture(scope="module")
 def flight():
-    """1 s on the ground, then 3 s of a take-off."""
+    """1 s on the ground, then 3 s of a take-off (seconds of simulation, for the slow tests)."""
     return _events(1.0, 3.0)
 
 
+@pytest.fixture(scope="module")
+def landed():
+    """0.2 s on the ground: a few frames."""
+    return _events(0.2, 0.0)
+
+
+@pytest.mark.slow
 def test_lock_step_every_frame_gives_vision_dead_reckoning_and_ekf(flight):
     drone, events = flight
     pipeline = Pipeline(Config(), target_corners_W=drone.world.target_corners_W)
@@ -155,8 +162,8 @@ def test_a_killed_estimator_process_is_started_again(flight):
     assert pipeline.estimator_pid is None  # stopped with the pipeline
 
 
-def test_a_sink_that_raises_does_not_stop_the_pipeline(flight):
-    _, events = flight
+def test_a_sink_that_raises_does_not_stop_the_pipeline(landed):
+    _, events = landed
     good = []
 
     def broken(snapshot):
@@ -168,6 +175,7 @@ def test_a_sink_that_raises_does_not_stop_the_pipeline(flight):
     assert len(good) == 3 and pipeline.counters().errors == 0
 
 
+@pytest.mark.slow
 def test_bottom_camera_frames_do_not_reach_the_ekf(flight):
     drone, events = flight
     pipeline = Pipeline(Config(), target_corners_W=drone.world.target_corners_W)

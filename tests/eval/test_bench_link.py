@@ -15,6 +15,7 @@ from gcs.link.ardrone.pave import PAVE_HEADER_SIZE, PaveSplitter
 from gcs.link.video import H264Decoder
 
 
+@pytest.mark.slow  # a process that encodes, then decodes twice, 240 frames
 def test_bench_link_json():
     result = subprocess.run([sys.executable, "-m", "gcs.cli", "bench", "link", "--runs", "1", "--json"],
                             capture_output=True, text=True, timeout=120)

@@ -4,9 +4,12 @@ asserted: the machine is shared)."""
 import argparse
 import json
 
+import pytest
+
 from gcs.eval.bench_sim import FRAMES_PER_RUN, GOAL_MS, main
 
 
+@pytest.mark.slow  # renders and encodes 60 frames
 def test_bench_sim_reports_consistent_medians(capsys, tmp_path):
     config = tmp_path / "config.toml"
     config.write_text("[sim]\nseed = 2\n")

@@ -11,6 +11,7 @@ from gcs.cli import main
 from gcs.eval.bench_vision import FRAMES, GOAL_MS, GOAL_RATIO, GOAL_TRACKER_RATIO
 
 
+@pytest.mark.slow  # renders and times 60 frames
 def test_bench_vision_json_has_consistent_figures(capsys):
     assert main(["bench", "vision", "--runs", "1", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)

@@ -531,6 +531,7 @@ def _scripted_flight(seed: int, ticks: int = 520) -> tuple[list[bytes], list[np.
     return raw, images
 
 
+@pytest.mark.slow
 def test_same_seed_same_commands_same_navdata_and_images():
     raw_a, images_a = _scripted_flight(seed=3)
     raw_b, images_b = _scripted_flight(seed=3)

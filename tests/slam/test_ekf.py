@@ -269,6 +269,7 @@ def track_with_a_moving_square(max_mean_residual_px: float, speed_px: float = 0.
     return on_square, {f.id for f in ekf.state.features}, ekf
 
 
+@pytest.mark.slow  # two EKF runs over seconds of frames
 def test_a_feature_that_disagrees_with_the_map_is_deleted():
     """Features on a moving object match well (NCC) but keep a residual the static map cannot
     explain: their running mean residual deletes them; without that rule they stay and pull."""

@@ -147,8 +147,8 @@ def test_dashboard_loads_offline_and_video_keeps_arriving(dashboard: Dashboard, 
 def test_page_without_the_token_shows_the_link_lost(browser_page: Page, station: Station,
                                                      page_problems: PageProblems) -> None:
     # Chromium logs the station's refusals of the page's requests without the token
-    page_problems.expect(r"/api/status:0: Failed to load resource: .* status of 401 \(Unauthorized\)$",
-                         "the status is refused without the token")
+    page_problems.expect(r"/api/(status|telemetry/schema):0: Failed to load resource: .* status of 401 "
+                         r"\(Unauthorized\)$", "the status and the telemetry schema are refused without the token")
     page_problems.expect(r"WebSocket connection to 'ws://[^']*/ws/(video|telemetry)' failed: "
                          r"Error during WebSocket handshake: Unexpected response code: 403$",
                          "the streams are refused without the token")

@@ -67,6 +67,7 @@ Sink = Callable[[Snapshot], None]
 BACKLOG = 2000  # IMU samples (10 s at 200 Hz) and states kept waiting for a frame; older ones are dropped
 TIMING_WINDOW = 300  # frames over which the per-frame times are summarised
 WORKER_START_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 1.0  # for a worker to end when the pipeline stops, before it is left (thread) or killed (process)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -242,7 +243,8 @@ class EstimatorProcess:
 
     One step at a time: :meth:`step` sends the inputs and waits for the estimate. If the process
     dies, the next :meth:`step` starts a new one (the estimators start afresh: the EKF waits for
-    the next take-off) and the death is counted in :attr:`restarts`.
+    the next take-off) and the death is counted in :attr:`restarts`. :meth:`close` ends it for
+    good, from any thread, also while it starts or steps.
     """
 
     def __init__(self, config: Config, target_corners_W: np.ndarray | None) -> None:
@@ -250,6 +252,8 @@ class EstimatorProcess:
         self._context = multiprocessing.get_context("spawn")  # fork: a child of a threaded process can hang
         self._process: multiprocessing.process.BaseProcess | None = None
         self._conn: multiprocessing.connection.Connection | None = None
+        self._in_step = False  # a step has sent its inputs and not had its answer yet
+        self._closed = False
         self.restarts = 0
 
     @property
@@ -257,7 +261,14 @@ class EstimatorProcess:
         return None if self._process is None else self._process.pid
 
     def start(self) -> None:
-        """Start the process; returns once it has loaded the EKF's compiled kernels (:func:`warm_up`)."""
+        """Start the process; returns once it has loaded the EKF's compiled kernels (:func:`warm_up`).
+
+        Raises:
+            RuntimeError: it did not start within ``WORKER_START_TIMEOUT_S``, or :meth:`close` was
+                called meanwhile.
+        """
+        if self._closed:
+            raise RuntimeError("the estimator process is closed")
         parent, child = self._context.Pipe()
         self._process = self._context.Process(target=_worker_main, args=(child, *self._args),
                                               name="gcs-estimators", daemon=True)
@@ -266,27 +277,46 @@ class EstimatorProcess:
         self._conn = parent
         if not any(Path(slam_package.__file__).parent.glob("__pycache__/*.nbi")):
             log.warning("compiling the EKF's kernels for this machine (the first run after an install, ~15 s)")
-        try:
-            ready = parent.poll(WORKER_START_TIMEOUT_S) and parent.recv() == "ready"
+        deadline = time.monotonic() + WORKER_START_TIMEOUT_S
+        ready = False
+        try:  # in slices: a station told to stop while the kernels compile must not wait for them
+            while not self._closed and time.monotonic() < deadline:
+                if parent.poll(0.1):
+                    ready = parent.recv() == "ready"
+                    break
         except (EOFError, OSError):
             ready = False
         if not ready:
             self.stop()
+            if self._closed:
+                raise RuntimeError("the estimator process was closed while it started")
             raise RuntimeError(f"the estimator process did not start within {WORKER_START_TIMEOUT_S:.0f} s")
 
     def stop(self) -> None:
-        if self._conn is not None:
-            try:
-                self._conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
-            self._conn.close()
-        if self._process is not None:
-            self._process.join(timeout=5)
-            if self._process.is_alive():
-                self._process.kill()
-                self._process.join()
+        """End the process: terminated (it keeps nothing worth a clean exit, and a clean exit with
+        numba loaded took over a second under load), killed if still there after
+        ``STOP_TIMEOUT_S``. Safe from two threads at once (each ends what it took)."""
+        process, conn = self._process, self._conn
         self._process = self._conn = None
+        if process is not None:
+            process.terminate()
+            process.join(timeout=STOP_TIMEOUT_S)
+            if process.is_alive():
+                log.warning("the estimator process (pid %s) did not end on SIGTERM: killing it", process.pid)
+                process.kill()
+                process.join(timeout=STOP_TIMEOUT_S)
+        if conn is not None and not self._in_step:
+            conn.close()  # else the step's thread still reads it: it sees the end, and the object closes when dropped
+
+    def abort(self) -> None:
+        """From now on nothing starts the process, and a :meth:`start` in progress gives up within
+        0.1 s; only sets a flag (safe from a signal handler). :meth:`close` ends the process."""
+        self._closed = True
+
+    def close(self) -> None:
+        """End the process for good: a later :meth:`step` raises instead of starting a new one."""
+        self.abort()
+        self.stop()
 
     def step(self, states: Sequence[DroneState], imu: Sequence[ImuSample], frame: Frame,
              reset: str | None = None) -> Estimate:
@@ -298,14 +328,22 @@ class EstimatorProcess:
         """
         if self._process is None:
             self.start()
+        conn = self._conn
+        if conn is None:  # closed by another thread since
+            raise RuntimeError("the estimator process was closed")
         try:
-            self._conn.send((list(states), list(imu), frame, reset))
-            result = self._conn.recv()
+            self._in_step = True
+            conn.send((list(states), list(imu), frame, reset))
+            result = conn.recv()
         except (EOFError, OSError) as exc:
+            if self._closed:
+                raise RuntimeError("the estimator process was closed") from exc
             self.restarts += 1
             log.error("the estimator process died (%s); starting a new one", exc)
             self.stop()
             raise RuntimeError(f"the estimator process died: {exc}") from exc
+        finally:
+            self._in_step = False
         if isinstance(result, str):
             raise RuntimeError(result)
         return result
@@ -405,6 +443,7 @@ class Pipeline:
         self._reset: str | None = None
         self._vision_reset = False
         self._running = False
+        self._stopped = False
         self._threads: list[threading.Thread] = []
         self._frames_in = self._processed = self._dropped = self._errors = 0
         self._estimated = self._estimator_skipped = self._estimator_errors = 0
@@ -553,7 +592,9 @@ class Pipeline:
         try:
             estimate = self._estimators.step(states, imu, frame, reset)
         except Exception as exc:
-            log.error("estimators failed on frame %d: %s", seen.frame.frame_number, exc)
+            stopping = self.realtime and not self._running  # the process is being ended
+            log.log(logging.DEBUG if stopping else logging.ERROR, "estimators failed on frame %d: %s",
+                    seen.frame.frame_number, exc)
             with self._lock:
                 self._estimator_errors += 1
             return None
@@ -578,25 +619,46 @@ class Pipeline:
     # Real time: the workers
 
     def start(self) -> None:
-        """Start the vision thread and the estimator process (real time only)."""
+        """Start the vision thread and the estimator process (real time only).
+
+        Raises:
+            RuntimeError: the estimator process did not start, or :meth:`abort` or :meth:`stop`
+                came first.
+        """
         if not self.realtime:
             raise RuntimeError("a lock-step pipeline runs in its caller's thread: there is nothing to start")
         self._estimators.start()
-        self._running = True
-        self._threads = [threading.Thread(target=self._vision_loop, name="gcs-vision", daemon=True),
-                         threading.Thread(target=self._estimator_loop, name="gcs-estimators", daemon=True)]
-        for thread in self._threads:
-            thread.start()
+        with self._lock:
+            if self._stopped:
+                raise RuntimeError("the pipeline was stopped while it started")
+            self._running = True
+            self._threads = [threading.Thread(target=self._vision_loop, name="gcs-vision", daemon=True),
+                             threading.Thread(target=self._estimator_loop, name="gcs-estimators", daemon=True)]
+            for thread in self._threads:
+                thread.start()
+
+    def abort(self) -> None:
+        """Make a :meth:`start` in progress give up soon (it waits for the estimator process, whose
+        first start compiles the EKF for ~15 s). Only sets flags: safe from a signal handler."""
+        if isinstance(self._estimators, EstimatorProcess):
+            self._estimators.abort()
 
     def stop(self) -> None:
+        """Stop the workers for good: each thread ends after the frame in hand, the estimator
+        process is ended (:meth:`EstimatorProcess.close`). Bounded: a thread stuck past
+        ``STOP_TIMEOUT_S`` is left to die with the station (the threads are daemons)."""
         with self._lock:
             self._running = False
+            self._stopped = True
             self._lock.notify_all()
+        deadline = time.monotonic() + STOP_TIMEOUT_S
         for thread in self._threads:
-            thread.join(timeout=5)
+            thread.join(timeout=max(0.0, deadline - time.monotonic()))
+            if thread.is_alive():
+                log.warning("pipeline: the %s thread did not end within %.1f s", thread.name, STOP_TIMEOUT_S)
         self._threads = []
         if isinstance(self._estimators, EstimatorProcess):
-            self._estimators.stop()
+            self._estimators.close()
 
     def _vision_loop(self) -> None:
         while True:

@@ -28,7 +28,7 @@ from gcs.messages import Camera, Command, DroneState, Frame, ImuSample, LinkHeal
 log = logging.getLogger(__name__)
 
 START_TIMEOUT_S = 20.0
-STOP_TIMEOUT_S = 5.0
+STOP_TIMEOUT_S = 1.0  # for the child to end on SIGTERM before it is killed
 
 
 class SimulatedArDrone:
@@ -91,6 +91,8 @@ class SimulatedArDrone:
         try:
             await asyncio.to_thread(self._process.wait, STOP_TIMEOUT_S)
         except subprocess.TimeoutExpired:
+            log.warning("the simulated drone (pid %d) did not end on SIGTERM within %.1f s: killing it",
+                        self._process.pid, STOP_TIMEOUT_S)
             self._process.kill()
             await asyncio.to_thread(self._process.wait)
 

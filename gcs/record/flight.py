@@ -293,12 +293,24 @@ class FlightRecorder:
         self._thread.start()
         log.info("recording to %s", self.path)
 
-    def stop(self) -> None:
-        """Write what is queued, the summary and the footer; close the file."""
+    def stop(self, timeout_s: float | None = None) -> None:
+        """Write what is queued, the summary and the footer; close the file.
+
+        Args:
+            timeout_s: wait at most this long for the queue to be written; past it the file is
+                left as a crash leaves it (readable, ``gcs record repair`` completes it) and the
+                writer thread, a daemon, goes on until the process ends. ``None``: no limit.
+        """
         if self._thread is None:
             return
         self._queue.put(None)
-        self._thread.join()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.warning("recording %s: %d items still queued after %.1f s; left unfinished (gcs record repair "
+                        "completes it)", self.path, self.stats.queued, timeout_s)
+            self.error = f"not finished: {self.stats.queued} items were still queued when the station stopped"
+            self._thread = None
+            return
         self._thread = None
         try:
             self._writer.finish()

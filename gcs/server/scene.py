@@ -52,6 +52,7 @@ THUMBNAIL_WIDTH_PX = 160  # the frustum's image; height keeps the camera's aspec
 TRAJECTORY_MIN_STEP_M = 0.03  # a point closer than this to the previous one is not drawn
 TRAJECTORY_MAX_POINTS = 5000  # past this, every other point is dropped
 TRAJECTORY_CHUNK_SEGMENTS = 250  # segments per line node: a push resends one chunk, not the path
+STOP_TIMEOUT_S = 1.0  # for the publisher to finish a push when the scene stops (a daemon thread)
 PENDING_MAX = 1024  # updates held for the publisher (34 s at 30 fps) before the oldest drop
 # EKF map features by positional σ [m]: (node name, upper bound, point size [m]).
 MAP_SIGMA_BINS = (("map/precise", 0.05, 0.03), ("map/rough", 0.5, 0.06), ("map/vague", math.inf, 0.12))
@@ -384,7 +385,9 @@ class Scene:
         """Stop the publisher and the viser server; idempotent."""
         self._stop.set()
         if self._thread is not None:
-            self._thread.join()
+            self._thread.join(timeout=STOP_TIMEOUT_S)
+            if self._thread.is_alive():
+                log.warning("3D view: the publisher did not end within %.1f s", STOP_TIMEOUT_S)
             self._thread = None
         if self._server is not None:
             self._server.stop()

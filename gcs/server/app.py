@@ -39,6 +39,10 @@ log = logging.getLogger(__name__)
 
 WEB_DIR = Path(__file__).resolve().parents[2] / "web"
 MAX_WS_MESSAGE = 4096  # a layer toggle is a few dozen bytes
+# On SIGTERM or Ctrl-C, how long open connections get to close before their tasks are cancelled and
+# the station stops anyway. Unbounded (uvicorn's default), one viewer that stopped reading kept
+# the station up for good: the close of a socket with unsent data waits for the peer to read it.
+GRACEFUL_SHUTDOWN_S = 1
 
 Stick = Annotated[float, Field(ge=-1.0, le=1.0)]
 
@@ -484,10 +488,27 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
     return app
 
 
-def main(args) -> int:
-    """``gcs serve``."""
+def _server(app: FastAPI, station: Station, **options):
+    """The uvicorn server of ``gcs serve``, whose shutdown (SIGTERM, Ctrl-C) is bounded, cuts a start
+    in progress short and starts landing a flying drone at once, while the connections close (not
+    after them)."""
     import uvicorn
 
+    class StationServer(uvicorn.Server):
+        def handle_exit(self, sig, frame) -> None:
+            super().handle_exit(sig, frame)
+            station.request_stop()  # a station still starting gives up, it does not finish first
+
+        async def shutdown(self, sockets=None) -> None:
+            if not self.force_exit:  # a second Ctrl-C: out now
+                station.begin_landing()
+            await super().shutdown(sockets)
+
+    return StationServer(uvicorn.Config(app, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, **options))
+
+
+def main(args) -> int:
+    """``gcs serve``."""
     config = gcs_config.load(args.config)
     if args.command == "replay":
         if (args.file is None) == (args.euroc is None):
@@ -516,6 +537,10 @@ def main(args) -> int:
           file=sys.stderr, flush=True)
     # No per-message deflate: JPEGs do not compress, and zlib on every frame for every viewer
     # was most of the cost of 20 viewers (latency 34 ms against 9 ms for one).
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning" if args.verbose == 0 else "info",
-                ws_per_message_deflate=False)
-    return 0
+    server = _server(app, station, host=args.host, port=args.port,
+                     log_level="warning" if args.verbose == 0 else "info", ws_per_message_deflate=False)
+    try:
+        server.run()
+    except KeyboardInterrupt:  # uvicorn raises the Ctrl-C it handled again once the station is down
+        pass
+    return 0 if server.started else 3  # 3: uvicorn's start-up failure

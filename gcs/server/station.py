@@ -8,6 +8,7 @@ the ``--source``); the link brings the simulated drone's child process when ther
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import logging
@@ -47,6 +48,10 @@ log = logging.getLogger(__name__)
 TELEMETRY_HZ = 25.0
 FPS_WINDOW_S = 2.0
 ON_THE_GROUND = frozenset({FlightState.LANDED, FlightState.EMERGENCY, FlightState.UNKNOWN, FlightState.INIT})
+# On the way out a flying drone is told to land, and the station waits this long for it to say it
+# has (from 1 m the simulated one takes 2.9 s; once landing, a drone finishes without the station).
+LAND_WAIT_S = 3.0
+RECORDING_STOP_S = 1.5  # on the way out, for the recording's queue to be written (else left as a crash leaves it)
 
 
 class CommandRefused(GcsError):
@@ -98,12 +103,42 @@ class Station:
         self._move_timer: asyncio.TimerHandle | None = None
         self._frame_times: list[float] = []
         self._last_phase: EkfPhase | None = None
+        self._landing: asyncio.Task | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._starting: asyncio.Task | None = None
+        self._stop_requested = False
         self.started_s = time.monotonic()
 
     # ---------------------------------------------------------------------------------------
     # Lifecycle
 
     async def start(self) -> None:
+        """Start the link, the 3D view, the pipeline and the recording. When :meth:`request_stop`
+        comes first, give up and return: the server stops the station next (:meth:`stop` ends
+        whatever had started)."""
+        self._loop = asyncio.get_running_loop()
+        if self._stop_requested:
+            return
+        self._starting = asyncio.create_task(self._start(), name="station-start")
+        try:
+            await self._starting
+        except asyncio.CancelledError:
+            if not self._stop_requested:
+                raise
+            log.warning("asked to stop while starting: gave up")
+
+    def request_stop(self) -> None:
+        """The station will stop (SIGTERM, Ctrl-C): a :meth:`start` in progress gives up. Safe from a
+        signal handler: it sets flags and schedules the rest on the event loop."""
+        self._stop_requested = True
+        if self.pipeline is not None:
+            self.pipeline.abort()
+        loop, starting = self._loop, self._starting
+        if loop is not None and starting is not None and not starting.done():
+            with contextlib.suppress(RuntimeError):  # the loop is closed: nothing is starting then
+                loop.call_soon_threadsafe(starting.cancel)
+
+    async def _start(self) -> None:
         loop = asyncio.get_running_loop()
         await self.link.start()
         target = self.link.target_corners_W
@@ -113,6 +148,8 @@ class Station:
         self.scene.start()
         self.pipeline = Pipeline(self.config, sinks=[self._on_snapshot, self.scene.update],
                                  video_sinks=[self.hub.on_snapshot], target_corners_W=target, realtime=True)
+        if self._stop_requested:
+            self.pipeline.abort()
         await asyncio.to_thread(self.pipeline.start)  # the estimator process takes a second to import
         replay = self.link.replay
         if replay is not None:
@@ -130,16 +167,64 @@ class Station:
                  self.settings.viser_host, self.scene.port)
 
     async def stop(self) -> None:
+        """Land a flying drone (:meth:`land_before_exit`), then end everything, each part bounded:
+        side by side the link (and the simulated drone's process), the pipeline (its threads and
+        the estimator process) and the 3D view, then the recording. A part that fails is logged;
+        the others still end."""
+        started = time.monotonic()
+        await self.land_before_exit()
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
-        await self.link.stop()
+        self._cancel_move_timer()
+        # Side by side: the link and the pipeline each wait for a process of their own.
+        parts = [("link", self.link.stop())]
         if self.pipeline is not None:
-            await asyncio.to_thread(self.pipeline.stop)
-        if self.recorder is not None:
-            await asyncio.to_thread(self.stop_recording)
+            parts.append(("pipeline", asyncio.to_thread(self.pipeline.stop)))
         if self.scene is not None:
-            self.scene.stop()
+            parts.append(("3D view", asyncio.to_thread(self.scene.stop)))
+        await _each_logged(parts)
+        if self.recorder is not None:  # last: it records what the link and the pipeline gave until the end
+            await _each_logged([("recording", asyncio.to_thread(self.stop_recording, RECORDING_STOP_S))])
+        log.info("station stopped in %.2f s", time.monotonic() - started)
+
+    def begin_landing(self) -> None:
+        """Start :meth:`land_before_exit` now (the server calls this as it starts shutting down,
+        so that the landing overlaps with the viewers' disconnection)."""
+        if self._landing is None:
+            self._landing = asyncio.create_task(self._land(), name="station-landing")
+
+    async def land_before_exit(self) -> None:
+        """A drone in the air is told to land, and the station waits until it reports landed, its
+        link goes down, or ``LAND_WAIT_S`` pass; on the ground, or replaying, nothing happens."""
+        self.begin_landing()
+        try:
+            await asyncio.shield(self._landing)
+        except Exception:  # the station must stop all the same
+            log.exception("landing the drone before stopping failed")
+
+    async def _land(self) -> None:
+        state = self.state
+        if self.link.replay is not None or self.hub is None or state is None or state.flight_state in ON_THE_GROUND:
+            return
+        try:
+            self.command(Land(), source="station")
+        except CommandRefused as exc:
+            log.warning("station stopping with the drone %s: cannot land it (%s)", state.flight_state.value, exc)
+            return
+        log.warning("station stopping with the drone %s: landing it first", state.flight_state.value)
+        started = time.monotonic()
+        while time.monotonic() - started < LAND_WAIT_S:
+            await asyncio.sleep(0.05)
+            state = self.state
+            if state is not None and state.flight_state in ON_THE_GROUND:
+                log.warning("the drone is %s after %.1f s", state.flight_state.value, time.monotonic() - started)
+                return
+            if not self.link.health().connected:
+                log.warning("the link went down while the drone was landing")
+                return
+        log.warning("the drone did not report landed within %.1f s (it is %s); stopping anyway", LAND_WAIT_S,
+                    self.state.flight_state.value)
 
     # ---------------------------------------------------------------------------------------
     # Recording and replay
@@ -166,8 +251,8 @@ class Station:
         self.link.tap = recorder
         return path
 
-    def stop_recording(self) -> Path:
-        """Finish the recording in progress; its path.
+    def stop_recording(self, timeout_s: float | None = None) -> Path:
+        """Finish the recording in progress; its path. ``timeout_s``: see :meth:`FlightRecorder.stop`.
 
         Raises:
             CommandRefused: not recording.
@@ -177,7 +262,7 @@ class Station:
             raise CommandRefused("not recording")
         self.link.tap = None
         self.recorder = None
-        recorder.stop()
+        recorder.stop(timeout_s)
         return recorder.path
 
     async def _pipeline_free(self) -> None:
@@ -385,6 +470,19 @@ class Station:
             if snap.ekf is not None:
                 message["pose"]["ekf"] = _ekf_telemetry(snap.ekf)
         return _finite(message)
+
+
+async def _each_logged(parts: list[tuple[str, object]]) -> None:
+    """Await the named coroutines together; log the ones that fail and how long each took."""
+    async def timed(name: str, coroutine) -> None:
+        started = time.monotonic()
+        try:
+            await coroutine
+        except Exception:
+            log.exception("stopping the %s failed", name)
+        log.info("%s stopped in %.2f s", name, time.monotonic() - started)
+
+    await asyncio.gather(*(timed(name, coroutine) for name, coroutine in parts))
 
 
 def _ekf_telemetry(ekf: EkfSnapshot) -> dict:

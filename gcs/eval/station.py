@@ -72,6 +72,8 @@ class ServeProcess:
         config: TOML sections for the station's own config file (``{"sim": {"scenario": ...}}``).
         source: ``--source``: the simulated drone (default) or a recording to replay.
         record: record the session (into :attr:`record_dir`), as ``gcs serve`` does by default.
+        process_group: start the station in a process group of its own, which its children join,
+            so that a test can signal the group as a terminal's Ctrl-C does.
         port, viser_port, sim_port_base: chosen free by :meth:`start`.
         home: the temporary home (removed by :meth:`stop`).
     """
@@ -81,6 +83,7 @@ class ServeProcess:
     config: dict[str, Any] = dataclasses.field(default_factory=dict)
     source: str = "sim"
     record: bool = True
+    process_group: bool = False
     port: int = 0
     viser_port: int = 0
     sim_port_base: int = 0
@@ -104,8 +107,9 @@ class ServeProcess:
     def log_path(self) -> Path | None:
         return None if self.home is None else self.home / "serve.log"
 
-    def start(self) -> None:
-        """Start the station and return once it serves status with the link up and frames processed.
+    def start(self, wait: bool = True) -> None:
+        """Start the station and return once it serves status with the link up and frames processed
+        (``wait`` false: at once, the station still starting).
 
         Raises:
             GcsError: the station exited or was not ready within ``START_TIMEOUT_S``.
@@ -126,7 +130,10 @@ class ServeProcess:
         env.pop("GCS_CONFIG", None)
         with open(self.log_path, "w") as log_file:
             self.process = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=log_file,
-                                            stderr=subprocess.STDOUT, env=env)
+                                            stderr=subprocess.STDOUT, env=env,
+                                            process_group=0 if self.process_group else None)
+        if not wait:
+            return
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self.process.poll() is not None:

@@ -73,8 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
         "vision pipeline and serve the operator dashboard and the viser 3D view. Live flights are recorded.",
     )
     serve.add_argument("--source", default="sim", metavar="SOURCE",
-                       help="sim (default: a simulated AR.Drone 2.0 in a child process), ardrone://HOST, a "
-                       "recording FILE.mcap to replay, or euroc:DIR, a EuRoC MAV dataset folder to replay")
+                       help="sim (default: a simulated AR.Drone 2.0 in a child process), ardrone://HOST (its "
+                       "profile ~/.config/gcs/drones/HOST.toml, written by gcs laser calibrate, applies over the "
+                       "config), a recording FILE.mcap to replay, or euroc:DIR, a EuRoC MAV dataset folder to replay")
     replay = commands.add_parser(
         "replay",
         help="replay a flight recording or a EuRoC dataset through the station (serve --source FILE)",
@@ -236,14 +237,24 @@ def build_parser() -> argparse.ArgumentParser:
     laser_cmds = laser.add_subparsers(dest="action", metavar="ACTION", required=True)
     cal = laser_cmds.add_parser(
         "calibrate",
-        help="fit m and b (and h) of D = h / tan(m·δy + b) to measured samples",
-        description="Fit the laser range finder's calibration by least squares and write it to "
-        "the config file. SAMPLES.csv has the header delta_y_px,range_m.",
+        help="fit m and b (and h) of D = h / tan(m·δy + b) to samples measured on a drone",
+        description="Fit the laser range finder's calibration by least squares and write it to the [laser] "
+        "section of the drone it was measured on: its profile, ~/.config/gcs/drones/HOST.toml (under "
+        "$XDG_CONFIG_HOME if set), which gcs serve --source ardrone://HOST applies over the config; or of the "
+        "file --output names. The config itself is read (the baseline held when the samples cannot tell it), "
+        "never written: the simulated drone's laser model lives there, and gcs serve --source sim reads no "
+        "profile. Prints what it wrote where and the values it replaced. SAMPLES.csv has the header "
+        "delta_y_px,range_m.",
     )
     cal.add_argument("samples", metavar="SAMPLES.csv")
+    where = cal.add_mutually_exclusive_group()
+    where.add_argument("--source", metavar="ardrone://HOST",
+                       help="the drone the samples were measured on: write its profile (drones/HOST.toml)")
+    where.add_argument("--output", metavar="FILE",
+                       help="write the [laser] section of FILE instead (other sections kept)")
     cal.add_argument("--baseline", type=float, metavar="H", help="known baseline h [m]; fitted if absent")
-    cal.add_argument("--no-write", action="store_true", help="report the fit, leave the config alone")
-    _add_json(cal, "the fit and per-row errors")
+    cal.add_argument("--no-write", action="store_true", help="report the fit, write nothing")
+    _add_json(cal, "the fit and per-row errors (and what was written where, and the values replaced)")
     _add_config(cal)
     return parser
 

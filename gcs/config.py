@@ -9,6 +9,11 @@ of them by section and field name::
 
 The file is ``--config PATH``, else ``$GCS_CONFIG``, else ``~/.config/gcs/config.toml`` when it
 exists. Load once at start-up, pass the pieces explicitly, log them (:func:`describe`).
+
+What belongs to one real drone (its laser calibration) lives in that drone's *profile*,
+``~/.config/gcs/drones/HOST.toml`` in the same format (:func:`drone_profile_path`), applied over the
+config when the station flies ``ardrone://HOST`` (:func:`load_drone_profile`). The simulated drone
+never reads profiles: its laser model is the config itself.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,7 +79,7 @@ class LaserConfig:
     # m, b: least-squares fit of θ = atan(h / D) = m·δy + b for the simulated laser (gcs.sim.render:
     # h = 0.05 m, the default camera with its k1 = −0.03 distortion), δy = project((0, h, D))_y − cy
     # for 1000 ranges D evenly spaced over 0.25–3 m. Range error of the fit ≤ 0.63 % there (plain
-    # pinhole m = 1/fy, b = 0 would give 1.2 %). Refit (gcs laser calibrate) if h or the lens change.
+    # pinhole m = 1/fy, b = 0 would give 1.2 %). Refit (gcs laser calibrate --output) if h or the lens change.
     m_rad_per_px: float = 2.84866e-3
     b_rad: float = 2.2953e-4
     max_range_m: float = 3.0
@@ -343,13 +349,44 @@ class Config:
     recording: RecordingConfig = field(default_factory=RecordingConfig)
 
 
+def config_dir() -> Path:
+    """The user's gcs config folder: ``$XDG_CONFIG_HOME/gcs``, else ``~/.config/gcs``."""
+    return Path(os.environ.get("XDG_CONFIG_HOME") or Path.home() / ".config") / "gcs"
+
+
 def default_path() -> Path:
     """The config file used when none is named: ``$GCS_CONFIG`` or the user's config dir."""
     env = os.environ.get("GCS_CONFIG")
     if env:
         return Path(env)
-    base = Path(os.environ.get("XDG_CONFIG_HOME") or Path.home() / ".config")
-    return base / "gcs" / "config.toml"
+    return config_dir() / "config.toml"
+
+
+_PROFILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,252}")
+
+
+def drone_profile_path(host: str) -> Path:
+    """The profile of the real drone at ``host`` (``ardrone://HOST``): ``<config dir>/drones/HOST.toml``.
+
+    Raises:
+        ConfigError: a host that cannot name a file (only letters, digits, ``.``, ``-``, ``_``).
+    """
+    if not _PROFILE_NAME.fullmatch(host):
+        raise ConfigError(f"drone host {host!r} cannot name a profile: expected a host name or an IPv4 address")
+    return config_dir() / "drones" / f"{host}.toml"
+
+
+def load_drone_profile(config: Config, host: str) -> tuple[Config, Path | None]:
+    """``config`` with the profile of the drone at ``host`` applied over it, and the profile's path
+    (``None`` when the drone has none: ``config`` as it was).
+
+    Raises:
+        ConfigError: the profile is not valid TOML, or has unknown keys or wrong types.
+    """
+    path = drone_profile_path(host)
+    if not path.exists():
+        return config, None
+    return from_dict(_read_toml(path), where=str(path), base=config), path
 
 
 def _apply(section: Any, values: dict[str, Any], where: str) -> Any:
@@ -389,9 +426,9 @@ def _numbers_like(current: tuple, value: Any, where: str) -> tuple:
     return tuple(out)
 
 
-def from_dict(data: dict[str, Any], where: str = "config") -> Config:
-    """Build a :class:`Config` from defaults overridden by a nested dict (a parsed TOML)."""
-    config = Config()
+def from_dict(data: dict[str, Any], where: str = "config", base: Config | None = None) -> Config:
+    """Build a :class:`Config` from ``base`` (the defaults) overridden by a nested dict (a parsed TOML)."""
+    config = Config() if base is None else base
     sections = {f.name for f in dataclasses.fields(Config)}
     changes = {}
     for name, values in data.items():
@@ -416,15 +453,21 @@ def load(path: str | Path | None = None) -> Config:
         if explicit:
             raise ConfigError(f"config file {file} does not exist")
         return Config()
+    return from_dict(_read_toml(file), where=str(file))
+
+
+def _read_toml(file: Path) -> dict[str, Any]:
     try:
-        data = tomllib.loads(file.read_text())
+        return tomllib.loads(file.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{file}: not valid TOML: {exc}") from exc
-    return from_dict(data, where=str(file))
+    except OSError as exc:
+        raise ConfigError(f"{file}: cannot read it: {exc.strerror or exc}") from exc
 
 
-def save_section(path: str | Path, name: str, section: Any) -> Path:
-    """Write one section into the TOML file at ``path``, keeping the file's other sections."""
+def save_section(path: str | Path, name: str, section: Any, fields: tuple[str, ...] | None = None) -> Path:
+    """Write one section into the TOML file at ``path``, keeping the file's other sections;
+    ``fields``: only these of the section, merged into what the file's table has."""
     file = Path(path)
     data: dict[str, Any] = {}
     if file.exists():
@@ -432,12 +475,19 @@ def save_section(path: str | Path, name: str, section: Any) -> Path:
             data = tomllib.loads(file.read_text())
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise ConfigError(f"{file}: not valid TOML, not overwriting it: {exc}") from exc
-    data[name] = dataclasses.asdict(section)
+    values = dataclasses.asdict(section)
+    if fields is not None:
+        table = data.get(name)
+        values = {**(table if isinstance(table, dict) else {}), **{key: values[key] for key in fields}}
+    data[name] = values
     from_dict(data, where=str(file))  # never write a file that would not load
-    file.parent.mkdir(parents=True, exist_ok=True)
     tmp = file.with_suffix(file.suffix + ".tmp")
-    tmp.write_text(tomli_w.dumps(data))
-    tmp.replace(file)
+    try:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(tomli_w.dumps(data))
+        tmp.replace(file)
+    except OSError as exc:
+        raise ConfigError(f"{file}: cannot write it: {exc.strerror or exc}") from exc
     return file
 
 

@@ -1,8 +1,9 @@
 """``gcs serve`` in a subprocess on free loopback ports, as the live evaluation, the benchmarks and
 the tests drive it: the program an operator runs, started as an operator starts it.
 
-The station always gets a config file of its own (``--config``: the sections given, on top of the
-defaults), so that nothing a user keeps in ``~/.config/gcs`` changes what is measured.
+The station gets a config file of its own (``--config``: the sections given, on top of the
+defaults) and a home of its own, so that nothing a user keeps in ``~/.config/gcs`` changes what is
+measured.
 """
 
 from __future__ import annotations
@@ -69,18 +70,20 @@ class ServeProcess:
         host: the address the station binds (``--host``); requests go to 127.0.0.1 anyway.
         token: ``--token``; ``None`` lets the station generate one when ``host`` is not loopback,
             which :meth:`start` then reads from its stderr.
-        config: TOML sections for the station's own config file (``{"sim": {"scenario": ...}}``).
+        config: TOML sections for the station's own config file (``{"sim": {"scenario": ...}}``);
+            ``None``: no ``--config``, the station reads its home's ``~/.config/gcs`` as a user's does.
         source: ``--source``: the simulated drone (default) or a recording to replay.
         record: record the session (into :attr:`record_dir`), as ``gcs serve`` does by default.
         process_group: start the station in a process group of its own, which its children join,
             so that a test can signal the group as a terminal's Ctrl-C does.
         port, viser_port, sim_port_base: chosen free by :meth:`start`.
-        home: the temporary home (removed by :meth:`stop`).
+        home: the station's home: a new temporary folder unless given before :meth:`start` (a
+            test's, prepared with a drone profile); removed by :meth:`stop` either way.
     """
 
     host: str = "127.0.0.1"
     token: str | None = None
-    config: dict[str, Any] = dataclasses.field(default_factory=dict)
+    config: dict[str, Any] | None = dataclasses.field(default_factory=dict)
     source: str = "sim"
     record: bool = True
     process_group: bool = False
@@ -116,12 +119,15 @@ class ServeProcess:
         """
         base = free_ports(SIM_PORT_SPAN + 2)
         self.port, self.viser_port, self.sim_port_base = base, base + 1, base + 2
-        self.home = Path(tempfile.mkdtemp(prefix="gcs-serve-"))
-        config_path = self.home / "config.toml"
-        config_path.write_text(tomli_w.dumps(self.config))
+        if self.home is None:
+            self.home = Path(tempfile.mkdtemp(prefix="gcs-serve-"))
         args = [sys.executable, "-m", "gcs", "serve", "--host", self.host, "--port", str(self.port),
                 "--viser-port", str(self.viser_port), "--sim-port-base", str(self.sim_port_base),
-                "--config", str(config_path), "--source", self.source]
+                "--source", self.source]
+        if self.config is not None:
+            config_path = self.home / "config.toml"
+            config_path.write_text(tomli_w.dumps(self.config))
+            args += ["--config", str(config_path)]
         args += ["--record", str(self.record_dir)] if self.record else ["--no-record"]
         if self.token is not None:
             args += ["--token", self.token]

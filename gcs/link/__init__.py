@@ -76,6 +76,21 @@ class Link(Protocol):
 
 
 EUROC = "euroc:"  # a EuRoC MAV dataset folder, replayed
+ARDRONE = "ardrone://"  # a real AR.Drone 2.0 at this host
+
+
+def ardrone_host(source: str) -> str | None:
+    """The HOST of an ``ardrone://HOST`` source; ``None`` for any other source.
+
+    Raises:
+        LinkError: ``ardrone://`` without a host.
+    """
+    if not source.startswith(ARDRONE):
+        return None
+    host = source.removeprefix(ARDRONE).strip("/")
+    if not host:
+        raise LinkError("--source ardrone://HOST needs a host, e.g. ardrone://192.168.1.1")
+    return host
 
 
 def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
@@ -101,10 +116,8 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
         from gcs.link.sim import SimulatedArDrone
 
         return SimulatedArDrone(config, port_base=sim_port_base, config_path=config_path)
-    if source.startswith("ardrone://"):
-        host = source.removeprefix("ardrone://").strip("/")
-        if not host:
-            raise LinkError("--source ardrone://HOST needs a host, e.g. ardrone://192.168.1.1")
+    host = ardrone_host(source)
+    if host is not None:
         try:
             return ArDroneLink(dataclasses.replace(config.ardrone, host=host))
         except OSError as exc:
@@ -122,4 +135,4 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
     raise LinkError(f"unknown source {source!r}: expected sim, ardrone://HOST, FILE.mcap or euroc:DIR")
 
 
-__all__ = ["Link", "open_link"]
+__all__ = ["ARDRONE", "EUROC", "Link", "ardrone_host", "open_link"]

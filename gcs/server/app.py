@@ -27,7 +27,7 @@ from pydantic import BaseModel, Field
 from gcs import config as gcs_config
 from gcs.config import LaserConfig
 from gcs.errors import LinkError, RecordingError
-from gcs.link import EUROC, open_link
+from gcs.link import EUROC, ardrone_host, open_link
 from gcs.record.library import RecordingLibrary, default_directory
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
 from gcs.server.hub import Client
@@ -514,6 +514,11 @@ def main(args) -> int:
         if (args.file is None) == (args.euroc is None):
             raise LinkError("gcs replay takes a recording FILE or --euroc DIR (one of them)")
         args.source = args.file if args.euroc is None else EUROC + args.euroc
+    host = ardrone_host(args.source)
+    if host is not None:  # a real drone brings its own calibration; the simulated one is the config's
+        config, profile = gcs_config.load_drone_profile(config, host)
+        if profile is not None:
+            print(f"gcs: drone profile {profile} applied over the config", file=sys.stderr, flush=True)
     loopback = is_loopback(args.host)
     token = args.token
     if token is None and not loopback:

@@ -1,9 +1,12 @@
-"""``gcs laser calibrate SAMPLES.csv``: fit the laser range finder and write it to the config.
+"""``gcs laser calibrate SAMPLES.csv``: fit the laser range finder and write it to the drone it belongs to.
 
 The CSV has the header ``delta_y_px,range_m`` and one measured sample per row: the dot's offset
 below the focal centre and the true range to the surface. The fit (:func:`gcs.vision.laser.
-fit_calibration`) minimises the relative range error; m, b and h go into the ``[laser]`` section of
-the config file (``--config PATH``, else :func:`gcs.config.default_path`) unless ``--no-write``.
+fit_calibration`) minimises the relative range error. A calibration is measured on one drone, so
+m, b and h go into the ``[laser]`` section of that drone's profile (``--source ardrone://HOST``:
+:func:`gcs.config.drone_profile_path`, which ``gcs serve --source ardrone://HOST`` loads over the
+config), or of a file named on the command line (``--output FILE``); never into the config by
+default, where the simulated drone's laser model lives. ``--no-write`` only reports the fit.
 """
 
 from __future__ import annotations
@@ -14,12 +17,14 @@ import dataclasses
 import io
 import json
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from gcs.config import Config, default_path, load, save_section
+from gcs.config import drone_profile_path, from_dict, load, save_section
 from gcs.errors import ConfigError
+from gcs.link import ardrone_host
 from gcs.vision.laser import LaserFit, fit_calibration, range_from_delta_y
 
 HEADER = ("delta_y_px", "range_m")
@@ -85,18 +90,65 @@ def report(fit: LaserFit, delta_y: np.ndarray, range_m: np.ndarray) -> dict:
     }
 
 
+WRITTEN = ("m_rad_per_px", "b_rad", "baseline_m")  # what a calibration measures; the rest of [laser] is left
+
+
+def destination(args: argparse.Namespace) -> Path | None:
+    """The file the calibration goes to (unless ``--no-write``): the drone's profile or
+    ``--output``; ``None`` when neither is named, with ``--no-write``.
+
+    Raises:
+        ConfigError: neither named, or a source that is not a real drone (the simulated drone's
+            laser model is the config itself, not a calibration to overwrite).
+    """
+    if args.source is not None:
+        host = ardrone_host(args.source)
+        if host is None:
+            raise ConfigError(f"--source {args.source}: a calibration belongs to a real drone, --source ardrone://HOST "
+                              "(the simulated drone's laser model is the config's [laser], not measured); "
+                              "or name a file with --output FILE")
+        path = drone_profile_path(host)
+    elif args.output is not None:
+        path = Path(args.output)
+    elif args.no_write:
+        return None
+    else:
+        raise ConfigError("which drone was this measured on? --source ardrone://HOST writes its profile "
+                          f"({drone_profile_path('HOST')}, which gcs serve --source ardrone://HOST loads); "
+                          "--output FILE writes FILE; --no-write only reports the fit")
+    return path
+
+
+def _laser_section(path: Path) -> dict:
+    """The ``[laser]`` table the file has now (empty when the file or the table does not exist)."""
+    if not path.exists():
+        return {}
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError) as exc:
+        raise ConfigError(f"{path}: not valid TOML, not overwriting it: {exc}") from exc
+    laser = data.get("laser", {})
+    return laser if isinstance(laser, dict) else {}
+
+
 def main(args: argparse.Namespace) -> int:
     """The ``gcs laser calibrate`` handler."""
     if args.baseline is not None and not (math.isfinite(args.baseline) and args.baseline > 0):
         raise ConfigError(f"--baseline must be a positive number of metres, got {args.baseline}")
-    config_path = Path(args.config) if args.config else default_path()
-    config = load(config_path) if config_path.exists() else Config()
+    target = destination(args)
+    config = load(args.config)
+    before = {} if target is None else _laser_section(target)
+    if before:  # what the file holds is the starting point: its baseline, its max_range_m
+        config = from_dict({"laser": before}, where=str(target), base=config)
+    in_force = config.laser
     delta_y, range_m = read_samples(args.samples)
     fit = fit_calibration(delta_y, range_m, baseline_m=args.baseline, fallback_baseline_m=config.laser.baseline_m)
     result = report(fit, delta_y, range_m)
-    if not args.no_write:
+    writing = target is not None and not args.no_write
+    if writing:
         laser = dataclasses.replace(config.laser, m_rad_per_px=fit.m_rad_per_px, b_rad=fit.b_rad, baseline_m=fit.baseline_m)
-        result["written_to"] = str(save_section(config_path, "laser", laser))
+        result["written_to"] = str(save_section(target, "laser", laser, fields=WRITTEN))
+        result["previous"] = {name: before.get(name) for name in WRITTEN}
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
@@ -106,6 +158,11 @@ def main(args: argparse.Namespace) -> int:
     for row in result["rows"]:
         print(f"{row['delta_y_px']:11.4f} {row['range_m']:8.3f} {row['predicted_m']:11.4f} {row['error_percent']:8.2f}")
     print(f"mean |error| = {result['mean_abs_error_percent']:.2f} %")
-    if "written_to" in result:
-        print(f"written to [laser] of {result['written_to']}")
+    if writing:
+        loaded_by = f" (gcs serve --source {args.source} loads it)" if args.source is not None else ""
+        print(f"written to [laser] of {result['written_to']}{loaded_by}:")
+        for name in WRITTEN:
+            old = before.get(name)
+            was = f"{old:.6g}" if old is not None else f"(not set there; {getattr(in_force, name):.6g} from the config)"
+            print(f"  {name:>12}: {was} -> {getattr(laser, name):.6g}")
     return 0

@@ -20,6 +20,11 @@ What the firmware does, as the real one does:
   (``control:altitude_max`` outside 500–100000 mm, a boolean that is not TRUE/FALSE) are
   ignored and counted; an absurd PCMD (NaN, infinite, outside [−1, 1]) is not obeyed: the drone
   hovers, and it is counted.
+- the configuration is bounded, whatever a client sends: the keys the firmware acts on
+  (:data:`MODELLED_CONFIG_KEYS`) are always stored, other keys up to ``OTHER_CONFIG_KEYS_MAX``
+  of them (a real drone has a few hundred, which clients may set; more new ones are refused),
+  and a key or value longer than ``CONFIG_KEY_MAX_BYTES`` / ``CONFIG_VALUE_MAX_BYTES`` never;
+  a refused CONFIG is not acknowledged and is counted (``config_refused``).
 - watchdog: 50 ms without a command sets the com-watchdog bit; ``watchdog_s`` without a command
   (or wake-up) is a lost link: the drone hovers, navdata stops and the AT count restarts. A
   wake-up restarts navdata, with bit 13 (com lost) set until the next command.
@@ -83,6 +88,13 @@ GOP = 15
 FIRMWARE_VERSION = "2.4.8"
 ALTITUDE_MAX_MM = (500, 100_000)  # control:altitude_max values the firmware takes [mm]
 _BOOLEAN_KEYS = frozenset({"general:navdata_demo", SIM_TRUTH_CONFIG_KEY})
+# The CONFIG keys the firmware acts on (SimDrone._config): the station sends the first three
+# (navdata mode, truth option, camera), third-party clients the altitude limit too.
+MODELLED_CONFIG_KEYS = frozenset({"general:navdata_demo", SIM_TRUTH_CONFIG_KEY, "video:video_channel",
+                                  "control:altitude_max"})
+OTHER_CONFIG_KEYS_MAX = 32  # keys it stores without acting on them; new ones past this are refused
+CONFIG_KEY_MAX_BYTES = 64  # the SDK's keys (section:name, ASCII) are under 40 bytes
+CONFIG_VALUE_MAX_BYTES = 256  # and its values (numbers, names, descriptions, ids) far shorter
 # The bottom camera looks down: the front camera's pose pitched 90° nose down.
 Q_FRONT_TO_BOTTOM = euler_zyx_to_quat(0.0, math.pi / 2, 0.0)
 
@@ -128,6 +140,7 @@ class FirmwareCounters:
     malformed: int = 0  # syntax errors, unknown commands, bad arguments, oversized or empty datagrams
     out_of_order: int = 0  # sequence number below the last accepted one
     absurd: int = 0  # PCMD values that are not finite or outside [-1, 1]
+    config_refused: int = 0  # CONFIGs not stored: a key or value too long, a new key past the cap
     navdata_sent: int = 0
     frames_rendered: int = 0
 
@@ -176,6 +189,7 @@ class SimDrone:
         self._truth_on = False
         self._ack = False
         self._configs: dict[str, str] = {"general:navdata_demo": "TRUE", "video:video_channel": "0"}
+        self._other_configs = 0  # keys stored outside MODELLED_CONFIG_KEYS
         self._last_seq = 0
         self._last_command_t: float | None = None  # last accepted command
         self._link_t: float | None = None  # last accepted command or wake-up: the watchdog's start
@@ -245,9 +259,17 @@ class SimDrone:
         self.dynamics.set_sticks(pcmd.roll, -pcmd.pitch, pcmd.gaz, -pcmd.yaw)
 
     def _config(self, key: str, value: str) -> None:
+        if len(key) > CONFIG_KEY_MAX_BYTES or len(value) > CONFIG_VALUE_MAX_BYTES:  # AT text is ASCII
+            self.counters.config_refused += 1
+            return
         if not _config_value_ok(key, value):
             self.counters.malformed += 1
             return
+        if key not in MODELLED_CONFIG_KEYS and key not in self._configs:
+            if self._other_configs >= OTHER_CONFIG_KEYS_MAX:
+                self.counters.config_refused += 1
+                return
+            self._other_configs += 1
         self._configs[key] = value
         self._ack = True
         truthy = value.strip().upper() == "TRUE"

@@ -1,4 +1,5 @@
-"""``gcs sim``: the ready line, the port layout, the defaults, and a clean stop after ``--duration``."""
+"""``gcs sim``: the ready line, the port layout, the defaults, a clean stop after ``--duration``, and a
+configuration that a flood of CONFIG keys over UDP cannot grow."""
 
 from __future__ import annotations
 
@@ -21,8 +22,9 @@ import pytest
 
 from gcs.cli import build_parser
 from gcs.config import Config
+from gcs.link.ardrone import at
 from gcs.link.ardrone.navdata import DroneFlags, decode_navdata
-from gcs.sim.firmware import server_from_config
+from gcs.sim.firmware import CONFIG_VALUE_MAX_BYTES, MODELLED_CONFIG_KEYS, OTHER_CONFIG_KEYS_MAX, server_from_config
 from gcs.sim.world import make_world
 
 STANDARD_PORTS = {"navdata": 5554, "video": 5555, "at": 5556, "control": 5559}
@@ -143,3 +145,42 @@ def test_gcs_sim_prints_its_ports_serves_them_and_stops_after_the_duration(empty
     assert process.returncode == 0
     assert time.monotonic() - started_s < 15.0
     assert "Traceback" not in err and "ERROR" not in err, err
+
+
+def _control_file(port: int) -> str:
+    """The configuration ``gcs sim`` sends a control-port client (all of it: it comes at once)."""
+    with socket.create_connection(("127.0.0.1", port), timeout=2.0) as control:
+        control.settimeout(0.5)
+        data = b""
+        with contextlib.suppress(TimeoutError):
+            while chunk := control.recv(65536):
+                data += chunk
+    return data.decode()
+
+
+@pytest.mark.slow
+def test_gcs_sim_keeps_its_configuration_bounded_against_a_flood_of_config_keys(empty_config: Path):
+    base = _free_port_base()
+    with gcs_sim("--port-base", str(base), "--config", str(empty_config)) as (process, ready):
+        at_address = ("127.0.0.1", ready["ports"]["at"])
+        sequencer = at.AtSequencer()
+        keys = 3000
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as client:
+            flood = [at.Config(f"flood:key_{k}", "v" * 40) for k in range(keys)]
+            oversize = [at.Config("general:ardrone_name", "n" * (CONFIG_VALUE_MAX_BYTES + 1)),
+                        at.Config("video:video_channel", "1" * (CONFIG_VALUE_MAX_BYTES + 1))]
+            datagrams = at.pack_datagrams(sequencer.stamp([*flood, *oversize, at.Config("control:altitude_max",
+                                                                                         "800")]))
+            assert len(datagrams) > 200 and all(len(d) <= 1024 for d in datagrams)
+            for datagram in datagrams:
+                client.sendto(datagram, at_address)
+                time.sleep(0.001)  # loopback UDP drops a burst past the socket's buffer
+        time.sleep(0.2)
+        lines = _control_file(ready["ports"]["control"]).splitlines()
+        flooded = [line for line in lines if line.startswith("flood:")]
+        assert len(flooded) == OTHER_CONFIG_KEYS_MAX, lines[:5]
+        assert flooded == sorted(f"flood:key_{k} = {'v' * 40}" for k in range(OTHER_CONFIG_KEYS_MAX))
+        assert "control:altitude_max = 800" in lines and "video:video_channel = 0" in lines  # modelled: kept
+        assert not any(line.startswith("general:ardrone_name") for line in lines)
+        assert len(lines) <= len(MODELLED_CONFIG_KEYS) + OTHER_CONFIG_KEYS_MAX
+        assert process.poll() is None

@@ -37,7 +37,15 @@ from gcs.link.ardrone.navdata import (
 from gcs.link.ardrone.pave import PaveFrameType, PaveSplitter
 from gcs.link.video import H264Decoder, NalType, annexb_nal_units
 from gcs.messages import FlightState, TakeOff
-from gcs.sim.firmware import TICK_S, Lockstep, SimDrone, SimServer
+from gcs.sim.firmware import (
+    CONFIG_KEY_MAX_BYTES,
+    CONFIG_VALUE_MAX_BYTES,
+    OTHER_CONFIG_KEYS_MAX,
+    TICK_S,
+    Lockstep,
+    SimDrone,
+    SimServer,
+)
 
 # SDK 2.0 block sizes of the options the simulator sends (protocols/ardrone2.md §4): pyardrone
 # refuses a packet whose block differs from its struct by one byte.
@@ -398,6 +406,49 @@ def test_a_boolean_key_ignores_a_value_that_is_not_a_boolean(fresh: Pilot, key: 
     assert pilot.drone.counters.malformed == before + 1
     packets = pilot.run(0.5)
     assert all([type(o) for o in n.options] == [DemoOption] for n in packets)  # still demo, no truth
+
+
+def test_the_configuration_stays_bounded_whatever_keys_arrive(fresh: Pilot):
+    pilot = _woken(fresh)
+    drone = pilot.drone
+    before = dataclasses.replace(drone.counters)
+    for k in range(OTHER_CONFIG_KEYS_MAX + 500):  # a client inventing keys
+        pilot.send(at.Config(f"hostile:key_{k}", "1"))
+    refused = 500
+    assert drone.counters.config_refused == before.config_refused + refused
+    assert drone.counters.commands == before.commands + OTHER_CONFIG_KEYS_MAX + refused  # taken, then refused
+    lines = drone.config_file().splitlines()
+    assert len(lines) == 2 + OTHER_CONFIG_KEYS_MAX  # the two the drone boots with, and the first others
+    assert f"hostile:key_{OTHER_CONFIG_KEYS_MAX - 1} = 1" in lines and f"hostile:key_{OTHER_CONFIG_KEYS_MAX} = 1" \
+        not in lines
+    pilot.send(at.Ctrl(at.CTRL_ACK))
+    pilot.send(at.Config("hostile:key_999", "1"))  # refused: not acknowledged
+    assert not any(n.flags & DroneFlags.COMMAND_ACK for n in pilot.run(0.05))
+    # A key already stored still takes new values, and the keys the firmware acts on always do.
+    pilot.send(at.Config("hostile:key_0", "2"), at.Config("video:video_channel", "1"),
+               at.Config("control:altitude_max", "700"), at.Config(SIM_TRUTH_CONFIG_KEY, "TRUE"))
+    assert drone.counters.config_refused == before.config_refused + refused + 1
+    assert "hostile:key_0 = 2" in drone.config_file() and drone.camera == "bottom"
+    assert "control:altitude_max = 700" in drone.config_file()
+    assert pilot.run(0.02)[-1].options.tags[-1] == SIM_TRUTH_TAG
+    assert all(n.flags & DroneFlags.COMMAND_ACK for n in pilot.run(0.05))
+
+
+@pytest.mark.parametrize(("key", "value"), [
+    ("general:ardrone_name", "x" * (CONFIG_VALUE_MAX_BYTES + 1)),
+    ("video:video_channel", "0" * (CONFIG_VALUE_MAX_BYTES + 1)),
+    ("k" * (CONFIG_KEY_MAX_BYTES + 1), "1"),
+], ids=["other-key-long-value", "modelled-key-long-value", "long-key"])
+def test_an_oversize_key_or_value_is_refused(fresh: Pilot, key: str, value: str):
+    pilot = _woken(fresh)
+    pilot.send(at.Config("general:ardrone_name", "gcs"), at.Ctrl(at.CTRL_ACK))
+    before = pilot.drone.config_file()
+    refused = pilot.drone.counters.config_refused
+    pilot.raw(f'AT*CONFIG={{seq}},"{key}","{value}"\r')  # one datagram under 1024 bytes
+    assert pilot.drone.counters.config_refused == refused + 1
+    assert pilot.drone.config_file() == before and pilot.drone.camera == "front"
+    pilot.send(at.Config("general:ardrone_name", "x" * CONFIG_VALUE_MAX_BYTES))  # the longest taken
+    assert pilot.drone.counters.config_refused == refused + 1
 
 
 def _mutate(rng: random.Random, datagram: bytes) -> bytes:

@@ -4,7 +4,8 @@ A real station (``ServeProcess``) gets viewers of every kind: ones that read, on
 close frame (SO_LINGER 0), client processes killed with SIGKILL, and ones that stopped reading
 with the station's buffers full (unbounded, uvicorn waited for those for good). Then the signal:
 the station, its simulated drone and its estimator process must all be gone in time, a flying
-drone landed first and the recording finished.
+drone landed first and the recording finished. Also with both child processes hung (SIGSTOP),
+and with the signal arriving while the station still starts.
 """
 
 from __future__ import annotations
@@ -246,6 +247,24 @@ def test_ctrl_c_to_the_process_group_on_the_ground_exits_within_5_s(start_statio
     assert_all_gone(station, pids, took_s)
     assert station.process.returncode == 0, station.output()[-3000:]
     assert "landing it first" not in station.output()
+
+
+def test_sigterm_with_its_children_hung_ends_them_within_5_s(start_station):
+    """The simulated drone and the estimator process stopped (SIGSTOP: as hung as a process gets,
+    SIGTERM waits for them): the station waits for neither past its timeouts, and kills both."""
+    station = start_station(record=False)
+    viewers = Viewers(station)
+    try:
+        viewers.read("/ws/video", 2)
+        pids = station.status()["processes"]
+        for name in ("simulator", "estimators"):
+            os.kill(pids[name], signal.SIGSTOP)
+        time.sleep(0.5)  # a frame is in the estimators' hands, the link goes quiet
+        took_s = signal_and_time(station, signal.SIGTERM)
+    finally:
+        viewers.close()
+    print(f"\n  SIGTERM with hung children: exited in {took_s:.2f} s")
+    assert_all_gone(station, pids, took_s)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])

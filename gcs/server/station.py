@@ -49,8 +49,10 @@ TELEMETRY_HZ = 25.0
 FPS_WINDOW_S = 2.0
 ON_THE_GROUND = frozenset({FlightState.LANDED, FlightState.EMERGENCY, FlightState.UNKNOWN, FlightState.INIT})
 # On the way out a flying drone is told to land, and the station waits this long for it to say it
-# has (from 1 m the simulated one takes 2.9 s; once landing, a drone finishes without the station).
-LAND_WAIT_S = 3.0
+# has. From 1 m the simulated one takes 2.9 s, so it is often still landing when the station goes
+# (a landing drone finishes without it); waiting longer left too little of 5 s under load (3 s of
+# wait: exits in up to 4.7 s with the CPU oversubscribed eight times).
+LAND_WAIT_S = 2.5
 RECORDING_STOP_S = 1.5  # on the way out, for the recording's queue to be written (else left as a crash leaves it)
 
 

@@ -490,8 +490,8 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
 
 def _server(app: FastAPI, station: Station, **options):
     """The uvicorn server of ``gcs serve``, whose shutdown (SIGTERM, Ctrl-C) is bounded, cuts a start
-    in progress short and starts landing a flying drone at once, while the connections close (not
-    after them)."""
+    in progress short and starts stopping the station at once (landing a flying drone first),
+    while the connections close, not after them."""
     import uvicorn
 
     class StationServer(uvicorn.Server):
@@ -501,7 +501,7 @@ def _server(app: FastAPI, station: Station, **options):
 
         async def shutdown(self, sockets=None) -> None:
             if not self.force_exit:  # a second Ctrl-C: out now
-                station.begin_landing()
+                station.begin_stopping()
             await super().shutdown(sockets)
 
     return StationServer(uvicorn.Config(app, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, **options))

@@ -53,7 +53,12 @@ ON_THE_GROUND = frozenset({FlightState.LANDED, FlightState.EMERGENCY, FlightStat
 # (a landing drone finishes without it); waiting longer left too little of 5 s under load (3 s of
 # wait: exits in up to 4.7 s with the CPU oversubscribed eight times).
 LAND_WAIT_S = 2.5
-RECORDING_STOP_S = 1.5  # on the way out, for the recording's queue to be written (else left as a crash leaves it)
+SLOW_STOP_S = 0.5  # a part of the station that takes longer to stop is logged as a warning
+# The recording is finished last, with what is left of this (at least RECORDING_STOP_MIN_S, at most
+# RECORDING_STOP_S) for its queue to be written; past it the file is left as a crash leaves it.
+STOP_BUDGET_S = 4.0
+RECORDING_STOP_S = 1.5
+RECORDING_STOP_MIN_S = 0.3
 
 
 class CommandRefused(GcsError):
@@ -105,7 +110,7 @@ class Station:
         self._move_timer: asyncio.TimerHandle | None = None
         self._frame_times: list[float] = []
         self._last_phase: EkfPhase | None = None
-        self._landing: asyncio.Task | None = None
+        self._stopping: asyncio.Task | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._starting: asyncio.Task | None = None
         self._stop_requested = False
@@ -168,44 +173,50 @@ class Station:
         log.info("station up: source %s, 3D view on http://%s:%d", self.settings.source,
                  self.settings.viser_host, self.scene.port)
 
+    def begin_stopping(self) -> None:
+        """Start stopping now; the server calls this as its shutdown begins (SIGTERM, Ctrl-C), so
+        that the landing and the end of the video processing overlap with the viewers' connections
+        closing. :meth:`stop` waits for it to finish."""
+        if self._stopping is None:
+            self._stopping = asyncio.create_task(self._stop(), name="station-stop")
+
     async def stop(self) -> None:
-        """Land a flying drone (:meth:`land_before_exit`), then end everything, each part bounded:
-        side by side the link (and the simulated drone's process), the pipeline (its threads and
-        the estimator process) and the 3D view, then the recording. A part that fails is logged;
-        the others still end."""
+        """Stop (:meth:`begin_stopping`, if not begun) and wait until everything has: a flying drone
+        is landed (:meth:`_land`) while the pipeline and the 3D view end, then the link (and the
+        simulated drone's process) ends, then the recording. Each part is bounded and logged with
+        its time; one that fails does not keep the others from ending."""
+        self.begin_stopping()
+        await asyncio.shield(self._stopping)
+
+    async def _stop(self) -> None:
         started = time.monotonic()
-        await self.land_before_exit()
+        # Side by side: the drone lands, then its link ends; the video processing ends. Landing is
+        # the drone's own business, the viewers are leaving, and the pipeline's CPU is better spent
+        # on the rest of the stop.
+        video = []
+        if self.pipeline is not None:
+            video.append(("pipeline", asyncio.to_thread(self.pipeline.stop)))
+        if self.scene is not None:
+            video.append(("3D view", asyncio.to_thread(self.scene.stop)))
+        await asyncio.gather(self._land_and_unlink(), _each_logged(video))
+        if self.recorder is not None:  # last: it records what the link gave until the end
+            left_s = STOP_BUDGET_S - (time.monotonic() - started)
+            timeout_s = min(RECORDING_STOP_S, max(RECORDING_STOP_MIN_S, left_s))
+            await _each_logged([("recording", asyncio.to_thread(self.stop_recording, timeout_s))])
+        took_s = time.monotonic() - started
+        log.log(logging.WARNING if took_s > STOP_BUDGET_S else logging.INFO, "station stopped in %.2f s", took_s)
+
+    async def _land_and_unlink(self) -> None:
+        await _each_logged([("landing", self._land())])
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._cancel_move_timer()
-        # Side by side: the link and the pipeline each wait for a process of their own.
-        parts = [("link", self.link.stop())]
-        if self.pipeline is not None:
-            parts.append(("pipeline", asyncio.to_thread(self.pipeline.stop)))
-        if self.scene is not None:
-            parts.append(("3D view", asyncio.to_thread(self.scene.stop)))
-        await _each_logged(parts)
-        if self.recorder is not None:  # last: it records what the link and the pipeline gave until the end
-            await _each_logged([("recording", asyncio.to_thread(self.stop_recording, RECORDING_STOP_S))])
-        log.info("station stopped in %.2f s", time.monotonic() - started)
-
-    def begin_landing(self) -> None:
-        """Start :meth:`land_before_exit` now (the server calls this as it starts shutting down,
-        so that the landing overlaps with the viewers' disconnection)."""
-        if self._landing is None:
-            self._landing = asyncio.create_task(self._land(), name="station-landing")
-
-    async def land_before_exit(self) -> None:
-        """A drone in the air is told to land, and the station waits until it reports landed, its
-        link goes down, or ``LAND_WAIT_S`` pass; on the ground, or replaying, nothing happens."""
-        self.begin_landing()
-        try:
-            await asyncio.shield(self._landing)
-        except Exception:  # the station must stop all the same
-            log.exception("landing the drone before stopping failed")
+        await _each_logged([("link", self.link.stop())])
 
     async def _land(self) -> None:
+        """A drone in the air is told to land, and the station waits until it reports landed, its
+        link goes down, or ``LAND_WAIT_S`` pass; on the ground, or replaying, nothing happens."""
         state = self.state
         if self.link.replay is not None or self.hub is None or state is None or state.flight_state in ON_THE_GROUND:
             return
@@ -475,14 +486,17 @@ class Station:
 
 
 async def _each_logged(parts: list[tuple[str, object]]) -> None:
-    """Await the named coroutines together; log the ones that fail and how long each took."""
+    """Await the named coroutines of the stop together; log the ones that fail and how long each
+    took (a warning past ``SLOW_STOP_S``; the landing waits up to ``LAND_WAIT_S`` on purpose)."""
     async def timed(name: str, coroutine) -> None:
         started = time.monotonic()
         try:
             await coroutine
         except Exception:
-            log.exception("stopping the %s failed", name)
-        log.info("%s stopped in %.2f s", name, time.monotonic() - started)
+            log.exception("stopping: the %s failed", name)
+        took_s = time.monotonic() - started
+        slow = took_s > SLOW_STOP_S + (LAND_WAIT_S if name == "landing" else 0.0)
+        log.log(logging.WARNING if slow else logging.INFO, "stopping: the %s took %.2f s", name, took_s)
 
     await asyncio.gather(*(timed(name, coroutine) for name, coroutine in parts))
 

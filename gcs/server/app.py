@@ -27,7 +27,7 @@ from pydantic import BaseModel, Field
 from gcs import config as gcs_config
 from gcs.config import LaserConfig
 from gcs.errors import LinkError, RecordingError
-from gcs.link import EUROC, open_link
+from gcs.link import EUROC, ardrone_host, open_link
 from gcs.record.library import RecordingLibrary, default_directory
 from gcs.resources import web_dir
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
@@ -41,6 +41,10 @@ from gcs.vision.overlay import LAYERS, layers_of
 log = logging.getLogger(__name__)
 
 MAX_WS_MESSAGE = 4096  # a layer toggle is a few dozen bytes
+# On SIGTERM or Ctrl-C, how long open connections get to close before their tasks are cancelled and
+# the station stops anyway. Unbounded (uvicorn's default), one viewer that stopped reading kept
+# the station up for good: the close of a socket with unsent data waits for the peer to read it.
+GRACEFUL_SHUTDOWN_S = 1
 
 Stick = Annotated[float, Field(ge=-1.0, le=1.0)]
 
@@ -493,15 +497,37 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
     return app
 
 
-def main(args) -> int:
-    """``gcs serve``."""
+def _server(app: FastAPI, station: Station, **options):
+    """The uvicorn server of ``gcs serve``, whose shutdown (SIGTERM, Ctrl-C) is bounded, cuts a start
+    in progress short and starts stopping the station at once (landing a flying drone first),
+    while the connections close, not after them."""
     import uvicorn
 
+    class StationServer(uvicorn.Server):
+        def handle_exit(self, sig, frame) -> None:
+            super().handle_exit(sig, frame)
+            station.request_stop()  # a station still starting gives up, it does not finish first
+
+        async def shutdown(self, sockets=None) -> None:
+            if not self.force_exit:  # a second Ctrl-C: out now
+                station.begin_stopping()
+            await super().shutdown(sockets)
+
+    return StationServer(uvicorn.Config(app, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, **options))
+
+
+def main(args) -> int:
+    """``gcs serve``."""
     config = gcs_config.load(args.config)
     if args.command == "replay":
         if (args.file is None) == (args.euroc is None):
             raise LinkError("gcs replay takes a recording FILE or --euroc DIR (one of them)")
         args.source = args.file if args.euroc is None else EUROC + args.euroc
+    host = ardrone_host(args.source)
+    if host is not None:  # a real drone brings its own calibration; the simulated one is the config's
+        config, profile = gcs_config.load_drone_profile(config, host)
+        if profile is not None:
+            print(f"gcs: drone profile {profile} applied over the config", file=sys.stderr, flush=True)
     loopback = is_loopback(args.host)
     token = args.token
     if token is None and not loopback:
@@ -525,6 +551,10 @@ def main(args) -> int:
           file=sys.stderr, flush=True)
     # No per-message deflate: JPEGs do not compress, and zlib on every frame for every viewer
     # was most of the cost of 20 viewers (latency 34 ms against 9 ms for one).
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning" if args.verbose == 0 else "info",
-                ws_per_message_deflate=False)
-    return 0
+    server = _server(app, station, host=args.host, port=args.port,
+                     log_level="warning" if args.verbose == 0 else "info", ws_per_message_deflate=False)
+    try:
+        server.run()
+    except KeyboardInterrupt:  # uvicorn raises the Ctrl-C it handled again once the station is down
+        pass
+    return 0 if server.started else 3  # 3: uvicorn's start-up failure

@@ -8,6 +8,7 @@ the ``--source``); the link brings the simulated drone's child process when ther
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import logging
 import math
@@ -17,11 +18,11 @@ from pathlib import Path
 
 from gcs.config import Config, LaserConfig
 from gcs.link import Link
-from gcs.messages import Command, DroneState, EkfPhase, FlightState, ImuSample, SelectCamera
+from gcs.messages import Command, DroneState, EkfPhase, FlightState, ImuSample, Land, SelectCamera
 from gcs.pipeline import Pipeline
 from gcs.record.flight import FlightRecorder
 from gcs.record.library import RecordingLibrary
-from gcs.server.commands import CommandPath, CommandRefused
+from gcs.server.commands import ON_THE_GROUND, CommandPath, CommandRefused
 from gcs.server.hub import Hub
 from gcs.server.scene import Scene
 from gcs.server.telemetry import Telemetry, telemetry
@@ -30,6 +31,17 @@ log = logging.getLogger(__name__)
 
 TELEMETRY_HZ = 25.0
 FPS_WINDOW_S = 2.0
+# On the way out a flying drone is told to land, and the station waits this long for it to say it
+# has. From 1 m the simulated one takes 2.9 s, so it is often still landing when the station goes
+# (a landing drone finishes without it); waiting longer left too little of 5 s under load (3 s of
+# wait: exits in up to 4.7 s with the CPU oversubscribed eight times).
+LAND_WAIT_S = 2.5
+SLOW_STOP_S = 0.5  # a part of the station that takes longer to stop is logged as a warning
+# The recording is finished last, with what is left of this (at least RECORDING_STOP_MIN_S, at most
+# RECORDING_STOP_S) for its queue to be written; past it the file is left as a crash leaves it.
+STOP_BUDGET_S = 4.0
+RECORDING_STOP_S = 1.5
+RECORDING_STOP_MIN_S = 0.3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,12 +89,42 @@ class Station:
         self._tasks: list[asyncio.Task] = []
         self._frame_times: list[float] = []
         self._last_phase: EkfPhase | None = None
+        self._stopping: asyncio.Task | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._starting: asyncio.Task | None = None
+        self._stop_requested = False
         self.started_s = time.monotonic()
 
     # ---------------------------------------------------------------------------------------
     # Lifecycle
 
     async def start(self) -> None:
+        """Start the link, the 3D view, the pipeline and the recording. When :meth:`request_stop`
+        comes first, give up and return: the server stops the station next (:meth:`stop` ends
+        whatever had started)."""
+        self._loop = asyncio.get_running_loop()
+        if self._stop_requested:
+            return
+        self._starting = asyncio.create_task(self._start(), name="station-start")
+        try:
+            await self._starting
+        except asyncio.CancelledError:
+            if not self._stop_requested:
+                raise
+            log.warning("asked to stop while starting: gave up")
+
+    def request_stop(self) -> None:
+        """The station will stop (SIGTERM, Ctrl-C): a :meth:`start` in progress gives up. Safe from a
+        signal handler: it sets flags and schedules the rest on the event loop."""
+        self._stop_requested = True
+        if self.pipeline is not None:
+            self.pipeline.abort()
+        loop, starting = self._loop, self._starting
+        if loop is not None and starting is not None and not starting.done():
+            with contextlib.suppress(RuntimeError):  # the loop is closed: nothing is starting then
+                loop.call_soon_threadsafe(starting.cancel)
+
+    async def _start(self) -> None:
         loop = asyncio.get_running_loop()
         await self.link.start()
         target = self.link.target_corners_W
@@ -92,6 +134,8 @@ class Station:
         self.scene.start()
         self.pipeline = Pipeline(self.config, sinks=[self._on_snapshot, self.scene.update],
                                  video_sinks=[self.hub.on_snapshot], target_corners_W=target, realtime=True)
+        if self._stop_requested:
+            self.pipeline.abort()
         await asyncio.to_thread(self.pipeline.start)  # the estimator process takes a second to import
         replay = self.link.replay
         if replay is not None:
@@ -108,17 +152,71 @@ class Station:
         log.info("station up: source %s, 3D view on http://%s:%d", self.settings.source,
                  self.settings.viser_host, self.scene.port)
 
+    def begin_stopping(self) -> None:
+        """Start stopping now; the server calls this as its shutdown begins (SIGTERM, Ctrl-C), so
+        that the landing and the end of the video processing overlap with the viewers' connections
+        closing. :meth:`stop` waits for it to finish."""
+        if self._stopping is None:
+            self._stopping = asyncio.create_task(self._stop(), name="station-stop")
+
     async def stop(self) -> None:
+        """Stop (:meth:`begin_stopping`, if not begun) and wait until everything has: a flying drone
+        is landed (:meth:`_land`) while the pipeline and the 3D view end, then the link (and the
+        simulated drone's process) ends, then the recording. Each part is bounded and logged with
+        its time; one that fails does not keep the others from ending."""
+        self.begin_stopping()
+        await asyncio.shield(self._stopping)
+
+    async def _stop(self) -> None:
+        started = time.monotonic()
+        # Side by side: the drone lands, then its link ends; the video processing ends. Landing is
+        # the drone's own business, the viewers are leaving, and the pipeline's CPU is better spent
+        # on the rest of the stop.
+        video = []
+        if self.pipeline is not None:
+            video.append(("pipeline", asyncio.to_thread(self.pipeline.stop)))
+        if self.scene is not None:
+            video.append(("3D view", asyncio.to_thread(self.scene.stop)))
+        await asyncio.gather(self._land_and_unlink(), _each_logged(video))
+        if self.recorder is not None:  # last: it records what the link gave until the end
+            left_s = STOP_BUDGET_S - (time.monotonic() - started)
+            timeout_s = min(RECORDING_STOP_S, max(RECORDING_STOP_MIN_S, left_s))
+            await _each_logged([("recording", asyncio.to_thread(self.stop_recording, timeout_s))])
+        took_s = time.monotonic() - started
+        log.log(logging.WARNING if took_s > STOP_BUDGET_S else logging.INFO, "station stopped in %.2f s", took_s)
+
+    async def _land_and_unlink(self) -> None:
+        await _each_logged([("landing", self._land())])
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
-        await self.link.stop()
-        if self.pipeline is not None:
-            await asyncio.to_thread(self.pipeline.stop)
-        if self.recorder is not None:
-            await asyncio.to_thread(self.stop_recording)
-        if self.scene is not None:
-            self.scene.stop()
+        self.commands.cancel_move_timer()
+        await _each_logged([("link", self.link.stop())])
+
+    async def _land(self) -> None:
+        """A drone in the air is told to land, and the station waits until it reports landed, its
+        link goes down, or ``LAND_WAIT_S`` pass; on the ground, or replaying, nothing happens."""
+        state = self.state
+        if self.link.replay is not None or self.hub is None or state is None or state.flight_state in ON_THE_GROUND:
+            return
+        try:
+            self.command(Land(), source="station")
+        except CommandRefused as exc:
+            log.warning("station stopping with the drone %s: cannot land it (%s)", state.flight_state.value, exc)
+            return
+        log.warning("station stopping with the drone %s: landing it first", state.flight_state.value)
+        started = time.monotonic()
+        while time.monotonic() - started < LAND_WAIT_S:
+            await asyncio.sleep(0.05)
+            state = self.state
+            if state is not None and state.flight_state in ON_THE_GROUND:
+                log.warning("the drone is %s after %.1f s", state.flight_state.value, time.monotonic() - started)
+                return
+            if not self.link.health().connected:
+                log.warning("the link went down while the drone was landing")
+                return
+        log.warning("the drone did not report landed within %.1f s (it is %s); stopping anyway", LAND_WAIT_S,
+                    self.state.flight_state.value)
 
     # ---------------------------------------------------------------------------------------
     # Recording and replay
@@ -145,8 +243,8 @@ class Station:
         self.link.tap = recorder
         return path
 
-    def stop_recording(self) -> Path:
-        """Finish the recording in progress; its path.
+    def stop_recording(self, timeout_s: float | None = None) -> Path:
+        """Finish the recording in progress; its path. ``timeout_s``: see :meth:`FlightRecorder.stop`.
 
         Raises:
             CommandRefused: not recording.
@@ -156,7 +254,7 @@ class Station:
             raise CommandRefused("not recording")
         self.link.tap = None
         self.recorder = None
-        recorder.stop()
+        recorder.stop(timeout_s)
         return recorder.path
 
     async def _pipeline_free(self) -> None:
@@ -280,6 +378,22 @@ class Station:
         return telemetry(self.state, self.pipeline.latest, self.pipeline.latest_vision, self.last_imu,
                          self.link.health(), mode=self.commands.mode, camera=self.link.camera, fps=self.fps,
                          latency_ms=self.hub.latency_ms_median(), counters=dataclasses.asdict(self.pipeline.counters()))
+
+
+async def _each_logged(parts: list[tuple[str, object]]) -> None:
+    """Await the named coroutines of the stop together; log the ones that fail and how long each
+    took (a warning past ``SLOW_STOP_S``; the landing waits up to ``LAND_WAIT_S`` on purpose)."""
+    async def timed(name: str, coroutine) -> None:
+        started = time.monotonic()
+        try:
+            await coroutine
+        except Exception:
+            log.exception("stopping: the %s failed", name)
+        took_s = time.monotonic() - started
+        slow = took_s > SLOW_STOP_S + (LAND_WAIT_S if name == "landing" else 0.0)
+        log.log(logging.WARNING if slow else logging.INFO, "stopping: the %s took %.2f s", name, took_s)
+
+    await asyncio.gather(*(timed(name, coroutine) for name, coroutine in parts))
 
 
 def _finite(value):

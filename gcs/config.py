@@ -362,6 +362,23 @@ def default_path() -> Path:
     return config_dir() / "config.toml"
 
 
+ARDRONE = "ardrone://"  # the source of a real AR.Drone 2.0 at a host
+
+
+def ardrone_host(source: str) -> str | None:
+    """The HOST of an ``ardrone://HOST`` source (whose profile applies); ``None`` for any other source.
+
+    Raises:
+        ConfigError: ``ardrone://`` without a host.
+    """
+    if not source.startswith(ARDRONE):
+        return None
+    host = source.removeprefix(ARDRONE).strip("/")
+    if not host:
+        raise ConfigError("--source ardrone://HOST needs a host, e.g. ardrone://192.168.1.1")
+    return host
+
+
 _PROFILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,252}")
 
 

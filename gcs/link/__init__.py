@@ -20,8 +20,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from gcs.config import Config
-from gcs.errors import LinkError
+from gcs.config import Config, ardrone_host
+from gcs.errors import ConfigError, LinkError
 from gcs.link.tap import RawTap
 from gcs.messages import Camera, Command, DroneState, Frame, ImuSample, LinkHealth
 
@@ -76,21 +76,6 @@ class Link(Protocol):
 
 
 EUROC = "euroc:"  # a EuRoC MAV dataset folder, replayed
-ARDRONE = "ardrone://"  # a real AR.Drone 2.0 at this host
-
-
-def ardrone_host(source: str) -> str | None:
-    """The HOST of an ``ardrone://HOST`` source; ``None`` for any other source.
-
-    Raises:
-        LinkError: ``ardrone://`` without a host.
-    """
-    if not source.startswith(ARDRONE):
-        return None
-    host = source.removeprefix(ARDRONE).strip("/")
-    if not host:
-        raise LinkError("--source ardrone://HOST needs a host, e.g. ardrone://192.168.1.1")
-    return host
 
 
 def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
@@ -116,7 +101,10 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
         from gcs.link.sim import SimulatedArDrone
 
         return SimulatedArDrone(config, port_base=sim_port_base, config_path=config_path)
-    host = ardrone_host(source)
+    try:
+        host = ardrone_host(source)
+    except ConfigError as exc:
+        raise LinkError(str(exc)) from None
     if host is not None:
         try:
             return ArDroneLink(dataclasses.replace(config.ardrone, host=host))
@@ -135,4 +123,4 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
     raise LinkError(f"unknown source {source!r}: expected sim, ardrone://HOST, FILE.mcap or euroc:DIR")
 
 
-__all__ = ["ARDRONE", "EUROC", "Link", "ardrone_host", "open_link"]
+__all__ = ["EUROC", "Link", "open_link"]

@@ -25,9 +25,9 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
 from gcs import config as gcs_config
-from gcs.config import LaserConfig
+from gcs.config import LaserConfig, ardrone_host
 from gcs.errors import LinkError, RecordingError
-from gcs.link import EUROC, ardrone_host, open_link
+from gcs.link import EUROC, open_link
 from gcs.record.library import RecordingLibrary, default_directory
 from gcs.resources import web_dir
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff

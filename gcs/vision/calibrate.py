@@ -22,9 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.config import drone_profile_path, from_dict, load, save_section
+from gcs.config import ardrone_host, drone_profile_path, from_dict, load, save_section
 from gcs.errors import ConfigError
-from gcs.link import ardrone_host
 from gcs.vision.laser import LaserFit, fit_calibration, range_from_delta_y
 
 HEADER = ("delta_y_px", "range_m")

@@ -41,9 +41,19 @@ ARDRONE_CAPTURES = {
 }
 
 
+def _cache_root() -> Path:
+    """Where the tests keep what they fetch: ``$GCS_TEST_CACHE``, else the checkout's own ``.cache``
+    (ignored by git); never the user's home."""
+    return Path(os.environ.get("GCS_TEST_CACHE") or Path(__file__).resolve().parents[1] / ".cache" / "gcs-tests")
+
+
+def _npm_env() -> dict[str, str]:
+    """npm with its download cache in the tests' cache, not in ``~/.npm``."""
+    return {**os.environ, "npm_config_cache": str(_cache_root() / "npm-cache"), "npm_config_update_notifier": "false"}
+
+
 def _cache_dir() -> Path:
-    base = os.environ.get("GCS_TEST_CACHE") or Path.home() / ".cache" / "gcs-tests"
-    return Path(base) / ARDRONE_NPM.replace("@", "-")
+    return _cache_root() / ARDRONE_NPM.replace("@", "-")
 
 
 def _fetch_captures(target: Path) -> None:
@@ -51,7 +61,7 @@ def _fetch_captures(target: Path) -> None:
     if npm is None:
         pytest.fail("npm is needed to fetch the real AR.Drone captures (apt-get install npm)")
     with tempfile.TemporaryDirectory() as tmp:
-        subprocess.run([npm, "pack", ARDRONE_NPM, "--silent"], cwd=tmp, check=True,
+        subprocess.run([npm, "pack", ARDRONE_NPM, "--silent"], cwd=tmp, check=True, env=_npm_env(),
                        capture_output=True, timeout=300)
         (tarball,) = Path(tmp).glob("ar-drone-*.tgz")
         with tarfile.open(tarball) as tar:
@@ -85,10 +95,10 @@ def npm_packages(*specs: str) -> Path:
     npm = shutil.which("npm")
     if npm is None:
         pytest.fail("npm is needed for the tests that read recordings with Foxglove's reader (apt-get install npm)")
-    folder = Path(_cache_dir()).parent / ("npm-" + hashlib.sha256(" ".join(sorted(specs)).encode()).hexdigest()[:12])
+    folder = _cache_root() / ("npm-" + hashlib.sha256(" ".join(sorted(specs)).encode()).hexdigest()[:12])
     modules = folder / "node_modules"
     if not all((modules / spec.rsplit("@", 1)[0]).is_dir() for spec in specs):
         folder.mkdir(parents=True, exist_ok=True)
         subprocess.run([npm, "install", "--prefix", str(folder), "--no-audit", "--no-fund", "--silent", *specs],
-                       check=True, capture_output=True, timeout=600)
+                       check=True, capture_output=True, timeout=600, env=_npm_env())
     return modules

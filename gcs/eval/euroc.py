@@ -51,22 +51,23 @@ def evaluate_euroc(directory: str | Path, config: Config, duration_s: float | No
 
     Returns:
         ``(run, figures, dataset)``: the scored run (``None`` without ground truth), what the
-        filter did, and the dataset.
+        filter did (with ``evaluated_s``, the seconds of the dataset it ran over), and the dataset.
 
     Raises:
         RecordingError: not a dataset folder (:func:`gcs.record.euroc.open_euroc`).
     """
     dataset = open_euroc(directory)
     until = dataset.duration_s if duration_s is None else min(duration_s, dataset.duration_s)
-    feed = LockstepFeed(Pipeline(dataset.config(config), target_corners_W=None))
+    config = dataset.config(config)
+    feed = LockstepFeed(Pipeline(config, target_corners_W=None))
     for entry in dataset.timeline(until_s=until):
         for item in dataset.items(entry):
             feed.feed(item)
         if progress is not None:
             progress(entry.t_s, until)
-    figures = feed.figures(until, dataset.stats.describe())
+    figures = {**feed.figures(until, dataset.stats.describe()), "evaluated_s": round(until, 3)}
     rows = feed.recorder.rows
-    start = _start(rows, dataset.config(config))
+    start = _start(rows, config)
     if start is None:
         return None, figures, dataset
     run = feed.run(f"euroc:{Path(directory).resolve().name}", until, start, known_target=False)
@@ -93,12 +94,11 @@ def main(args, config: Config) -> int:
     if args.file or args.live or args.scenario or args.seed is not None or args.record or args.plot or args.tum:
         raise EvalError("--euroc DIR takes no FILE, --live, --scenario, --seed, --record, --plot or --tum")
     run, figures, dataset = evaluate_euroc(args.euroc, config, args.duration, progress_printer(args.euroc))
-    until = dataset.duration_s if args.duration is None else min(args.duration, dataset.duration_s)
-    result = {"dataset": str(dataset.root), "duration_s": round(dataset.duration_s, 3), "evaluated_s": round(until, 3),
-              **figures}
+    result = {"dataset": str(dataset.root), "duration_s": round(dataset.duration_s, 3), **figures}
     if run is not None:
         result["report"] = report(run)
-    print_result(result, run, f"{dataset.root}: {until:.1f} of {dataset.duration_s:.1f} s, {figures['frames']} frames, "
+    print_result(result, run, f"{dataset.root}: {figures['evaluated_s']:.1f} of {dataset.duration_s:.1f} s, "
+                 f"{figures['frames']} frames, "
                  f"{figures['damage']}; replayed in {figures['wall_s']:.1f} s ({figures['realtime_factor']}× real time)",
                  args.json)
     return 0

@@ -115,20 +115,59 @@ class FlowConfig:
     fb_levels: int = 1  # pyramid levels of the backward pass, which starts from the old position
     derotate: bool = True  # subtract the flow the gyro predicts
     max_rotation_rad: float = 0.5  # larger rotations between two frames are treated as bad gyro data
-    smoothing: bool = True  # first-order low pass of the yaw command
-    smoothing_alpha: float = 0.3  # weight of the newest frame, in (0, 1]
-    saturation: bool = True
-    yaw_gain: float = 1.0  # yaw command = -gain · Ω before smoothing and saturation
-    yaw_limit: float = 0.6  # |yaw command| bound when saturation is on (it never exceeds 1)
     min_features_per_side: int = 15  # fewer tracks in a hemifield: confidence falls to 0
     flow_noise_px: float = 0.75  # tracking noise of one feature: "flow" balance floor; no motion
     min_flow_px: float = 1.0  # mean |flow| this far above the noise: full confidence
-    min_confidence: float = 0.3  # below it the command decays to 0 instead of following Ω
     expansion: bool = True  # flow divergence in the central region, the flow TTC cue
     central_fraction: float = 0.5  # central region: this fraction of the width and of the height
     min_central_features: int = 8
     expansion_alpha: float = 0.3  # low-pass weight of the newest expansion estimate
     min_frame_px: int = 48  # frames with a side shorter than this are not tracked
+
+
+@dataclass(frozen=True)
+class NavConfig:
+    """The autopilot (``gcs.nav``): the paper's §7 strategy, its control loops and failsafes.
+
+    Stick values are fractions of the drone's limits (``DroneLimitsConfig``), as in a ``Move``.
+    """
+
+    control_period_s: float = 0.03  # one command per this while autonomous (the AT keep-alive's)
+    # the flow-balancing law: yaw = -gain · Ω, low-passed and saturated
+    yaw_gain: float = 1.0
+    smoothing: bool = True  # first-order low pass of the yaw command, once per frame
+    smoothing_alpha: float = 0.3  # weight of the newest frame, in (0, 1]
+    saturation: bool = True
+    yaw_limit: float = 0.6  # |yaw stick| bound when saturation is on (it never exceeds 1)
+    min_confidence: float = 0.3  # below it the command decays to 0 instead of following Ω
+    # forward speed: pitch = feed_forward · v + gain · (v − v_navdata)
+    cruise_mps: float = 0.9
+    speed_feed_forward_per_mps: float = 0.39  # steady tilt per m/s, as a stick fraction (drag / g / tilt max)
+    speed_gain: float = 0.5  # pitch stick per m/s of forward speed error
+    lateral_gain: float = 0.5  # roll stick per m/s of sideways speed (damps side-slip)
+    stick_max: float = 0.4  # |pitch|, |roll| bound
+    altitude_m: float = 1.0  # altitude hold on the navdata's altitude
+    altitude_gain_per_m: float = 1.0  # gaz stick per m of altitude error
+    gaz_max: float = 0.5
+    # the strategy
+    acquire_max_s: float = 8.0  # hover at the target until the EKF has it, at most this long
+    hover_s: float = 1.0  # hover before searching
+    search_yaw: float = 0.3  # yaw stick while searching (clockwise) and avoiding
+    clear_range_m: float = 2.5  # a laser range beyond this (or no dot in range)...
+    clear_frames: int = 6  # ...for this many frames in a row: a traversable path
+    stop_range_m: float = 1.2  # following: a laser range below this...
+    near_frames: int = 2  # ...for this many frames in a row stops, as a short TTC does...
+    ttc_stop_s: float = 2.0  # ...a time to collision below this (the laser's; the flow's without it)
+    use_laser: bool = True  # False: flow only (the flow's TTC stops; turns are by angle)
+    turn_rad: float = 1.57  # flow only: search and avoidance turn this far
+    stopped_mps: float = 0.15  # avoiding: brake until the speed is below this, then turn
+    search_max_s: float = 30.0  # searching or avoiding longer than this finds no way: land
+    min_features: int = 20  # fewer flow tracks than this for vision_lost_s: vision lost...
+    vision_lost_s: float = 0.5  # ...(or the EKF losing its way): hover, then search
+    # failsafes
+    navdata_hover_s: float = 0.5  # navdata silent this long: hover
+    navdata_land_s: float = 3.0  # ...this long: land
+    battery_land_percent: float = 15.0  # below this: land
 
 
 @dataclass(frozen=True)
@@ -337,6 +376,7 @@ class Config:
     camera: CameraConfig = field(default_factory=CameraConfig)
     laser: LaserConfig = field(default_factory=LaserConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
+    nav: NavConfig = field(default_factory=NavConfig)
     laser_finder: LaserFinderConfig = field(default_factory=LaserFinderConfig)
     overlay: OverlayConfig = field(default_factory=OverlayConfig)
     imu: ImuConfig = field(default_factory=ImuConfig)

@@ -244,9 +244,8 @@ class FlowResult:
         sum_left, sum_right: Σ‖OF‖ per hemifield [px].
         omega: the balance ``(L − R) / (L + R)`` in [-1, 1] of the configured cue per hemifield
             (``FlowConfig.balance_cue``: the paper's Σ‖OF‖, or by default the median nearness
-            that Σ‖OF‖ stands for); > 0 means the left side is nearer, so turn right.
-        yaw_command: the smoothed, saturated turn command in [-1, 1], FLU sign (> 0 turns left);
-            it is ``-omega`` filtered.
+            that Σ‖OF‖ stands for); > 0 means the left side is nearer (the autopilot turns right:
+            ``gcs.nav``).
         confidence: in [0, 1]; 0 when the view is blank or nothing moves.
         expansion_rate_per_s: divergence of the flow in the central region [1/s], the flow cue
             for time to collision.
@@ -263,7 +262,6 @@ class FlowResult:
     sum_left: float
     sum_right: float
     omega: float
-    yaw_command: float
     confidence: float
     expansion_rate_per_s: float = 0.0
     ttc_s: float = float("inf")

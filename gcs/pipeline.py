@@ -77,7 +77,7 @@ STOP_TIMEOUT_S = 1.0  # for a worker to end when the pipeline stops, before it i
 def _no_flow(t_s: float) -> FlowResult:
     """A flow result that says nothing was tracked (confidence 0)."""
     none = np.zeros((0, 2), np.float32)
-    return FlowResult(t_s, none, none, none, none, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return FlowResult(t_s, none, none, none, none, 0.0, 0.0, 0.0, 0.0)
 
 
 class Vision:
@@ -419,10 +419,15 @@ class Pipeline:
             (paper §4.2); ``None`` runs the EKF as plain monocular VIO.
         realtime: worker thread and process, latest frame wins (``gcs serve``); else every frame
             in the caller's thread (lock-step).
+        estimate: run the estimators (lock-step only; ``False`` gives vision's snapshots alone, for
+            quick runs of what needs only vision, and is always asked for by name).
     """
 
     def __init__(self, config: Config, sinks: Sequence[Sink] = (), *, video_sinks: Sequence[Sink] = (),
-                 target_corners_W: np.ndarray | None = None, realtime: bool = False) -> None:
+                 target_corners_W: np.ndarray | None = None, realtime: bool = False, estimate: bool = True) -> None:
+        if realtime and not estimate:
+            raise ValueError("a real-time pipeline always runs its estimators")
+        self._estimate_frames = estimate
         self._sinks = list(sinks)
         self._video_sinks = list(video_sinks)
         self._vision = Vision(config)
@@ -483,6 +488,8 @@ class Pipeline:
                 return None
             work = self._take_for_vision(frame)
         seen = self._see(*work)
+        if not self._estimate_frames:
+            return seen
         with self._lock:
             self._hand_to_estimators(seen, work[1], work[2])
             if seen is None:

@@ -74,7 +74,7 @@ JSON_SCHEMAS = {
     COMMANDS: ("gcs.Command", {"type": "object", "properties": {
         "command": {"type": "string"}, "args": {"type": "object"}, "source": {"type": "string"}}}),
     FLOW: ("gcs.Flow", {"type": "object", "properties": {k: _NUMBER for k in (
-        "t_s", "sum_left", "sum_right", "omega", "yaw_command", "confidence", "ttc_s", "features")}}),
+        "t_s", "sum_left", "sum_right", "omega", "confidence", "ttc_s", "features")}}),
     LASER: ("gcs.Laser", {"type": "object", "properties": {
         "t_s": _NUMBER, "valid": {"type": "boolean"}, "range_m": _NUMBER, "ttc_s": _NUMBER,
         "reason": {"type": "string"}}}),
@@ -158,7 +158,7 @@ def snapshot_messages(snapshot: Snapshot, t_ns: int) -> list[tuple[str, object]]
     out: list[tuple[str, object]] = []
     flow, laser, state, ekf = snapshot.flow, snapshot.laser, snapshot.state, snapshot.ekf
     out.append((FLOW, {"t_s": snapshot.t_s, "sum_left": flow.sum_left, "sum_right": flow.sum_right,
-                       "omega": flow.omega, "yaw_command": flow.yaw_command, "confidence": flow.confidence,
+                       "omega": flow.omega, "confidence": flow.confidence,
                        "ttc_s": _finite(flow.ttc_s), "features": len(flow.points_left) + len(flow.points_right)}))
     out.append((LASER, {"t_s": snapshot.t_s, "valid": laser.valid, "range_m": _finite(laser.range_m),
                         "ttc_s": _finite(laser.ttc_s), "reason": laser.reason}))

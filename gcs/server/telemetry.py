@@ -39,7 +39,6 @@ class FlowReading(_Model):
     sum_left: float | None
     sum_right: float | None
     omega: float | None
-    yaw_command: float | None
     confidence: float | None
     ttc_s: float | None
     features: int
@@ -156,7 +155,7 @@ def telemetry(state: DroneState | None, estimated: Snapshot | None, seen: Snapsh
         imu=None if imu is None else ImuReading(accel_mps2=_vector(imu.accel_mps2), gyro_rad_s=_vector(imu.gyro_rad_s)),
         flow=None if seen is None else FlowReading(
             sum_left=seen.flow.sum_left, sum_right=seen.flow.sum_right, omega=seen.flow.omega,
-            yaw_command=seen.flow.yaw_command, confidence=seen.flow.confidence, ttc_s=seen.flow.ttc_s,
+            confidence=seen.flow.confidence, ttc_s=seen.flow.ttc_s,
             features=len(seen.flow.points_left) + len(seen.flow.points_right)),
         laser=None if seen is None else LaserReading(valid=seen.laser.valid, range_m=seen.laser.range_m,
                                                      ttc_s=seen.laser.ttc_s, reason=seen.laser.reason),

@@ -1,8 +1,10 @@
-"""Optical-flow balancing (paper §3.2, Fig. 2): turn away from the side of greater flow.
+"""Optical-flow balancing's cue (paper §3.2, Fig. 2): how much more the left side flows than the right.
 
 Per frame: grey image; Shi–Tomasi corners in the left and right hemifields (up to
 ``max_features_per_side`` each, re-detected where tracks were lost); pyramidal Lucas–Kanade from the
-previous frame; the paper's law ``Ω = (Σ‖OF_L‖ − Σ‖OF_R‖) / (Σ‖OF_L‖ + Σ‖OF_R‖)`` (eq. 4).
+previous frame; the paper's balance ``Ω = (Σ‖OF_L‖ − Σ‖OF_R‖) / (Σ‖OF_L‖ + Σ‖OF_R‖)`` (eq. 4).
+This module measures; what the drone does about it (the yaw law's gain, smoothing and
+saturation) is the autopilot's (:mod:`gcs.nav.balance`).
 
 Beyond the paper, each switchable in :class:`gcs.config.FlowConfig`:
 
@@ -14,13 +16,12 @@ Beyond the paper, each switchable in :class:`gcs.config.FlowConfig`:
 - de-rotation: the rotation between the frames, integrated from the gyro, predicts each feature's
   rotational flow through the camera model, and that is subtracted (rotational flow does not
   depend on distance, so it says nothing about which side is closer);
-- low-pass smoothing and saturation of the yaw command;
 - a confidence from the feature counts and the flow magnitude, so that a blank view or a still
   drone is not mistaken for a balanced corridor;
 - the divergence of the flow in the central region, a time-to-collision cue.
 
 The pure functions do the math; :class:`FlowBalancer` holds the previous frame, the tracks and the
-filter state. No I/O here.
+expansion filter. No I/O here.
 """
 
 from __future__ import annotations
@@ -80,8 +81,7 @@ def balance(left: float, right: float, floor: float = 0.0) -> float:
     commanding full turns, because the ratio of two noise levels can be anything.
 
     Returns:
-        In [-1, 1]; > 0 means more flow on the left (the left side is closer), so the drone should
-        turn right; 0 when nothing flows.
+        In [-1, 1]; > 0 means more flow on the left (the left side is closer); 0 when nothing flows.
     """
     total = left + right + max(floor, 0.0)
     if not total > 1e-9:
@@ -240,7 +240,8 @@ def confidence(n_left: int, n_right: int, mean_flow_px: float, config: FlowConfi
 
 
 class FlowBalancer:
-    """The flow-balancing step: one call per frame, holding the previous frame and the filters.
+    """The flow-balancing cue: one call per frame, holding the previous frame, the tracks and the
+    expansion filter.
 
     Args:
         camera: intrinsics of the frames (for de-rotation); frames of another size are tracked
@@ -259,12 +260,11 @@ class FlowBalancer:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the previous frame, the tracks and the filter states."""
+        """Forget the previous frame, the tracks and the expansion filter."""
         self._prev_grey: np.ndarray | None = None
         self._prev_t_s = float("nan")
         self._points = _EMPTY
         self._frames_since_detection = [self.config.reseed_interval_frames] * 2  # per hemifield
-        self._yaw_command = 0.0
         self._expansion_per_s = 0.0
 
     @property
@@ -348,7 +348,6 @@ class FlowBalancer:
         if c.derotate and not derotated:
             conf *= 0.5  # rotation may be inside the balance
         self._update_expansion(p0, flow, (split_x, height / 2.0), dt_s, (width, height))
-        self._update_command(omega, conf)
 
         self._prev_grey, self._prev_t_s = grey, t_s
         self._points = self._reseed(grey, p1)
@@ -362,7 +361,6 @@ class FlowBalancer:
             sum_left=sum_left,
             sum_right=sum_right,
             omega=omega,
-            yaw_command=self._yaw_command,
             confidence=conf,
             expansion_rate_per_s=self._expansion_per_s,
             ttc_s=ttc,
@@ -370,9 +368,8 @@ class FlowBalancer:
         )
 
     def _still(self, t_s: float) -> FlowResult:
-        """A result without flow: nothing to balance, the command decays towards 0."""
-        self._update_command(0.0, 0.0)
-        return FlowResult(t_s, _EMPTY, _EMPTY, _EMPTY, _EMPTY, 0.0, 0.0, 0.0, self._yaw_command, 0.0)
+        """A result without flow: nothing to balance."""
+        return FlowResult(t_s, _EMPTY, _EMPTY, _EMPTY, _EMPTY, 0.0, 0.0, 0.0, 0.0)
 
     def _track(self, prev: np.ndarray, grey: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pyramidal LK of ``points`` from ``prev`` into ``grey``; the (old, new) positions kept."""
@@ -446,12 +443,3 @@ class FlowBalancer:
             rate = expansion_rate(p0[central], flow[central], centre, dt_s)
         if math.isfinite(rate):
             self._expansion_per_s += c.expansion_alpha * (rate - self._expansion_per_s)
-
-    def _update_command(self, omega: float, conf: float) -> None:
-        c = self.config
-        target = -c.yaw_gain * omega if conf >= c.min_confidence else 0.0
-        alpha = c.smoothing_alpha if c.smoothing else 1.0
-        command = self._yaw_command + alpha * (target - self._yaw_command)
-        limit = min(c.yaw_limit, 1.0) if c.saturation else 1.0
-        self._yaw_command = float(np.clip(command, -limit, limit))
-

@@ -132,9 +132,9 @@ def _bars(out: np.ndarray, flow: FlowResult, scale: float) -> None:
     room = half * 0.8
     _bar(out, 10 * scale, y, min(mean_left * _BAR_PX_PER_FLOW * scale, room), _GREEN, thick)
     _bar(out, width - 10 * scale, y, -min(mean_right * _BAR_PX_PER_FLOW * scale, room), _GREEN, thick)
-    # the yaw command, FLU: > 0 turns left, drawn towards the left
+    # the balance Ω, drawn towards the side that flows more (the nearer side)
     cv2.line(out, (int(half), y - thick), (int(half), y + thick), _WHITE, 1)
-    _bar(out, half, y + 2 * thick, -float(np.clip(flow.yaw_command, -1, 1)) * room * 0.5, _GREEN, thick)
+    _bar(out, half, y + 2 * thick, -float(np.clip(flow.omega, -1, 1)) * room * 0.5, _GREEN, thick)
 
 
 def _text(out: np.ndarray, text: str, origin: tuple[int, int], colour, scale: float) -> None:

@@ -145,7 +145,7 @@ def test_translation_is_tracked_in_both_hemifields(texture):
 
 
 def test_more_flow_on_the_left_turns_right(texture):
-    """Fig. 2: the closer side flows faster; Ω > 0 and the FLU command < 0 (turn right)."""
+    """Fig. 2: the closer side flows faster: Ω > 0 when the left side flows more."""
     left_texture, right_texture = texture[:, :450], make_texture(600, 450, seed=7)
 
     def frame(k: int, left_px: float, right_px: float) -> np.ndarray:
@@ -157,28 +157,7 @@ def test_more_flow_on_the_left_turns_right(texture):
         results = run(FlowBalancer(), [frame(k, left_px, right_px) for k in range(8)])
         for r in results[1:]:
             assert np.sign(r.omega) == sign
-            assert np.sign(r.yaw_command) == -sign
         assert abs(results[-1].omega) > 0.4
-        assert abs(results[-1].yaw_command) <= FlowConfig().yaw_limit + 1e-12
-
-
-def test_smoothing_and_saturation_of_the_command(texture):
-    left_texture, right_texture = texture[:, :450], make_texture(600, 450, seed=7)
-
-    def frame(k: int) -> np.ndarray:
-        left = shifted(left_texture, -6.0 * k, 0.0, size=(320, 360))
-        right = shifted(right_texture, 0.5 * k, 0.0, size=(320, 360))
-        return np.ascontiguousarray(np.concatenate([left, right], axis=1))
-
-    frames = [frame(k) for k in range(8)]
-    free = dataclasses.replace(FlowConfig(), smoothing=False, saturation=False)
-    raw = run(FlowBalancer(config=free), frames)
-    assert all(r.yaw_command == pytest.approx(-r.omega) for r in raw)
-    lagging = run(FlowBalancer(config=dataclasses.replace(free, smoothing=True)), frames)
-    assert lagging[1].yaw_command == pytest.approx(FlowConfig().smoothing_alpha * raw[1].yaw_command)
-    strong = run(FlowBalancer(config=dataclasses.replace(FlowConfig(), yaw_gain=5.0)), frames)
-    assert all(abs(r.yaw_command) <= FlowConfig().yaw_limit + 1e-12 for r in strong)
-    assert abs(strong[-1].yaw_command) == pytest.approx(FlowConfig().yaw_limit)  # saturated
 
 
 def test_forward_backward_check_drops_tracks_into_an_occlusion(texture):
@@ -249,7 +228,7 @@ def test_expansion_of_a_zooming_view_gives_the_ttc(texture):
 def test_a_still_view_is_not_a_balanced_one(texture):
     frame = shifted(texture, 0.0, 0.0)
     results = run(FlowBalancer(), [frame] * 4)
-    assert all(r.confidence == 0.0 and r.yaw_command == 0.0 for r in results)
+    assert all(r.confidence == 0.0 and r.omega == 0.0 for r in results)
     assert len(results[-1].points_left) > 100  # tracked, just not moving
 
 
@@ -273,7 +252,7 @@ def test_blank_and_tiny_frames_give_low_confidence_results(image):
     balancer = FlowBalancer()
     for k in range(3):
         r = balancer.step(image, k * DT, gyro_samples((k - 1) * DT, k * DT, [0, 0, 0.3]))
-        assert r.confidence == 0.0 and r.omega == 0.0 and r.yaw_command == 0.0
+        assert r.confidence == 0.0 and r.omega == 0.0
         assert np.isinf(r.ttc_s)
 
 
@@ -332,7 +311,7 @@ def test_any_uint8_frame_gives_a_result_or_a_vision_error(height, width, channel
             r = balancer.step(image, t_s + k, [ImuSample(t_s, np.zeros(3), rng.normal(size=3))])
         except VisionError:
             continue
-        assert -1.0 <= r.omega <= 1.0 and -1.0 <= r.yaw_command <= 1.0 and 0.0 <= r.confidence <= 1.0
+        assert -1.0 <= r.omega <= 1.0 and 0.0 <= r.confidence <= 1.0
 
 
 def test_to_grey_passes_grey_through():

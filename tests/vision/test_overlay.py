@@ -13,12 +13,12 @@ from gcs.messages import FlowResult, LaserReading
 from gcs.vision.overlay import LAYERS, draw_overlay, layers_of
 
 
-def flow_result(n: int = 50, yaw: float = 0.4, confidence: float = 1.0, ttc_s: float = 1.0) -> FlowResult:
+def flow_result(n: int = 50, confidence: float = 1.0, ttc_s: float = 1.0) -> FlowResult:
     rng = np.random.default_rng(0)
     left = rng.uniform([10, 40], [310, 330], (n, 2)).astype(np.float32)
     right = rng.uniform([330, 40], [630, 330], (n, 2)).astype(np.float32)
     flow = np.full((n, 2), [2.0, 0.5], np.float32)
-    return FlowResult(0.0, left, flow, right, -flow, 100.0, 60.0, 0.25, yaw, confidence, 1.0 / ttc_s, ttc_s)
+    return FlowResult(0.0, left, flow, right, -flow, 100.0, 60.0, 0.25, confidence, 1.0 / ttc_s, ttc_s)
 
 
 LASER = LaserReading(0.0, True, 0.4, (320.0, 250.0), 70.0, "", -0.5, 0.8)

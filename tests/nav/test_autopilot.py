@@ -1,0 +1,152 @@
+"""The strategy's state machine, one pure step at a time: its transitions, their reasons, and the
+failsafes ahead of everything."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from gcs.config import NavConfig
+from gcs.messages import DroneState, FlightState, FlowResult, Hover, Land, LaserReading, Move, TakeOff
+from gcs.nav.autopilot import NavInput, NavMemory, NavState, engage, hold, nav_step, take_over
+
+CONFIG = NavConfig()
+PERIOD = CONFIG.control_period_s
+FEATURES = np.zeros((60, 2), np.float32)
+
+
+def drone(flight=FlightState.HOVERING, yaw_rad=0.0, v_x=0.0, battery=80.0, altitude_m=1.0) -> DroneState:
+    return DroneState(0.0, flight, battery, 0.0, 0.0, yaw_rad, altitude_m, np.array([v_x, 0.0, 0.0]))
+
+
+def flow(t_s: float, omega=0.0, confidence=1.0, features=FEATURES, ttc_s=math.inf) -> FlowResult:
+    return FlowResult(t_s, features, features, features, features, 1.0, 1.0, omega, confidence, 0.0, ttc_s)
+
+
+def laser(t_s: float, range_m=math.nan, reason="no dot", ttc_s=math.inf) -> LaserReading:
+    if math.isfinite(range_m):
+        return LaserReading(t_s, True, range_m, (320.0, 180.0), 10.0, "", 0.0, ttc_s)
+    return LaserReading(t_s, False, reason=reason)
+
+
+def tick(memory, t_s, state=None, age_s=0.01, omega=0.0, range_m=math.nan, reason="no dot", config=CONFIG,
+         laser_ttc_s=math.inf, flow_ttc_s=math.inf, features=FEATURES):
+    inputs = NavInput(t_s, state if state is not None else drone(), age_s,
+                      flow(t_s, omega, features=features, ttc_s=flow_ttc_s), laser(t_s, range_m, reason, laser_ttc_s))
+    return nav_step(memory, inputs, config)
+
+
+def following(t_s=10.0) -> NavMemory:
+    return dataclasses.replace(engage(NavMemory(), 0.0, drone()), state=NavState.FOLLOW_CORRIDOR, entered_s=t_s)
+
+
+def test_manual_sends_nothing_and_engaging_on_the_ground_takes_off():
+    memory, command, status = tick(NavMemory(), 0.0, drone(FlightState.LANDED))
+    assert command is None and status.state == NavState.MANUAL and status.mode == "manual"
+    memory = engage(memory, 0.0, drone(FlightState.LANDED))
+    memory, command, status = tick(memory, 0.0, drone(FlightState.LANDED))
+    assert isinstance(command, TakeOff) and status.state == NavState.TAKE_OFF
+    memory, command, _ = tick(memory, PERIOD, drone(FlightState.TAKING_OFF))
+    assert command is None  # once
+    memory, command, status = tick(memory, 2 * PERIOD, drone(FlightState.HOVERING))
+    assert status.state == NavState.ACQUIRE_TARGET and status.previous == NavState.TAKE_OFF
+    assert "airborne" in status.reason and isinstance(command, Move)
+
+
+def test_engaged_in_the_air_hovers_then_searches_clockwise_until_the_path_is_clear():
+    memory = engage(NavMemory(), 0.0, drone())
+    t, status = 0.0, None
+    while t < CONFIG.hover_s + PERIOD:
+        memory, command, status = tick(memory, t, range_m=1.0)
+        t += PERIOD
+    assert status.state == NavState.SEARCH and "clockwise" in status.reason
+    assert isinstance(command, Move) and command.yaw < 0  # clockwise
+    for _ in range(CONFIG.clear_frames + 1):
+        memory, command, status = tick(memory, t, range_m=CONFIG.clear_range_m + 1.0)
+        t += PERIOD
+    assert status.state == NavState.FOLLOW_CORRIDOR and "path clear" in status.reason
+    assert command.pitch > 0  # cruising forward
+
+
+def test_a_wall_ahead_stops_then_turns_towards_less_flow():
+    memory = following()
+    memory, command, status = tick(memory, 10.0, drone(v_x=0.9), omega=0.4)
+    assert status.state == NavState.FOLLOW_CORRIDOR and command.yaw < 0  # the left is nearer: right
+    t = 10.0
+    for _ in range(CONFIG.near_frames):
+        t += PERIOD
+        memory, command, status = tick(memory, t, drone(v_x=0.9), omega=-0.5, range_m=CONFIG.stop_range_m - 0.2)
+    assert status.state == NavState.AVOID and "turn left" in status.reason
+    assert command.pitch < 0 and command.yaw == 0  # braking first
+    memory, command, status = tick(memory, t + PERIOD, drone(v_x=0.05), omega=-0.5, range_m=1.0)
+    assert status.state == NavState.AVOID and command.yaw > 0  # stopped: turning left
+
+
+def test_a_short_laser_ttc_stops_at_once():
+    memory, _, status = tick(following(), 10.0, drone(v_x=0.9), range_m=2.0, laser_ttc_s=CONFIG.ttc_stop_s / 2)
+    assert status.state == NavState.AVOID and "laser TTC" in status.reason
+
+
+def test_without_the_laser_the_flow_ttc_stops_and_turns_go_by_angle():
+    config = dataclasses.replace(CONFIG, use_laser=False)
+    memory, _, status = tick(following(), 10.0, drone(v_x=0.9), range_m=0.5, config=config)
+    assert status.state == NavState.FOLLOW_CORRIDOR  # the laser is not looked at
+    memory, _, status = tick(memory, 10.03, drone(v_x=0.9), flow_ttc_s=1.0, config=config)
+    assert status.state == NavState.AVOID and "flow TTC" in status.reason
+    t, yaw = 10.06, 0.0
+    while status.state == NavState.AVOID and t < 20:
+        memory, command, status = tick(memory, t, drone(yaw_rad=yaw), config=config)
+        yaw += 0.05 * math.copysign(1.0, command.yaw) if command.yaw else 0.0
+        t += PERIOD
+    assert status.state == NavState.FOLLOW_CORRIDOR and "turned" in status.reason
+    assert abs(yaw) == pytest.approx(config.turn_rad, abs=0.06)
+
+
+def test_vision_lost_hovers():
+    memory, t = following(), 10.0
+    for _ in range(int(CONFIG.vision_lost_s / PERIOD) + 2):
+        memory, command, status = tick(memory, t, features=FEATURES[:2])
+        t += PERIOD
+    assert status.state == NavState.HOVER and "vision lost" in status.reason
+
+
+def test_navdata_silence_hovers_then_lands_and_its_return_resumes():
+    memory = following()
+    memory, command, status = tick(memory, 10.0, age_s=CONFIG.navdata_hover_s)
+    assert status.state == NavState.FAILSAFE and isinstance(command, Hover) and "navdata silent" in status.reason
+    memory, command, _ = tick(memory, 10.03, age_s=CONFIG.navdata_hover_s + 0.03)
+    assert command is None  # hover sent once; the drone holds it
+    back, _, status = tick(memory, 10.06, age_s=0.01)
+    assert status.state == NavState.HOVER and status.reason == "navdata back"
+    memory, command, status = tick(memory, 12.5, age_s=CONFIG.navdata_land_s)
+    assert status.state == NavState.LAND and isinstance(command, Land)
+    memory, command, status = tick(memory, 12.53, age_s=0.01)
+    assert status.state == NavState.LAND and command is None  # landing is not undone by navdata
+
+
+def test_a_low_battery_lands():
+    memory, command, status = tick(following(), 10.0, drone(battery=CONFIG.battery_land_percent - 1))
+    assert status.state == NavState.LAND and isinstance(command, Land) and "battery" in status.reason
+
+
+def test_emergency_disengages_and_the_operator_takes_over():
+    memory, command, status = tick(following(), 10.0, drone(FlightState.EMERGENCY))
+    assert command is None and status.mode == "manual" and "emergency" in status.reason
+    memory = take_over(following(), 10.0, "operator: move")
+    memory, command, status = tick(memory, 10.0, drone(v_x=0.9))
+    assert command is None and status.state == NavState.MANUAL and status.reason == "operator: move"
+
+
+def test_hold_flies_the_speed_and_altitude_and_damps_side_slip():
+    config = CONFIG
+    level = hold(drone(v_x=config.cruise_mps), config.cruise_mps, 0.1, config)
+    assert level.pitch == pytest.approx(config.speed_feed_forward_per_mps * config.cruise_mps) and level.yaw == 0.1
+    slow_low = hold(drone(v_x=0.0, altitude_m=0.5), config.cruise_mps, 0.0, config)
+    assert slow_low.pitch > level.pitch and slow_low.gaz > 0
+    sliding = hold(DroneState(0.0, FlightState.FLYING, 80.0, 0, 0, 0, 1.0, np.array([0.0, 0.4, 0.0])), 0.0, 0.0, config)
+    assert sliding.roll > 0  # moving left: tilt right
+    broken = hold(DroneState(0.0, FlightState.FLYING, 80.0, 0, 0, 0, math.nan, np.array([math.nan] * 3)), 0.5, 0.0, config)
+    assert all(math.isfinite(v) for v in (broken.roll, broken.pitch, broken.gaz, broken.yaw))
+    assert all(abs(v) <= config.stick_max for v in (slow_low.pitch, sliding.roll))
+

@@ -21,39 +21,39 @@ MAX_GAP_S = 0.1  # a longer silence between IMU samples is a gap, not one integr
 
 
 def strapdown_step(
-    p_W: np.ndarray,
-    v_W: np.ndarray,
+    p_B_in_W_m: np.ndarray,
+    v_B_in_W_mps: np.ndarray,
     q_WB: np.ndarray,
     f_B: np.ndarray,
     omega_B: np.ndarray,
     dt: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Advance ``(p_W, v_W, q_WB)`` over ``dt`` with a specific force and body rate held constant.
+    """Advance ``(p_B_in_W_m, v_B_in_W_mps, q_WB)`` over ``dt`` with a specific force and body rate held constant.
 
     The paper's state update (eq. 8) with the IMU as control input (eq. 7)::
 
         a_W  = R(q_WB) f_B + g_W,            g_W = (0, 0, -9.80665)
-        p_W ← p_W + v_W dt + ½ a_W dt²
-        v_W ← v_W + a_W dt
+        p_B_in_W_m ← p_B_in_W_m + v_B_in_W_mps dt + ½ a_W dt²
+        v_B_in_W_mps ← v_B_in_W_mps + a_W dt
         q_WB ← q_WB ⊗ q(ω_B dt)              q(θ) = exp(θ/2), the rotation vector's quaternion
 
     ``a_W`` uses the attitude at the start of the step; the attitude update is exact for a
     constant ``ω_B``, and position and velocity are exact for a constant ``a_W``.
 
     Args:
-        p_W: (3,) position of B in W [m].
-        v_W: (3,) velocity of B in W [m/s].
+        p_B_in_W_m: (3,) position of B in W [m].
+        v_B_in_W_mps: (3,) velocity of B in W [m/s].
         q_WB: (4,) wxyz unit quaternion, body to world.
         f_B: (3,) specific force in B [m/s²].
         omega_B: (3,) angular rate of B relative to W, in B [rad/s].
         dt: step [s].
 
     Returns:
-        ``(p_W, v_W, q_WB)`` after the step: new (3,), (3,) and unit (4,) arrays (w ≥ 0).
+        ``(p_B_in_W_m, v_B_in_W_mps, q_WB)`` after the step: new (3,), (3,) and unit (4,) arrays (w ≥ 0).
     """
     a_W = quat_to_rotation(q_WB) @ np.asarray(f_B, dtype=float) + GRAVITY_W_MPS2
-    p_next = p_W + v_W * dt + 0.5 * a_W * dt * dt
-    v_next = v_W + a_W * dt
+    p_next = p_B_in_W_m + v_B_in_W_mps * dt + 0.5 * a_W * dt * dt
+    v_next = v_B_in_W_mps + a_W * dt
     q_next = quat_normalize(quat_multiply(q_WB, quat_from_rotvec(np.asarray(omega_B, dtype=float) * dt)))
     return p_next, v_next, q_next
 

@@ -80,8 +80,8 @@ def _truth(message: dict) -> SimTruth | None:
     truth = message["pose"]["truth"]
     if truth is None:
         return None
-    return SimTruth(message["pose"]["t_s"], np.array(truth["p_m"], dtype=float), np.array(truth["q_wxyz"], dtype=float),
-                    np.array(truth["v_mps"], dtype=float), math.nan, bool(truth["collided"]))
+    return SimTruth(message["pose"]["t_s"], np.array(truth["p_B_in_W_m"], dtype=float), np.array(truth["q_WB"], dtype=float),
+                    np.array(truth["v_B_in_W_mps"], dtype=float), math.nan, bool(truth["collided"]))
 
 
 def _imu(message: dict) -> PoseEstimate | None:
@@ -89,7 +89,7 @@ def _imu(message: dict) -> PoseEstimate | None:
     if imu is None:
         return None
     nan = np.full(3, np.nan)
-    return PoseEstimate(message["pose"]["t_s"], np.array(imu["p_m"], dtype=float), np.array(imu["q_wxyz"], dtype=float),
+    return PoseEstimate(message["pose"]["t_s"], np.array(imu["p_B_in_W_m"], dtype=float), np.array(imu["q_WB"], dtype=float),
                         nan)
 
 
@@ -97,7 +97,7 @@ def _ekf(message: dict) -> EkfRow | None:
     ekf = message["pose"]["ekf"]
     if ekf is None:
         return None
-    return EkfRow(np.array(ekf["p_m"], dtype=float), np.array(ekf["q_wxyz"], dtype=float),
+    return EkfRow(np.array(ekf["p_B_in_W_m"], dtype=float), np.array(ekf["q_WB"], dtype=float),
                   np.array(ekf["pose_covariance"], dtype=float), int(ekf["in_view"]), bool(ekf["vision_ok"]),
                   ekf["status"], ekf["phase"], bool(ekf["target_acquired"]))
 

@@ -49,13 +49,13 @@ def _pair(p_est: np.ndarray, p_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return p_est, p_ref
 
 
-def path_length_m(p_W_m: np.ndarray) -> float:
+def path_length_m(p_B_in_W_m: np.ndarray) -> float:
     """Distance travelled along a sampled path: the sum of its segment lengths [m].
 
     Args:
-        p_W_m: (N, 3) positions [m].
+        p_B_in_W_m: (N, 3) positions [m].
     """
-    p = _positions(p_W_m, "p_W_m")
+    p = _positions(p_B_in_W_m, "p_B_in_W_m")
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
 
 

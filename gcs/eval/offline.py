@@ -109,7 +109,7 @@ class LockstepFeed:
             "imu_samples": counters.imu_samples, "errors": counters.errors + counters.estimator_errors,
             "damage": damage,
             "final_ekf": None if last is None else {
-                "p_m": [round(float(v), 6) for v in last.p_B_in_W_m], "phase": last.phase.value,
+                "p_B_in_W_m": [round(float(v), 6) for v in last.p_B_in_W_m], "phase": last.phase.value,
                 "status": last.status},
         }
 
@@ -157,7 +157,7 @@ def print_result(result: dict, run: EvalRun | None, header: str, as_json: bool) 
     print(header)
     if run is None:
         final = result["final_ekf"]
-        print("  no truth in it: the EKF ended " + (f"{final['phase']} at {final['p_m']} m" if final else
+        print("  no truth in it: the EKF ended " + (f"{final['phase']} at {final['p_B_in_W_m']} m" if final else
                                                    "without an estimate"))
         return
     print_report(result["report"], f"  {run.scenario}")

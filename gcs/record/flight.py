@@ -118,19 +118,19 @@ def _stamp(message, t_ns: int) -> None:
 # What the station made of a frame (pure: snapshot in, messages out)
 
 
-def pose_message(p_W: np.ndarray, q_WB: np.ndarray, t_ns: int) -> PoseInFrame:
+def pose_message(p_B_in_W_m: np.ndarray, q_WB: np.ndarray, t_ns: int) -> PoseInFrame:
     message = PoseInFrame(frame_id="world")
     _stamp(message, t_ns)
-    message.pose.position.x, message.pose.position.y, message.pose.position.z = map(float, p_W)
+    message.pose.position.x, message.pose.position.y, message.pose.position.z = map(float, p_B_in_W_m)
     q = message.pose.orientation
     q.w, q.x, q.y, q.z = map(float, q_WB)
     return message
 
 
-def transform_message(p_W: np.ndarray, q_WB: np.ndarray, t_ns: int) -> FrameTransform:
+def transform_message(p_B_in_W_m: np.ndarray, q_WB: np.ndarray, t_ns: int) -> FrameTransform:
     message = FrameTransform(parent_frame_id="world", child_frame_id="drone")
     _stamp(message, t_ns)
-    message.translation.x, message.translation.y, message.translation.z = map(float, p_W)
+    message.translation.x, message.translation.y, message.translation.z = map(float, p_B_in_W_m)
     message.rotation.w, message.rotation.x, message.rotation.y, message.rotation.z = map(float, q_WB)
     return message
 

@@ -70,29 +70,29 @@ class TrajectorySpec:
     Attributes:
         label: the layer's checkbox label.
         color_rgb: the line's colour, 0–255 per channel.
-        position_W_m: the body position (3,) [m] in W that a snapshot gives for this trajectory,
+        p_B_in_W_m: the body position (3,) [m] in W that a snapshot gives for this trajectory,
             or ``None`` when it gives none (no truth off the simulator, no dead reckoning while
             landed).
     """
 
     label: str
     color_rgb: tuple[int, int, int]
-    position_W_m: Callable[[Snapshot], np.ndarray | None]
+    p_B_in_W_m: Callable[[Snapshot], np.ndarray | None]
 
 
-def truth_position_W_m(snapshot: Snapshot) -> np.ndarray | None:
+def truth_p_B_in_W_m(snapshot: Snapshot) -> np.ndarray | None:
     """The simulator's true body position (3,) [m] in W, ``None`` off the simulator."""
     state = snapshot.state
     return None if state is None or state.truth is None else state.truth.p_B_in_W_m
 
 
-def dead_reckoning_position_W_m(snapshot: Snapshot) -> np.ndarray | None:
+def dead_reckoning_p_B_in_W_m(snapshot: Snapshot) -> np.ndarray | None:
     """The IMU-only dead-reckoned body position (3,) [m] in W, ``None`` while landed."""
     estimate = snapshot.dead_reckoning
     return None if estimate is None else estimate.p_B_in_W_m
 
 
-def ekf_position_W_m(snapshot: Snapshot) -> np.ndarray | None:
+def ekf_p_B_in_W_m(snapshot: Snapshot) -> np.ndarray | None:
     """The EKF's body position (3,) [m] in W, ``None`` when the EKF is off."""
     return None if snapshot.ekf is None else snapshot.ekf.p_B_in_W_m
 
@@ -117,20 +117,20 @@ def map_point_clouds(ekf: EkfSnapshot) -> list[tuple[str, np.ndarray, np.ndarray
     return clouds
 
 
-def covariance_axes_W(p_W_m: np.ndarray, P_position: np.ndarray, n_sigma: float = 3.0) -> np.ndarray:
-    """(3, 2, 3) line segments: the ±n σ principal axes of a position covariance at ``p_W_m``."""
+def covariance_axes_W(p_B_in_W_m: np.ndarray, P_position: np.ndarray, n_sigma: float = 3.0) -> np.ndarray:
+    """(3, 2, 3) line segments: the ±n σ principal axes of a position covariance at ``p_B_in_W_m``."""
     P = 0.5 * (np.asarray(P_position, dtype=float) + np.asarray(P_position, dtype=float).T)
     values, vectors = np.linalg.eigh(P)
     half = vectors * (n_sigma * np.sqrt(np.clip(values, 0.0, None)))  # columns: scaled axes
-    p = np.asarray(p_W_m, dtype=float)
+    p = np.asarray(p_B_in_W_m, dtype=float)
     return np.stack([np.stack([p - half[:, k], p + half[:, k]]) for k in range(3)]).astype(np.float32)
 
 
 TRAJECTORIES: Mapping[str, TrajectorySpec] = MappingProxyType(
     {
-        "truth": TrajectorySpec("truth", (30, 170, 60), truth_position_W_m),
-        "imu": TrajectorySpec("IMU only", (235, 110, 20), dead_reckoning_position_W_m),
-        "ekf": TrajectorySpec("EKF", (40, 90, 230), ekf_position_W_m),
+        "truth": TrajectorySpec("truth", (30, 170, 60), truth_p_B_in_W_m),
+        "imu": TrajectorySpec("IMU only", (235, 110, 20), dead_reckoning_p_B_in_W_m),
+        "ekf": TrajectorySpec("EKF", (40, 90, 230), ekf_p_B_in_W_m),
     }
 )
 
@@ -211,20 +211,20 @@ class TrajectoryBuffer:
     def __len__(self) -> int:
         return self._n
 
-    def append(self, p_W_m: np.ndarray) -> None:
-        """Keep ``p_W_m`` (3,) [m] if it moved far enough; a non-finite position is ignored."""
-        p_W_m = np.asarray(p_W_m, dtype=float)
-        if p_W_m.shape != (3,) or not np.all(np.isfinite(p_W_m)):
+    def append(self, p_B_in_W_m: np.ndarray) -> None:
+        """Keep ``p_B_in_W_m`` (3,) [m] if it moved far enough; a non-finite position is ignored."""
+        p_B_in_W_m = np.asarray(p_B_in_W_m, dtype=float)
+        if p_B_in_W_m.shape != (3,) or not np.all(np.isfinite(p_B_in_W_m)):
             return
         n = self._n
-        if n and np.sum((p_W_m - self._points_W_m[n - 1]) ** 2) < self._min_step_m**2:
+        if n and np.sum((p_B_in_W_m - self._points_W_m[n - 1]) ** 2) < self._min_step_m**2:
             return
         if n == len(self._points_W_m):
             kept = self._points_W_m[:n:2].copy()
             n = len(kept)
             self._points_W_m[:n] = kept
             self._changed_from = 0
-        self._points_W_m[n] = p_W_m
+        self._points_W_m[n] = p_B_in_W_m
         self._n = n + 1
         self._changed_from = n if self._changed_from is None else min(self._changed_from, n)
 
@@ -346,7 +346,7 @@ class Scene:
         self._requested_port = port
         self._target_corners_W = target_corners_W
         self._period_s = 1.0 / max_rate_hz
-        self._positions_of = tuple(spec.position_W_m for spec in self.TRAJECTORIES.values())
+        self._positions_of = tuple(spec.p_B_in_W_m for spec in self.TRAJECTORIES.values())
         # (position per trajectory) per update, or None for a reset; appended by update() and
         # reset(), drained by the publisher: a deque's append and popleft are thread-safe.
         self._pending: collections.deque[tuple[np.ndarray | None, ...] | None] = collections.deque(
@@ -509,9 +509,9 @@ class Scene:
                 for layer in self._trajectories.values():
                     layer.buffer.clear()
                 continue
-            for layer, p_W_m in zip(self._trajectories.values(), positions):
-                if p_W_m is not None:
-                    layer.buffer.append(p_W_m)
+            for layer, p_B_in_W_m in zip(self._trajectories.values(), positions):
+                if p_B_in_W_m is not None:
+                    layer.buffer.append(p_B_in_W_m)
 
     def _publish_ekf(self, ekf: EkfSnapshot) -> None:
         """The map and the pose covariance under ``/ekf`` (re-added: a few dozen points).

@@ -3,8 +3,9 @@
 :class:`Telemetry` is the contract between the station and the browser: the station builds one
 per tick (:func:`telemetry`), ``GET /api/telemetry/schema`` serves its JSON schema, and the
 dashboard checks at start-up that every field it reads is in that schema. Numbers that are not
-finite (NaN: a source that does not report a value) go out as ``null``. Positions are of B in W
-[m] (``p_m``), orientations ``q_wxyz`` of B in W, velocities in W [m/s] unless named ``_B``.
+finite (NaN: a source that does not report a value) go out as ``null``. Names say frame and unit
+as in the code: ``p_B_in_W_m`` (B's position in W [m]), ``q_WB`` (B-to-W rotation, w x y z),
+``v_B_in_W_mps`` (B's velocity in W [m/s]).
 """
 
 from __future__ import annotations
@@ -53,21 +54,21 @@ class LaserReading(_Model):
 
 
 class TruthPose(_Model):
-    p_m: Vector
-    q_wxyz: Vector
-    v_mps: Vector
+    p_B_in_W_m: Vector
+    q_WB: Vector
+    v_B_in_W_mps: Vector
     collided: bool
 
 
 class ImuPose(_Model):
-    p_m: Vector
-    q_wxyz: Vector
+    p_B_in_W_m: Vector
+    q_WB: Vector
 
 
 class EkfPose(_Model):
-    p_m: Vector
-    q_wxyz: Vector
-    v_mps: Vector
+    p_B_in_W_m: Vector
+    q_WB: Vector
+    v_B_in_W_mps: Vector
     position_sigma_m: Vector
     attitude_sigma_rad: Vector
     position_covariance: Matrix
@@ -162,10 +163,10 @@ def telemetry(state: DroneState | None, estimated: Snapshot | None, seen: Snapsh
                                                      ttc_s=seen.laser.ttc_s, reason=seen.laser.reason),
         pose=Poses(
             t_s=None if estimated is None else estimated.t_s,
-            imu=None if dead_reckoning is None else ImuPose(p_m=_vector(dead_reckoning.p_B_in_W_m),
-                                                            q_wxyz=_vector(dead_reckoning.q_WB)),
-            truth=None if truth is None else TruthPose(p_m=_vector(truth.p_B_in_W_m), q_wxyz=_vector(truth.q_WB),
-                                                       v_mps=_vector(truth.v_B_in_W_mps), collided=truth.collided),
+            imu=None if dead_reckoning is None else ImuPose(p_B_in_W_m=_vector(dead_reckoning.p_B_in_W_m),
+                                                            q_WB=_vector(dead_reckoning.q_WB)),
+            truth=None if truth is None else TruthPose(p_B_in_W_m=_vector(truth.p_B_in_W_m), q_WB=_vector(truth.q_WB),
+                                                       v_B_in_W_mps=_vector(truth.v_B_in_W_mps), collided=truth.collided),
             ekf=None if ekf is None else _ekf_pose(ekf)),
         ekf_phase=ON_GROUND if ekf is None else PhaseWhy(phase=ekf.phase.value, reason=ekf.phase_reason),
         link=LinkAges(connected=health.connected, navdata_age_s=health.navdata.age_s, video_age_s=health.video.age_s),
@@ -179,7 +180,7 @@ def _ekf_pose(ekf: EkfSnapshot) -> EkfPose:
     """The EKF's pose, its uncertainty and the state of its map."""
     P = np.asarray(ekf.pose_covariance, dtype=float)
     return EkfPose(
-        p_m=_vector(ekf.p_B_in_W_m), q_wxyz=_vector(ekf.q_WB), v_mps=_vector(ekf.v_B_in_W_mps),
+        p_B_in_W_m=_vector(ekf.p_B_in_W_m), q_WB=_vector(ekf.q_WB), v_B_in_W_mps=_vector(ekf.v_B_in_W_mps),
         position_sigma_m=_vector(np.sqrt(np.clip(np.diag(P)[:3], 0.0, None))),
         attitude_sigma_rad=_vector(np.sqrt(np.clip(np.diag(P)[3:6], 0.0, None))),
         position_covariance=P[:3, :3].tolist(), pose_covariance=P.tolist(),

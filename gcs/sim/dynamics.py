@@ -23,7 +23,7 @@ step's starting attitude. ``step`` returns that ``(f_B, ω_B)``: a noise-free IM
 re-integrates to the truth to floating-point precision, contacts and crashes included.
 
 Contacts: the floor (z = 0) is always solid; the body origin rests on it when landed. Other
-surfaces come from ``distance_fn(p_W) -> float`` (distance to the nearest surface [m]); the drone
+surfaces come from ``distance_fn(point_W_m) -> float`` (distance to the nearest surface [m]); the drone
 touches one when ``distance_fn(p) < min(radius_m, z)``, i.e. a surface nearer than the rotor
 radius and nearer than the floor, so the callable may count the floor or not. Touching a surface
 with the motors on, or meeting the floor powered faster than ``crash_speed_mps``, is a crash:
@@ -101,7 +101,7 @@ class DroneDynamics:
         config: the airframe and controller parameters.
         distance_fn: distance to the world's surfaces, or ``None`` for free space (the floor
             z = 0 is solid either way).
-        p_W_m: (3,) start position in W [m]; landed means z = 0.
+        p_B_in_W_m: (3,) start position in W [m]; landed means z = 0.
         yaw_rad: start heading (0: the drone faces W's x axis).
         battery_percent: start charge [%].
         battery_drain_percent_per_min: drain while the motors run [%/min].
@@ -113,7 +113,7 @@ class DroneDynamics:
         config: DynamicsConfig,
         *,
         distance_fn: DistanceFn | None = None,
-        p_W_m: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+        p_B_in_W_m: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
         yaw_rad: float = 0.0,
         battery_percent: float = 100.0,
         battery_drain_percent_per_min: float = 0.5,
@@ -122,7 +122,7 @@ class DroneDynamics:
         self._config = config
         self._distance_fn = distance_fn
         self._drain_percent_per_s = battery_drain_percent_per_min / 60.0
-        self._p = np.array(p_W_m, dtype=float).reshape(3)
+        self._p = np.array(p_B_in_W_m, dtype=float).reshape(3)
         self._v = np.zeros(3)
         self._q = euler_zyx_to_quat(0.0, 0.0, yaw_rad)
         self._omega_B = np.zeros(3)
@@ -318,11 +318,11 @@ class DroneDynamics:
             roll, pitch, (roll_cmd - roll) * tilt_gain, (pitch_cmd - pitch) * tilt_gain, self._yaw_rate
         )
 
-    def _distance_m(self, p_W: np.ndarray) -> float:
+    def _distance_m(self, point_W_m: np.ndarray) -> float:
         """``distance_fn`` at a point; ``inf`` without one or when it answers nonsense."""
         if self._distance_fn is None:
             return math.inf
-        d = float(self._distance_fn(p_W.copy()))
+        d = float(self._distance_fn(point_W_m.copy()))
         return d if math.isfinite(d) else math.inf
 
     def _touching_surface(self) -> bool:
@@ -342,7 +342,7 @@ class DroneDynamics:
         return -self._v / speed if speed > 0.0 else np.zeros(3)
 
     def _crash(self, why: str) -> None:
-        logger.warning("crash at p_W=%s: %s; motors cut", np.round(self._p, 3), why)
+        logger.warning("crash at p_B_in_W_m=%s: %s; motors cut", np.round(self._p, 3), why)
         self._collided = True
         self._set_state(FlightState.EMERGENCY)
 
@@ -369,7 +369,7 @@ class DroneDynamics:
         return self._state
 
     @property
-    def p_W_m(self) -> np.ndarray:
+    def p_B_in_W_m(self) -> np.ndarray:
         """(3,) position of B in W [m] (a copy)."""
         return self._p.copy()
 

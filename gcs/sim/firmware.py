@@ -331,7 +331,7 @@ class SimDrone:
             q_WB = quat_multiply(q_WB, Q_FRONT_TO_BOTTOM)
         frame_number = self._frame_number
         self._frame_number += 1
-        render = self.renderer.render(self.dynamics.p_W_m, q_WB, frame_number)
+        render = self.renderer.render(self.dynamics.p_B_in_W_m, q_WB, frame_number)
         self.counters.frames_rendered += 1
         if self.camera == "front":
             self._laser_range_m = render.laser_range_m

@@ -143,15 +143,15 @@ class Renderer:
         Returns:
             The image, per-pixel depth truth and the laser dot.
         """
-        p_W = np.asarray(p_B_in_W_m, dtype=float)
+        p_C_in_W_m = np.asarray(p_B_in_W_m, dtype=float)
         R_WC = quat_to_rotation(np.asarray(q_WB, dtype=float)) @ R_BC
-        canvas, inv_z = self._rasterize(p_W, R_WC.T)
+        canvas, inv_z = self._rasterize(p_C_in_W_m, R_WC.T)
         image = cv2.remap(canvas, self._map1, self._map2, cv2.INTER_LINEAR)
         inv_z_img = cv2.remap(inv_z, self._map_x, self._map_y, cv2.INTER_LINEAR)
         depth = np.full(inv_z_img.shape, np.inf, np.float32)
         np.divide(1.0, inv_z_img, out=depth, where=inv_z_img > 1e-6)
         image = cv2.multiply(image, self._vignette, scale=1.0 / 255.0)
-        laser_pixel, laser_range_m = self._laser(image, p_W, R_WC)
+        laser_pixel, laser_range_m = self._laser(image, p_C_in_W_m, R_WC)
         rng = np.random.default_rng([self.seed & 0xFFFFFFFF, int(frame_index) & 0xFFFFFFFF])
         bank, dy, dx = (int(k) for k in rng.integers(0, [_NOISE_BANKS, _NOISE_PAD_PX, _NOISE_PAD_PX]))
         h, w = image.shape[:2]
@@ -159,7 +159,7 @@ class Renderer:
         cv2.subtract(image, self._noise_neg[bank, dy : dy + h, dx : dx + w], dst=image)
         return Render(image, depth, laser_pixel, laser_range_m)
 
-    def _rasterize(self, p_W: np.ndarray, R_CW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _rasterize(self, p_C_in_W_m: np.ndarray, R_CW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Draw every visible rectangle into the undistorted canvas with a z-buffer.
 
         Returns:
@@ -169,7 +169,7 @@ class Renderer:
         canvas = np.zeros((self._canvas_h, self._canvas_w, 3), np.uint8)
         inv_z = np.zeros((self._canvas_h, self._canvas_w), np.float32)
         K = self._K_canvas
-        corners_C = (self._corners_W - p_W) @ R_CW.T  # (M, 4, 3)
+        corners_C = (self._corners_W - p_C_in_W_m) @ R_CW.T  # (M, 4, 3)
         x, y, z = corners_C[..., 0], corners_C[..., 1], corners_C[..., 2]
         culled = np.all(z < NEAR_M, axis=1)
         for k, (a, b) in enumerate(self._frustum):
@@ -230,16 +230,16 @@ class Renderer:
             cv2.copyTo(warped, visible, canvas[y0:y1, x0:x1])
         return canvas, inv_z
 
-    def _laser(self, image: np.ndarray, p_W: np.ndarray, R_WC: np.ndarray) -> tuple[tuple[float, float] | None, float]:
+    def _laser(self, image: np.ndarray, p_C_in_W_m: np.ndarray, R_WC: np.ndarray) -> tuple[tuple[float, float] | None, float]:
         """Cast the laser ray, blend its dot into ``image`` in place; return its pixel and range."""
         h = self.laser.baseline_m
-        origin_W = p_W + R_WC @ np.array([0.0, h, 0.0])
+        origin_W = p_C_in_W_m + R_WC @ np.array([0.0, h, 0.0])
         range_m = float(self.world.ray_cast(origin_W[None], R_WC[:, 2][None])[0])
         if not range_m <= self.laser.max_range_m:
             return None, float("nan")
         p_hit_C = np.array([0.0, h, range_m])
         # hidden from the camera by something nearer on the camera's line of sight?
-        seen_m = float(self.world.ray_cast(p_W[None], (R_WC @ p_hit_C)[None])[0])
+        seen_m = float(self.world.ray_cast(p_C_in_W_m[None], (R_WC @ p_hit_C)[None])[0])
         if seen_m < np.linalg.norm(p_hit_C) - 1e-3:
             return None, range_m
         u, v = project(p_hit_C[None], self.camera)[0]

@@ -147,13 +147,13 @@ class World:
             out[start : start + chunk] = t.min(axis=1) if t.shape[1] else np.inf
         return out
 
-    def distance_to_surfaces(self, p_W: np.ndarray) -> float:
+    def distance_to_surfaces(self, point_W_m: np.ndarray) -> float:
         """Euclidean distance [m] from a point to the nearest surface (for collision checks).
 
         Args:
-            p_W: (3,) point in W [m].
+            point_W_m: (3,) point in W [m].
         """
-        rel = np.asarray(p_W, dtype=float)[None, :] - self._p0
+        rel = np.asarray(point_W_m, dtype=float)[None, :] - self._p0
         a = np.clip(np.sum(rel * self._u_hat, axis=1), 0.0, self._u_len)
         b = np.clip(np.sum(rel * self._v_hat, axis=1), 0.0, self._v_len)
         closest = a[:, None] * self._u_hat + b[:, None] * self._v_hat

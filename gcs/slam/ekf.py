@@ -147,7 +147,7 @@ class Ekf:
         self._waiting_for_target = False
         self._target_px = None
 
-    def restart(self, t_s: float, p_W: np.ndarray, q_WB: np.ndarray, v_W: np.ndarray, sigmas: np.ndarray) -> None:
+    def restart(self, t_s: float, p_B_in_W_m: np.ndarray, q_WB: np.ndarray, v_B_in_W_mps: np.ndarray, sigmas: np.ndarray) -> None:
         """Start again from a given estimate, with an empty map, in the same W.
 
         For a filter that lost its way: the pose and velocity come from elsewhere (its last good
@@ -166,8 +166,8 @@ class Ekf:
             P[BA_SLICE.start:BG_SLICE.stop, BA_SLICE.start:BG_SLICE.stop] = old.P[
                 BA_SLICE.start:BG_SLICE.stop, BA_SLICE.start:BG_SLICE.stop]
         state = State(float(t_s), P)
-        state.p_W, state.q_WB, state.v_W = (np.array(p_W, dtype=float), np.array(q_WB, dtype=float),
-                                            np.array(v_W, dtype=float))
+        state.p_B_in_W_m, state.q_WB, state.v_B_in_W_mps = (np.array(p_B_in_W_m, dtype=float), np.array(q_WB, dtype=float),
+                                            np.array(v_B_in_W_mps, dtype=float))
         if old is not None:
             state.b_a, state.b_g, state.omega_B = old.b_a.copy(), old.b_g.copy(), old.omega_B.copy()
         self._state = state
@@ -371,7 +371,7 @@ class Ekf:
         for i, uv in zip(indices, px, strict=True):
             state.features[i].view = feat.patch_view(view_p, view_R, uv, cam)
         self._target_acquired = True
-        log.info("known target acquired at t=%.2f s: p_W=%s", state.t_s, np.round(state.p_W, 3))
+        log.info("known target acquired at t=%.2f s: p_B_in_W_m=%s", state.t_s, np.round(state.p_B_in_W_m, 3))
         return True
 
     def _order_like_prediction(self, px: np.ndarray) -> np.ndarray:
@@ -553,7 +553,7 @@ class Ekf:
             patch = feat.extract_patch(grey, uv)
             if patch is None or not feat.patch_is_textured(patch, e):
                 continue
-            y, J_imu, J_uv = feat.inverse_depth_from_pixel(state.p_W, R_WB, uv, cam, e.rho_init_per_m)
+            y, J_imu, J_uv = feat.inverse_depth_from_pixel(state.p_B_in_W_m, R_WB, uv, cam, e.rho_init_per_m)
             cov = J_uv @ pixel_cov @ J_uv.T
             cov[5, 5] += e.rho_sigma_per_m**2
             feature = Feature(self._new_id(), INVERSE_DEPTH, y, patch, e.confidence_init,
@@ -587,9 +587,9 @@ class Ekf:
         n_in_view, n_matched, n_new, n_deleted = stats
         snapshot = EkfSnapshot(
             t_s=state.t_s,
-            p_B_in_W_m=state.p_W.copy(),
+            p_B_in_W_m=state.p_B_in_W_m.copy(),
             q_WB=state.q_WB.copy(),
-            v_B_in_W_mps=state.v_W.copy(),
+            v_B_in_W_mps=state.v_B_in_W_mps.copy(),
             omega_B_rad_s=state.omega_B.copy(),
             accel_bias_mps2=state.b_a.copy(),
             gyro_bias_rad_s=state.b_g.copy(),

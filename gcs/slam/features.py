@@ -122,41 +122,41 @@ def projection_jacobian_at(x: float, y: float, fx: float, fy: float, k1: float, 
 
 
 def inverse_depth_from_pixel(
-    p_W: np.ndarray, q_R_WB: np.ndarray, uv: np.ndarray, camera: CameraConfig, rho_per_m: float
+    p_B_in_W_m: np.ndarray, R_WB: np.ndarray, uv: np.ndarray, camera: CameraConfig, rho_per_m: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A new inverse-depth feature seen at pixel ``uv`` from the body pose ``(p_W, R_WB)``.
+    """A new inverse-depth feature seen at pixel ``uv`` from the body pose ``(p_B_in_W_m, R_WB)``.
 
-    The anchor is the camera centre ``c_W = p_W + R_WB p_C_in_B`` (the camera's mount,
+    The anchor is the camera centre ``p_C_in_W_m = p_B_in_W_m + R_WB p_C_in_B_m`` (the camera's mount,
     :func:`gcs.geometry.camera_mount`), the ray ``d_W = R_WB R_BC [x_n, y_n, 1]`` with ``(x_n, y_n)``
     the undistorted normalised pixel, and ``ρ`` the prior (its variance is added by the caller).
     Jacobians for :func:`gcs.slam.state.augment`: ``∂anchor/∂δp = I``,
-    ``∂anchor/∂δθ = −[R_WB p_C_in_B]×``; ``∂d_W/∂δθ = −[d_W]×``;
+    ``∂anchor/∂δθ = −[R_WB p_C_in_B_m]×``; ``∂d_W/∂δθ = −[d_W]×``;
     ``∂d_W/∂uv = R_WB R_BC [∂(x_n, y_n)/∂uv; 0]`` with ``∂(x_n, y_n)/∂uv`` the inverse of the
     projection's Jacobian.
 
     Args:
-        p_W: (3,) body position in W [m].
-        q_R_WB: (3, 3) body-to-world rotation.
+        p_B_in_W_m: (3,) body position in W [m].
+        R_WB: (3, 3) body-to-world rotation.
         uv: (2,) pixel.
         rho_per_m: initial inverse depth [1/m].
 
     Returns:
         ``(y (6,), J_imu (6, 15), J_uv (6, 2))``.
     """
-    R_BC, p_C_in_B = camera_mount(camera)
-    lever_W = q_R_WB @ p_C_in_B
+    R_BC, p_C_in_B_m = camera_mount(camera)
+    lever_W = R_WB @ p_C_in_B_m
     xy = undistort_normalized(uv, camera)
-    d_W = q_R_WB @ R_BC @ np.array([xy[0, 0], xy[0, 1], 1.0])
+    d_W = R_WB @ R_BC @ np.array([xy[0, 0], xy[0, 1], 1.0])
     theta, phi, J_ang = ray_angles(d_W)
-    y = np.array([*(p_W + lever_W), theta, phi, rho_per_m])
+    y = np.array([*(p_B_in_W_m + lever_W), theta, phi, rho_per_m])
     J_imu = np.zeros((6, IMU_DIM))
     J_imu[0:3, P_SLICE] = np.eye(3)
-    if np.any(p_C_in_B):  # a camera off the body origin swings round it with the attitude
+    if np.any(p_C_in_B_m):  # a camera off the body origin swings round it with the attitude
         J_imu[0:3, THETA_SLICE] = -skew(lever_W)
     J_imu[3:5, THETA_SLICE] = J_ang @ -skew(d_W)
     J_xy_uv = np.linalg.inv(projection_jacobian_normalized(xy, camera)[0])
     J_uv = np.zeros((6, 2))
-    J_uv[3:5, :] = J_ang @ (q_R_WB @ R_BC[:, :2]) @ J_xy_uv
+    J_uv[3:5, :] = J_ang @ (R_WB @ R_BC[:, :2]) @ J_xy_uv
     return y, J_imu, J_uv
 
 
@@ -322,17 +322,17 @@ def central_template(patch: np.ndarray) -> np.ndarray:
     return patch[c - PATCH_HALF_PX : c + PATCH_HALF_PX + 1, c - PATCH_HALF_PX : c + PATCH_HALF_PX + 1]
 
 
-def patch_view(p_W: np.ndarray, R_WC: np.ndarray, uv: np.ndarray, camera: CameraConfig) -> PatchView:
+def patch_view(p_C_in_W_m: np.ndarray, R_WC: np.ndarray, uv: np.ndarray, camera: CameraConfig) -> PatchView:
     """The :class:`~gcs.slam.state.PatchView` of a patch cut at pixel ``uv`` by the camera at
-    ``(p_W, R_WC)``, with the rays :func:`warp_templates` needs."""
+    ``(p_C_in_W_m, R_WC)``, with the rays :func:`warp_templates` needs."""
     uv = np.array(uv, dtype=float)
     offsets = np.array([[0.0, 0.0], [WARP_STEP_PX, 0.0], [0.0, WARP_STEP_PX]])
     xy = undistort_normalized(uv[None, :] + offsets, camera)
     rays_W = np.column_stack([xy, np.ones(3)]) @ R_WC.T
-    return PatchView(np.array(p_W, dtype=float), np.array(R_WC, dtype=float), uv, rays_W)
+    return PatchView(np.array(p_C_in_W_m, dtype=float), np.array(R_WC, dtype=float), uv, rays_W)
 
 
-def warp_templates(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndarray,
+def warp_templates(points_W: np.ndarray, views: list, p_C_in_W_m: np.ndarray, R_WC: np.ndarray,
                    camera: CameraConfig) -> np.ndarray:
     """Each feature's local affine map from its reference view to the current view (MonoSLAM's
     patch warping: the patch taken as a plane through the point, facing the reference camera).
@@ -344,7 +344,7 @@ def warp_templates(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.
     Args:
         points_W: (N, 3) the features' current points in W [m].
         views: N :class:`gcs.slam.state.PatchView` (``None``: the identity map).
-        p_W, R_WC: the current camera centre in W and camera-to-world rotation.
+        p_C_in_W_m, R_WC: the current camera centre in W and camera-to-world rotation.
 
     Returns:
         (N, 2, 2) maps; NaN where the plane or a point is behind a camera, or the scale is beyond
@@ -353,16 +353,16 @@ def warp_templates(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.
     known = [i for i, v in enumerate(views) if v is not None]
     maps = np.tile(np.eye(2), (len(views), 1, 1))
     if known:
-        maps[known] = _warp_maps(points_W[known], [views[i] for i in known], p_W, R_WC, camera)
+        maps[known] = _warp_maps(points_W[known], [views[i] for i in known], p_C_in_W_m, R_WC, camera)
     return maps
 
 
-def _warp_maps(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndarray,
+def _warp_maps(points_W: np.ndarray, views: list, p_C_in_W_m: np.ndarray, R_WC: np.ndarray,
                camera: CameraConfig) -> np.ndarray:
     n = len(views)
-    ref_p = np.array([v.p_W for v in views])
+    ref_p = np.array([v.p_C_in_W_m for v in views])
     rays_W = np.array([v.rays_W for v in views])  # (n, 3 points, 3)
-    h_C, front = _patch_plane_in_camera(points_W, ref_p, rays_W, p_W, R_WC)
+    h_C, front = _patch_plane_in_camera(points_W, ref_p, rays_W, p_C_in_W_m, R_WC)
     uv_now = np.full((n, 3, 2), np.nan)
     if front.any():
         uv_now[front] = project(h_C[front].reshape(-1, 3), camera).reshape(-1, 3, 2)
@@ -370,17 +370,17 @@ def _warp_maps(points_W: np.ndarray, views: list, p_W: np.ndarray, R_WC: np.ndar
 
 
 @njit(cache=True)
-def _patch_plane_in_camera(points_W: np.ndarray, ref_p: np.ndarray, rays_W: np.ndarray, p_W: np.ndarray,
+def _patch_plane_in_camera(points_W: np.ndarray, ref_p: np.ndarray, rays_W: np.ndarray, p_C_in_W_m: np.ndarray,
                            R_WC: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The reference rays' points on each patch's plane, in the current camera (:func:`warp_templates`).
 
     The plane passes through the feature's point with the normal ``n`` from the reference centre
     ``c`` to it, at distance ``d``; the ray ``r`` meets it at ``c + λ r``, ``λ = d / (r · n)``, and
-    that point is ``R_CW (c + λ r − p_W)`` in the current camera.
+    that point is ``R_CW (c + λ r − p_C_in_W_m)`` in the current camera.
 
     Args:
         points_W: (n, 3) the features' points; ref_p: (n, 3) reference centres; rays_W: (n, 3, 3)
-            the reference rays (rows); p_W, R_WC: the current camera.
+            the reference rays (rows); p_C_in_W_m, R_WC: the current camera.
 
     Returns:
         ``(h_C (n, 3, 3), front (n,))``: front where every λ is finite (ray not parallel to the
@@ -396,7 +396,7 @@ def _patch_plane_in_camera(points_W: np.ndarray, ref_p: np.ndarray, rays_W: np.n
             ray = rays_W[i, k]
             along = ray[0] * normal[0] + ray[1] * normal[1] + ray[2] * normal[2]
             lam = dist / along if along > 1e-6 else math.nan
-            d = ref_p[i] + lam * ray - p_W
+            d = ref_p[i] + lam * ray - p_C_in_W_m
             for a in range(3):
                 h_C[i, k, a] = d[0] * R_WC[0, a] + d[1] * R_WC[1, a] + d[2] * R_WC[2, a]
             front[i] &= math.isfinite(lam) and h_C[i, k, 2] > 1e-6

@@ -167,10 +167,10 @@ class EkfLifecycle:
         P = state.P
         sigma_p = np.maximum(np.sqrt(np.clip(np.diag(P)[0:3], 0.0, None)), life.min_restart_position_sigma_m)
         sigma_th = np.maximum(np.sqrt(np.clip(np.diag(P)[3:6], 0.0, None)), life.min_restart_attitude_sigma_rad)
-        v_W, sigma_v = self._navdata_velocity_W(state.q_WB)
-        self._ekf.restart(state.t_s, state.p_W, state.q_WB, v_W, np.concatenate([sigma_p, sigma_th, sigma_v]))
+        v_B_in_W_mps, sigma_v = self._navdata_velocity_W(state.q_WB)
+        self._ekf.restart(state.t_s, state.p_B_in_W_m, state.q_WB, v_B_in_W_mps, np.concatenate([sigma_p, sigma_th, sigma_v]))
         self._last_update_s, self._updates_in_row, self._frames_since_search = t_s, 0, 0
-        log.info("EKF %s at t=%.2f s: restarted at p_W=%s", reason, t_s, np.round(state.p_W, 2))
+        log.info("EKF %s at t=%.2f s: restarted at p_B_in_W_m=%s", reason, t_s, np.round(state.p_B_in_W_m, 2))
         self._set_phase(EkfPhase.RECOVERING, f"{reason}: restarted at the last estimate", t_s)
 
     def _reinitialise_from_target(self, frame: Frame) -> None:
@@ -189,15 +189,15 @@ class EkfLifecycle:
         pose = None if px is None else pose_from_target(px, self._target_W, cam)
         if pose is None:
             return
-        p_W, q_WB, ordered, rms = pose
-        v_W, sigma_v = self._navdata_velocity_W(q_WB)
+        p_B_in_W_m, q_WB, ordered, rms = pose
+        v_B_in_W_mps, sigma_v = self._navdata_velocity_W(q_WB)
         life = self._life
         sigmas = np.concatenate([np.full(3, life.target_position_sigma_m), np.full(3, life.target_attitude_sigma_rad),
                                  sigma_v])
-        self._ekf.restart(frame.t_s, p_W, q_WB, v_W, sigmas)
+        self._ekf.restart(frame.t_s, p_B_in_W_m, q_WB, v_B_in_W_mps, sigmas)
         self._ekf.init_target(self._target_W, corners_px=ordered)
-        log.info("EKF re-initialised from the known target at t=%.2f s (PnP rms %.2f px): p_W=%s", frame.t_s, rms,
-                 np.round(p_W, 2))
+        log.info("EKF re-initialised from the known target at t=%.2f s (PnP rms %.2f px): p_B_in_W_m=%s", frame.t_s, rms,
+                 np.round(p_B_in_W_m, 2))
         self._set_phase(EkfPhase.RECOVERING, "re-initialised from the known target", frame.t_s)
 
     def _navdata_velocity_W(self, q_WB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -141,7 +141,7 @@ def propagate(state: State, accel_mps2: np.ndarray, gyro_rad_s: np.ndarray, dt: 
     omega_B = np.asarray(gyro_rad_s, dtype=float) - state.b_g
     Phi = imu_transition(state.q_WB, f_B, omega_B, dt)
     Q = imu_process_noise(imu, dt, noise_scale)
-    state.p_W, state.v_W, state.q_WB = strapdown_step(state.p_W, state.v_W, state.q_WB, f_B, omega_B, dt)
+    state.p_B_in_W_m, state.v_B_in_W_mps, state.q_WB = strapdown_step(state.p_B_in_W_m, state.v_B_in_W_mps, state.q_WB, f_B, omega_B, dt)
     state.omega_B = omega_B
     state.t_s += dt
     propagate_covariance(state, Phi, Q)

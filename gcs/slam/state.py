@@ -3,7 +3,7 @@
 Error-state EKF. The nominal state holds the paper's body state (eq. 6) plus the IMU biases and
 the map (eq. 5)::
 
-    x = [p_W (3), q_WB (4), v_W (3), b_a (3), b_g (3), y_1, y_2, ...]
+    x = [p_B_in_W_m (3), q_WB (4), v_B_in_W_mps (3), b_a (3), b_g (3), y_1, y_2, ...]
 
 with each feature ``y_i`` either inverse depth ``[x y z θ φ ρ]`` (eq. 11–13, 6 values) or a
 Euclidean point ``[X Y Z]`` in W (3 values). ``P`` is the covariance of the *error* state::
@@ -63,14 +63,14 @@ class PatchView:
     """The camera a feature's patch was cut from (made by :func:`gcs.slam.features.patch_view`).
 
     Attributes:
-        p_W: (3,) camera centre in W [m].
+        p_C_in_W_m: (3,) camera centre in W [m].
         R_WC: (3, 3) camera-to-world rotation.
         uv: (2,) the patch centre's pixel in that image.
         rays_W: (3, 3) rows: the rays in W (z_C = 1) through the patch centre and the two pixels
             the warp is taken from (fixed for the feature's life, so computed once).
     """
 
-    p_W: np.ndarray
+    p_C_in_W_m: np.ndarray
     R_WC: np.ndarray
     uv: np.ndarray
     rays_W: np.ndarray
@@ -121,9 +121,9 @@ class State:
 
     Attributes:
         t_s: time of the state [s].
-        p_W: (3,) position of B in W [m].
+        p_B_in_W_m: (3,) position of B in W [m].
         q_WB: (4,) wxyz unit quaternion, body to world.
-        v_W: (3,) velocity of B in W [m/s].
+        v_B_in_W_mps: (3,) velocity of B in W [m/s].
         b_a: (3,) accelerometer bias in B [m/s²].
         b_g: (3,) gyro bias in B [rad/s].
         omega_B: (3,) last bias-corrected body rate [rad/s] (not a filter variable, see module).
@@ -133,9 +133,9 @@ class State:
 
     def __init__(self, t_s: float, P_imu: np.ndarray) -> None:
         self.t_s = t_s
-        self.p_W = np.zeros(3)
+        self.p_B_in_W_m = np.zeros(3)
         self.q_WB = np.array([1.0, 0.0, 0.0, 0.0])
-        self.v_W = np.zeros(3)
+        self.v_B_in_W_mps = np.zeros(3)
         self.b_a = np.zeros(3)
         self.b_g = np.zeros(3)
         self.omega_B = np.zeros(3)
@@ -196,7 +196,7 @@ class State:
         """A copy of the nominal values (features' values copied, ``P`` shared, not to be written)."""
         other = State.__new__(State)
         other.t_s = self.t_s
-        other.p_W, other.q_WB, other.v_W = self.p_W.copy(), self.q_WB.copy(), self.v_W.copy()
+        other.p_B_in_W_m, other.q_WB, other.v_B_in_W_mps = self.p_B_in_W_m.copy(), self.q_WB.copy(), self.v_B_in_W_mps.copy()
         other.b_a, other.b_g, other.omega_B = self.b_a.copy(), self.b_g.copy(), self.omega_B.copy()
         other.features = [replace(f, value=f.value.copy(), residual_px=f.residual_px.copy()) for f in self.features]
         other._Phi_pending = None
@@ -205,9 +205,9 @@ class State:
 
     def inject(self, dx: np.ndarray) -> None:
         """Apply an error-state correction: ``x ← x ⊞ δx`` (module docstring)."""
-        self.p_W = self.p_W + dx[P_SLICE]
+        self.p_B_in_W_m = self.p_B_in_W_m + dx[P_SLICE]
         self.q_WB = quat_normalize(quat_multiply(quat_from_rotvec(dx[THETA_SLICE]), self.q_WB))
-        self.v_W = self.v_W + dx[V_SLICE]
+        self.v_B_in_W_mps = self.v_B_in_W_mps + dx[V_SLICE]
         self.b_a = self.b_a + dx[BA_SLICE]
         self.b_g = self.b_g + dx[BG_SLICE]
         if self.features:

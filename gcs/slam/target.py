@@ -92,7 +92,7 @@ def pose_from_target(px: np.ndarray, corners_W: np.ndarray, camera: CameraConfig
         [px])``, or ``None`` when neither order gives an upright pose in front of the board.
     """
     K, dist = camera_matrix(camera), distortion_coefficients(camera)
-    R_BC, p_C_in_B = camera_mount(camera)
+    R_BC, p_C_in_B_m = camera_mount(camera)
     best = None
     for ordered in (px, px[::-1]):
         ok, rvec, tvec = cv2.solvePnP(corners_W, ordered, K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
@@ -100,12 +100,12 @@ def pose_from_target(px: np.ndarray, corners_W: np.ndarray, camera: CameraConfig
             continue
         R_CW = cv2.Rodrigues(rvec)[0]
         R_WB = R_CW.T @ R_BC.T  # R_WC R_CB
-        p_W = (-R_CW.T @ tvec).ravel() - R_WB @ p_C_in_B  # the camera centre, less the mount's lever
+        p_B_in_W_m = (-R_CW.T @ tvec).ravel() - R_WB @ p_C_in_B_m  # the camera centre, less the mount's lever
         p_C = corners_W @ R_CW.T + tvec.ravel()
         upright = -R_CW[1, 2]  # the image's down axis (R_WC's column y) against W's down
         if upright <= 0.0 or np.any(p_C[:, 2] <= 0.0):
             continue  # upside down, or the board behind the camera
         rms = float(np.sqrt(np.mean(np.sum((project(p_C, camera) - ordered) ** 2, axis=1))))
         if best is None or upright > best[0]:
-            best = (upright, p_W, rotation_to_quat(R_WB), np.ascontiguousarray(ordered), rms)
+            best = (upright, p_B_in_W_m, rotation_to_quat(R_WB), np.ascontiguousarray(ordered), rms)
     return None if best is None else best[1:]

@@ -1,19 +1,19 @@
 """The camera measurement: projection of map features (paper eq. 9–10), active search, 1-point RANSAC.
 
-Measurement model: the camera is fixed on the body, its centre at ``p_C_in_B`` and its axes
+Measurement model: the camera is fixed on the body, its centre at ``p_C_in_B_m`` and its axes
 ``R_BC`` in B (:class:`gcs.config.CameraConfig`; the AR.Drone's sits at the body origin), so it
-is at ``c_W = p_W + R_WB p_C_in_B`` and the ray to a feature in C is ``h_C = R_CW h_W`` with
+is at ``p_C_in_W_m = p_B_in_W_m + R_WB p_C_in_B_m`` and the ray to a feature in C is ``h_C = R_CW h_W`` with
 ``R_CW = (R_WB R_BC)ᵀ`` (eq. 9) and
 
-- XYZ feature ``p``: ``h_W = p − c_W``;
-- inverse-depth feature ``[a θ φ ρ]``: ``h_W = ρ (a − c_W) + m(θ, φ)``, which is eq. 12's
-  ``p − c_W`` times ρ: the same direction, and finite for a point at infinity (ρ = 0).
+- XYZ feature ``p``: ``h_W = p − p_C_in_W_m``;
+- inverse-depth feature ``[a θ φ ρ]``: ``h_W = ρ (a − p_C_in_W_m) + m(θ, φ)``, which is eq. 12's
+  ``p − p_C_in_W_m`` times ρ: the same direction, and finite for a point at infinity (ρ = 0).
 
 The pixel is :func:`gcs.geometry.project` of ``h_C`` (eq. 10 with the lens's distortion).
-With ``R_WB = (I + [δθ]×) R̂_WB`` (so ``c_W`` moves by ``−[R̂_WB p_C_in_B]× δθ``) the Jacobians
-are ``∂h_C/∂δθ = R_CW [h_W + ρ R̂_WB p_C_in_B]×`` (ρ = 1 for XYZ),
+With ``R_WB = (I + [δθ]×) R̂_WB`` (so ``p_C_in_W_m`` moves by ``−[R̂_WB p_C_in_B_m]× δθ``) the Jacobians
+are ``∂h_C/∂δθ = R_CW [h_W + ρ R̂_WB p_C_in_B_m]×`` (ρ = 1 for XYZ),
 ``∂h_C/∂δp = −R_CW`` (XYZ) or ``−ρ R_CW`` (inverse depth), ``∂h_C/∂p = R_CW``,
-``∂h_C/∂a = ρ R_CW``, ``∂h_C/∂(θ, φ) = R_CW ∂m/∂(θ, φ)``, ``∂h_C/∂ρ = R_CW (a − c_W)``; chained with
+``∂h_C/∂a = ρ R_CW``, ``∂h_C/∂(θ, φ) = R_CW ∂m/∂(θ, φ)``, ``∂h_C/∂ρ = R_CW (a − p_C_in_W_m)``; chained with
 ``∂uv/∂h_C = ∂uv/∂(x, y) · ∂(x, y)/∂h_C``.
 """
 
@@ -63,8 +63,8 @@ def camera_rotation(state: State, camera: CameraConfig) -> np.ndarray:
 
 
 def camera_centre(state: State, camera: CameraConfig) -> np.ndarray:
-    """``c_W = p_W + R_WB p_C_in_B``: the camera centre of the state's pose in W [m] (3,)."""
-    return state.p_W + quat_to_rotation(state.q_WB) @ camera_mount(camera)[1]
+    """``p_C_in_W_m = p_B_in_W_m + R_WB p_C_in_B_m``: the camera centre of the state's pose in W [m] (3,)."""
+    return state.p_B_in_W_m + quat_to_rotation(state.q_WB) @ camera_mount(camera)[1]
 
 
 def predict(state: State, features: list[Feature], camera: CameraConfig, jacobian: bool = True) -> Prediction:
@@ -76,11 +76,11 @@ def predict(state: State, features: list[Feature], camera: CameraConfig, jacobia
     """
     n = len(features)
     R_WB = quat_to_rotation(state.q_WB)
-    R_BC, p_C_in_B = camera_mount(camera)
-    R_WC, lever_W = R_WB @ R_BC, R_WB @ p_C_in_B
-    c_W = state.p_W + lever_W
+    R_BC, p_C_in_B_m = camera_mount(camera)
+    R_WC, lever_W = R_WB @ R_BC, R_WB @ p_C_in_B_m
+    p_C_in_W_m = state.p_B_in_W_m + lever_W
     values, starts, idp = stacked_features(features)
-    h_W, dm = _rays_in_world(values, starts, idp, c_W)
+    h_W, dm = _rays_in_world(values, starts, idp, p_C_in_W_m)
     h_C = h_W @ R_WC  # rows: R_CW h_W
     norm = np.sqrt(np.add.reduce(h_C * h_C, axis=1))  # np.linalg.norm's own arithmetic, without its checks
     in_front = np.isfinite(norm) & (h_C[:, 2] > MIN_DEPTH_COSINE * np.maximum(norm, 1e-12))
@@ -92,13 +92,13 @@ def predict(state: State, features: list[Feature], camera: CameraConfig, jacobia
     uv[k] = project(h_C[k], camera)
     if jacobian:
         offsets = np.array([f.offset for f in features], dtype=np.int64)
-        _fill_jacobian(H, k, h_C, h_W, dm, idp, values, starts, offsets, c_W, R_WC, lever_W,
+        _fill_jacobian(H, k, h_C, h_W, dm, idp, values, starts, offsets, p_C_in_W_m, R_WC, lever_W,
                        camera.fx_px, camera.fy_px, camera.k1, camera.k2, camera.p1, camera.p2)
     return Prediction(uv, H, in_front)
 
 
 @njit(cache=True)
-def _rays_in_world(values: np.ndarray, starts: np.ndarray, idp: np.ndarray, p_W: np.ndarray
+def _rays_in_world(values: np.ndarray, starts: np.ndarray, idp: np.ndarray, p_C_in_W_m: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
     """``h_W`` (N, 3) of each feature (module docstring) and, for inverse depth, ``∂m/∂(θ, φ)``
     (N, 2, 3; zero for XYZ).
@@ -106,7 +106,7 @@ def _rays_in_world(values: np.ndarray, starts: np.ndarray, idp: np.ndarray, p_W:
     Args:
         values: the features' parameters one after the other; feature ``i``'s start at ``starts[i]``.
         idp: (N,) inverse depth (else XYZ).
-        p_W: (3,) the camera centre ``c_W`` in W [m].
+        p_C_in_W_m: (3,) the camera centre in W [m].
     """
     n = len(starts)
     h_W, dm = np.empty((n, 3)), np.zeros((n, 2, 3))
@@ -115,24 +115,24 @@ def _rays_in_world(values: np.ndarray, starts: np.ndarray, idp: np.ndarray, p_W:
         if idp[i]:
             m, dm_dtheta, dm_dphi = ray_direction_and_jacobian(y[3:4], y[4:5])
             for a in range(3):
-                h_W[i, a] = y[5] * (y[a] - p_W[a]) + m[0, a]
+                h_W[i, a] = y[5] * (y[a] - p_C_in_W_m[a]) + m[0, a]
                 dm[i, 0, a], dm[i, 1, a] = dm_dtheta[0, a], dm_dphi[0, a]
         else:
             for a in range(3):
-                h_W[i, a] = y[a] - p_W[a]
+                h_W[i, a] = y[a] - p_C_in_W_m[a]
     return h_W, dm
 
 
 @njit(cache=True)
 def _fill_jacobian(H: np.ndarray, front: np.ndarray, h_C: np.ndarray, h_W: np.ndarray, dm: np.ndarray,
-                   idp: np.ndarray, values: np.ndarray, starts: np.ndarray, offsets: np.ndarray, p_W: np.ndarray,
+                   idp: np.ndarray, values: np.ndarray, starts: np.ndarray, offsets: np.ndarray, p_C_in_W_m: np.ndarray,
                    R_WC: np.ndarray, lever_W: np.ndarray, fx: float, fy: float, k1: float, k2: float, p1: float,
                    p2: float) -> None:
     """The rows ``(2i, 2i + 1)`` of ``H`` of the features ``front`` (in front of the camera), in place.
 
     ``∂uv/∂h_W = ∂uv/∂(x, y) · ∂(x, y)/∂h_C · R_CW`` with ``∂(x, y)/∂h_C = [[1/z, 0, −x/z],
     [0, 1/z, −y/z]]``, then the module docstring's ``∂h_C`` terms: ``δp`` (−ρ, ρ = 1 for XYZ),
-    ``δθ`` (``[h_W + ρ lever_W]×``), and the feature's own block (``[ρ I, ∂m/∂θ, ∂m/∂φ, a − c_W]``
+    ``δθ`` (``[h_W + ρ lever_W]×``), and the feature's own block (``[ρ I, ∂m/∂θ, ∂m/∂φ, a − p_C_in_W_m]``
     for inverse depth, ``I`` for XYZ).
 
     Args:
@@ -141,8 +141,8 @@ def _fill_jacobian(H: np.ndarray, front: np.ndarray, h_C: np.ndarray, h_W: np.nd
         h_C, h_W: (N, 3) rays in C and in W; dm: (N, 2, 3) ``∂m/∂(θ, φ)`` (:func:`_rays_in_world`).
         values, starts, idp: the features' parameters (:func:`_rays_in_world`); offsets: (N,) their
             first index in the error state.
-        p_W: (3,) the camera centre ``c_W`` [m]; R_WC: (3, 3) the camera's rotation;
-            lever_W: (3,) ``R_WB p_C_in_B``, the camera centre from the body origin in W [m].
+        p_C_in_W_m: (3,) the camera centre ``p_C_in_W_m`` [m]; R_WC: (3, 3) the camera's rotation;
+            lever_W: (3,) ``R_WB p_C_in_B_m``, the camera centre from the body origin in W [m].
         fx, fy, k1, k2, p1, p2: the camera's focal lengths [px] and distortion.
     """
     J_xy_h = np.zeros((2, 3))
@@ -171,7 +171,7 @@ def _fill_jacobian(H: np.ndarray, front: np.ndarray, h_C: np.ndarray, h_W: np.nd
                     H[row, o + a] = rho * Jr[a]
                 H[row, o + 3] = Jr[0] * dm[i, 0, 0] + Jr[1] * dm[i, 0, 1] + Jr[2] * dm[i, 0, 2]
                 H[row, o + 4] = Jr[0] * dm[i, 1, 0] + Jr[1] * dm[i, 1, 1] + Jr[2] * dm[i, 1, 2]
-                H[row, o + 5] = Jr[0] * (v[0] - p_W[0]) + Jr[1] * (v[1] - p_W[1]) + Jr[2] * (v[2] - p_W[2])
+                H[row, o + 5] = Jr[0] * (v[0] - p_C_in_W_m[0]) + Jr[1] * (v[1] - p_C_in_W_m[1]) + Jr[2] * (v[2] - p_C_in_W_m[2])
             else:
                 for a in range(3):
                     H[row, o + a] = Jr[a]

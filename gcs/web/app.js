@@ -134,7 +134,7 @@ const TELEMETRY_FIELDS = [
   "laser.valid", "laser.range_m", "laser.reason", "laser.ttc_s",
   "flow.ttc_s", "flow.omega", "flow.confidence", "flow.features", "flow.sum_left", "flow.sum_right",
   "ekf_phase.phase", "ekf_phase.reason",
-  "pose.ekf.p_m", "pose.ekf.position_sigma_m", "pose.ekf.vision_ok", "pose.ekf.target_acquired",
+  "pose.ekf.p_B_in_W_m", "pose.ekf.position_sigma_m", "pose.ekf.vision_ok", "pose.ekf.target_acquired",
   "pose.ekf.matched", "pose.ekf.in_view", "pose.ekf.features",
   "link.connected", "link.navdata_age_s", "link.video_age_s",
 ];
@@ -222,7 +222,7 @@ function showEkf(phase, ekf) {
   pill.title = phase.reason;
   $("ro-ekf-reason").textContent = phase.reason;
   if (!ekf) return;
-  const p = ekf.p_m, sigma = ekf.position_sigma_m;
+  const p = ekf.p_B_in_W_m, sigma = ekf.position_sigma_m;
   $("ro-ekf-pos").textContent = p.map((v) => fixed(v, 2)).join(" ") + " m";
   $("ro-ekf-sigma").textContent = sigma.map((v) => fixed(v, 2)).join(" ") + " m";
   $("ro-ekf-map").textContent = `${ekf.matched}/${ekf.in_view} matched, ${ekf.features} mapped`;

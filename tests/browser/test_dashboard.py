@@ -110,7 +110,7 @@ def _wait_truth_y_m(station: Station, below_m: float | None = None) -> float:
     deadline = time.monotonic() + WAIT_MS / 1000
     with connect(f"ws://127.0.0.1:{station.port}/ws/telemetry?token={TOKEN}", open_timeout=5, close_timeout=1) as ws:
         while True:
-            y_m = json.loads(ws.recv(timeout=5))["pose"]["truth"]["p_m"][1]
+            y_m = json.loads(ws.recv(timeout=5))["pose"]["truth"]["p_B_in_W_m"][1]
             if below_m is None or y_m < below_m or time.monotonic() > deadline:
                 return y_m
 

@@ -41,8 +41,8 @@ def test_waiting_on_the_ground_then_flying_the_corridor_keeps_the_ekf():
 
 def _target_in_view(truth: dict, corners_W: np.ndarray) -> bool:
     camera = Config().camera
-    R_CW = (quat_to_rotation(np.array(truth["q_wxyz"])) @ R_BC).T
-    p_C = (corners_W - np.array(truth["p_m"])) @ R_CW.T
+    R_CW = (quat_to_rotation(np.array(truth["q_WB"])) @ R_BC).T
+    p_C = (corners_W - np.array(truth["p_B_in_W_m"])) @ R_CW.T
     if np.any(p_C[:, 2] <= 0):
         return False
     uv = project(p_C, camera)
@@ -101,7 +101,7 @@ def test_a_reset_with_the_target_out_of_view_says_so_and_the_target_brings_it_ba
     back = next(m for m in after[recovering:] if m["pose"]["ekf"]["target_acquired"])
     assert back["pose"]["t_s"] - in_view["pose"]["t_s"] <= 2.0
     assert back["ekf_phase"]["phase"] == "tracking" and "re-initialised" in back["ekf_phase"]["reason"]
-    errors = [np.linalg.norm(np.subtract(m["pose"]["ekf"]["p_m"], m["pose"]["truth"]["p_m"])) for m in after]
+    errors = [np.linalg.norm(np.subtract(m["pose"]["ekf"]["p_B_in_W_m"], m["pose"]["truth"]["p_B_in_W_m"])) for m in after]
     assert max(errors) < 0.2, max(errors)
 
 

@@ -119,23 +119,23 @@ def test_take_off_move_land_and_emergency():
             await _wait_for(lambda: link.state is not None, 5, "navdata")
             link.send(TakeOff())
             await _wait_for(lambda: link.state.flight_state == FlightState.HOVERING, 6, "hover after take-off")
-            assert dyn.p_W_m[2] == pytest.approx(1.0, abs=0.1)
-            y0 = dyn.p_W_m[1]
+            assert dyn.p_B_in_W_m[2] == pytest.approx(1.0, abs=0.1)
+            y0 = dyn.p_B_in_W_m[1]
             link.send(Move(roll=0.5))  # FLU: roll > 0 moves right, i.e. towards -y
             await asyncio.sleep(1.0)
-            assert dyn.p_W_m[1] < y0 - 0.2
-            assert link.state.truth.p_B_in_W_m[1] == pytest.approx(dyn.p_W_m[1], abs=0.1)
+            assert dyn.p_B_in_W_m[1] < y0 - 0.2
+            assert link.state.truth.p_B_in_W_m[1] == pytest.approx(dyn.p_B_in_W_m[1], abs=0.1)
             link.send(Emergency())
             link.send(Emergency())  # idempotent: a second press must not re-arm the motors
             await _wait_for(lambda: link.state.flight_state == FlightState.EMERGENCY, 1, "emergency")
             await asyncio.sleep(1.0)
             assert link.state.flight_state == FlightState.EMERGENCY
-            assert dyn.p_W_m[2] < 0.05  # motors cut: it fell
+            assert dyn.p_B_in_W_m[2] < 0.05  # motors cut: it fell
             link.send(TakeOff())  # clears the emergency first, then flies
             await _wait_for(lambda: link.state.flight_state == FlightState.HOVERING, 8, "take-off after emergency")
             link.send(Land())
             await _wait_for(lambda: link.state.flight_state == FlightState.LANDED, 6, "landed")
-            assert dyn.p_W_m[2] == pytest.approx(0.0, abs=0.01)
+            assert dyn.p_B_in_W_m[2] == pytest.approx(0.0, abs=0.01)
 
     run(scenario())
 

@@ -365,7 +365,7 @@ def test_telemetry_arrives_at_20_hz_or_more(api, station):
     assert times == sorted(times) and times[-1] > times[0]
     ekf = last["pose"]["ekf"]  # the EKF runs in the pipeline: its pose, uncertainty and map state
     assert ekf is not None
-    assert len(ekf["p_m"]) == 3 and len(ekf["position_sigma_m"]) == 3
+    assert len(ekf["p_B_in_W_m"]) == 3 and len(ekf["position_sigma_m"]) == 3
     assert np.array(ekf["position_covariance"]).shape == (3, 3)
     assert ekf["status"] in {"ok", "lost", "waiting_for_target", "target_acquired", "bad_frame"}
     assert ekf["phase"] in {"on_ground", "acquiring", "tracking", "recovering"} and ekf["phase_reason"]

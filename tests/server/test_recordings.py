@@ -104,8 +104,8 @@ def test_a_replay_at_its_pace_processes_every_frame_and_ends_where_offline_does(
     assert counters["frames_in"] == counters["estimator_frames"] == offline["frames"]  # nothing lost, nothing skipped
     assert counters["imu_samples"] == offline["imu_samples"]
     with connect(f"{station.ws_url}/ws/telemetry") as ws:
-        p_m = json.loads(ws.recv())["pose"]["ekf"]["p_m"]
-    assert p_m == pytest.approx(offline["final_ekf"]["p_m"], abs=1e-6)  # the same inputs in the same order
+        p_B_in_W_m = json.loads(ws.recv())["pose"]["ekf"]["p_B_in_W_m"]
+    assert p_B_in_W_m == pytest.approx(offline["final_ekf"]["p_B_in_W_m"], abs=1e-6)  # the same inputs in the same order
 
 
 def test_a_replay_pauses_changes_speed_and_seeks(replaying):

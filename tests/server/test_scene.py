@@ -43,11 +43,11 @@ def wait_drawn(scene: Scene, snapshot: Snapshot) -> None:
     One publish takes every update queued before the latest snapshot and then draws that
     snapshot, so the trajectories hold all of them too.
     """
-    p_W_m, _ = drone_pose_W(snapshot)
+    p_B_in_W_m, _ = drone_pose_W(snapshot)
 
     def drawn() -> bool:
         """the drone drawn at the last snapshot's position"""
-        return bool(np.allclose(handle(scene, "/drone").position, p_W_m, atol=1e-9))
+        return bool(np.allclose(handle(scene, "/drone").position, p_B_in_W_m, atol=1e-9))
 
     wait_for(drawn)
 
@@ -176,14 +176,14 @@ def test_node_count_does_not_grow_per_update(scene: Scene) -> None:
 def test_small_moves_are_not_drawn_and_reset_clears(scene: Scene) -> None:
     q_WB = np.array([1.0, 0.0, 0.0, 0.0])
     for k in range(10):  # 1 cm of jitter, under the 3 cm step: one point, nothing to draw
-        p_W_m = np.array([0.01 * (k % 2), 0.0, 1.0])
-        snapshot = make_snapshot(k, p_W_m, q_WB, p_dead_reckoning_W_m=p_W_m)
+        p_B_in_W_m = np.array([0.01 * (k % 2), 0.0, 1.0])
+        snapshot = make_snapshot(k, p_B_in_W_m, q_WB, p_dead_reckoning_W_m=p_B_in_W_m)
         scene.update(snapshot)
     wait_drawn(scene, snapshot)
     assert len(scene.trajectory_points_W_m("truth")) == 0
     for k in range(10, 14):  # 10 cm steps from the first point
-        p_W_m = np.array([0.1 * (k - 9), 0.0, 1.0])
-        snapshot = make_snapshot(k, p_W_m, q_WB, p_dead_reckoning_W_m=p_W_m)
+        p_B_in_W_m = np.array([0.1 * (k - 9), 0.0, 1.0])
+        snapshot = make_snapshot(k, p_B_in_W_m, q_WB, p_dead_reckoning_W_m=p_B_in_W_m)
         scene.update(snapshot)
     wait_drawn(scene, snapshot)
     np.testing.assert_allclose(scene.trajectory_points_W_m("truth")[:, 0], [0.0, 0.1, 0.2, 0.3, 0.4],
@@ -266,8 +266,8 @@ def test_updates_wait_bounded_before_start() -> None:
     q_WB = np.array([1.0, 0.0, 0.0, 0.0])
     n = PENDING_MAX + 100
     for k in range(n):  # the first 100 (x < 0) fall out of the bounded queue
-        p_W_m = np.array([0.1 * (k - 100), 0.0, 1.0])
-        last = make_snapshot(k, p_W_m, q_WB, p_dead_reckoning_W_m=p_W_m, image=image)
+        p_B_in_W_m = np.array([0.1 * (k - 100), 0.0, 1.0])
+        last = make_snapshot(k, p_B_in_W_m, q_WB, p_dead_reckoning_W_m=p_B_in_W_m, image=image)
         scene.update(last)
     assert scene.updates == n
     scene.start()

@@ -32,19 +32,19 @@ def hovering_drone(**kwargs):
     return drone
 
 
-def wall_at_x3(p_W):
-    return abs(3.0 - p_W[0])
+def wall_at_x3(point_W_m):
+    return abs(3.0 - point_W_m[0])
 
 
-def wall_at_x3_and_floor(p_W):
-    return min(abs(3.0 - p_W[0]), p_W[2])
+def wall_at_x3_and_floor(point_W_m):
+    return min(abs(3.0 - point_W_m[0]), point_W_m[2])
 
 
 def test_starts_landed_at_rest_on_the_floor():
-    drone = DroneDynamics(LIMITS, CONFIG, p_W_m=(1.0, 2.0, 0.0), yaw_rad=0.5)
+    drone = DroneDynamics(LIMITS, CONFIG, p_B_in_W_m=(1.0, 2.0, 0.0), yaw_rad=0.5)
     run(drone, 1.0)
     assert drone.flight_state == FlightState.LANDED
-    np.testing.assert_allclose(drone.p_W_m, [1.0, 2.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(drone.p_B_in_W_m, [1.0, 2.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(drone.euler_zyx_rad, [0.0, 0.0, 0.5], atol=1e-12)
     assert drone.battery_percent == 100.0  # the motors never ran
 
@@ -61,7 +61,7 @@ def test_takeoff_climbs_to_the_takeoff_altitude_and_hovers():
     run(drone, 3.0)
     assert abs(drone.altitude_m - LIMITS.takeoff_altitude_m) < 0.01
     assert np.linalg.norm(drone.v_W_mps) < 0.01
-    np.testing.assert_allclose(drone.p_W_m[:2], 0.0, atol=1e-9)
+    np.testing.assert_allclose(drone.p_B_in_W_m[:2], 0.0, atol=1e-9)
 
 
 def test_full_forward_stick_accelerates_forward_to_a_bounded_speed():
@@ -94,8 +94,8 @@ def test_positive_roll_moves_right():
     drone.set_sticks(1.0, 0.0, 0.0, 0.0)
     run(drone, 3.0)
     assert drone.euler_zyx_rad[0] == pytest.approx(LIMITS.euler_angle_max_rad, abs=0.01)  # right side down
-    assert drone.v_W_mps[1] < -1.5 and drone.p_W_m[1] < -1.0  # FLU: right is −y
-    assert abs(drone.p_W_m[0]) < 1e-9
+    assert drone.v_W_mps[1] < -1.5 and drone.p_B_in_W_m[1] < -1.0  # FLU: right is −y
+    assert abs(drone.p_B_in_W_m[0]) < 1e-9
 
 
 def test_positive_yaw_turns_left_at_the_yaw_rate_limit():
@@ -111,7 +111,7 @@ def test_positive_yaw_turns_left_at_the_yaw_rate_limit():
     drone.set_sticks(0.0, 0.0, 0.0, -1.0)
     run(drone, 1.0)
     assert drone.omega_B_rad_s[2] < -0.95 * LIMITS.yaw_rate_max_rad_s  # and right for < 0
-    np.testing.assert_allclose(drone.p_W_m, [0.0, 0.0, 1.0], atol=0.01)  # turning in place
+    np.testing.assert_allclose(drone.p_B_in_W_m, [0.0, 0.0, 1.0], atol=0.01)  # turning in place
 
 
 def test_gaz_sets_the_climb_rate_and_the_ceiling_holds():
@@ -141,9 +141,9 @@ def test_hover_brakes_to_a_standstill():
     run(drone, 4.0)
     assert np.linalg.norm(drone.v_W_mps) < 0.02
     np.testing.assert_allclose(drone.euler_zyx_rad[:2], 0.0, atol=0.01)
-    p = drone.p_W_m
+    p = drone.p_B_in_W_m
     run(drone, 2.0)
-    assert np.linalg.norm(drone.p_W_m - p) < 0.02
+    assert np.linalg.norm(drone.p_B_in_W_m - p) < 0.02
 
 
 def test_land_ends_landed_on_the_floor():
@@ -155,8 +155,8 @@ def test_land_ends_landed_on_the_floor():
     drone.set_sticks(0.0, 1.0, 0.0, 0.0)  # ignored while landing, as on the real drone
     run(drone, 8.0)
     assert drone.flight_state == FlightState.LANDED and not drone.collided
-    assert abs(drone.p_W_m[2]) < 1e-9 and np.linalg.norm(drone.v_W_mps) < 1e-9
-    np.testing.assert_allclose(drone.p_W_m[:2], 0.0, atol=0.01)
+    assert abs(drone.p_B_in_W_m[2]) < 1e-9 and np.linalg.norm(drone.v_W_mps) < 1e-9
+    np.testing.assert_allclose(drone.p_B_in_W_m[:2], 0.0, atol=0.01)
     drone.takeoff()  # and it can fly again
     run(drone, 5.0)
     assert drone.flight_state == FlightState.HOVERING
@@ -169,7 +169,7 @@ def test_emergency_falls_and_stays_down_until_reset():
     run(drone, 0.2)
     assert drone.v_W_mps[2] < -1.5  # free fall
     run(drone, 1.0)
-    assert abs(drone.p_W_m[2]) < 1e-9 and np.linalg.norm(drone.v_W_mps) < 1e-9
+    assert abs(drone.p_B_in_W_m[2]) < 1e-9 and np.linalg.norm(drone.v_W_mps) < 1e-9
     drone.takeoff()
     drone.set_sticks(0.0, 0.0, 1.0, 0.0)
     run(drone, 2.0)
@@ -190,17 +190,17 @@ def test_flying_into_a_wall_is_a_crash(distance_fn):
     xs = []
     for _ in range(int(6.0 / DT)):
         drone.step(DT)
-        xs.append(drone.p_W_m[0])
+        xs.append(drone.p_B_in_W_m[0])
     assert drone.collided and drone.flight_state == FlightState.EMERGENCY
     assert 3.0 - CONFIG.radius_m - 0.02 < max(xs) < 3.0  # stopped at the wall, never through it
-    assert abs(drone.p_W_m[2]) < 1e-9 and np.linalg.norm(drone.v_W_mps) < 1e-9  # fell to the floor
+    assert abs(drone.p_B_in_W_m[2]) < 1e-9 and np.linalg.norm(drone.v_W_mps) < 1e-9  # fell to the floor
     assert drone.truth(12.0).collided
     drone.emergency()
     assert not drone.collided and drone.flight_state == FlightState.LANDED
 
 
 def test_a_wall_beside_the_landed_drone_is_no_crash():
-    drone = DroneDynamics(LIMITS, CONFIG, distance_fn=wall_at_x3_and_floor, p_W_m=(2.9, 0.0, 0.0))
+    drone = DroneDynamics(LIMITS, CONFIG, distance_fn=wall_at_x3_and_floor, p_B_in_W_m=(2.9, 0.0, 0.0))
     run(drone, 1.0)
     assert not drone.collided
     drone.takeoff()
@@ -219,7 +219,7 @@ def test_hard_floor_contact_is_a_crash_a_soft_one_a_landing():
     hard.set_sticks(0.0, 0.0, -1.0, 0.0)
     run(hard, 2.0)
     assert hard.flight_state == FlightState.EMERGENCY and hard.collided
-    assert abs(hard.p_W_m[2]) < 1e-9
+    assert abs(hard.p_B_in_W_m[2]) < 1e-9
 
 
 @pytest.mark.parametrize(
@@ -234,7 +234,7 @@ def test_non_finite_sticks_mean_hover(sticks):
     assert drone.flight_state == FlightState.HOVERING
     run(drone, 4.0)
     assert np.linalg.norm(drone.v_W_mps) < 0.02
-    assert np.all(np.isfinite(drone.p_W_m)) and np.all(np.isfinite(drone.q_WB))
+    assert np.all(np.isfinite(drone.p_B_in_W_m)) and np.all(np.isfinite(drone.q_WB))
 
 
 def test_absurd_sticks_are_clipped():
@@ -244,7 +244,7 @@ def test_absurd_sticks_are_clipped():
     for _ in range(400):
         clipped.step(DT)
         absurd.step(DT)
-    np.testing.assert_array_equal(absurd.p_W_m, clipped.p_W_m)
+    np.testing.assert_array_equal(absurd.p_B_in_W_m, clipped.p_B_in_W_m)
     np.testing.assert_array_equal(absurd.q_WB, clipped.q_WB)
 
 
@@ -254,7 +254,7 @@ def test_commands_out_of_place_are_ignored():
     drone.land()
     drone.hover()
     run(drone, 1.0)
-    assert drone.flight_state == FlightState.LANDED and np.linalg.norm(drone.p_W_m) < 1e-12
+    assert drone.flight_state == FlightState.LANDED and np.linalg.norm(drone.p_B_in_W_m) < 1e-12
     assert drone.flat_trim()
     drone.takeoff()
     assert not drone.flat_trim()  # only on the ground
@@ -295,7 +295,7 @@ def test_the_same_commands_fly_the_same_flight():
         drone = hovering_drone(distance_fn=wall_at_x3)
         drone.set_sticks(0.2, 1.0, 0.1, 0.3)
         run(drone, 5.0)
-        return drone.p_W_m, drone.q_WB
+        return drone.p_B_in_W_m, drone.q_WB
 
     (p1, q1), (p2, q2) = flight(), flight()
     np.testing.assert_array_equal(p1, p2)
@@ -308,13 +308,13 @@ def test_truth_and_accessors_agree():
     run(drone, 1.5)
     truth = drone.truth(6.5)
     assert truth.t_s == 6.5 and math.isnan(truth.laser_range_m) and not truth.collided
-    np.testing.assert_array_equal(truth.p_B_in_W_m, drone.p_W_m)
+    np.testing.assert_array_equal(truth.p_B_in_W_m, drone.p_B_in_W_m)
     np.testing.assert_array_equal(truth.q_WB, drone.q_WB)
     np.testing.assert_array_equal(truth.v_B_in_W_mps, drone.v_W_mps)
     np.testing.assert_allclose(quat_to_rotation(drone.q_WB) @ drone.v_B_mps, drone.v_W_mps, atol=1e-12)
-    assert drone.altitude_m == drone.p_W_m[2]
+    assert drone.altitude_m == drone.p_B_in_W_m[2]
     truth.p_B_in_W_m[0] = 99.0  # a copy: the caller cannot move the drone
-    assert drone.p_W_m[0] != 99.0
+    assert drone.p_B_in_W_m[0] != 99.0
 
 
 def test_body_rate_of_pure_yaw_rate_at_level_is_about_z():
@@ -343,16 +343,16 @@ def scripted_flight(drone):
 
 
 def test_noise_free_imu_reintegrates_to_the_truth():
-    drone = DroneDynamics(LIMITS, CONFIG, p_W_m=(0.5, -0.2, 0.0), yaw_rad=0.3)
+    drone = DroneDynamics(LIMITS, CONFIG, p_B_in_W_m=(0.5, -0.2, 0.0), yaw_rad=0.3)
     imu = ImuModel.ideal()
-    p, v, q = drone.p_W_m, drone.v_W_mps, drone.q_WB
+    p, v, q = drone.p_B_in_W_m, drone.v_W_mps, drone.q_WB
     errors_m, errors_q, truth_p = [], [], []
     for k, (f_B, omega_B) in enumerate(scripted_flight(drone)):
         sample = imu.measure((k + 1) * DT, f_B, omega_B, DT)
         p, v, q = strapdown_step(p, v, q, sample.accel_mps2, sample.gyro_rad_s, DT)
-        errors_m.append(np.linalg.norm(p - drone.p_W_m))
+        errors_m.append(np.linalg.norm(p - drone.p_B_in_W_m))
         errors_q.append(np.linalg.norm(q - drone.q_WB))
-        truth_p.append(drone.p_W_m)
+        truth_p.append(drone.p_B_in_W_m)
     truth_p = np.array(truth_p)
     assert len(truth_p) * DT > 20.0
     # The flight went somewhere in every axis and turned, so the check means something.
@@ -365,10 +365,10 @@ def test_noise_free_imu_reintegrates_to_the_truth():
 
 def test_noise_free_imu_reintegrates_through_a_crash():
     drone = hovering_drone(distance_fn=wall_at_x3_and_floor)
-    p, v, q = drone.p_W_m, drone.v_W_mps, drone.q_WB
+    p, v, q = drone.p_B_in_W_m, drone.v_W_mps, drone.q_WB
     drone.set_sticks(0.2, 1.0, 0.0, 0.3)
     for _ in range(int(8.0 / DT)):
         f_B, omega_B = drone.step(DT)
         p, v, q = strapdown_step(p, v, q, f_B, omega_B, DT)
     assert drone.collided
-    assert np.linalg.norm(p - drone.p_W_m) < 1e-9 and np.linalg.norm(q - drone.q_WB) < 1e-12
+    assert np.linalg.norm(p - drone.p_B_in_W_m) < 1e-9 and np.linalg.norm(q - drone.q_WB) < 1e-12

@@ -138,11 +138,11 @@ def _assert_flies_normally(pilot: Pilot) -> None:
     """The drone obeys a forward PCMD."""
     d = pilot.drone.dynamics
     assert d.flight_state in (FlightState.HOVERING, FlightState.FLYING)
-    x0_m = d.p_W_m[0]
+    x0_m = d.p_B_in_W_m[0]
     pilot.send(at.Pcmd(at.PCMD_PROGRESSIVE, 0.0, -0.5, 0.0, 0.0))  # pitch < 0: forward
     pilot.run(0.4)
     assert d.flight_state == FlightState.FLYING
-    assert d.p_W_m[0] - x0_m > 0.03
+    assert d.p_B_in_W_m[0] - x0_m > 0.03
 
 
 # ---------------------------------------------------------------------------------------------
@@ -221,7 +221,7 @@ def test_truth_option_only_after_the_sim_truth_key(fresh: Pilot):
     navdata = pilot.run(0.05)[-1]
     assert navdata.options.tags[-1] == SIM_TRUTH_TAG
     truth = navdata.sim_truth.to_message()
-    np.testing.assert_allclose(truth.p_B_in_W_m, pilot.drone.dynamics.p_W_m)
+    np.testing.assert_allclose(truth.p_B_in_W_m, pilot.drone.dynamics.p_B_in_W_m)
     assert truth.t_s == pytest.approx(pilot.drone.t_s)
     pilot.send(at.Config(SIM_TRUTH_CONFIG_KEY, "FALSE"))
     assert all(SIM_TRUTH_TAG not in n.options.tags for n in pilot.run(0.05))
@@ -360,7 +360,7 @@ HOSTILE = [
 @pytest.mark.parametrize(("template", "counter"), HOSTILE)
 def test_hostile_datagram_is_ignored_and_counted(hovering: Pilot, template: str, counter: str):
     drone = hovering.drone
-    p0_m = drone.dynamics.p_W_m
+    p0_m = drone.dynamics.p_B_in_W_m
     before = dataclasses.replace(drone.counters)
     hovering.raw(template)
     after = drone.counters
@@ -368,7 +368,7 @@ def test_hostile_datagram_is_ignored_and_counted(hovering: Pilot, template: str,
     assert getattr(after, counter) > getattr(before, counter)
     hovering.run(0.2)
     assert drone.dynamics.flight_state == FlightState.HOVERING  # nothing was obeyed
-    np.testing.assert_allclose(drone.dynamics.p_W_m, p0_m, atol=0.02)
+    np.testing.assert_allclose(drone.dynamics.p_B_in_W_m, p0_m, atol=0.02)
     _assert_flies_normally(hovering)
 
 
@@ -503,8 +503,8 @@ def test_fuzzed_datagrams_never_crash_the_firmware(hovering: Pilot):
             datagram = drone.tick()
             if datagram is not None:
                 decode_navdata(datagram)
-        p_m = drone.dynamics.p_W_m
-        assert np.all(np.isfinite(p_m)) and p_m[2] > -0.01  # on or above the floor (within a step)
+        p_B_in_W_m = drone.dynamics.p_B_in_W_m
+        assert np.all(np.isfinite(p_B_in_W_m)) and p_B_in_W_m[2] > -0.01  # on or above the floor (within a step)
     counters = drone.counters
     assert counters.datagrams - before.datagrams == sent
     assert counters.malformed - before.malformed > sent // 10

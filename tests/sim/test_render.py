@@ -30,12 +30,12 @@ def _corners(image: np.ndarray) -> np.ndarray:
     return np.zeros((0, 2)) if found is None else found.reshape(-1, 2)
 
 
-def _back_project(depth_m: np.ndarray, uv: np.ndarray, p_W: np.ndarray, q_WB: np.ndarray) -> np.ndarray:
+def _back_project(depth_m: np.ndarray, uv: np.ndarray, p_B_in_W_m: np.ndarray, q_WB: np.ndarray) -> np.ndarray:
     """(N, 3) world points seen at integer pixels ``uv`` given the depth truth."""
     xy = undistort_normalized(uv.astype(float), CAMERA)
     z = depth_m[uv[:, 1], uv[:, 0]].astype(float)
     p_C = np.column_stack([xy * z[:, None], z])
-    return p_W + p_C @ (quat_to_rotation(q_WB) @ R_BC).T
+    return p_B_in_W_m + p_C @ (quat_to_rotation(q_WB) @ R_BC).T
 
 
 def test_shapes_and_types(corridor):

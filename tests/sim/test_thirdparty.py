@@ -99,11 +99,11 @@ def psnr_db(a: np.ndarray, b: np.ndarray) -> float:
     return float(10.0 * np.log10(255.0**2 / max(mse, 1e-12)))
 
 
-def reference_image(server: SimServer, p_W_m: np.ndarray, q_WB: np.ndarray) -> np.ndarray:
+def reference_image(server: SimServer, p_B_in_W_m: np.ndarray, q_WB: np.ndarray) -> np.ndarray:
     """What the front camera shows from a pose (a renderer of its own: the server's is busy)."""
     drone = server.drone
     renderer = Renderer(drone.world, drone.config.camera, drone.config.laser, drone.seed)
-    return renderer.render(p_W_m, q_WB, 0).image
+    return renderer.render(p_B_in_W_m, q_WB, 0).image
 
 
 # ---------------------------------------------------------------------------------------------
@@ -168,7 +168,7 @@ def test_pyardrone_flies_the_sim_and_sees_its_video():
         wait_for(lambda: getattr(client.video_client, "frame", None) is not None, 8.0, "a video frame")
         landed_frame = client.frame
         assert landed_frame.shape == (360, 640, 3)
-        landed_view = reference_image(server, truth.p_W_m, truth.q_WB)
+        landed_view = reference_image(server, truth.p_B_in_W_m, truth.q_WB)
         assert psnr_db(landed_frame, landed_view) > 25.0
 
         client.takeoff()
@@ -177,11 +177,11 @@ def test_pyardrone_flies_the_sim_and_sees_its_video():
         assert truth.altitude_m > 0.8
         assert client.state.fly_mask
         assert client.navdata.demo.altitude == pytest.approx(truth.altitude_m * 1000.0, abs=50.0)  # mm
-        hover_view = reference_image(server, truth.p_W_m, truth.q_WB)
+        hover_view = reference_image(server, truth.p_B_in_W_m, truth.q_WB)
         wait_for(lambda: psnr_db(client.frame, hover_view) > psnr_db(client.frame, landed_view) + 3.0,
                  5.0, "frames of the view from the hover altitude")
 
-        p0_m = truth.p_W_m
+        p0_m = truth.p_B_in_W_m
         client.move(forward=0.5)
         wait_for(lambda: truth.flight_state == FlightState.FLYING, 5.0, "the PCMD to arrive")
         fly_for(server, 0.6)
@@ -190,7 +190,7 @@ def test_pyardrone_flies_the_sim_and_sees_its_video():
         assert theta_deg < -1.0
         assert theta_deg == pytest.approx(-np.degrees(pitch_rad), abs=1.5)
         client.hover()
-        moved_m = truth.p_W_m - p0_m
+        moved_m = truth.p_B_in_W_m - p0_m
         assert moved_m[0] > 0.05  # forward: +x at the start heading
         assert abs(moved_m[1]) < 0.3 * moved_m[0]
 
@@ -274,7 +274,7 @@ def test_ardrone_sdk_flies_the_sim(fork_start_method, monkeypatch):
         assert client.navdata["demo"]["altitude"] == pytest.approx(truth.altitude_m * 1000.0, abs=50.0)
         assert client.navdata["state"]["fly"] == 1
 
-        p0_m = truth.p_W_m
+        p0_m = truth.p_B_in_W_m
         client.move_left()
         wait_for(lambda: truth.flight_state == FlightState.FLYING, 5.0, "the PCMD to arrive")
         fly_for(server, 0.6)
@@ -282,7 +282,7 @@ def test_ardrone_sdk_flies_the_sim(fork_start_method, monkeypatch):
         assert client.navdata["demo"]["phi"] < 0  # left side down
         assert client.navdata["demo"]["phi"] == pytest.approx(np.degrees(roll_rad), abs=2.0)
         client.hover()
-        moved_m = truth.p_W_m - p0_m
+        moved_m = truth.p_B_in_W_m - p0_m
         assert moved_m[1] > 0.05  # left: +y at the start heading
         assert abs(moved_m[0]) < 0.3 * moved_m[1]
 

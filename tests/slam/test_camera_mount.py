@@ -49,13 +49,13 @@ def euroc_state(rng: np.random.Generator) -> State:
     R_BC, _ = camera_mount(EUROC)
     tilt = rng.normal(scale=0.1, size=3)
     state.q_WB = level_attitude(np.array([9.8, 0.0, 0.0]) + tilt, R_BC[:, 2])
-    state.p_W = rng.normal(scale=0.3, size=3)
-    c_W, R_WC = camera_centre(state, EUROC), camera_rotation(state, EUROC)
+    state.p_B_in_W_m = rng.normal(scale=0.3, size=3)
+    p_C_in_W_m, R_WC = camera_centre(state, EUROC), camera_rotation(state, EUROC)
     for i in range(6):
         ray_C = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), 1.0])
-        point = c_W + R_WC @ ray_C * rng.uniform(1.0, 4.0)
+        point = p_C_in_W_m + R_WC @ ray_C * rng.uniform(1.0, 4.0)
         if i % 2:
-            anchor = c_W + rng.normal(scale=0.2, size=3)
+            anchor = p_C_in_W_m + rng.normal(scale=0.2, size=3)
             d = point - anchor
             theta, phi, _ = ray_angles(d)
             feature = Feature(i, INVERSE_DEPTH, np.array([*anchor, theta, phi, 1.0 / np.linalg.norm(d)]),
@@ -67,13 +67,13 @@ def euroc_state(rng: np.random.Generator) -> State:
 
 
 def test_the_mount_puts_the_camera_where_t_bs_says():
-    R_BC, p_C_in_B = camera_mount(EUROC)
+    R_BC, p_C_in_B_m = camera_mount(EUROC)
     np.testing.assert_array_equal(R_BC, EUROC_T_BS[:3, :3])
-    np.testing.assert_array_equal(p_C_in_B, EUROC_T_BS[:3, 3])
-    assert not R_BC.flags.writeable and not p_C_in_B.flags.writeable  # cached: nobody may change it
+    np.testing.assert_array_equal(p_C_in_B_m, EUROC_T_BS[:3, 3])
+    assert not R_BC.flags.writeable and not p_C_in_B_m.flags.writeable  # cached: nobody may change it
     state = euroc_state(np.random.default_rng(0))
     R_WB = quat_to_rotation(state.q_WB)
-    np.testing.assert_allclose(camera_centre(state, EUROC), state.p_W + R_WB @ EUROC_T_BS[:3, 3], atol=1e-15)
+    np.testing.assert_allclose(camera_centre(state, EUROC), state.p_B_in_W_m + R_WB @ EUROC_T_BS[:3, 3], atol=1e-15)
     # the image's down axis points down: the camera of a body with x up is upright
     assert camera_rotation(state, EUROC)[:, 1] @ [0, 0, 1] < -0.9
 
@@ -113,42 +113,42 @@ def test_measurement_jacobian_of_a_rotated_displaced_camera(seed):
     assert prediction.in_front.all()
     np.testing.assert_allclose(prediction.H, numeric_jacobian(measure, np.zeros(state.dim)), rtol=1e-5, atol=1e-4)
     # and the pixels are the points seen from the camera centre, not from the body origin
-    R_CW, c_W = camera_rotation(state, EUROC).T, camera_centre(state, EUROC)
+    R_CW, p_C_in_W_m = camera_rotation(state, EUROC).T, camera_centre(state, EUROC)
     for i, f in enumerate(state.features):
         point = inverse_depth_to_xyz(f.value)[0] if f.kind == INVERSE_DEPTH else f.value
-        np.testing.assert_allclose(prediction.uv[i], project(R_CW @ (point - c_W), EUROC)[0], atol=1e-9)
+        np.testing.assert_allclose(prediction.uv[i], project(R_CW @ (point - p_C_in_W_m), EUROC)[0], atol=1e-9)
 
 
 def test_a_new_feature_is_anchored_at_the_camera_centre_with_its_jacobians():
     rng = np.random.default_rng(4)
     state = euroc_state(rng)
     R_WB, uv = quat_to_rotation(state.q_WB), np.array([500.0, 120.0])
-    y, J_imu, J_uv = inverse_depth_from_pixel(state.p_W, R_WB, uv, EUROC, 0.5)
+    y, J_imu, J_uv = inverse_depth_from_pixel(state.p_B_in_W_m, R_WB, uv, EUROC, 0.5)
     np.testing.assert_allclose(y[:3], camera_centre(state, EUROC), atol=1e-15)
     point = inverse_depth_to_xyz(y)[0]
     np.testing.assert_allclose(project(camera_rotation(state, EUROC).T @ (point - y[:3]), EUROC)[0], uv, atol=1e-3)
 
     def seen(dx):  # the feature made from the pose perturbed by [δp, δθ]
         R_true = quat_to_rotation(quat_multiply(quat_from_rotvec(dx[3:6]), state.q_WB))
-        return inverse_depth_from_pixel(state.p_W + dx[0:3], R_true, uv, EUROC, 0.5)[0]
+        return inverse_depth_from_pixel(state.p_B_in_W_m + dx[0:3], R_true, uv, EUROC, 0.5)[0]
 
     numeric = numeric_jacobian(seen, np.zeros(6))
     np.testing.assert_allclose(J_imu[:, :6], numeric, rtol=1e-6, atol=1e-6)
-    numeric_uv = numeric_jacobian(lambda z: inverse_depth_from_pixel(state.p_W, R_WB, z, EUROC, 0.5)[0], uv, eps=1e-3)
+    numeric_uv = numeric_jacobian(lambda z: inverse_depth_from_pixel(state.p_B_in_W_m, R_WB, z, EUROC, 0.5)[0], uv, eps=1e-3)
     np.testing.assert_allclose(J_uv, numeric_uv, rtol=1e-4, atol=1e-6)
 
 
 def test_the_target_pose_of_a_displaced_camera_is_the_bodys():
     rng = np.random.default_rng(5)
     state = euroc_state(rng)
-    c_W, R_WC = camera_centre(state, EUROC), camera_rotation(state, EUROC)
+    p_C_in_W_m, R_WC = camera_centre(state, EUROC), camera_rotation(state, EUROC)
     grid = np.array([[0.0, 0.05 * i, 0.05 * j] for j in range(5) for i in range(7)])  # a board 1.5 m ahead
-    corners_W = c_W + R_WC @ [0.0, 0.0, 1.5] + grid @ R_WC[:, [2, 0, 1]].T
-    px = project((corners_W - c_W) @ R_WC, EUROC)
-    p_W, q_WB, ordered, rms = pose_from_target(px, corners_W, EUROC)
+    corners_W = p_C_in_W_m + R_WC @ [0.0, 0.0, 1.5] + grid @ R_WC[:, [2, 0, 1]].T
+    px = project((corners_W - p_C_in_W_m) @ R_WC, EUROC)
+    p_B_in_W_m, q_WB, ordered, rms = pose_from_target(px, corners_W, EUROC)
     assert rms < 1e-4
     np.testing.assert_array_equal(ordered, px)
-    np.testing.assert_allclose(p_W, state.p_W, atol=1e-6)
+    np.testing.assert_allclose(p_B_in_W_m, state.p_B_in_W_m, atol=1e-6)
     np.testing.assert_allclose(rotation_error(q_WB, state.q_WB), np.zeros(3), atol=1e-6)
 
 

@@ -100,7 +100,7 @@ def _predict_reference(state, features, camera):
     dm_t = np.column_stack([c_p * c_t, 0 * c_p, -c_p * s_t]) @ R_BC.T
     dm_p = np.column_stack([-s_p * s_t, -c_p, -s_p * c_t]) @ R_BC.T
     rho = np.where(idp, y[:, 5], 1.0)
-    h_W = np.where(idp[:, None], y[:, 5:6] * (y[:, :3] - state.p_W) + m, y[:, :3] - state.p_W)
+    h_W = np.where(idp[:, None], y[:, 5:6] * (y[:, :3] - state.p_B_in_W_m) + m, y[:, :3] - state.p_B_in_W_m)
     h_C = h_W @ R_WC
     in_front = h_C[:, 2] > 0.1 * np.linalg.norm(h_C, axis=1)
     uv, H = np.zeros((n, 2)), np.zeros((2 * n, state.dim))
@@ -117,7 +117,7 @@ def _predict_reference(state, features, camera):
         rows, o = slice(2 * i, 2 * i + 2), features[i].offset
         H[rows, 0:3], H[rows, 3:6] = -J * rho[i], J @ skew
         if idp[i]:
-            H[rows, o : o + 6] = np.column_stack([rho[i] * J, J @ dm_t[i], J @ dm_p[i], J @ (y[i, :3] - state.p_W)])
+            H[rows, o : o + 6] = np.column_stack([rho[i] * J, J @ dm_t[i], J @ dm_p[i], J @ (y[i, :3] - state.p_B_in_W_m)])
         else:
             H[rows, o : o + 3] = J
         uv[i] = project(h_C[i][None], camera)[0]
@@ -132,7 +132,7 @@ def test_compiled_prediction_equals_numpy():
     camera = CameraConfig()
     for seed in range(4):
         state = random_state(np.random.default_rng(seed))
-        state.features[2].value = 2.0 * state.p_W - state.features[2].value  # behind the camera
+        state.features[2].value = 2.0 * state.p_B_in_W_m - state.features[2].value  # behind the camera
         prediction = predict(state, state.features, camera)
         uv, H, in_front = _predict_reference(state, state.features, camera)
         np.testing.assert_array_equal(prediction.in_front, in_front)
@@ -185,18 +185,18 @@ def test_compiled_map_points_and_jacobians_equal_numpy():
                                    rtol=1e-14, atol=1e-14)
 
 
-def _warp_maps_reference(points_W, views, p_W, R_WC, camera):
+def _warp_maps_reference(points_W, views, p_C_in_W_m, R_WC, camera):
     """The stacked-numpy warp maps that the compiled kernels replaced."""
     from gcs.geometry import project
     from gcs.slam.features import MAX_WARP_SCALE, WARP_STEP_PX
 
-    ref_p, rays_W = np.array([v.p_W for v in views]), np.array([v.rays_W for v in views])
+    ref_p, rays_W = np.array([v.p_C_in_W_m for v in views]), np.array([v.rays_W for v in views])
     to_point = points_W - ref_p
     dist = np.linalg.norm(to_point, axis=1)
     normal = to_point / np.maximum(dist, 1e-9)[:, None]
     along = np.einsum("nkj,nj->nk", rays_W, normal)
     lam = dist[:, None] / np.where(along > 1e-6, along, np.nan)
-    h_C = (ref_p[:, None, :] + lam[:, :, None] * rays_W - p_W) @ R_WC
+    h_C = (ref_p[:, None, :] + lam[:, :, None] * rays_W - p_C_in_W_m) @ R_WC
     front = np.all(h_C[:, :, 2] > 1e-6, axis=1) & np.all(np.isfinite(lam), axis=1)
     uv_now = np.full((len(views), 3, 2), np.nan)
     uv_now[front] = project(h_C[front].reshape(-1, 3), camera).reshape(-1, 3, 2)

@@ -276,6 +276,6 @@ def test_a_feature_that_disagrees_with_the_map_is_deleted():
     on_square, alive, ekf = track_with_a_moving_square(Config().ekf.max_mean_residual_px)
     assert len(on_square) >= 2
     assert not on_square & alive
-    assert len(alive) >= 15 and np.linalg.norm(ekf.state.p_W) < 0.01
+    assert len(alive) >= 15 and np.linalg.norm(ekf.state.p_B_in_W_m) < 0.01
     on_square, alive, _ = track_with_a_moving_square(float("inf"))
     assert on_square & alive  # the rule is what deleted them

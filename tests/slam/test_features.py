@@ -27,25 +27,25 @@ def rotation_about_optical_axis(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # in C: z is the optical axis
 
 
-def point_seen_at(uv: np.ndarray, depth_m: float, p_W: np.ndarray, R_WC: np.ndarray) -> np.ndarray:
+def point_seen_at(uv: np.ndarray, depth_m: float, p_C_in_W_m: np.ndarray, R_WC: np.ndarray) -> np.ndarray:
     from gcs.geometry import undistort_normalized
 
     xy = undistort_normalized(uv, CAMERA)[0]
-    return p_W + R_WC @ np.array([xy[0], xy[1], 1.0]) * depth_m
+    return p_C_in_W_m + R_WC @ np.array([xy[0], xy[1], 1.0]) * depth_m
 
 
 def test_the_reference_view_maps_by_the_identity():
     uv = np.array([200.0, 150.0])
     view = feat.patch_view(np.zeros(3), R_BC, uv, CAMERA)
-    point = point_seen_at(uv, 3.0, view.p_W, view.R_WC)
-    A = feat.warp_templates(point[None], [view], view.p_W, view.R_WC, CAMERA)[0]
+    point = point_seen_at(uv, 3.0, view.p_C_in_W_m, view.R_WC)
+    A = feat.warp_templates(point[None], [view], view.p_C_in_W_m, view.R_WC, CAMERA)[0]
     np.testing.assert_allclose(A, np.eye(2), atol=1e-6)
 
 
 def test_halfway_to_the_point_the_patch_is_twice_as_large():
     uv = np.array([CAMERA.cx_px, CAMERA.cy_px])
     view = feat.patch_view(np.zeros(3), R_BC, uv, CAMERA)
-    point = point_seen_at(uv, 4.0, view.p_W, view.R_WC)
+    point = point_seen_at(uv, 4.0, view.p_C_in_W_m, view.R_WC)
     A = feat.warp_templates(point[None], [view], 0.5 * point, view.R_WC, CAMERA)[0]
     np.testing.assert_allclose(A, 2.0 * np.eye(2), rtol=0.02, atol=0.02)
 
@@ -53,9 +53,9 @@ def test_halfway_to_the_point_the_patch_is_twice_as_large():
 def test_a_camera_rolled_about_its_axis_sees_the_patch_rotated():
     uv = np.array([CAMERA.cx_px, CAMERA.cy_px])
     view = feat.patch_view(np.zeros(3), R_BC, uv, CAMERA)
-    point = point_seen_at(uv, 2.0, view.p_W, view.R_WC)
+    point = point_seen_at(uv, 2.0, view.p_C_in_W_m, view.R_WC)
     angle = np.radians(30.0)
-    A = feat.warp_templates(point[None], [view], view.p_W, view.R_WC @ rotation_about_optical_axis(angle), CAMERA)[0]
+    A = feat.warp_templates(point[None], [view], view.p_C_in_W_m, view.R_WC @ rotation_about_optical_axis(angle), CAMERA)[0]
     # the camera turned by +angle about z_C: the image content turns by −angle
     np.testing.assert_allclose(A, rotation_about_optical_axis(-angle)[:2, :2], atol=0.02)
 
@@ -63,7 +63,7 @@ def test_a_camera_rolled_about_its_axis_sees_the_patch_rotated():
 def test_views_beyond_the_scale_limit_or_behind_the_plane_give_no_map_and_none_is_the_identity():
     uv = np.array([CAMERA.cx_px, CAMERA.cy_px])
     view = feat.patch_view(np.zeros(3), R_BC, uv, CAMERA)
-    point = point_seen_at(uv, 4.0, view.p_W, view.R_WC)
+    point = point_seen_at(uv, 4.0, view.p_C_in_W_m, view.R_WC)
     maps = feat.warp_templates(
         np.array([point, point, point]), [view, view, None],
         0.9 * point, view.R_WC, CAMERA,  # 10× nearer: beyond MAX_WARP_SCALE
@@ -108,13 +108,13 @@ def test_warp_maps_agree_with_projecting_a_plane_patch():
     uv = np.array([180.0, 120.0])
     view = feat.patch_view(np.array([0.1, -0.2, 1.0]), R_BC, uv, CAMERA)
     depth = 2.5
-    point = point_seen_at(uv, depth, view.p_W, view.R_WC)
-    p_now = view.p_W + np.array([0.6, 0.3, -0.1])
+    point = point_seen_at(uv, depth, view.p_C_in_W_m, view.R_WC)
+    p_now = view.p_C_in_W_m + np.array([0.6, 0.3, -0.1])
     yaw = np.radians(10.0)
     R_yaw = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
     R_now = R_yaw @ view.R_WC
     A = feat.warp_templates(point[None], [view], p_now, R_now, CAMERA)[0]
-    normal = (point - view.p_W) / np.linalg.norm(point - view.p_W)
+    normal = (point - view.p_C_in_W_m) / np.linalg.norm(point - view.p_C_in_W_m)
     step = 0.5
 
     def now_pixel(offset):
@@ -122,7 +122,7 @@ def test_warp_maps_agree_with_projecting_a_plane_patch():
 
         xy = undistort_normalized(uv + offset, CAMERA)[0]
         ray = view.R_WC @ np.array([xy[0], xy[1], 1.0])
-        on_plane = view.p_W + ray * (normal @ (point - view.p_W)) / (normal @ ray)
+        on_plane = view.p_C_in_W_m + ray * (normal @ (point - view.p_C_in_W_m)) / (normal @ ray)
         return project(((on_plane - p_now) @ R_now)[None], CAMERA)[0]
 
     numeric = np.column_stack([(now_pixel(np.array([step, 0])) - now_pixel(np.array([-step, 0]))) / (2 * step),

@@ -93,14 +93,14 @@ def test_imu_process_noise_is_the_discretised_densities(dt, scale):
 def random_state(rng: np.random.Generator) -> State:
     """A pose looking roughly along +x at features 1–4 m ahead, XYZ and inverse depth mixed."""
     state = State(0.0, np.eye(IMU_DIM))
-    state.p_W = rng.normal(scale=0.3, size=3) + np.array([0.0, 0.0, 1.0])
+    state.p_B_in_W_m = rng.normal(scale=0.3, size=3) + np.array([0.0, 0.0, 1.0])
     state.q_WB = euler_zyx_to_quat(*rng.uniform(-0.2, 0.2, 3))
     R_WC = quat_to_rotation(state.q_WB) @ R_BC
     for i in range(6):
         ray_C = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), 1.0])
-        point = state.p_W + R_WC @ ray_C * rng.uniform(1.0, 4.0)
+        point = state.p_B_in_W_m + R_WC @ ray_C * rng.uniform(1.0, 4.0)
         if i % 2:
-            anchor = state.p_W + rng.normal(scale=0.2, size=3)
+            anchor = state.p_B_in_W_m + rng.normal(scale=0.2, size=3)
             d = point - anchor
             theta, phi, _ = ray_angles(d)
             value = np.array([*anchor, theta, phi, 1.0 / np.linalg.norm(d)])
@@ -145,7 +145,7 @@ def test_inverse_depth_measurement_is_the_point_projection():
     R_CW = (quat_to_rotation(state.q_WB) @ R_BC).T
     for i, f in enumerate(state.features):
         point = inverse_depth_to_xyz(f.value)[0] if f.kind == INVERSE_DEPTH else f.value
-        np.testing.assert_allclose(prediction.uv[i], project(R_CW @ (point - state.p_W), CAMERA)[0], atol=1e-9)
+        np.testing.assert_allclose(prediction.uv[i], project(R_CW @ (point - state.p_B_in_W_m), CAMERA)[0], atol=1e-9)
 
 
 def test_projection_jacobian_normalized():
@@ -174,21 +174,21 @@ def test_inverse_depth_to_xyz_jacobian():
 
 
 def test_inverse_depth_from_pixel_jacobians_and_ray():
-    p_W = np.array([0.2, -0.1, 1.0])
+    p_B_in_W_m = np.array([0.2, -0.1, 1.0])
     q = euler_zyx_to_quat(0.05, -0.1, 0.4)
     uv = np.array([410.0, 95.0])
-    y, J_imu, J_uv = inverse_depth_from_pixel(p_W, quat_to_rotation(q), uv, CAMERA, 0.5)
+    y, J_imu, J_uv = inverse_depth_from_pixel(p_B_in_W_m, quat_to_rotation(q), uv, CAMERA, 0.5)
     # the ray projects back onto the pixel
     R_CW = (quat_to_rotation(q) @ R_BC).T
     point = inverse_depth_to_xyz(y)[0]
-    np.testing.assert_allclose(project(R_CW @ (point - p_W), CAMERA)[0], uv, atol=1e-6)
+    np.testing.assert_allclose(project(R_CW @ (point - p_B_in_W_m), CAMERA)[0], uv, atol=1e-6)
 
     def from_error(dx):
         q_true = quat_multiply(quat_from_rotvec(dx[3:6]), q)
-        return inverse_depth_from_pixel(p_W + dx[0:3], quat_to_rotation(q_true), uv, CAMERA, 0.5)[0]
+        return inverse_depth_from_pixel(p_B_in_W_m + dx[0:3], quat_to_rotation(q_true), uv, CAMERA, 0.5)[0]
 
     np.testing.assert_allclose(J_imu, numeric_jacobian(from_error, np.zeros(IMU_DIM)), rtol=1e-5, atol=1e-6)
     numeric_uv = numeric_jacobian(
-        lambda z: inverse_depth_from_pixel(p_W, quat_to_rotation(q), z, CAMERA, 0.5)[0], uv, eps=1e-3
+        lambda z: inverse_depth_from_pixel(p_B_in_W_m, quat_to_rotation(q), z, CAMERA, 0.5)[0], uv, eps=1e-3
     )
     np.testing.assert_allclose(J_uv, numeric_uv, rtol=1e-4, atol=1e-7)

@@ -43,7 +43,7 @@ def test_linear_update_matches_the_textbook_kalman_filter():
     K = P0 @ H.T @ np.linalg.inv(S)
     np.testing.assert_allclose(state.P, (np.eye(n) - K @ H) @ P0, atol=1e-12)
     dx = K @ z
-    np.testing.assert_allclose(state.p_W, dx[0:3], atol=1e-12)
+    np.testing.assert_allclose(state.p_B_in_W_m, dx[0:3], atol=1e-12)
     np.testing.assert_allclose(state.P, state.P.T, atol=0)
 
 
@@ -55,18 +55,18 @@ def test_a_given_linearization_updates_as_the_measurement_function_would():
     assert ekf_update(a, lambda s: (h, H), z, R)
     assert ekf_update(b, lambda s: (h * np.nan, H), z, R, linearization=(h, H, b.P @ H.T))  # not called
     np.testing.assert_allclose(b.P, a.P, atol=1e-12)
-    np.testing.assert_allclose(b.p_W, a.p_W, atol=1e-12)
+    np.testing.assert_allclose(b.p_B_in_W_m, a.p_B_in_W_m, atol=1e-12)
 
 
 def test_update_refuses_non_finite_measurements_and_changes_nothing():
     rng = np.random.default_rng(1)
     state = state_with_features(rng)
-    P0, p0 = state.P.copy(), state.p_W.copy()
+    P0, p0 = state.P.copy(), state.p_B_in_W_m.copy()
     H = rng.normal(size=(2, state.dim))
     assert not ekf_update(state, lambda s: (np.zeros(2), H), np.array([np.nan, 1.0]), np.ones(2))
     assert not ekf_update(state, lambda s: (np.zeros(2), H * np.inf), np.ones(2), np.ones(2))
     np.testing.assert_array_equal(state.P, P0)
-    np.testing.assert_array_equal(state.p_W, p0)
+    np.testing.assert_array_equal(state.p_B_in_W_m, p0)
 
 
 def test_augment_then_remove_restores_the_covariance():
@@ -167,9 +167,9 @@ def _flight_with_a_depth_prior(rho0: float, var0: float, z: np.ndarray) -> State
         H = np.zeros((2, state.dim))
         H[0, 0], H[0, i] = 1.0, 2.0 + k  # position and depth seen together (parallax grows)
         H[1, 6] = 1.0  # and the velocity alone
-        base = np.array([state.p_W[0] + (2.0 + k) * state.features[0].value[5], state.v_W[0]])
+        base = np.array([state.p_B_in_W_m[0] + (2.0 + k) * state.features[0].value[5], state.v_B_in_W_mps[0]])
         assert ekf_update(state, lambda s, H=H, base=base: (base, H), zk, np.array([0.05, 0.01]))
-    augment(state, Feature(2, XYZ, state.p_W + 1.0, np.zeros((15, 15), np.uint8), 0.5),
+    augment(state, Feature(2, XYZ, state.p_B_in_W_m + 1.0, np.zeros((15, 15), np.uint8), 0.5),
             np.hstack([np.eye(3), np.zeros((3, IMU_DIM - 3))]), np.eye(3) * 1e-2)
     return state
 
@@ -179,7 +179,7 @@ def test_prior_sensitivities_are_the_derivatives_of_the_estimate():
     whole estimate with respect to the prior's mean."""
     z = np.random.default_rng(5).normal(size=(4, 2)) * 0.1
     a, b, step = _flight_with_a_depth_prior(1.0, 0.25, z), _flight_with_a_depth_prior(1.0 + 1e-6, 0.25, z), 1e-6
-    numeric = np.concatenate([b.p_W - a.p_W, b.v_W - a.v_W, b.features[0].value - a.features[0].value,
+    numeric = np.concatenate([b.p_B_in_W_m - a.p_B_in_W_m, b.v_B_in_W_mps - a.v_B_in_W_mps, b.features[0].value - a.features[0].value,
                               b.features[1].value - a.features[1].value]) / step
     S = a.S[:, 0]
     analytic = np.concatenate([S[0:3], S[6:9], S[a.features[0].slice], S[a.features[1].slice]])
@@ -194,8 +194,8 @@ def test_remove_prior_is_the_filter_that_never_had_the_prior():
     state = _flight_with_a_depth_prior(1.0, 0.25, z)
     assert remove_prior(state, state.features[0], 5, 1.0, 0.25)
     flat = _flight_with_a_depth_prior(1.0, 1e8, z)
-    np.testing.assert_allclose(state.p_W, flat.p_W, atol=1e-6)
-    np.testing.assert_allclose(state.v_W, flat.v_W, atol=1e-6)
+    np.testing.assert_allclose(state.p_B_in_W_m, flat.p_B_in_W_m, atol=1e-6)
+    np.testing.assert_allclose(state.v_B_in_W_mps, flat.v_B_in_W_mps, atol=1e-6)
     np.testing.assert_allclose(state.features[0].value, flat.features[0].value, atol=1e-6)
     np.testing.assert_allclose(state.P, flat.P, atol=1e-6, rtol=1e-5)
     assert state.S.shape == (state.dim, 0) and state.S_ids == []

@@ -32,8 +32,8 @@ def test_the_board_gives_the_pose_within_the_reinitialisation_prior(scene, p, eu
     q = euler_zyx_to_quat(*euler)
     px = find_target(_grey(renderer, p, q), config.ekf.target_cols, config.ekf.target_rows)
     assert px is not None and px.shape == (35, 2)
-    p_W, q_WB, ordered, rms = pose_from_target(px, world.target_corners_W, config.camera)
-    assert np.linalg.norm(p_W - p) < Config().lifecycle.target_position_sigma_m  # 0.2–2.4 cm measured
+    p_B_in_W_m, q_WB, ordered, rms = pose_from_target(px, world.target_corners_W, config.camera)
+    assert np.linalg.norm(p_B_in_W_m - p) < Config().lifecycle.target_position_sigma_m  # 0.2–2.4 cm measured
     assert np.degrees(np.linalg.norm(quat_to_rotvec(quat_multiply(q_WB, quat_conjugate(q))))) < np.degrees(Config().lifecycle.target_attitude_sigma_rad)
     assert rms < 0.5
     # the order handed back is the board's: the first corner projects where the first known one does

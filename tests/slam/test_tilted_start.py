@@ -48,7 +48,7 @@ def test_a_body_with_x_up_takes_its_attitude_from_gravity_at_its_first_samples_t
     assert np.degrees(np.arccos(up[2])) < 0.1  # the mean of 20 noisy samples: within a tenth of a degree
     axis_W = R_WB @ camera_mount(EUROC)[0][:, 2]
     assert abs(np.degrees(np.arctan2(axis_W[1], axis_W[0]))) < 0.2  # W's x: the camera's axis seen from above
-    assert np.linalg.norm(state.p_W) < 1e-4 and np.linalg.norm(state.v_W) < 1e-3
+    assert np.linalg.norm(state.p_B_in_W_m) < 1e-4 and np.linalg.norm(state.v_B_in_W_mps) < 1e-3
 
 
 def test_held_at_rest_a_tilted_start_stays_put_where_a_level_one_would_fall():
@@ -58,7 +58,7 @@ def test_held_at_rest_a_tilted_start_stays_put_where_a_level_one_would_fall():
     for k in range(200):  # 1 s
         ekf.feed_imu(at_rest(f_B, rng, k))
     # started level, gravity along the body's x would be a horizontal 1 g: 4.9 m in the second
-    assert np.linalg.norm(ekf.state.p_W) < 0.01
+    assert np.linalg.norm(ekf.state.p_B_in_W_m) < 0.01
 
 
 def test_a_frame_does_not_wait_for_gravity():

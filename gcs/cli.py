@@ -212,6 +212,18 @@ def build_parser() -> argparse.ArgumentParser:
                           help="replay a EuRoC MAV dataset folder (DIR/mav0/...) through the station's pipeline "
                           "instead of flying the simulator: monocular VIO, scored against its ground truth "
                           "unaligned and after a Sim(3) alignment (--duration S: its first S seconds)")
+    evaluate.add_argument("--autopilot", action="store_true",
+                          help="fly the autopilot (the paper's navigation strategy) in lock-step instead, and report "
+                          "collision, distance, mean speed, minimum clearance, time per state and the EKF's drift; "
+                          "several scenarios, seeds or sensor sets: the table of flights and its summary")
+    evaluate.add_argument("--sensors", default="flow+laser", metavar="SET",
+                          help="--autopilot: flow+laser (default), flow (the laser disabled) or both")
+    evaluate.add_argument("--no-estimators", action="store_true",
+                          help="--autopilot: fly without the EKF and dead reckoning (quick tuning runs; no target "
+                          "acquisition, no drift figures)")
+    evaluate.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+                          help="--autopilot: run the flights as Ray tasks, on a local Ray or the cluster at ADDRESS "
+                          "(needs pip install 'gcs[ray]'); without it they run in worker processes")
     _add_json(evaluate, "the metrics")
     _add_config(evaluate)
 

@@ -156,8 +156,11 @@ class NavConfig:
     clear_range_m: float = 2.5  # a laser range beyond this (or no dot in range)...
     clear_frames: int = 6  # ...for this many frames in a row: a traversable path
     stop_range_m: float = 1.2  # following: a laser range below this...
-    near_frames: int = 2  # ...for this many frames in a row stops, as a short TTC does...
-    ttc_stop_s: float = 2.0  # ...a time to collision below this (the laser's; the flow's without it)
+    near_frames: int = 3  # ...for this many frames in a row stops, as a short TTC does...
+    ttc_stop_s: float = 1.5  # ...a time to collision below this (the laser's within clear_range_m; the flow's without it)
+    # A dot nearer than this is not a wall ahead: the drone stops at stop_range_m long before, and
+    # the band's lowest rows see the far floor, whose green patches pass for a dot there.
+    min_trusted_range_m: float = 0.45
     use_laser: bool = True  # False: flow only (the flow's TTC stops; turns are by angle)
     turn_rad: float = 1.57  # flow only: search and avoidance turn this far
     stopped_mps: float = 0.15  # avoiding: brake until the speed is below this, then turn

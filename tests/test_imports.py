@@ -11,8 +11,8 @@ import gcs
 
 ROOT = Path(gcs.__file__).parent
 
-PACKAGES = {"errors", "config", "resources", "geometry", "messages", "inertial", "vision", "slam", "pipeline", "sim", "link", "record",
-            "server", "eval", "bench", "cli"}
+PACKAGES = {"errors", "config", "resources", "geometry", "messages", "inertial", "vision", "slam", "nav", "pipeline", "sim", "link",
+            "record", "server", "eval", "bench", "cli"}
 # Each package and the gcs packages it must not import (the layers above it).
 FORBIDDEN = {
     "errors": PACKAGES,
@@ -23,6 +23,8 @@ FORBIDDEN = {
     "inertial": {"link", "sim", "vision", "slam", "pipeline", "record", "server", "eval", "bench", "cli"},
     "vision": {"link", "sim", "slam", "pipeline", "record", "server", "eval", "bench", "cli"},
     "slam": {"link", "sim", "vision", "pipeline", "record", "server", "eval", "bench", "cli"},
+    # navigation decides on what vision and the estimators measure: their messages, never their code
+    "nav": {"link", "sim", "vision", "slam", "pipeline", "record", "server", "eval", "bench", "cli"},
     "pipeline": {"link", "sim", "record", "server", "eval", "bench", "cli"},
     "sim": {"pipeline", "record", "server", "eval", "bench", "cli"},
     "link": {"pipeline", "server", "eval", "bench", "cli"},

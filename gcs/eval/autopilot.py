@@ -13,13 +13,22 @@ over the flight (:func:`gcs.eval.scoring.report` on the same rows as ``gcs eval`
 The navdata can be cut from a time on (``cut_navdata_s``): from then the station is handed none of
 what the decoder makes of the navdata (no state, no IMU sample; the video goes on), as when the
 WiFi drops its datagrams, so that the failsafes are tried in the closed loop.
+
+Over scenarios × seeds × sensor sets (:func:`autopilot_table`) the runs go to worker processes, or,
+with ``--ray``, to Ray tasks (a local Ray, or a cluster by address); Ray is an optional extra
+(``pip install 'gcs[ray]'``), imported only when asked for.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
 import math
+import os
+import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -168,4 +177,170 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
     return result, ticks
 
 
-__all__ = ["DEFAULT_DURATION_S", "fly_autopilot", "fly_track", "walls_of"]
+SENSORS = {"flow+laser": True, "flow": False}  # a sensor set's name → the laser is on
+
+
+def parse_sensors(text: str) -> list[bool]:
+    """``--sensors``: ``flow+laser``, ``flow`` (the laser disabled) or ``both``; laser on/off per set."""
+    text = str(text).strip()
+    if text == "both":
+        return [True, False]
+    if text not in SENSORS:
+        raise EvalError(f"--sensors: expected flow+laser, flow or both, got {text!r}")
+    return [SENSORS[text]]
+
+
+def _sensor_name(laser: bool) -> str:
+    return "flow+laser" if laser else "flow"
+
+
+def summarize_flights(runs: list[dict]) -> dict:
+    """Per sensor set: flights, collisions, the share without one, mean speed (the mean of the
+    flights' mean speeds), mean distance; and the same per scenario (the dead end's featureless
+    wall on its own)."""
+    def figures(group: list[dict]) -> dict:
+        n = len(group)
+        collisions = sum(1 for r in group if r["collision"])
+        return {"flights": n, "collisions": collisions,
+                "no_collision_percent": round(100.0 * (n - collisions) / n, 1) if n else None,
+                "mean_speed_mps": round(float(np.mean([r["mean_speed_mps"] for r in group])), 3) if n else None,
+                "mean_distance_m": round(float(np.mean([r["distance_m"] for r in group])), 2) if n else None}
+
+    summary: dict = {}
+    for laser in (True, False):
+        group = [r for r in runs if r["laser"] == laser]
+        if not group:
+            continue
+        entry = figures(group)
+        entry["per_scenario"] = {name: figures([r for r in group if r["scenario"] == name])
+                                 for name in dict.fromkeys(r["scenario"] for r in group)}
+        summary[_sensor_name(laser)] = entry
+    return summary
+
+
+def _fly_one(config: Config, scenario: str, seed: int, duration_s: float, laser: bool, estimate: bool) -> dict:
+    """One run of a table (module level, so that a worker process or a Ray task can run it)."""
+    result = fly_autopilot(config, scenario, seed, duration_s, laser=laser, estimate=estimate)
+    result.pop("transitions")  # the table keeps the figures; one run's story is in its own report
+    return result
+
+
+def _ray_runner(address: str | None) -> Callable:
+    """Ray tasks of :func:`_fly_one`, on a local Ray (``address`` ``None``) or a cluster."""
+    try:
+        import ray  # noqa: PLC0415  (an optional extra: only when asked for)
+    except ImportError:
+        raise EvalError("--ray needs Ray, which is not installed: pip install 'gcs[ray]' (or run without --ray: "
+                        "worker processes)") from None
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    return ray.remote(num_cpus=1)(_fly_one)
+
+
+def autopilot_table(config: Config, scenarios: list[str], seeds: list[int], duration_s: float,
+                    sensors: list[bool], *, jobs: int = 1, estimate: bool = True, ray_address: str | None = None,
+                    use_ray: bool = False, progress: Callable[[int, int, dict], None] | None = None) -> dict:
+    """Every scenario × seed × sensor set flown (:func:`fly_autopilot`), ``jobs`` at a time in
+    worker processes, or as Ray tasks with ``use_ray``; ``{"runs": [...], "summary": ...}``
+    (:func:`summarize_flights`), the runs in the order asked for."""
+    work = [(scenario, seed, laser) for laser in sensors for scenario in scenarios for seed in seeds]
+    results: list[dict | None] = [None] * len(work)
+    if use_ray:
+        task = _ray_runner(ray_address)
+        import ray  # noqa: PLC0415  (there: _ray_runner checked it)
+
+        pending = {task.remote(config, scenario, seed, duration_s, laser, estimate): i
+                   for i, (scenario, seed, laser) in enumerate(work)}
+        done = 0
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            i = pending.pop(ready[0])
+            results[i] = ray.get(ready[0])
+            done += 1
+            if progress:
+                progress(done, len(work), results[i])
+    elif jobs <= 1:
+        for i, (scenario, seed, laser) in enumerate(work):
+            results[i] = _fly_one(config, scenario, seed, duration_s, laser, estimate)
+            if progress:
+                progress(i + 1, len(work), results[i])
+    else:
+        import multiprocessing  # noqa: PLC0415
+        from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: PLC0415
+
+        # spawn, not fork: a forked child of a process with threads (OpenCV's) can hang
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_fly_one, config, scenario, seed, duration_s, laser, estimate): i
+                       for i, (scenario, seed, laser) in enumerate(work)}
+            for done, future in enumerate(as_completed(futures), start=1):
+                results[futures[future]] = future.result()
+                if progress:
+                    progress(done, len(work), results[futures[future]])
+    runs = [r for r in results if r is not None]
+    return {"duration_s": duration_s, "runs": runs, "summary": summarize_flights(runs)}
+
+
+def print_flights(result: dict) -> None:
+    """The table of autonomous flights (one row per flight) and its summary, as Markdown."""
+    print("| scenario | seed | sensors | collision | distance [m] | mean speed [m/s] | min clearance [m] |")
+    print("|---|---|---|---|---|---|---|")
+    for r in result["runs"]:
+        clearance = "–" if r["min_clearance_m"] is None else f"{r['min_clearance_m']:.2f}"
+        print(f"| {r['scenario']} | {r['seed']} | {_sensor_name(r['laser'])} | {'yes' if r['collision'] else 'no'} "
+              f"| {r['distance_m']:.1f} | {r['mean_speed_mps']:.2f} | {clearance} |")
+    print()
+    print("| sensors | scenario | flights | without collision [%] | mean speed [m/s] |")
+    print("|---|---|---|---|---|")
+    for name, entry in result["summary"].items():
+        for scenario, e in entry["per_scenario"].items():
+            print(f"| {name} | {scenario} | {e['flights']} | {e['no_collision_percent']} | {e['mean_speed_mps']} |")
+        print(f"| {name} | **all** | {entry['flights']} | **{entry['no_collision_percent']}** "
+              f"| **{entry['mean_speed_mps']}** |")
+
+
+def main(args: argparse.Namespace, config: Config) -> int:
+    """``gcs eval --autopilot``: one flight's report, or the table of several (``--json``: one
+    JSON object)."""
+    from gcs.eval.run import parse_scenarios, parse_seeds  # noqa: PLC0415
+
+    if args.plot or args.tum or args.record or args.no_target or args.live:
+        raise EvalError("--autopilot flies in lock-step and reports its own figures: no --live, --plot, --tum, "
+                        "--record or --no-target")
+    duration = DEFAULT_DURATION_S if args.duration is None else args.duration
+    if not (math.isfinite(duration) and duration > 0):
+        raise EvalError(f"--duration: expected a positive number of seconds, got {duration!r}")
+    scenarios = parse_scenarios(args.scenario) if args.scenario else [config.sim.scenario]
+    seeds = parse_seeds(args.seed) if args.seed is not None else [config.sim.seed]
+    sensors = parse_sensors(args.sensors)
+    use_ray = args.ray is not None
+    if len(scenarios) * len(seeds) * len(sensors) == 1 and not use_ray:
+        result = fly_autopilot(config, scenarios[0], seeds[0], duration, laser=sensors[0],
+                               estimate=not args.no_estimators)
+        if args.json:
+            print(json.dumps(result))
+        else:
+            print_flights({"runs": [result], "summary": summarize_flights([result])})
+            for t in result["transitions"]:
+                print(f"{t['t_s']:8.2f} s  {t['from']} → {t['to']}: {t['reason']}")
+        return 0
+    jobs = args.jobs if args.jobs is not None else min(len(scenarios) * len(seeds) * len(sensors), os.cpu_count() or 1)
+    if jobs < 1:
+        raise EvalError(f"--jobs: expected at least 1, got {jobs}")
+
+    def progress(done: int, total: int, r: dict) -> None:
+        print(f"[{done}/{total}] {r['scenario']} seed {r['seed']} {_sensor_name(r['laser'])}: "
+              f"{'COLLISION' if r['collision'] else 'no collision'}, {r['distance_m']:.1f} m at "
+              f"{r['mean_speed_mps']:.2f} m/s ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+
+    address = None if args.ray in (None, "local") else args.ray
+    result = autopilot_table(config, scenarios, seeds, duration, sensors, jobs=jobs, estimate=not args.no_estimators,
+                             ray_address=address, use_ray=use_ray, progress=progress)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print_flights(result)
+    return 0
+
+
+__all__ = ["DEFAULT_DURATION_S", "SENSORS", "autopilot_table", "fly_autopilot", "fly_track", "main", "parse_sensors",
+           "summarize_flights", "walls_of"]

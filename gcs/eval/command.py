@@ -32,6 +32,10 @@ def main(args: argparse.Namespace) -> int:
         from gcs.eval.euroc import main as euroc_main  # a dataset replayed: no simulator, no known target
 
         return euroc_main(args, config)
+    if getattr(args, "autopilot", False):
+        from gcs.eval.autopilot import main as autopilot_main
+
+        return autopilot_main(args, config)
     if args.live:
         if args.plot or args.tum or args.jobs is not None or args.record or args.no_target:
             raise EvalError("--plot, --tum, --record, --jobs and --no-target are for lock-step runs, not --live "

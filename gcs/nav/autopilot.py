@@ -25,7 +25,9 @@ turning camera sees no depth.
 
 A path is *clear* when the laser's range exceeds ``clear_range_m``, or no dot is found in range (it
 is farther than the finder sees), for ``clear_frames`` frames in a row: one frame's reading can be
-a dot lost in the texture. Stick values follow :class:`gcs.messages.Move` (FLU: yaw > 0
+a dot lost in the texture. A dot nearer than ``min_trusted_range_m`` is taken for no dot: the drone
+stops at ``stop_range_m``, long before a wall could be that near, and the finder's lowest rows
+look at the far floor, whose green patches pass for a dot. Stick values follow :class:`gcs.messages.Move` (FLU: yaw > 0
 turns left); forward speed is a set-point, flown by a speed loop on the navdata's body velocity,
 and the altitude is held on the navdata's altitude.
 
@@ -181,8 +183,18 @@ def take_over(memory: NavMemory, t_s: float, reason: str) -> NavMemory:
     return _go(dataclasses.replace(memory, mode="manual"), NavState.MANUAL, reason, t_s)
 
 
+def trusted(laser: LaserReading | None, config: NavConfig) -> LaserReading | None:
+    """The reading as the strategy takes it: a dot nearer than ``min_trusted_range_m`` is taken
+    for no dot (module doc)."""
+    if laser is not None and laser.valid and laser.range_m < config.min_trusted_range_m:
+        return dataclasses.replace(laser, valid=False, range_m=math.nan, reason="no dot",
+                                   ttc_s=math.inf)
+    return laser
+
+
 def path_clear(laser: LaserReading | None, config: NavConfig) -> tuple[bool, str]:
     """Whether the laser sees a traversable path ahead (module doc), and what it saw."""
+    laser = trusted(laser, config)
     if laser is None:
         return False, "no frame"
     if laser.valid:
@@ -191,17 +203,22 @@ def path_clear(laser: LaserReading | None, config: NavConfig) -> tuple[bool, str
 
 
 def too_close(memory: NavMemory, inputs: NavInput, config: NavConfig) -> str | None:
-    """Why the drone must stop (a time to collision, or a range below the threshold for
-    ``near_frames`` frames in a row), or ``None``."""
+    """Why the drone must stop, or ``None``.
+
+    With the laser: its range below ``stop_range_m``, or its time to collision below
+    ``ttc_stop_s`` at a range within ``clear_range_m``, for ``near_frames`` frames in a row (a
+    range rate is only as good as the ranges it comes from: one stray dot in the scene's own
+    green, or a wall swept past in a turn, is not a wall ahead). Without it: the flow's time to
+    collision."""
     if config.use_laser:
-        laser = inputs.laser
+        laser = trusted(inputs.laser, config)
         if laser is None:
             return None
-        if laser.ttc_s < config.ttc_stop_s:
-            return f"laser TTC {laser.ttc_s:.1f} s"
-        if memory.near_frames >= config.near_frames:
-            return f"laser range {laser.range_m:.2f} m"
-        return None
+        if memory.near_frames < config.near_frames:
+            return None
+        if laser.valid and laser.ttc_s < config.ttc_stop_s:
+            return f"laser TTC {laser.ttc_s:.1f} s at {laser.range_m:.2f} m"
+        return f"laser range {laser.range_m:.2f} m"
     flow = inputs.flow
     if flow is not None and flow.ttc_s < config.ttc_stop_s:
         return f"flow TTC {flow.ttc_s:.1f} s"
@@ -279,9 +296,10 @@ def nav_step(memory: NavMemory, inputs: NavInput, config: NavConfig) -> tuple[Na
     t_s, state = inputs.t_s, inputs.state
     flow = inputs.flow
     if flow is not None and flow.t_s > memory.frame_t_s:  # the law and the laser's counts move once per frame
-        laser = inputs.laser
+        laser = trusted(inputs.laser, config)
         clear = path_clear(laser, config)[0]
-        near = laser is not None and laser.valid and laser.range_m < config.stop_range_m
+        near = laser is not None and laser.valid and (laser.range_m < config.stop_range_m or (
+            laser.range_m < config.clear_range_m and laser.ttc_s < config.ttc_stop_s))
         memory = dataclasses.replace(memory, frame_t_s=flow.t_s,
                                      yaw_command=balance_yaw(memory.yaw_command, flow.omega, flow.confidence, config),
                                      clear_frames=memory.clear_frames + 1 if clear else 0,
@@ -402,4 +420,4 @@ class Autopilot:
 
 
 __all__ = ["Autopilot", "MODES", "NavInput", "NavMemory", "NavState", "NavStatus", "engage", "hold", "nav_step",
-           "path_clear", "take_over", "too_close"]
+           "path_clear", "take_over", "too_close", "trusted"]

@@ -65,7 +65,7 @@ QUEUE_WARN = 10_000  # items waiting for the writer before it says the disk does
 
 RAW_NAVDATA, RAW_VIDEO, LINK_EVENTS, COMMANDS = "/ardrone/navdata", "/ardrone/video", "/gcs/link", "/gcs/commands"
 VIDEO, EKF_POSE, TF, MAP, TRUTH = "/camera/front", "/ekf/pose", "/tf", "/ekf/map", "/sim/truth"
-FLOW, LASER, STATE = "/vision/flow", "/vision/laser", "/gcs/state"
+FLOW, LASER, STATE, NAV = "/vision/flow", "/vision/laser", "/gcs/state", "/nav/status"
 RAW_ENCODINGS = {RAW_NAVDATA: "ardrone-navdata", RAW_VIDEO: "ardrone-pave"}
 PROTOBUF = {VIDEO: CompressedVideo, EKF_POSE: PoseInFrame, TF: FrameTransform, MAP: SceneUpdate, TRUTH: PoseInFrame}
 _NUMBER = {"type": ["number", "null"]}
@@ -82,6 +82,10 @@ JSON_SCHEMAS = {
         "t_s": _NUMBER, "flight_state": {"type": "string"}, "battery_percent": _NUMBER, "roll_rad": _NUMBER,
         "pitch_rad": _NUMBER, "yaw_rad": _NUMBER, "altitude_m": _NUMBER, "ekf_phase": {"type": "string"},
         "ekf_status": {"type": "string"}, "ekf_phase_reason": {"type": "string"}}}),
+    NAV: ("gcs.NavStatus", {"type": "object", "properties": {
+        "t_s": _NUMBER, "mode": {"type": "string"}, "state": {"type": "string"}, "reason": {"type": "string"},
+        "previous": {"type": ["string", "null"]}, "state_s": _NUMBER, "yaw_command": _NUMBER,
+        "speed_set_mps": _NUMBER, "transitions": {"type": "integer"}}}),
 }
 SOURCES = ("operator", "autopilot", "failsafe", "timer", "station")
 
@@ -343,6 +347,15 @@ class FlightRecorder:
         """A command sent now, by ``source`` (one of :data:`SOURCES`)."""
         fields = dataclasses.asdict(command)
         self._put(COMMANDS, self._clock(), {"command": type(command).__name__, "args": fields, "source": source})
+
+    def nav_status(self, status) -> None:
+        """The autopilot's status (a :class:`gcs.nav.autopilot.NavStatus`): each change of state
+        with its reason, and the control ticks between at the rate the caller chooses."""
+        self._put(NAV, self._clock(), {
+            "t_s": status.t_s, "mode": status.mode, "state": status.state.value, "reason": status.reason,
+            "previous": None if status.previous is None else status.previous.value, "state_s": status.state_s,
+            "yaw_command": _finite(status.yaw_command), "speed_set_mps": _finite(status.speed_set_mps),
+            "transitions": status.transitions})
 
     def snapshot(self, snapshot: Snapshot) -> None:
         """A frame through the estimators (a pipeline sink): stamped with the frame's receive time."""

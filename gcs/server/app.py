@@ -148,6 +148,7 @@ class StatusModel(BaseModel):
     source: str
     simulated: bool
     mode: Literal["manual", "autonomous"]
+    nav: dict[str, str]
     flight_state: str
     battery_percent: float | None
     camera: str
@@ -234,7 +235,8 @@ async def command_move(body: MoveRequest, station: StationDep) -> CommandResult:
 
 @settings_router.post("/mode", responses={409: {"description": "mode not available"}})
 async def set_mode(body: ModeRequest, station: StationDep) -> dict:
-    """Manual (the operator flies) or autonomous (the autopilot flies, the operator may override)."""
+    """Manual (the operator flies; a flying drone hovers) or autonomous (the autopilot flies the
+    corridor strategy, taking off first when on the ground). Any operator command takes over."""
     try:
         station.commands.set_mode(body.mode)
     except CommandRefused as exc:

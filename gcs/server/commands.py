@@ -1,25 +1,35 @@
 """The command path: every command to the drone, from whoever sends it, goes through one
 :class:`CommandPath` that decides whether it can go now, sends it and records it with its source.
 
-The policy: a replay takes no command; EMERGENCY always goes out, link up or not; anything else
-needs the link; sticks (a move) need the drone in the air and settled (not taking off or landing),
-and take the drone from the autopilot (manual at once); a move ends in a hover unless it is
-repeated within its duration (a browser that dies with a key held must not fly the drone into a
-wall); flat trim needs the drone on the ground.
+The policy: a replay takes no command; EMERGENCY always goes out, link up or not, and so do the
+failsafes' hover and land (the drone may still hear the station when its navdata no longer
+arrives); anything else needs the link; sticks (a move) need the drone in the air and settled (not
+taking off or landing); a move ends in a hover unless it is repeated within its duration (a
+browser that dies with a key held must not fly the drone into a wall); flat trim needs the drone
+on the ground.
+
+The mode belongs to the autopilot (:class:`gcs.nav.autopilot.Autopilot`), which the path holds:
+:meth:`CommandPath.set_mode` engages or disengages it, and any command of the operator's, EMERGENCY
+included, takes the drone from it at once (manual) before it is sent. The autopilot's own commands
+come back through :meth:`CommandPath.command` with the source ``autopilot`` or ``failsafe``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import Callable
 
 from gcs.errors import GcsError
 from gcs.link import Link
-from gcs.messages import Command, Emergency, FlatTrim, FlightState, Hover, Land, Move, TakeOff
+from gcs.config import NavConfig
+from gcs.messages import Command, Emergency, FlatTrim, FlightState, Hover, Land, Move, SelectCamera, TakeOff
+from gcs.nav.autopilot import MODES, Autopilot
 from gcs.record.flight import FlightRecorder
 
 ON_THE_GROUND = frozenset({FlightState.LANDED, FlightState.EMERGENCY, FlightState.UNKNOWN, FlightState.INIT})
-MODES = ("manual", "autonomous")
+_COMMAND_NAMES = {TakeOff: "takeoff", Land: "land", Emergency: "emergency", Hover: "hover", FlatTrim: "flat_trim",
+                  Move: "move", SelectCamera: "camera"}
 
 
 class CommandRefused(GcsError):
@@ -34,27 +44,37 @@ class CommandPath:
         recorder: the session's recorder now (``None``: not recording); asked at every command.
         move_timeout_s: how long a move without a duration lasts before the hover.
         replaying: the name of the recording being replayed, or ``None`` for a live drone.
+        nav: the autopilot's options.
     """
 
     def __init__(self, link: Link, recorder: Callable[[], FlightRecorder | None], move_timeout_s: float,
-                 replaying: str | None = None) -> None:
+                 replaying: str | None = None, nav: NavConfig | None = None) -> None:
         self._link = link
         self._recorder = recorder
         self._move_timeout_s = move_timeout_s
         self._replaying = replaying
         self._move_timer: asyncio.TimerHandle | None = None
-        self.mode = "manual"
+        self.autopilot = Autopilot(nav if nav is not None else NavConfig())
+
+    @property
+    def mode(self) -> str:
+        """``manual`` or ``autonomous``: the autopilot's."""
+        return self.autopilot.mode
 
     def command(self, command: Command, duration_s: float | None = None, source: str = "operator") -> None:
         """Send a command, or raise :class:`CommandRefused` saying why it cannot go now.
 
         Args:
             duration_s: a move's duration; ``None``: the move timeout.
-            source: who sends it (recorded with it): ``operator``, ``timer``, ...
+            source: who sends it (recorded with it): ``operator``, ``autopilot``, ``failsafe``,
+                ``timer``, ``station``. The operator's take the drone from the autopilot.
         """
         if self._replaying is not None:
             raise CommandRefused(f"replaying {self._replaying}: commands reach no drone")
-        if isinstance(command, Emergency):
+        if source == "operator" and self.autopilot.mode == "autonomous":
+            name = _COMMAND_NAMES.get(type(command), type(command).__name__)
+            self.autopilot.take_over(time.monotonic(), f"the operator took over: {name}")
+        if isinstance(command, Emergency) or (source == "failsafe" and isinstance(command, (Hover, Land))):
             self.cancel_move_timer()
             self._send(command, source)  # always, link up or not
             return
@@ -68,7 +88,6 @@ class CommandPath:
                 raise CommandRefused(f"the drone is {flight.value}: take off first")
             if flight in (FlightState.TAKING_OFF, FlightState.LANDING):
                 raise CommandRefused(f"the drone is {flight.value}: it takes sticks once hovering")
-            self.mode = "manual"  # the operator's hand on the sticks overrides the autopilot
             self._arm_move_timer(duration_s if duration_s is not None else self._move_timeout_s)
         elif isinstance(command, FlatTrim) and flight not in ON_THE_GROUND:
             raise CommandRefused(f"flat trim needs the drone on the ground; it is {flight.value}")
@@ -77,12 +96,35 @@ class CommandPath:
         self._send(command, source)
 
     def set_mode(self, mode: str) -> None:
-        """``manual`` or ``autonomous`` (refused: there is no autopilot in this build)."""
+        """``manual`` (the operator flies; the drone hovers where it is) or ``autonomous`` (the
+        autopilot flies: on the ground it takes off first).
+
+        Raises:
+            CommandRefused: an unknown mode; autonomous while replaying, with the link down, or with
+                the drone in emergency (the operator clears it with a take-off first).
+        """
         if mode not in MODES:
             raise CommandRefused(f"unknown mode {mode!r}: expected one of {', '.join(MODES)}")
-        if mode == "autonomous":
-            raise CommandRefused("autonomous flight needs the autopilot, which this build does not have yet")
-        self.mode = mode
+        now = time.monotonic()
+        if mode == "manual":
+            if self.autopilot.mode == "autonomous":
+                self.autopilot.take_over(now, "the operator chose manual")
+                state = self._link.state
+                if state is not None and state.flight_state not in ON_THE_GROUND and self._link.health().connected:
+                    self.command(Hover(), source="operator")
+            return
+        if self._replaying is not None:
+            raise CommandRefused(f"replaying {self._replaying}: there is no drone to fly")
+        health = self._link.health()
+        if not health.connected:
+            raise CommandRefused(f"link down: no navdata for {health.navdata.age_s:.1f} s")
+        state = self._link.state
+        if state is not None and state.flight_state == FlightState.EMERGENCY:
+            raise CommandRefused("the drone is in emergency: take off (which clears it) or land first")
+        if state is not None and state.flight_state == FlightState.LANDING:
+            raise CommandRefused("the drone is landing: engage the autopilot once it has landed or taken off")
+        self.cancel_move_timer()
+        self.autopilot.engage(now, state)
 
     def cancel_move_timer(self) -> None:
         if self._move_timer is not None:

@@ -19,6 +19,7 @@ from pathlib import Path
 from gcs.config import Config, LaserConfig
 from gcs.link import Link
 from gcs.messages import Command, DroneState, EkfPhase, FlightState, ImuSample, Land, SelectCamera
+from gcs.nav.autopilot import NavInput, NavState
 from gcs.pipeline import Pipeline
 from gcs.record.flight import FlightRecorder
 from gcs.record.library import RecordingLibrary
@@ -30,6 +31,7 @@ from gcs.server.telemetry import Telemetry, telemetry
 log = logging.getLogger(__name__)
 
 TELEMETRY_HZ = 25.0
+NAV_RECORD_S = 0.5  # the autopilot's status is recorded at each change of state and at least this often
 FPS_WINDOW_S = 2.0
 # On the way out a flying drone is told to land, and the station waits this long for it to say it
 # has. From 1 m the simulated one takes 2.9 s, so it is often still landing when the station goes
@@ -81,7 +83,7 @@ class Station:
         self.recorder: FlightRecorder | None = None
         self.simulated = link.simulated
         self.commands = CommandPath(link, lambda: self.recorder, settings.move_timeout_s,
-                                    replaying=None if link.replay is None else settings.source)
+                                    replaying=None if link.replay is None else settings.source, nav=config.nav)
         self.pipeline: Pipeline | None = None
         self.scene: Scene | None = None
         self.hub: Hub | None = None
@@ -149,6 +151,8 @@ class Station:
             asyncio.create_task(self._pump_states(), name="station-states"),
             asyncio.create_task(self._telemetry(), name="station-telemetry"),
         ]
+        if replay is None:
+            self._tasks.append(asyncio.create_task(self._autopilot(), name="station-autopilot"))
         log.info("station up: source %s, 3D view on http://%s:%d", self.settings.source,
                  self.settings.viser_host, self.scene.port)
 
@@ -317,6 +321,46 @@ class Station:
             if self.hub.telemetry_clients:
                 self.hub.publish_telemetry(self.telemetry().model_dump_json())
 
+    async def _autopilot(self) -> None:
+        """The autopilot's own timer: one step every ``NavConfig.control_period_s`` on a fixed grid,
+        whether frames arrive or not (the navdata failsafes must fire when nothing does); its
+        commands go through the command path with their source. Manual, it still steps (its status
+        is shown) but sends nothing."""
+        loop = asyncio.get_running_loop()
+        autopilot = self.commands.autopilot
+        period = autopilot.config.control_period_s
+        due = loop.time()
+        last_recorded = -math.inf
+        refused_logged = ""
+        while True:
+            due += period
+            now = loop.time()
+            if due < now - period:
+                due = now
+            await asyncio.sleep(max(0.0, due - now))
+            t_s = time.monotonic()
+            inputs = NavInput.of(t_s, self.state, self.link.health(), self.pipeline.latest_vision,
+                                 self.pipeline.latest)
+            command = autopilot.step(inputs)
+            status = autopilot.status
+            if status.previous is not None:
+                log.info("autopilot: %s → %s: %s", status.previous.value, status.state.value, status.reason)
+            recorder = self.recorder
+            if recorder is not None and (status.previous is not None or t_s - last_recorded >= NAV_RECORD_S):
+                recorder.nav_status(status)
+                last_recorded = t_s
+            if command is None or autopilot.mode != "autonomous":
+                continue
+            source = "failsafe" if status.state == NavState.FAILSAFE or status.reason.startswith(
+                ("navdata", "battery")) else "autopilot"
+            try:
+                self.command(command, source=source)
+                refused_logged = ""
+            except CommandRefused as exc:
+                if str(exc) != refused_logged:  # once per reason, not 33 times a second
+                    log.warning("autopilot: %s refused: %s", type(command).__name__, exc)
+                    refused_logged = str(exc)
+
     # ---------------------------------------------------------------------------------------
     # Commands
 
@@ -350,6 +394,7 @@ class Station:
             "source": self.settings.source,
             "simulated": self.simulated,
             "mode": self.commands.mode,
+            "nav": {"state": self.commands.autopilot.status.state.value, "reason": self.commands.autopilot.status.reason},
             "flight_state": state.flight_state.value if state else FlightState.UNKNOWN.value,
             "battery_percent": state.battery_percent if state else None,
             "camera": self.link.camera,
@@ -377,7 +422,8 @@ class Station:
         """What the dashboard shows, 25 times a second (:mod:`gcs.server.telemetry`)."""
         return telemetry(self.state, self.pipeline.latest, self.pipeline.latest_vision, self.last_imu,
                          self.link.health(), mode=self.commands.mode, camera=self.link.camera, fps=self.fps,
-                         latency_ms=self.hub.latency_ms_median(), counters=dataclasses.asdict(self.pipeline.counters()))
+                         latency_ms=self.hub.latency_ms_median(), counters=dataclasses.asdict(self.pipeline.counters()),
+                         nav=self.commands.autopilot.status)
 
 
 async def _each_logged(parts: list[tuple[str, object]]) -> None:

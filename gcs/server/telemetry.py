@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
+from gcs.nav.autopilot import NavStatus
 from gcs.messages import DroneState, EkfPhase, EkfSnapshot, FlightState, ImuSample, LinkHealth, Snapshot
 
 Vector = list[float | None]
@@ -105,10 +106,23 @@ class LinkAges(_Model):
     video_age_s: float | None
 
 
+class NavReading(_Model):
+    """The autopilot: its state, why it is there, since when, what it commands."""
+
+    state: str
+    reason: str
+    state_s: float
+    previous: str | None
+    transitions: int
+    yaw_command: float | None
+    speed_set_mps: float | None
+
+
 class Telemetry(_Model):
     t_s: float | None
     flight_state: str
     mode: str
+    nav: NavReading | None
     camera: str
     battery_percent: float | None
     attitude: Attitude | None
@@ -130,13 +144,14 @@ ON_GROUND = PhaseWhy(phase=EkfPhase.ON_GROUND.value, reason="on the ground: the 
 
 def telemetry(state: DroneState | None, estimated: Snapshot | None, seen: Snapshot | None, imu: ImuSample | None,
               health: LinkHealth, *, mode: str, camera: str, fps: float, latency_ms: float,
-              counters: dict) -> Telemetry:
+              counters: dict, nav: NavStatus | None = None) -> Telemetry:
     """One tick's telemetry.
 
     Args:
         state: the drone's newest state.
         estimated: the newest frame through the estimators (its poses compare at one time).
         seen: the newest frame through vision (flow and laser).
+        nav: the autopilot's newest status.
         imu: the newest IMU sample.
     """
     at_frame = estimated.state if estimated is not None and estimated.state is not None else state
@@ -147,6 +162,10 @@ def telemetry(state: DroneState | None, estimated: Snapshot | None, seen: Snapsh
         t_s=None if state is None else state.t_s,
         flight_state=(state.flight_state if state else FlightState.UNKNOWN).value,
         mode=mode,
+        nav=None if nav is None else NavReading(
+            state=nav.state.value, reason=nav.reason, state_s=nav.state_s,
+            previous=None if nav.previous is None else nav.previous.value, transitions=nav.transitions,
+            yaw_command=nav.yaw_command, speed_set_mps=nav.speed_set_mps),
         camera=camera,
         battery_percent=None if state is None else state.battery_percent,
         attitude=None if state is None else Attitude(roll_rad=state.roll_rad, pitch_rad=state.pitch_rad,

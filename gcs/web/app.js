@@ -129,7 +129,7 @@ const FLIGHT_LEVEL = {
 // Every telemetry field this page reads; checked against the station's schema of the message
 // (GET /api/telemetry/schema) at start-up, so that a renamed field is an error, not a blank.
 const TELEMETRY_FIELDS = [
-  "flight_state", "mode", "battery_percent", "fps", "latency_ms", "altitude_m",
+  "flight_state", "mode", "nav.state", "nav.reason", "nav.state_s", "battery_percent", "fps", "latency_ms", "altitude_m",
   "attitude.roll_rad", "attitude.pitch_rad", "attitude.yaw_rad",
   "laser.valid", "laser.range_m", "laser.reason", "laser.ttc_s",
   "flow.ttc_s", "flow.omega", "flow.confidence", "flow.features", "flow.sum_left", "flow.sum_right",
@@ -174,6 +174,10 @@ function onTelemetry(event) {
   setPill($("st-flight"), m.flight_state, FLIGHT_LEVEL[m.flight_state] ?? "");
   document.body.dataset.flightState = m.flight_state;
   $("st-mode").textContent = m.mode;
+  const nav = m.nav;
+  $("st-nav").textContent = nav ? `${nav.state.replace("_", " ")} (${fixed(nav.state_s, 0, " s")})` : "—";
+  $("st-nav").title = nav ? nav.reason : "";
+  $("nav-reason").textContent = nav && m.mode === "autonomous" ? nav.reason : "";
   if (!modeRequest) $("autonomous").checked = m.mode === "autonomous";
   const battery = m.battery_percent;
   $("st-battery").textContent = fixed(battery, 0, " %");

@@ -212,16 +212,18 @@ def test_takeoff_changes_the_flight_state_and_the_keyboard_flies(dashboard: Dash
     assert "target" in page.inner_text("#ro-ekf-reason")
 
 
-def test_autonomous_switch_shows_why_it_is_refused(dashboard: Dashboard, page_problems: PageProblems) -> None:
-    page_problems.expect(r"/api/mode:0: Failed to load resource: .* status of 409 \(Conflict\)$",
-                         "the station refuses the autonomous mode with 409; Chromium logs every 4xx response")
+def test_autonomous_switch_hands_the_drone_to_the_autopilot_and_back(dashboard: Dashboard) -> None:
     page = dashboard.page
     page.click("#autonomous")
-    page.wait_for_function("() => document.getElementById('mode-reason').textContent.length > 0", timeout=WAIT_MS)
-    assert "autopilot" in page.inner_text("#mode-reason")
-    assert page.is_visible("#toast")
+    page.wait_for_function("() => document.getElementById('st-mode').textContent === 'autonomous'", timeout=WAIT_MS)
+    assert page.is_checked("#autonomous")
+    page.wait_for_function("() => !['—', ''].includes(document.getElementById('st-nav').textContent)"
+                           " && document.getElementById('nav-reason').textContent.length > 0", timeout=WAIT_MS)
+    assert not page.inner_text("#st-nav").startswith("manual")
+    page.click("#autonomous")
+    page.wait_for_function("() => document.getElementById('st-mode').textContent === 'manual'", timeout=WAIT_MS)
     assert not page.is_checked("#autonomous")
-    assert page.inner_text("#st-mode") == "manual"
+    assert page.inner_text("#st-nav").startswith("manual")
 
 
 def test_3d_view_is_embedded(browser_page: Page, station: Station) -> None:

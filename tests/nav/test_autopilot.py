@@ -9,7 +9,7 @@ import pytest
 
 from gcs.config import NavConfig
 from gcs.messages import DroneState, FlightState, FlowResult, Hover, Land, LaserReading, Move, TakeOff
-from gcs.nav.autopilot import NavInput, NavMemory, NavState, engage, hold, nav_step, take_over
+from gcs.nav.autopilot import NavInput, NavMemory, NavState, engage, hold, nav_step, path_clear, take_over
 
 CONFIG = NavConfig()
 PERIOD = CONFIG.control_period_s
@@ -83,9 +83,17 @@ def test_a_wall_ahead_stops_then_turns_towards_less_flow():
     assert status.state == NavState.AVOID and command.yaw > 0  # stopped: turning left
 
 
-def test_a_short_laser_ttc_stops_at_once():
-    memory, _, status = tick(following(), 10.0, drone(v_x=0.9), range_m=2.0, laser_ttc_s=CONFIG.ttc_stop_s / 2)
+def test_a_short_laser_ttc_stops_once_it_is_seen_again():
+    memory, t = following(), 10.0
+    memory, _, status = tick(memory, t, drone(v_x=0.9), range_m=2.0, laser_ttc_s=CONFIG.ttc_stop_s / 2)
+    assert status.state == NavState.FOLLOW_CORRIDOR  # one frame's range rate could be a stray dot
+    for _ in range(CONFIG.near_frames):
+        t += PERIOD
+        memory, _, status = tick(memory, t, drone(v_x=0.9), range_m=2.0, laser_ttc_s=CONFIG.ttc_stop_s / 2)
     assert status.state == NavState.AVOID and "laser TTC" in status.reason
+    far, _, status = tick(following(), 10.0, drone(v_x=0.9), range_m=CONFIG.clear_range_m + 0.1, laser_ttc_s=0.1)
+    far, _, status = tick(far, 10.03, drone(v_x=0.9), range_m=CONFIG.clear_range_m + 0.1, laser_ttc_s=0.1)
+    assert status.state == NavState.FOLLOW_CORRIDOR  # far beyond the stopping range: not yet
 
 
 def test_without_the_laser_the_flow_ttc_stops_and_turns_go_by_angle():
@@ -150,3 +158,14 @@ def test_hold_flies_the_speed_and_altitude_and_damps_side_slip():
     assert all(math.isfinite(v) for v in (broken.roll, broken.pitch, broken.gaz, broken.yaw))
     assert all(abs(v) <= config.stick_max for v in (slow_low.pitch, sliding.roll))
 
+
+
+def test_a_dot_too_near_to_be_a_wall_ahead_is_taken_for_no_dot():
+    memory, t = following(), 10.0
+    for _ in range(CONFIG.near_frames + 1):
+        memory, _, status = tick(memory, t, drone(v_x=0.9), range_m=CONFIG.min_trusted_range_m - 0.2, laser_ttc_s=0.1)
+        t += PERIOD
+    assert status.state == NavState.FOLLOW_CORRIDOR
+    assert path_clear(laser(t, CONFIG.min_trusted_range_m - 0.2), CONFIG)[0]
+    assert not path_clear(laser(t, CONFIG.min_trusted_range_m + 0.2), CONFIG)[0]
+    assert not path_clear(laser(t, reason="ambiguous"), CONFIG)[0]

@@ -106,10 +106,20 @@ def test_emergency_is_always_accepted(api):
 
 
 def test_mode_manual_and_autonomous(api):
+    """Autonomous engages the autopilot (on the ground: it takes off); an operator command takes
+    the drone back at once."""
     assert api.post("/api/mode", json={"mode": "manual"}).json() == {"mode": "manual"}
-    refused = api.post("/api/mode", json={"mode": "autonomous"})
-    assert refused.status_code == 409 and refused.json()["detail"]
-    assert api.get("/api/status").json()["mode"] == "manual"
+    post(api, "/api/commands/land")
+    wait_until(lambda: flight_state(api) in ON_THE_GROUND, 15.0, "the drone on the ground")
+    assert api.post("/api/mode", json={"mode": "autonomous"}).json() == {"mode": "autonomous"}
+    status = api.get("/api/status").json()
+    assert status["mode"] == "autonomous" and status["nav"]["state"] != "manual", status["nav"]
+    wait_until(lambda: flight_state(api) in IN_THE_AIR, 10.0, "the autopilot taking off")
+    assert post(api, "/api/commands/land").status_code == 200  # the operator's: manual before it is sent
+    status = api.get("/api/status").json()
+    assert status["mode"] == "manual" and status["nav"]["reason"] == "the operator took over: land", status["nav"]
+    wait_until(lambda: flight_state(api) in ON_THE_GROUND, 15.0, "landed by the operator")
+    assert api.get("/api/status").json()["mode"] == "manual"  # the autopilot did not take it back
 
 
 def test_camera_switches_and_comes_back(api):

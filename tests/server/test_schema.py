@@ -53,3 +53,6 @@ def test_no_generated_input_gives_a_server_error(station: ServeProcess):
     assert all(count > 0 for count in sent.values()), sent
     assert httpx.get(f"{station.base_url}/api/status").json()["link"]["connected"] is True
     assert station.process.poll() is None
+    # the shared station left as found: generated bodies may have engaged the autopilot
+    httpx.post(f"{station.base_url}/api/mode", json={"mode": "manual"})
+    httpx.post(f"{station.base_url}/api/commands/land")

@@ -28,7 +28,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -37,7 +37,7 @@ from gcs.errors import EvalError
 from gcs.eval import metrics
 from gcs.eval.pilot import start_placement
 from gcs.eval.scoring import EkfRow, Recorder, report
-from gcs.messages import ChannelHealth, LinkHealth, Snapshot
+from gcs.messages import ChannelHealth, Command, LinkHealth, Snapshot
 from gcs.nav.autopilot import Autopilot, NavInput, NavState
 from gcs.pipeline import Pipeline
 from gcs.sim.firmware import Lockstep, SimDrone
@@ -79,14 +79,23 @@ def fly_autopilot(config: Config, scenario: str, seed: int, duration_s: float, *
 
 
 def fly_track(config: Config, scenario: str, seed: int, duration_s: float, *, laser: bool = True,
-              estimate: bool = True, cut_navdata_s: float | None = None) -> tuple[dict, list[tuple]]:
-    """:func:`fly_autopilot` and the flight's ticks: ``(t_s, command, status, truth, laser)`` for
-    each control tick (for tests that look at what happened when)."""
-    return _fly(config, scenario, seed, duration_s, laser, estimate, cut_navdata_s, keep_ticks=True)
+              estimate: bool = True, cut_navdata_s: float | None = None,
+              operator: Sequence[tuple[float, Command]] = ()) -> tuple[dict, list[tuple]]:
+    """:func:`fly_autopilot` and the flight's ticks: ``(t_s, command, status, truth, laser, state)``
+    for each control tick (for tests that look at what happened when).
+
+    Args:
+        operator: ``(t_s, command)`` the operator sends during the flight: at the first simulator
+            step from ``t_s`` on, it takes the drone from the autopilot and goes to the drone, as
+            the station's command path does.
+    """
+    return _fly(config, scenario, seed, duration_s, laser, estimate, cut_navdata_s, keep_ticks=True,
+                operator=operator)
 
 
 def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: bool, estimate: bool,
-         cut_navdata_s: float | None, keep_ticks: bool = False) -> tuple[dict, list[tuple]]:
+         cut_navdata_s: float | None, keep_ticks: bool = False,
+         operator: Sequence[tuple[float, Command]] = ()) -> tuple[dict, list[tuple]]:
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise EvalError(f"duration must be a positive number of seconds, got {duration_s!r}")
     started = time.perf_counter()
@@ -112,7 +121,12 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
     previous_p = None
     collision_s = None
     autopilot.engage(0.0, None)
+    from_operator = sorted(operator, key=lambda event: event[0])
     for k, step in enumerate(lockstep.run(duration_s)):
+        while from_operator and step.t_s >= from_operator[0][0]:
+            _, command = from_operator.pop(0)
+            autopilot.take_over(step.t_s, f"the operator took over: {type(command).__name__}")
+            lockstep.send(command)
         cut = cut_navdata_s is not None and step.t_s >= cut_navdata_s
         if step.state is not None:
             truth = step.state.truth
@@ -151,7 +165,7 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
         if command is not None:
             lockstep.send(command)
         if keep_ticks:
-            ticks.append((step.t_s, command, status, truth, None if latest is None else latest.laser))
+            ticks.append((step.t_s, command, status, truth, None if latest is None else latest.laser, state))
     flown_s = max(sum(v for k, v in time_in_state.items() if k not in (NavState.TAKE_OFF.value,)), 1e-9)
     ekf = None
     if estimate and recorder.rows["t"]:

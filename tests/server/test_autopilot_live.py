@@ -16,7 +16,7 @@ from gcs.record.flight import NAV
 from gcs.record.mcapfile import read_mcap
 from tests.server.conftest import wait_until
 
-FLIGHT_S = 25.0
+FLIGHT_S = 40.0
 
 
 def _telemetry(ws_url: str, count: int = 1) -> list[dict]:

@@ -10,7 +10,7 @@ range exceeds a minimum. The states (:class:`NavState`):
 | ``take_off`` | TakeOff, once | ``acquire_target`` once the drone hovers |
 | ``acquire_target`` | hold still | ``hover`` when the EKF has the target, or after ``acquire_max_s`` |
 | ``hover`` | hold still | ``search`` after ``hover_s`` |
-| ``search`` | turn clockwise on the spot | ``follow_corridor`` once the path is clear; ``land`` after ``search_max_s`` |
+| ``search`` | turn clockwise on the spot, holding while a clear path is confirmed | ``follow_corridor`` once the path is clear; ``land`` after ``search_max_s`` |
 | ``follow_corridor`` | cruise, yaw from the balance law | ``avoid`` on a short TTC or range; ``hover`` when vision is lost |
 | ``avoid`` | brake, then turn towards the side of less flow | ``follow_corridor`` once the path is clear; ``land`` after ``search_max_s`` |
 | ``land`` | Land, once | (stays) |
@@ -25,7 +25,9 @@ turning camera sees no depth.
 
 A path is *clear* when the laser's range exceeds ``clear_range_m``, or no dot is found in range (it
 is farther than the finder sees), for ``clear_frames`` frames in a row: one frame's reading can be
-a dot lost in the texture. A dot nearer than ``min_trusted_range_m`` is taken for no dot: the drone
+a dot lost in the texture. A turn holds its heading while it confirms a clear frame, so that how
+many frames confirm it does not depend on the turn rate or on how many frames the station keeps
+up with. A dot nearer than ``min_trusted_range_m`` is taken for no dot: the drone
 stops at ``stop_range_m``, long before a wall could be that near, and the finder's lowest rows
 look at the far floor, whose green patches pass for a dot. Stick values follow :class:`gcs.messages.Move` (FLU: yaw > 0
 turns left); forward speed is a set-point, flown by a speed loop on the navdata's body velocity,
@@ -279,6 +281,8 @@ def _turn(memory: NavMemory, inputs: NavInput, config: NavConfig, stick: float) 
     if config.use_laser:
         seen = path_clear(inputs.laser, config)[1]
         done = f"path clear for {memory.clear_frames} frames: {seen}" if memory.clear_frames >= config.clear_frames else None
+        if memory.clear_frames > 0:
+            stick = 0.0  # the newest frame saw a way: hold the heading while the next frames confirm it
     else:
         turned = _turned_rad(memory, state)
         done = f"turned {math.degrees(turned):.0f}°" if turned >= config.turn_rad else None

@@ -62,6 +62,11 @@ def test_engaged_in_the_air_hovers_then_searches_clockwise_until_the_path_is_cle
         t += PERIOD
     assert status.state == NavState.SEARCH and "clockwise" in status.reason
     assert isinstance(command, Move) and command.yaw < 0  # clockwise
+    memory, command, status = tick(memory, t, range_m=CONFIG.clear_range_m + 1.0)
+    assert status.state == NavState.SEARCH and command.yaw == 0  # one clear frame: hold, confirm
+    memory, command, status = tick(memory, t + PERIOD, range_m=1.0)
+    assert command.yaw < 0  # not confirmed: turning on
+    t += 2 * PERIOD
     for _ in range(CONFIG.clear_frames + 1):
         memory, command, status = tick(memory, t, range_m=CONFIG.clear_range_m + 1.0)
         t += PERIOD

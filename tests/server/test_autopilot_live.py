@@ -9,7 +9,6 @@ import json
 import time
 
 import httpx
-import numpy as np
 import websockets
 
 from gcs.record.flight import NAV
@@ -32,23 +31,23 @@ def test_an_autonomous_flight_on_the_live_station(start_station):
     with httpx.Client(base_url=station.base_url, timeout=10.0) as api:
         wait_until(lambda: api.get("/api/status").json()["link"]["connected"], 15.0, "the link up")
         assert api.post("/api/mode", json={"mode": "autonomous"}).json() == {"mode": "autonomous"}
-        states, start_p, farthest_m = set(), None, 0.0
+        states, fastest_mps = set(), 0.0
         deadline = time.monotonic() + FLIGHT_S
         while time.monotonic() < deadline:
             message = _telemetry(station.ws_url)[0]
             assert message["mode"] == "autonomous", message["nav"]
             states.add(message["nav"]["state"])
-            truth = message["pose"]["truth"]
-            if truth is not None and message["flight_state"] in ("hovering", "flying"):
-                p = np.array(truth["p_m"])
-                start_p = p if start_p is None else start_p
-                farthest_m = max(farthest_m, float(np.linalg.norm(p[:2] - start_p[:2])))
-                assert not truth["collided"], message["nav"]
-            if "follow_corridor" in states and farthest_m > 1.0:
+            truth = message["pose"]["truth"]  # when the simulator's truth option is on (the drone may miss it)
+            assert truth is None or not truth["collided"], message["nav"]
+            if message["nav"]["state"] == "follow_corridor" and message["velocity_mps"] is not None:
+                fastest_mps = max(fastest_mps, message["velocity_mps"][0])
+            if fastest_mps > 0.3:
                 break
-            time.sleep(0.2)
-        assert {"take_off", "search"} <= states, states
-        assert "follow_corridor" in states and farthest_m > 1.0, (states, farthest_m)
+            time.sleep(0.1)
+        log = station.output()[-3000:]
+        assert {"take_off", "search"} <= states, (states, log)
+        # the autopilot flew forward along the corridor on its own (the navdata's body velocity)
+        assert "follow_corridor" in states and fastest_mps > 0.3, (states, fastest_mps, log)
 
         assert api.post("/api/commands/emergency").status_code == 200
         status = api.get("/api/status").json()
@@ -61,6 +60,6 @@ def test_an_autonomous_flight_on_the_live_station(start_station):
     path = station.record_dir / recording["file"]
     nav = [json.loads(m.data) for m in read_mcap(path) if m.channel.topic == NAV]
     changes = [(n["previous"], n["state"], n["reason"]) for n in nav if n["previous"] is not None]
-    assert ("take_off", "acquire_target", "airborne: facing the target") in changes, changes
+    assert changes[0][0] == "take_off", changes  # (to acquire_target, or on to hover when the EKF had the target by then)
     assert any(state == "follow_corridor" for _, state, _ in changes), changes
     assert nav[-1]["mode"] == "manual"

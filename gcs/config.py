@@ -161,6 +161,7 @@ class NavConfig:
     # A dot nearer than this is not a wall ahead: the drone stops at stop_range_m long before, and
     # the band's lowest rows see the far floor, whose green patches pass for a dot there.
     min_trusted_range_m: float = 0.45
+    flow_ttc_stop_s: float = 0.8  # with the laser: the flow's TTC below this stops too (a wall the laser missed)
     use_laser: bool = True  # False: flow only (the flow's TTC stops; turns are by angle)
     turn_rad: float = 1.57  # flow only: search and avoidance turn this far
     stopped_mps: float = 0.15  # avoiding: brake until the speed is below this, then turn

@@ -210,13 +210,18 @@ def too_close(memory: NavMemory, inputs: NavInput, config: NavConfig) -> str | N
     With the laser: its range below ``stop_range_m``, or its time to collision below
     ``ttc_stop_s`` at a range within ``clear_range_m``, for ``near_frames`` frames in a row (a
     range rate is only as good as the ranges it comes from: one stray dot in the scene's own
-    green, or a wall swept past in a turn, is not a wall ahead). Without it: the flow's time to
-    collision."""
+    green, or a wall swept past in a turn, is not a wall ahead; an ambiguous frame neither counts
+    nor breaks the run, since near a wall the dot is often among the wall's own green); or else the
+    flow's time to collision below ``flow_ttc_stop_s``, for the wall the laser missed. Without the
+    laser: the flow's time to collision below ``ttc_stop_s``."""
     if config.use_laser:
         laser = trusted(inputs.laser, config)
         if laser is None:
             return None
+        flow = inputs.flow
         if memory.near_frames < config.near_frames:
+            if flow is not None and flow.ttc_s < config.flow_ttc_stop_s:  # the laser missed a wall
+                return f"flow TTC {flow.ttc_s:.1f} s"
             return None
         if laser.valid and laser.ttc_s < config.ttc_stop_s:
             return f"laser TTC {laser.ttc_s:.1f} s at {laser.range_m:.2f} m"
@@ -302,12 +307,16 @@ def nav_step(memory: NavMemory, inputs: NavInput, config: NavConfig) -> tuple[Na
     if flow is not None and flow.t_s > memory.frame_t_s:  # the law and the laser's counts move once per frame
         laser = trusted(inputs.laser, config)
         clear = path_clear(laser, config)[0]
-        near = laser is not None and laser.valid and (laser.range_m < config.stop_range_m or (
-            laser.range_m < config.clear_range_m and laser.ttc_s < config.ttc_stop_s))
+        near_frames = memory.near_frames
+        if laser is None or laser.valid or laser.reason in _FAR_REASONS:
+            near = laser is not None and laser.valid and (laser.range_m < config.stop_range_m or (
+                laser.range_m < config.clear_range_m and laser.ttc_s < config.ttc_stop_s))
+            near_frames = near_frames + 1 if near else 0
+        # else (ambiguous, a green area): the dot is among a near wall's own green; the count holds
         memory = dataclasses.replace(memory, frame_t_s=flow.t_s,
                                      yaw_command=balance_yaw(memory.yaw_command, flow.omega, flow.confidence, config),
                                      clear_frames=memory.clear_frames + 1 if clear else 0,
-                                     near_frames=memory.near_frames + 1 if near else 0)
+                                     near_frames=near_frames)
     memory, ekf_lost = _watch_vision(memory, inputs, config)
     command: Command | None = None
     speed = math.nan

@@ -174,3 +174,18 @@ def test_a_dot_too_near_to_be_a_wall_ahead_is_taken_for_no_dot():
     assert path_clear(laser(t, CONFIG.min_trusted_range_m - 0.2), CONFIG)[0]
     assert not path_clear(laser(t, CONFIG.min_trusted_range_m + 0.2), CONFIG)[0]
     assert not path_clear(laser(t, reason="ambiguous"), CONFIG)[0]
+
+
+def test_ambiguous_frames_near_a_wall_do_not_break_the_count_and_the_flow_backs_the_laser_up():
+    memory, t = following(), 10.0
+    near = CONFIG.stop_range_m - 0.3
+    for k in range(2 * CONFIG.near_frames):  # near, ambiguous, near, ambiguous, ...
+        reading = {"range_m": near} if k % 2 == 0 else {"reason": "ambiguous"}
+        memory, _, status = tick(memory, t, drone(v_x=0.9), **reading)
+        t += PERIOD
+    assert status.state == NavState.AVOID and "laser range" in status.reason
+    memory, _, status = tick(following(), 10.0, drone(v_x=0.9), range_m=2.0, reason="", flow_ttc_s=2.0)
+    assert status.state == NavState.FOLLOW_CORRIDOR  # a far flow TTC: nothing to do
+    memory, _, status = tick(following(), 10.0, drone(v_x=0.9), reason="ambiguous",
+                             flow_ttc_s=CONFIG.flow_ttc_stop_s / 2)
+    assert status.state == NavState.AVOID and "flow TTC" in status.reason

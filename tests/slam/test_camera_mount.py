@@ -169,7 +169,8 @@ def test_level_attitude_puts_gravity_up_and_the_camera_heading_along_x():
 
 
 # `gcs eval --scenario corridor --seed 0 --duration 3` before the camera was generalised (the code
-# of the commit before it): the default camera must give these figures to the last reported digit.
+# of the commit before it): the default camera must give these figures. Within 1e-4: the last digits
+# differ between CPUs (BLAS and SIMD sum in different orders), a change of the model moves more.
 BEFORE_EKF = {"ate_rmse_m": 0.013368, "ate_rmse_se3_m": 0.006757, "rpe_m": 0.01261, "drift_percent": 0.85961,
               "final_error_m": 0.008454, "nees_mean": 2.681196, "samples": 89}
 BEFORE_IMU = {"ate_rmse_m": 0.228505, "final_error_m": 0.520595}
@@ -181,5 +182,5 @@ def test_the_default_camera_gives_todays_figures():
     from gcs.eval.scoring import report
 
     result = report(fly(Config(), "corridor", 0, 3.0))
-    assert {k: result["ekf"][k] for k in BEFORE_EKF} == BEFORE_EKF
-    assert {k: result["imu"][k] for k in BEFORE_IMU} == BEFORE_IMU
+    assert {k: result["ekf"][k] for k in BEFORE_EKF} == pytest.approx(BEFORE_EKF, rel=1e-4)
+    assert {k: result["imu"][k] for k in BEFORE_IMU} == pytest.approx(BEFORE_IMU, rel=1e-4)

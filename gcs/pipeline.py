@@ -66,7 +66,12 @@ log = logging.getLogger(__name__)
 Sink = Callable[[Snapshot], None]
 BACKLOG = 2000  # IMU samples (10 s at 200 Hz) and states kept waiting for a frame; older ones are dropped
 TIMING_WINDOW = 300  # frames over which the per-frame times are summarised
-WORKER_START_TIMEOUT_S = 60.0
+# The estimator process loads (or, the first run after an install, compiles) the EKF's kernels
+# before it says it is ready: ~15 s to compile on a quiet machine, minutes on a loaded one. Alive
+# and compiling, it is waited for up to this long, with a word every WORKER_START_REPORT_S; dead,
+# it fails at once.
+WORKER_START_TIMEOUT_S = 600.0
+WORKER_START_REPORT_S = 30.0
 STOP_TIMEOUT_S = 1.0  # for a worker to end when the pipeline stops, before it is left (thread) or killed (process)
 
 
@@ -277,19 +282,27 @@ class EstimatorProcess:
         self._conn = parent
         if not any(Path(slam_package.__file__).parent.glob("__pycache__/*.nbi")):
             log.warning("compiling the EKF's kernels for this machine (the first run after an install, ~15 s)")
-        deadline = time.monotonic() + WORKER_START_TIMEOUT_S
+        started = time.monotonic()
+        next_report = started + WORKER_START_REPORT_S
         ready = False
+        process = self._process
         try:  # in slices: a station told to stop while the kernels compile must not wait for them
-            while not self._closed and time.monotonic() < deadline:
+            while not self._closed and process.is_alive() and time.monotonic() < started + WORKER_START_TIMEOUT_S:
                 if parent.poll(0.1):
                     ready = parent.recv() == "ready"
                     break
+                if time.monotonic() >= next_report:
+                    log.warning("the estimator process is still loading its kernels (%.0f s)", time.monotonic() - started)
+                    next_report += WORKER_START_REPORT_S
         except (EOFError, OSError):
             ready = False
         if not ready:
+            code = process.exitcode
             self.stop()
             if self._closed:
                 raise RuntimeError("the estimator process was closed while it started")
+            if code is not None:
+                raise RuntimeError(f"the estimator process exited with code {code} while it started")
             raise RuntimeError(f"the estimator process did not start within {WORKER_START_TIMEOUT_S:.0f} s")
 
     def stop(self) -> None:

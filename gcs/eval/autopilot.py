@@ -166,7 +166,8 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
             lockstep.send(command)
         if keep_ticks:
             ticks.append((step.t_s, command, status, truth, None if latest is None else latest.laser, state))
-    flown_s = max(sum(v for k, v in time_in_state.items() if k not in (NavState.TAKE_OFF.value,)), 1e-9)
+    # the mission's time: from the take-off's end until the autopilot lets go (a crash, EMERGENCY)
+    flown_s = max(sum(v for k, v in time_in_state.items() if k not in (NavState.TAKE_OFF, NavState.MANUAL)), 1e-9)
     ekf = None
     if estimate and recorder.rows["t"]:
         run = recorder.run(drone.scenario, drone.seed, duration_s, time.perf_counter() - started, start, legs=0,

@@ -415,6 +415,7 @@ class Autopilot:
         self.config = config
         self.memory = NavMemory()
         self.status = NavStatus(0.0, "manual", NavState.MANUAL, self.memory.reason, 0.0, 0.0, math.nan, None, 0)
+        self._stepped_state = NavState.MANUAL  # the state the last step reported
 
     @property
     def mode(self) -> str:
@@ -422,13 +423,26 @@ class Autopilot:
 
     def engage(self, t_s: float, state: DroneState | None) -> None:
         self.memory = engage(self.memory, t_s, state)
+        self._show(t_s)
 
     def take_over(self, t_s: float, reason: str) -> None:
         self.memory = take_over(self.memory, t_s, reason)
+        self._show(t_s)
+
+    def _show(self, t_s: float) -> None:
+        """The status says at once what the mode change did (the next step says it again, as a change)."""
+        m = self.memory
+        self.status = dataclasses.replace(self.status, t_s=t_s, mode=m.mode, state=m.state, reason=m.reason,
+                                          state_s=0.0, previous=None, transitions=m.transitions)
 
     def step(self, inputs: NavInput) -> Command | None:
-        """One control tick (:func:`nav_step`); the command to send now, or ``None``."""
-        self.memory, command, self.status = nav_step(self.memory, inputs, self.config)
+        """One control tick (:func:`nav_step`); the command to send now, or ``None``. The status's
+        ``previous`` is against the last step's, so that a change between steps (the operator
+        taking over) is reported as one."""
+        self.memory, command, status = nav_step(self.memory, inputs, self.config)
+        previous = self._stepped_state if status.state != self._stepped_state else None
+        self.status = dataclasses.replace(status, previous=previous)
+        self._stepped_state = status.state
         return command
 
 

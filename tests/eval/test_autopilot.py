@@ -66,7 +66,9 @@ def test_gcs_eval_autopilot_reports_a_flight_as_json():
     report = json.loads(stdout.getvalue())
     for key in ("collision", "distance_m", "mean_speed_mps", "min_clearance_m", "time_in_state_s", "transitions", "ekf"):
         assert key in report, key
-    assert report["time_in_state_s"]["take_off"] > 0 and report["transitions"][0]["from"] == "take_off"
+    first = report["transitions"][0]
+    assert (first["from"], first["to"], first["reason"]) == ("manual", "take_off", "engaged on the ground")
+    assert report["time_in_state_s"]["take_off"] > 0 and report["transitions"][1]["from"] == "take_off"
     assert report["ekf"] is not None and "drift_percent" in report["ekf"]
 
 

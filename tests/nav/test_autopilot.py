@@ -189,3 +189,17 @@ def test_ambiguous_frames_near_a_wall_do_not_break_the_count_and_the_flow_backs_
     memory, _, status = tick(following(), 10.0, drone(v_x=0.9), reason="ambiguous",
                              flow_ttc_s=CONFIG.flow_ttc_stop_s / 2)
     assert status.state == NavState.AVOID and "flow TTC" in status.reason
+
+
+def test_the_autopilot_reports_a_take_over_at_once_and_as_a_change_at_its_next_step():
+    from gcs.nav.autopilot import Autopilot  # noqa: PLC0415
+
+    pilot = Autopilot(CONFIG)
+    pilot.engage(0.0, drone())
+    assert pilot.status.mode == "autonomous" and pilot.status.state == NavState.HOVER
+    pilot.step(NavInput(0.03, drone(), 0.01))
+    assert pilot.status.previous == NavState.MANUAL  # engaged between steps: a change all the same
+    pilot.take_over(0.05, "the operator took over: emergency")
+    assert pilot.status.mode == "manual" and "emergency" in pilot.status.reason  # before any step
+    assert pilot.step(NavInput(0.06, drone(), 0.01)) is None
+    assert pilot.status.previous == NavState.HOVER and pilot.status.state == NavState.MANUAL

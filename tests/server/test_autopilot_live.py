@@ -60,6 +60,7 @@ def test_an_autonomous_flight_on_the_live_station(start_station):
     path = station.record_dir / recording["file"]
     nav = [json.loads(m.data) for m in read_mcap(path) if m.channel.topic == NAV]
     changes = [(n["previous"], n["state"], n["reason"]) for n in nav if n["previous"] is not None]
-    assert changes[0][0] == "take_off", changes  # (to acquire_target, or on to hover when the EKF had the target by then)
+    assert changes[0] == ("manual", "take_off", "engaged on the ground"), changes
+    assert changes[1][0] == "take_off", changes  # to acquire_target, or on to hover when the EKF had the target by then
     assert any(state == "follow_corridor" for _, state, _ in changes), changes
     assert nav[-1]["mode"] == "manual"

@@ -109,8 +109,14 @@ def test_mode_manual_and_autonomous(api):
     """Autonomous engages the autopilot (on the ground: it takes off); an operator command takes
     the drone back at once."""
     assert api.post("/api/mode", json={"mode": "manual"}).json() == {"mode": "manual"}
+    post(api, "/api/commands/emergency")
+    wait_until(lambda: flight_state(api) == "emergency", 10.0, "motors cut")
+    refused = api.post("/api/mode", json={"mode": "autonomous"})  # the operator clears an emergency first
+    assert refused.status_code == 409 and "emergency" in refused.json()["detail"]
+    post(api, "/api/commands/takeoff")  # clears it
+    wait_until(lambda: flight_state(api) in IN_THE_AIR, 10.0, "taking off after the emergency")
     post(api, "/api/commands/land")
-    wait_until(lambda: flight_state(api) in ON_THE_GROUND, 15.0, "the drone on the ground")
+    wait_until(lambda: flight_state(api) == "landed", 15.0, "the drone landed")
     assert api.post("/api/mode", json={"mode": "autonomous"}).json() == {"mode": "autonomous"}
     status = api.get("/api/status").json()
     assert status["mode"] == "autonomous" and status["nav"]["state"] != "manual", status["nav"]

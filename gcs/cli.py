@@ -136,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the standard 5554, 5555, 5556, 5559)",
     )
     sim.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    sim.add_argument("--exit-with", type=int, metavar="PID",
+                     help="end when process PID, the parent, ends (however it ends): on its parent-death signal, "
+                     "and at the end of stdin, the parent's pipe (how gcs serve runs its simulated drone)")
     _add_config(sim)
 
     # gcs bench link|sim|vision

@@ -33,6 +33,7 @@ import logging
 import math
 import multiprocessing
 import multiprocessing.connection
+import os
 import signal
 import threading
 import time
@@ -46,6 +47,7 @@ import gcs.slam as slam_package
 from gcs.config import Config, LaserConfig
 from gcs.errors import VisionError
 from gcs.inertial import DeadReckoning
+from gcs.lifeline import die_with_parent
 from gcs.messages import (
     DroneState,
     EkfSnapshot,
@@ -211,10 +213,12 @@ def warm_up(config: Config, frames: int = 12) -> None:
         estimators.step([flying] if k == 0 else [], imu, Frame(t_s, image, k))
 
 
-def _worker_main(conn: multiprocessing.connection.Connection, config: Config,
+def _worker_main(conn: multiprocessing.connection.Connection, parent_pid: int, config: Config,
                  target_corners_W: np.ndarray | None) -> None:
     """The estimator process: one :meth:`Estimators.step` per message, until the pipe closes
-    (which is also how it ends when the station dies, however it dies)."""
+    (which is also how it ends when the station dies, however it dies). The station's death also
+    ends it while it warms up and reads no pipe: the parent-death signal (:mod:`gcs.lifeline`)."""
+    die_with_parent(parent_pid)
     cv2.setNumThreads(1)  # one core's worth: the other belongs to vision and the link
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the station stops us
     warm_up(config)
@@ -248,7 +252,8 @@ class EstimatorProcess:
     """
 
     def __init__(self, config: Config, target_corners_W: np.ndarray | None) -> None:
-        self._args = (config, None if target_corners_W is None else np.asarray(target_corners_W, dtype=float))
+        self._args = (os.getpid(), config,
+                      None if target_corners_W is None else np.asarray(target_corners_W, dtype=float))
         self._context = multiprocessing.get_context("spawn")  # fork: a child of a threaded process can hang
         self._process: multiprocessing.process.BaseProcess | None = None
         self._conn: multiprocessing.connection.Connection | None = None

@@ -11,13 +11,14 @@ import gcs
 
 ROOT = Path(gcs.__file__).parent
 
-PACKAGES = {"errors", "config", "resources", "geometry", "messages", "inertial", "vision", "slam", "pipeline", "sim", "link", "record",
+PACKAGES = {"errors", "config", "resources", "lifeline", "geometry", "messages", "inertial", "vision", "slam", "pipeline", "sim", "link", "record",
             "server", "eval", "bench", "cli"}
 # Each package and the gcs packages it must not import (the layers above it).
 FORBIDDEN = {
     "errors": PACKAGES,
     "config": PACKAGES - {"errors"},
     "resources": PACKAGES - {"errors"},
+    "lifeline": PACKAGES,
     "geometry": {"link", "sim", "vision", "slam", "inertial", "pipeline", "record", "server", "eval", "bench", "cli"},
     "messages": {"link", "sim", "vision", "slam", "inertial", "pipeline", "record", "server", "eval", "bench", "cli"},
     "inertial": {"link", "sim", "vision", "slam", "pipeline", "record", "server", "eval", "bench", "cli"},

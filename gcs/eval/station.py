@@ -79,7 +79,9 @@ class ServeProcess:
         record: record the session (into :attr:`record_dir`), as ``gcs serve`` does by default.
         process_group: start the station in a process group of its own, which its children join,
             so that a test can signal the group as a terminal's Ctrl-C does.
-        port, viser_port, sim_port_base: chosen free by :meth:`start`.
+        port, viser_port, sim_port_base: chosen free by :meth:`start`; a ``port`` given before
+            it keeps the station on ``port``, the 3D view on ``port + 1``, the drone on ``port + 2``
+            on (a station started again where a crashed one was).
         home: the station's home: a new temporary folder unless given before :meth:`start` (a
             test's, prepared with a drone profile); removed by :meth:`stop` either way.
     """
@@ -121,7 +123,7 @@ class ServeProcess:
         Raises:
             GcsError: the station exited or was not ready within ``START_TIMEOUT_S``.
         """
-        base = free_ports(SIM_PORT_SPAN + 2)
+        base = self.port or free_ports(SIM_PORT_SPAN + 2)
         self.port, self.viser_port, self.sim_port_base = base, base + 1, base + 2
         if self.home is None:
             self.home = Path(tempfile.mkdtemp(prefix="gcs-serve-"))

@@ -13,6 +13,7 @@ import asyncio
 import dataclasses
 import json
 import logging
+import os
 import subprocess
 import sys
 from collections.abc import AsyncIterator
@@ -67,14 +68,21 @@ class SimulatedArDrone:
         Raises:
             LinkError: the child exited or said nothing within ``START_TIMEOUT_S``.
         """
-        self._process = subprocess.Popen(self._args, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+        # The child ends with the station however the station ends (gcs.lifeline): --exit-with
+        # names its parent, and stdin is a pipe the station never writes to, only holds.
+        self._process = subprocess.Popen([*self._args, "--exit-with", str(os.getpid())], stdout=subprocess.PIPE,
+                                         stdin=subprocess.PIPE, text=True)
         self.child_pid = self._process.pid
         try:
             line = await asyncio.wait_for(asyncio.to_thread(self._process.stdout.readline), START_TIMEOUT_S)
             ready = json.loads(line)
         except (asyncio.TimeoutError, json.JSONDecodeError) as exc:
             await self._end_child()
-            raise LinkError(f"the simulated drone did not start (ports in use? try --sim-port-base): {exc}") from exc
+            raise LinkError(f"the simulated drone did not start (exit code {self._process.returncode}): "
+                            f"{type(exc).__name__}") from None
+        if "error" in ready:  # a port held: the child says which
+            await self._end_child()
+            raise LinkError(f"the simulated drone could not start: {ready['error']} (or --sim-port-base B)")
         self.target_corners_W = np.asarray(ready["target_corners_W"], dtype=float)
         log.info("simulated drone (pid %d) ready: %s seed %s on ports %s", self.child_pid, ready["scenario"],
                  ready["seed"], ready["ports"])
@@ -85,16 +93,18 @@ class SimulatedArDrone:
         await self._end_child()
 
     async def _end_child(self) -> None:
-        if self._process is None or self._process.poll() is not None:
+        if self._process is None:
             return
-        self._process.terminate()
-        try:
-            await asyncio.to_thread(self._process.wait, STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            log.warning("the simulated drone (pid %d) did not end on SIGTERM within %.1f s: killing it",
-                        self._process.pid, STOP_TIMEOUT_S)
-            self._process.kill()
-            await asyncio.to_thread(self._process.wait)
+        if self._process.poll() is None:
+            self._process.terminate()
+            try:
+                await asyncio.to_thread(self._process.wait, STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                log.warning("the simulated drone (pid %d) did not end on SIGTERM within %.1f s: killing it",
+                            self._process.pid, STOP_TIMEOUT_S)
+                self._process.kill()
+                await asyncio.to_thread(self._process.wait)
+        self._process.stdin.close()
 
     @property
     def tap(self) -> RawTap | None:

@@ -26,7 +26,7 @@ from pydantic import BaseModel, Field
 
 from gcs import config as gcs_config
 from gcs.config import LaserConfig, ardrone_host
-from gcs.errors import LinkError, RecordingError
+from gcs.errors import GcsError, LinkError, RecordingError
 from gcs.link import EUROC, open_link
 from gcs.record.library import RecordingLibrary, default_directory
 from gcs.resources import web_dir
@@ -476,7 +476,10 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         try:
-            await station.start()
+            try:
+                await station.start()
+            except GcsError as exc:  # e.g. a port held: said by main in one line, not as a traceback
+                station.start_error = exc
             yield
         finally:
             await station.stop()  # also after a failed start: the simulated drone's process must end
@@ -507,6 +510,11 @@ def _server(app: FastAPI, station: Station, **options):
         def handle_exit(self, sig, frame) -> None:
             super().handle_exit(sig, frame)
             station.request_stop()  # a station still starting gives up, it does not finish first
+
+        async def startup(self, sockets=None) -> None:
+            await super().startup(sockets)
+            if station.start_error is not None:
+                self.should_exit = True
 
         async def shutdown(self, sockets=None) -> None:
             if not self.force_exit:  # a second Ctrl-C: out now
@@ -557,4 +565,6 @@ def main(args) -> int:
         server.run()
     except KeyboardInterrupt:  # uvicorn raises the Ctrl-C it handled again once the station is down
         pass
+    if station.start_error is not None:
+        raise station.start_error
     return 0 if server.started else 3  # 3: uvicorn's start-up failure

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from gcs.config import Config, LaserConfig
+from gcs.errors import GcsError
 from gcs.link import Link
 from gcs.messages import Command, DroneState, EkfPhase, FlightState, ImuSample, Land, SelectCamera
 from gcs.pipeline import Pipeline
@@ -94,6 +95,7 @@ class Station:
         self._starting: asyncio.Task | None = None
         self._stop_requested = False
         self.started_s = time.monotonic()
+        self.start_error: GcsError | None = None  # why start failed, said by gcs serve once it is down
 
     # ---------------------------------------------------------------------------------------
     # Lifecycle

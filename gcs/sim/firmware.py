@@ -71,7 +71,10 @@ from gcs.link.ardrone.navdata import (
     TimeOption,
     encode_navdata,
 )
+from gcs.errors import LinkError
+from gcs.lifeline import die_with_parent, watch_pipe
 from gcs.link.ardrone.pave import PaveFrameType, encode_pave, h264_pave_header
+from gcs.link.ports import port_in_use
 from gcs.link.tap import RawTap
 from gcs.link.video import H264Encoder
 from gcs.messages import DroneState, FlightState, Frame, ImuSample, SimTruth
@@ -506,16 +509,24 @@ class SimServer:
         self._tasks: list[asyncio.Task] = []
 
     async def start(self) -> None:
+        """Bind the ports and start the clock.
+
+        Raises:
+            LinkError: a port is in use (the error names it and, where it can, its holder).
+        """
         loop = asyncio.get_running_loop()
-        self._navdata, _ = await loop.create_datagram_endpoint(
-            lambda: _Navdata(self), local_addr=(self.host, self._wanted["navdata"])
-        )
-        at_transport, _ = await loop.create_datagram_endpoint(
-            lambda: _At(self), local_addr=(self.host, self._wanted["at"])
-        )
-        video = await asyncio.start_server(self._on_video_client, self.host, self._wanted["video"])
-        control = await asyncio.start_server(self._on_control_client, self.host, self._wanted["control"])
-        self._closers = [self._navdata, at_transport, video, control]
+        self._navdata, _ = await self._bind("navdata", "udp", loop.create_datagram_endpoint(
+            lambda: _Navdata(self), local_addr=(self.host, self._wanted["navdata"])))
+        self._closers = [self._navdata]
+        at_transport, _ = await self._bind("at", "udp", loop.create_datagram_endpoint(
+            lambda: _At(self), local_addr=(self.host, self._wanted["at"])))
+        self._closers.append(at_transport)
+        video = await self._bind("video", "tcp", asyncio.start_server(
+            self._on_video_client, self.host, self._wanted["video"]))
+        self._closers.append(video)
+        control = await self._bind("control", "tcp", asyncio.start_server(
+            self._on_control_client, self.host, self._wanted["control"]))
+        self._closers.append(control)
         self.ports = {
             "navdata": self._navdata.get_extra_info("sockname")[1],
             "at": at_transport.get_extra_info("sockname")[1],
@@ -525,6 +536,15 @@ class SimServer:
         self._tasks = [asyncio.create_task(self._run(), name="sim-clock")]
         log.info("simulated AR.Drone 2.0 (%s, seed %d) on %s ports %s",
                  self.drone.scenario, self.drone.seed, self.host, self.ports)
+
+    async def _bind(self, name: str, kind: str, binding):
+        try:
+            return await binding
+        except OSError as exc:
+            for closer in self._closers:  # what was bound before
+                closer.close()
+            self._closers = []
+            raise port_in_use(exc, name, self.host, self._wanted[name], kind) from None
 
     async def stop(self) -> None:
         for task in self._tasks:
@@ -744,7 +764,11 @@ async def serve(server: SimServer, duration_s: float | None = None, ready=None) 
 
 
 def main(args) -> int:
-    """``gcs sim``: serve the simulated drone until interrupted."""
+    """``gcs sim``: serve the simulated drone until interrupted (or until the process
+    ``--exit-with`` names ends: it is the parent, and stdin is its pipe)."""
+    if args.exit_with is not None:
+        die_with_parent(args.exit_with)
+        watch_pipe(sys.stdin.buffer)
     config = gcs_config.load(args.config)
     server = server_from_config(config, scenario=args.scenario, seed=args.seed, host=args.host,
                                 port_base=args.port_base)
@@ -758,5 +782,11 @@ def main(args) -> int:
               f"video {srv.ports['video']}, AT {srv.ports['at']}, control {srv.ports['control']}",
               file=sys.stderr, flush=True)
 
-    asyncio.run(serve(server, args.duration, ready))
+    try:
+        asyncio.run(serve(server, args.duration, ready))
+    except LinkError as exc:  # a port in use: said on stdout, where a parent waits for the ready line
+        print(json.dumps({"error": str(exc)}), flush=True)
+        if args.exit_with is not None:
+            return 2  # the parent says it
+        raise
     return 0

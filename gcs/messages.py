@@ -217,14 +217,55 @@ class ChannelHealth:
 
 @dataclass(frozen=True, slots=True)
 class LinkHealth:
-    """How the link to the drone is doing."""
+    """How the link to the drone is doing.
+
+    Attributes:
+        connected: navdata is recent.
+        navdata, video, commands: each channel's counters.
+        checksum_failures: navdata packets with a wrong checksum.
+        navdata_lost: navdata packets that never came (the drone's sequence numbers skipped).
+        navdata_gaps: silences of over 0.1 s between navdata packets.
+        navdata_longest_gap_s: the longest silence between two navdata packets [s].
+        navdata_wakes: times navdata went silent and the drone was woken again.
+        video_reconnects: times the video connection was made again after it failed or went quiet.
+        injected: what a fault-injecting relay in the path did (``gcs serve --link-faults``), else
+            ``None``.
+    """
 
     connected: bool
     navdata: ChannelHealth = field(default_factory=ChannelHealth)
     video: ChannelHealth = field(default_factory=ChannelHealth)
     commands: ChannelHealth = field(default_factory=ChannelHealth)
     checksum_failures: int = 0
-    reconnects: int = 0
+    navdata_lost: int = 0
+    navdata_gaps: int = 0
+    navdata_longest_gap_s: float = 0.0
+    navdata_wakes: int = 0
+    video_reconnects: int = 0
+    injected: InjectedFaults | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class InjectedFaults:
+    """What a fault-injecting relay (:mod:`gcs.link.faults`) did to the link so far.
+
+    Attributes:
+        navdata_relayed: navdata datagrams passed on to the station (duplicates included).
+        navdata_dropped: navdata datagrams from the drone it did not pass on (loss, bursts, blackouts).
+        navdata_duplicated, navdata_reordered: datagrams sent twice, and held back behind the next one.
+        at_dropped: AT datagrams from the station it did not pass on.
+        video_cuts: video connections it closed (cuts, blackouts).
+        video_accepting_s: when (relay clock, [s] since it started) it last began accepting video
+            connections again after a cut; ``None`` before any cut ended.
+    """
+
+    navdata_relayed: int = 0
+    navdata_dropped: int = 0
+    navdata_duplicated: int = 0
+    navdata_reordered: int = 0
+    at_dropped: int = 0
+    video_cuts: int = 0
+    video_accepting_s: float | None = None
 
 
 # --------------------------------------------------------------------------------------------

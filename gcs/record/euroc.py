@@ -208,7 +208,7 @@ class EurocTape:
         video = ChannelHealth(max(0.0, position_s - played["frame_t"]), played["frames"], 0,
                               stats.missing_images + stats.unreadable_images + frames_dropped)
         return LinkHealth(connected=imu.age_s < 1.0, navdata=imu, video=video, commands=ChannelHealth(),
-                          checksum_failures=0, reconnects=0)
+                          checksum_failures=0)
 
 
 # -------------------------------------------------------------------------------------------------

@@ -112,7 +112,7 @@ class RecordingTape:
         decoder = self._drone.decoder
         nav = decoder.navdata_health(now)
         return LinkHealth(connected=nav.age_s < 1.0, navdata=nav, video=decoder.video_health(now, frames_dropped),
-                          commands=ChannelHealth(), checksum_failures=decoder.checksum_failures, reconnects=0)
+                          commands=ChannelHealth(), checksum_failures=decoder.checksum_failures)
 
     @property
     def state(self) -> DroneState | None:

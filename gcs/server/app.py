@@ -94,13 +94,28 @@ class ChannelModel(BaseModel):
     drops: int
 
 
+class InjectedFaultsModel(BaseModel):
+    navdata_relayed: int
+    navdata_dropped: int
+    navdata_duplicated: int
+    navdata_reordered: int
+    at_dropped: int
+    video_cuts: int
+    video_accepting_s: float | None
+
+
 class LinkModel(BaseModel):
     connected: bool
     navdata: ChannelModel
     video: ChannelModel
     commands: ChannelModel
     checksum_failures: int
-    reconnects: int
+    navdata_lost: int
+    navdata_gaps: int
+    navdata_longest_gap_s: float
+    navdata_wakes: int
+    video_reconnects: int
+    injected: InjectedFaultsModel | None
 
 
 class RecordingModel(BaseModel):

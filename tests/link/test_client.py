@@ -188,7 +188,8 @@ def test_reconnects_after_the_drone_goes_away():
             await _wait_for(lambda: link.health().connected, 2, "navdata again")
             await _wait_for(lambda: link.state.truth is not None, 3, "full navdata with truth again")
             await _wait_for(lambda: len(got.frames) > frames + 5, 8, "video again")
-            assert link.health().reconnects >= 1
+            assert link.health().navdata_wakes >= 1
+            assert link.health().video_reconnects >= 1
         finally:
             await got.close()
             await link.stop()

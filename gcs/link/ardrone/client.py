@@ -87,7 +87,7 @@ class ArDroneLink:
         self._foreign_datagrams = 0
         self._sent_packets = self._sent_bytes = self._sent_drops = 0
         self._sent_last_s = float("-inf")
-        self._reconnects = 0
+        self._navdata_wakes = self._video_reconnects = 0
         self._tasks: list[asyncio.Task] = []
         self._decoder_thread: concurrent.futures.ThreadPoolExecutor | None = None
         self._nav_transport: asyncio.DatagramTransport | None = None
@@ -178,7 +178,11 @@ class ArDroneLink:
             video=self._decoder.video_health(now, self._frames.dropped),
             commands=ChannelHealth(now - self._sent_last_s, self._sent_packets, self._sent_bytes, self._sent_drops),
             checksum_failures=self._decoder.checksum_failures,
-            reconnects=self._reconnects,
+            navdata_lost=self._decoder.navdata_lost,
+            navdata_gaps=self._decoder.navdata_gaps,
+            navdata_longest_gap_s=self._decoder.navdata_longest_gap_s,
+            navdata_wakes=self._navdata_wakes,
+            video_reconnects=self._video_reconnects,
         )
 
     # ---------------------------------------------------------------------------------------
@@ -228,7 +232,7 @@ class ArDroneLink:
                 if heard:
                     # Lost: whatever answers next may be a rebooted drone with a new count and
                     # its configuration reset.
-                    self._reconnects += 1
+                    self._navdata_wakes += 1
                     self._decoder.navdata_silent()
                     if self.tap is not None:
                         self.tap.link_event("navdata_silent", now)
@@ -262,7 +266,7 @@ class ArDroneLink:
         first = True
         while True:
             if not first:
-                self._reconnects += 1
+                self._video_reconnects += 1
                 await asyncio.sleep(self._config.video_reconnect_s)
             first = False
             try:

@@ -12,7 +12,8 @@ simulator (:class:`gcs.sim.firmware.Lockstep`) and recordings replayed from a fi
   H.264 decoded, each frame timed on the navdata clock, so that frames and IMU samples can be
   fused (:meth:`ArDroneDecoder.frame_time`).
 
-Drops are counted, never raised. :meth:`~ArDroneDecoder.navdata` runs on the event loop and
+Drops are counted, never raised; so are the packets that never came (the drone's sequence
+numbers skipped) and the gaps between those that did. :meth:`~ArDroneDecoder.navdata` runs on the event loop and
 :meth:`~ArDroneDecoder.video` may run on a decoder thread: the video side reads only the latest
 navdata time and the clock offset, each one attribute.
 """
@@ -34,6 +35,7 @@ log = logging.getLogger(__name__)
 
 NAVDATA_TIME_PERIOD_S = 2048.0  # the time option keeps seconds in 11 bits
 SAME_CLOCK_S = 2.0  # video and navdata timestamps this close are taken to share a clock
+NAVDATA_GAP_S = 0.1  # a longer silence between accepted packets is a gap (20 packets at 200 Hz)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -78,6 +80,9 @@ class ArDroneDecoder:
         self._nav = _Channel()
         self._video = _Channel()
         self.checksum_failures = 0
+        self.navdata_lost = 0  # packets missing from the drone's count (sequence numbers skipped)
+        self.navdata_gaps = 0  # silences longer than NAVDATA_GAP_S between accepted packets
+        self.navdata_longest_gap_s = 0.0
         self.flags: DroneFlags | None = None
         self.state: DroneState | None = None
         self._last_sequence: int | None = None
@@ -119,6 +124,12 @@ class ArDroneDecoder:
             self._nav.drops += 1
             return None
         resumed = last is None and self._nav.packets > 0
+        if last is not None:
+            self.navdata_lost += navdata.sequence - last - 1
+        if self._nav.packets > 0:
+            gap_s = received_s - self._nav.last_s
+            self.navdata_gaps += gap_s > NAVDATA_GAP_S
+            self.navdata_longest_gap_s = max(self.navdata_longest_gap_s, gap_s)
         self._last_sequence = navdata.sequence
         self._nav.packets += 1
         self._nav.last_s = received_s

@@ -105,7 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--record", metavar="DIR",
                        help="keep the recordings in DIR (default: the config's, else ~/.local/share/gcs/recordings)")
     serve.add_argument("--no-record", action="store_true", help="do not record this session")
-    replay.set_defaults(sim_port_base=None, record=None, no_record=True)
+    serve.add_argument("--link-faults", metavar="SPEC",
+                       help="fly through a fault-injecting relay: comma-separated loss=P, burst=D/E (D s of no "
+                       "navdata every E s), reorder=P, dup=P, delay=S, at_loss=P, video_cut=T[/D], video_stall=T/D, "
+                       "reboot=T[/D] (sim only), seed=N; times in s from the start, e.g. "
+                       "loss=0.1,burst=0.1/3,video_cut=20,reboot=40")
+    replay.set_defaults(sim_port_base=None, record=None, no_record=True, link_faults=None)
 
     # gcs record repair FILE
     record = commands.add_parser("record", help="flight recordings")

@@ -251,10 +251,12 @@ class InjectedFaults:
 
     Attributes:
         navdata_relayed: navdata datagrams passed on to the station (duplicates included).
-        navdata_dropped: navdata datagrams from the drone it did not pass on (loss, bursts, blackouts).
+        navdata_dropped: navdata datagrams from the drone it did not pass on (loss, bursts, reboots).
         navdata_duplicated, navdata_reordered: datagrams sent twice, and held back behind the next one.
         at_dropped: AT datagrams from the station it did not pass on.
-        video_cuts: video connections it closed (cuts, blackouts).
+        video_cuts: times it cut the video connection.
+        video_stalls: times it held the video bytes back.
+        drone_reboots: times it rebooted the drone.
         video_accepting_s: when (relay clock, [s] since it started) it last began accepting video
             connections again after a cut; ``None`` before any cut ended.
     """
@@ -265,6 +267,8 @@ class InjectedFaults:
     navdata_reordered: int = 0
     at_dropped: int = 0
     video_cuts: int = 0
+    video_stalls: int = 0
+    drone_reboots: int = 0
     video_accepting_s: float | None = None
 
 

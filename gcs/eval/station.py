@@ -84,6 +84,7 @@ class ServeProcess:
             on (a station started again where a crashed one was).
         home: the station's home: a new temporary folder unless given before :meth:`start` (a
             test's, prepared with a drone profile); removed by :meth:`stop` either way.
+        link_faults: ``--link-faults`` (:mod:`gcs.link.faults`), or ``None``.
     """
 
     host: str = "127.0.0.1"
@@ -99,6 +100,7 @@ class ServeProcess:
     process: subprocess.Popen | None = None
     sim_pid: int | None = None
     home: Path | None = None
+    link_faults: str | None = None
 
     @property
     def base_url(self) -> str:
@@ -138,6 +140,8 @@ class ServeProcess:
         args += ["--record", str(self.record_dir)] if self.record else ["--no-record"]
         if self.token is not None:
             args += ["--token", self.token]
+        if self.link_faults is not None:
+            args += ["--link-faults", self.link_faults]
         env = {**os.environ, "HOME": str(self.home), "XDG_CONFIG_HOME": str(self.home / ".config"),
                "XDG_DATA_HOME": str(self.home / ".local" / "share")}
         env.pop("GCS_CONFIG", None)

@@ -22,6 +22,7 @@ import numpy as np
 
 from gcs.config import Config, ardrone_host
 from gcs.errors import ConfigError, LinkError
+from gcs.link.faults import FaultSpec
 from gcs.link.tap import RawTap
 from gcs.messages import Camera, Command, DroneState, Frame, ImuSample, LinkHealth
 
@@ -79,7 +80,8 @@ EUROC = "euroc:"  # a EuRoC MAV dataset folder, replayed
 
 
 def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
-              config_path: str | None = None, replay_speed: float = 1.0, replay_start_s: float = 0.0) -> Link:
+              config_path: str | None = None, replay_speed: float = 1.0, replay_start_s: float = 0.0,
+              faults: FaultSpec | None = None) -> Link:
     """The link for a source string (module docstring); not started yet.
 
     Args:
@@ -90,9 +92,12 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
             B+5); ``None``: the standard ones.
         config_path: the config file in force, handed on to the simulated drone.
         replay_speed, replay_start_s: for a recording or a dataset, its speed and where to start [s].
+        faults: put a fault-injecting relay between the station and the drone
+            (:mod:`gcs.link.faults`); a live drone's source only.
 
     Raises:
         LinkError: an unknown source or a malformed address.
+        ConfigError: ``faults`` for a recording, or a reboot for a real drone.
         RecordingError: a recording that cannot be replayed.
     """
     from gcs.link.ardrone.client import ArDroneLink
@@ -100,16 +105,18 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
     if source == "sim":
         from gcs.link.sim import SimulatedArDrone
 
-        return SimulatedArDrone(config, port_base=sim_port_base, config_path=config_path)
+        return SimulatedArDrone(config, port_base=sim_port_base, config_path=config_path, faults=faults)
     try:
         host = ardrone_host(source)
     except ConfigError as exc:
         raise LinkError(str(exc)) from None
     if host is not None:
         try:
-            return ArDroneLink(dataclasses.replace(config.ardrone, host=host))
+            return ArDroneLink(dataclasses.replace(config.ardrone, host=host), faults=faults)
         except OSError as exc:
             raise LinkError(f"--source {source}: cannot resolve {host!r}: {exc}") from exc
+    if faults is not None:
+        raise ConfigError(f"link faults are for a live drone (sim or ardrone://HOST), not {source!r}")
     if source.endswith(".mcap"):
         from gcs.record.replay import RecordingTape, ReplayLink
 

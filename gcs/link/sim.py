@@ -14,6 +14,7 @@ import dataclasses
 import json
 import logging
 import os
+import signal
 import subprocess
 import sys
 from collections.abc import AsyncIterator
@@ -23,6 +24,7 @@ import numpy as np
 from gcs.config import Config
 from gcs.errors import LinkError
 from gcs.link.ardrone.client import ArDroneLink
+from gcs.link.faults import FaultSpec
 from gcs.link.tap import RawTap
 from gcs.messages import Camera, Command, DroneState, Frame, ImuSample, LinkHealth
 
@@ -40,12 +42,15 @@ class SimulatedArDrone:
         port_base: move the drone's ports (navdata B, video B+1, AT B+2, control B+5); ``None``:
             the configured ones.
         config_path: the config file in force, handed to the child (the same camera, laser, IMU).
+        faults: talk to the child through a fault-injecting relay (:mod:`gcs.link.faults`); its
+            ``reboot=`` reboots the child (SIGUSR1).
     """
 
     simulated = True
     replay = None
 
-    def __init__(self, config: Config, *, port_base: int | None = None, config_path: str | None = None) -> None:
+    def __init__(self, config: Config, *, port_base: int | None = None, config_path: str | None = None,
+                 faults: FaultSpec | None = None) -> None:
         sim = config.sim
         ports = (sim.navdata_port, sim.video_port, sim.at_port, sim.control_port) if port_base is None else (
             port_base, port_base + 1, port_base + 2, port_base + 5)
@@ -58,7 +63,7 @@ class SimulatedArDrone:
         if config_path is not None:
             self._args += ["--config", str(config_path)]
         self._process: subprocess.Popen | None = None
-        self._link = ArDroneLink(self._link_config, sim_truth=True)
+        self._link = ArDroneLink(self._link_config, sim_truth=True, faults=faults, reboot=self._reboot_child)
         self.target_corners_W: np.ndarray | None = None
         self.child_pid: int | None = None
 
@@ -87,6 +92,11 @@ class SimulatedArDrone:
         log.info("simulated drone (pid %d) ready: %s seed %s on ports %s", self.child_pid, ready["scenario"],
                  ready["seed"], ready["ports"])
         await self._link.start()
+
+    def _reboot_child(self) -> None:
+        """Reboot the simulated drone (``gcs sim`` reboots on SIGUSR1)."""
+        if self._process is not None and self._process.poll() is None:
+            os.kill(self._process.pid, signal.SIGUSR1)
 
     async def stop(self) -> None:
         await self._link.stop()

@@ -28,6 +28,7 @@ from gcs import config as gcs_config
 from gcs.config import LaserConfig, ardrone_host
 from gcs.errors import GcsError, LinkError, RecordingError
 from gcs.link import EUROC, open_link
+from gcs.link.faults import parse_fault_spec
 from gcs.record.library import RecordingLibrary, default_directory
 from gcs.resources import web_dir
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
@@ -101,6 +102,8 @@ class InjectedFaultsModel(BaseModel):
     navdata_reordered: int
     at_dropped: int
     video_cuts: int
+    video_stalls: int
+    drone_reboots: int
     video_accepting_s: float | None
 
 
@@ -558,8 +561,9 @@ def main(args) -> int:
         print(f"gcs: bound to {args.host}: every /api and /ws request needs the token {token}\n"
               f"     open http://{args.host}:{args.port}/?token={token}", file=sys.stderr, flush=True)
     # viser has no authentication of its own: the 3D view stays on loopback whatever --host says.
+    faults = None if args.link_faults is None else parse_fault_spec(args.link_faults)
     link = open_link(args.source, config, sim_port_base=args.sim_port_base, config_path=args.config,
-                     replay_speed=args.speed, replay_start_s=args.start)
+                     replay_speed=args.speed, replay_start_s=args.start, faults=faults)
     if link.replay is not None:
         config = link.replay.config(config)  # a dataset brings its own camera
     library = None

@@ -31,6 +31,8 @@ What the firmware does, as the real one does:
   wake-up restarts navdata, with bit 13 (com lost) set until the next command.
 - REF bit 9 takes off / lands; bit 8 toggles emergency on its rising edge (clients repeat REF, the
   drone must not flip on every copy); emergency cuts the motors.
+- reboot (:meth:`SimDrone.reboot`; SIGUSR1 to ``gcs sim``): the configuration is forgotten and
+  navdata is silent until a client wakes it, in bootstrap with its count from 1.
 - video: each TCP client starts on an IDR, PaVE with 64-byte headers, H.264 640×368 coded with a
   640×360 display crop, an IDR every 15 frames.
 """
@@ -44,6 +46,7 @@ import dataclasses
 import json
 import logging
 import math
+import signal
 import sys
 import time
 from collections.abc import Iterator
@@ -147,6 +150,7 @@ class FirmwareCounters:
     config_refused: int = 0  # CONFIGs not stored: a key or value too long, a new key past the cap
     navdata_sent: int = 0
     frames_rendered: int = 0
+    reboots: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -286,6 +290,29 @@ class SimDrone:
         elif key == "control:altitude_max":
             limits = dataclasses.replace(self.config.drone, altitude_max_m=int(value) / 1000.0)
             self.dynamics.set_limits(limits)
+
+    def reboot(self) -> None:
+        """The firmware restarts: everything a client set up is forgotten (navdata back to
+        bootstrap and silent until woken, its count from 1, the configuration and the truth option
+        reset, the AT count and the watchdog afresh), as a real reboot does.
+
+        The vehicle is kept hovering where it is, which a real drone rebooting in the air would not
+        do (it falls): the simulation is of what the link sees, so that the station's reconnection
+        and reconfiguration can be tested in flight. The clock runs on."""
+        self.counters.reboots += 1
+        self._sequence = 0
+        self._mode = "bootstrap"
+        self._truth_on = False
+        self._ack = False
+        self._configs = {"general:navdata_demo": "TRUE", "video:video_channel": "0"}
+        self._other_configs = 0
+        self._last_seq = 0
+        self._last_command_t = self._link_t = None
+        self._navdata_on = False
+        self._com_lost = False
+        self.camera = "front"
+        self.dynamics.hover()
+        log.info("rebooted: configuration forgotten, navdata silent until woken")
 
     def config_file(self) -> str:
         """The configuration as ``CTRL 4`` returns it on the control port: ``key = value`` lines."""
@@ -607,6 +634,16 @@ class SimServer:
                     continue
                 client.writer.write(data)
 
+    def reboot(self) -> None:
+        """Reboot the drone (:meth:`SimDrone.reboot`): its clients' video and control connections
+        close and navdata goes silent until a client wakes it."""
+        self.drone.reboot()
+        self.navdata_client = None
+        for client in self._video_clients:
+            client.writer.close()
+        for writer in self._control_writers:
+            writer.close()
+
     async def _on_video_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         client = _VideoClient(writer)
         self._handlers.add(asyncio.current_task())
@@ -781,6 +818,8 @@ def main(args) -> int:
         print(f"simulated AR.Drone 2.0 ready on {srv.host}: navdata {srv.ports['navdata']}, "
               f"video {srv.ports['video']}, AT {srv.ports['at']}, control {srv.ports['control']}",
               file=sys.stderr, flush=True)
+        # SIGUSR1 reboots the drone (gcs.link.faults' reboot=; or kill -USR1 by hand).
+        asyncio.get_running_loop().add_signal_handler(signal.SIGUSR1, srv.reboot)
 
     try:
         asyncio.run(serve(server, args.duration, ready))

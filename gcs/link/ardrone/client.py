@@ -11,7 +11,8 @@ shares: :class:`~gcs.link.ardrone.decoder.ArDroneDecoder` (received bytes → me
 - commands (UDP): one datagram every ``keepalive_s`` (the commander's tick), at once for
   emergency and land.
 - video (TCP): PaVE + H.264, decoded in a worker thread so that the event loop stays free; the
-  connection is remade after ``video_reconnect_s`` when it fails or goes quiet.
+  connection is remade after ``video_reconnect_s`` when it fails, ends or goes quiet (a drone whose
+  video server is back gets a new connection within that, and the new stream starts on an IDR).
 
 Consumers read async streams (:meth:`frames`, :meth:`imu`, :meth:`states`): frames are latest
 wins, IMU samples and states are kept in order (bounded, drops counted).
@@ -22,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import dataclasses
 import logging
 import socket
 import time
@@ -30,6 +32,7 @@ from collections.abc import AsyncIterator, Callable
 from gcs.config import ArDroneLinkConfig
 from gcs.link.ardrone.commander import ArDroneCommander, session_configs
 from gcs.link.ardrone.decoder import ArDroneDecoder
+from gcs.link.faults import FaultRelay, FaultSpec
 from gcs.link.stream import Broadcast
 from gcs.link.tap import RawTap
 from gcs.messages import Camera, ChannelHealth, Command, DroneState, Frame, ImuSample, LinkHealth
@@ -38,6 +41,7 @@ log = logging.getLogger(__name__)
 
 WAKE_UP = b"\x01\x00\x00\x00"
 VIDEO_SILENCE_S = 2.0  # no video bytes this long on an open connection: reconnect
+VIDEO_CONNECT_TIMEOUT_S = 2.0  # a connection not made by then is tried again
 CONNECTED_WITHIN_S = 1.0  # navdata this recent means the link is up
 IMU_BUFFER = 4000  # 20 s of 200 Hz samples per consumer before the oldest are dropped
 STATE_BUFFER = 400
@@ -62,6 +66,11 @@ class ArDroneLink:
         sim_truth: ask for the simulator's truth option (only ``gcs sim`` knows the key; a real
             drone ignores it).
         clock: the receive clock, monotonic seconds (injectable for tests).
+        faults: talk to the drone through a fault-injecting relay (:mod:`gcs.link.faults`).
+        reboot: what reboots the drone, for a ``reboot=`` fault (the simulated drone's).
+
+    Raises:
+        ConfigError: ``faults`` asks for a reboot and ``reboot`` is ``None``.
     """
 
     simulated = False
@@ -75,10 +84,14 @@ class ArDroneLink:
         *,
         sim_truth: bool = False,
         clock: Callable[[], float] = time.monotonic,
+        faults: FaultSpec | None = None,
+        reboot: Callable[[], None] | None = None,
     ) -> None:
         self._config = config
         self._clock = clock
         self._host_ip = socket.gethostbyname(config.host)
+        self._relay = None if faults is None else FaultRelay(
+            faults, self._host_ip, config.navdata_port, config.video_port, config.at_port, reboot=reboot, clock=clock)
         self._decoder = ArDroneDecoder(full_navdata=config.full_navdata)
         self._commander = ArDroneCommander(session_configs(config.full_navdata, sim_truth))
         self._frames: Broadcast[Frame] = Broadcast(1)
@@ -100,6 +113,12 @@ class ArDroneLink:
     async def start(self) -> None:
         """Open the sockets and start talking; returns at once (the drone may not answer yet)."""
         loop = asyncio.get_running_loop()
+        if self._relay is not None:  # the relay is the drone now, as far as the sockets go
+            await self._relay.start()
+            ports = self._relay.ports
+            self._host_ip = "127.0.0.1"
+            self._config = dataclasses.replace(self._config, navdata_port=ports["navdata"], video_port=ports["video"],
+                                               at_port=ports["at"])
         self._decoder_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="h264")
         self._nav_transport, _ = await loop.create_datagram_endpoint(
             lambda: _NavdataProtocol(self._on_navdata), local_addr=("0.0.0.0", 0)
@@ -127,6 +146,8 @@ class ArDroneLink:
                 transport.close()
         if self._decoder_thread is not None:
             self._decoder_thread.shutdown(wait=True, cancel_futures=True)
+        if self._relay is not None:
+            await self._relay.stop()
         for stream in (self._frames, self._imu, self._states):
             stream.close()
 
@@ -183,6 +204,7 @@ class ArDroneLink:
             navdata_longest_gap_s=self._decoder.navdata_longest_gap_s,
             navdata_wakes=self._navdata_wakes,
             video_reconnects=self._video_reconnects,
+            injected=None if self._relay is None else self._relay.injected(),
         )
 
     # ---------------------------------------------------------------------------------------
@@ -263,20 +285,19 @@ class ArDroneLink:
 
     async def _video_loop(self) -> None:
         loop = asyncio.get_running_loop()
-        first = True
+        first, connected_before = True, False
         while True:
             if not first:
-                self._video_reconnects += 1
                 await asyncio.sleep(self._config.video_reconnect_s)
             first = False
             try:
                 reader, writer = await asyncio.wait_for(
-                    asyncio.open_connection(self._host_ip, self._config.video_port),
-                    timeout=self._config.video_reconnect_s * 2,
-                )
+                    asyncio.open_connection(self._host_ip, self._config.video_port), timeout=VIDEO_CONNECT_TIMEOUT_S)
             except (OSError, asyncio.TimeoutError) as exc:
                 log.debug("video connect failed: %s", exc)
                 continue
+            self._video_reconnects += connected_before
+            connected_before = True
             self._decoder.new_video_stream()
             tapped_camera = None
             if self.tap is not None:

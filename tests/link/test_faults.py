@@ -1,0 +1,243 @@
+"""The fault-injecting relay: its SPEC grammar (hostile strings refused, each with its reason), and the
+relay between a real ArDroneLink and the simulated drone on loopback (real sockets, real H.264):
+what it drops is what the link counts lost, a cut video stream comes back, a rebooted drone is
+configured again."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+
+from gcs.config import ArDroneLinkConfig, Config
+from gcs.errors import ConfigError
+from gcs.link.ardrone.client import ArDroneLink
+from gcs.link.faults import FaultSpec, parse_fault_spec
+from gcs.messages import FlightState, TakeOff
+from gcs.sim.firmware import SimDrone, SimServer
+
+# ------------------------------------------------------------------------------------------------
+# The SPEC
+
+
+def test_the_documented_example_parses_to_what_it_says():
+    spec = parse_fault_spec("loss=0.1,burst=0.1/3,reorder=0.01,dup=0.01,delay=0.02,video_cut=20,reboot=40")
+    assert spec == FaultSpec(loss=0.1, burst_s=0.1, burst_every_s=3.0, reorder=0.01, dup=0.01, delay_s=0.02,
+                             video_cut_at_s=20.0, reboot_at_s=40.0)
+    assert spec.video_cut_s == 0.5 and spec.reboot_s == 1.0
+
+
+def test_every_key_with_spaces_and_optional_parts():
+    spec = parse_fault_spec(" at_loss = 0.5 , video_cut=3/2, video_stall=4/1.5 , reboot=9/0.25, seed=7 ")
+    assert (spec.at_loss, spec.video_cut_at_s, spec.video_cut_s) == (0.5, 3.0, 2.0)
+    assert (spec.video_stall_at_s, spec.video_stall_s, spec.reboot_at_s, spec.reboot_s, spec.seed) == (4.0, 1.5, 9.0,
+                                                                                                      0.25, 7)
+
+
+def test_bursts_fall_every_period_from_the_first_period_on():
+    spec = parse_fault_spec("burst=0.1/3")
+    assert not spec.in_burst(0.05)  # not at the start: the link is made first
+    assert spec.in_burst(3.0) and spec.in_burst(3.09) and not spec.in_burst(3.1)
+    assert spec.in_burst(6.05) and not spec.in_burst(5.99)
+
+
+@pytest.mark.parametrize(("spec", "says"), [
+    ("", "empty SPEC"),
+    ("   ", "empty SPEC"),
+    ("loss", "expected key=value"),
+    ("loss=", "expected key=value"),
+    ("=0.1", "expected key=value"),
+    ("loss=0.1,", "expected key=value"),
+    ("loss=0.1,,dup=0.1", "expected key=value"),
+    ("los=0.1", "unknown key 'los'"),
+    ("LOSS=0.1", "unknown key"),
+    ("loss=0.1,loss=0.2", "given twice"),
+    ("loss=1.5", "outside [0, 1]"),
+    ("loss=-0.1", "outside [0, 1]"),
+    ("loss=nan", "not a finite number"),
+    ("loss=inf", "not a finite number"),
+    ("loss=1e999", "not a finite number"),
+    ("loss=0x10", "not a number"),
+    ("loss=ten", "not a number"),
+    ("loss=0.1/2", "expected X, got 2 parts"),
+    ("burst=3", "expected X/Y, got 1 parts"),
+    ("burst=0.1/3/4", "expected X/Y, got 3 parts"),
+    ("burst=0/3", "outside (0"),
+    ("burst=3/3", "leaves no link at all"),
+    ("burst=4/3", "outside (0, 3]"),
+    ("burst=0.1/0", "outside (0"),
+    ("delay=3", "outside [0, 2]"),
+    ("delay=-0.01", "outside [0, 2]"),
+    ("video_cut=-1", "outside [0"),
+    ("video_cut=5/0", "outside (0, 60]"),
+    ("video_cut=1e300", "outside [0, 1e+06]"),
+    ("video_stall=5", "expected X/Y"),
+    ("reboot=5/100", "outside (0, 60]"),
+    ("seed=-1", "whole number"),
+    ("seed=1.5", "whole number"),
+    ("seed=" + "9" * 30, "whole number"),
+    ("loss=0.1;dup=0.1", "not a number"),
+    ("loss=0.1\x00", "not printable ASCII"),
+    ("loss=0.1\n", "not printable ASCII"),
+    ("loss=０.1", "not printable ASCII"),  # a full-width digit
+    ("loss=0.1," * 100, "at most 500"),
+])
+def test_a_hostile_spec_is_refused_saying_why(spec, says):
+    with pytest.raises(ConfigError) as refused:
+        parse_fault_spec(spec)
+    assert says in str(refused.value), str(refused.value)
+    assert str(refused.value).startswith("link faults:")
+
+
+def test_a_reboot_needs_something_that_can_reboot_the_drone():
+    with pytest.raises(ConfigError, match="reboot= needs the simulated drone"):
+        ArDroneLink(ArDroneLinkConfig(host="127.0.0.1"), faults=parse_fault_spec("reboot=5"))
+
+
+# ------------------------------------------------------------------------------------------------
+# The relay, between the station's link and the simulated drone
+
+
+def _link(server: SimServer, spec: str) -> ArDroneLink:
+    config = ArDroneLinkConfig(host="127.0.0.1", navdata_port=server.ports["navdata"],
+                               video_port=server.ports["video"], at_port=server.ports["at"],
+                               control_port=server.ports["control"])
+    return ArDroneLink(config, sim_truth=True, faults=parse_fault_spec(spec), reboot=server.reboot)
+
+
+async def _wait_for(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(0.01)
+
+
+class _Frames:
+    """Takes the link's frames and notes when each came (monotonic s)."""
+
+    def __init__(self, link: ArDroneLink) -> None:
+        self.times: list[float] = []
+        self.imu = 0
+        self._tasks = [asyncio.create_task(self._frames(link)), asyncio.create_task(self._imu(link))]
+
+    async def _frames(self, link: ArDroneLink) -> None:
+        async for _ in link.frames():
+            self.times.append(time.monotonic())
+
+    async def _imu(self, link: ArDroneLink) -> None:
+        async for _ in link.imu():
+            self.imu += 1
+
+    async def close(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+
+
+def _run(scenario) -> None:
+    asyncio.run(asyncio.wait_for(scenario(), timeout=90))
+
+
+def _server() -> SimServer:
+    return SimServer(SimDrone(Config()), "127.0.0.1", 0, 0, 0, 0)
+
+
+@pytest.mark.slow
+def test_navdata_loss_and_bursts_are_counted_as_the_relay_did_them():
+    async def scenario():
+        server = _server()
+        await server.start()
+        link = _link(server, "loss=0.1,burst=0.15/1.2,dup=0.02,reorder=0.02,delay=0.01,at_loss=0.05,seed=3")
+        await link.start()
+        frames = _Frames(link)
+        try:
+            await _wait_for(lambda: link.state is not None and link.state.truth is not None, 10, "full navdata")
+            await asyncio.sleep(3.0)  # two bursts at least
+            health = link.health()
+            injected = health.injected
+            assert health.connected
+            assert injected.navdata_dropped > 0.09 * (injected.navdata_dropped + injected.navdata_relayed)
+            # Every datagram the relay dropped after the handshake is a gap in the drone's count, and
+            # so is one it held back behind a newer one (then dropped as late, as duplicates are).
+            assert 0.8 * injected.navdata_dropped <= health.navdata_lost
+            assert health.navdata_lost <= injected.navdata_dropped + injected.navdata_reordered
+            assert health.navdata.drops >= injected.navdata_duplicated + injected.navdata_reordered
+            assert health.navdata_gaps >= 2 and 0.15 <= health.navdata_longest_gap_s < 0.4
+            assert injected.at_dropped > 0
+            assert health.navdata_wakes == 0  # bursts of 0.1 s are under the 0.5 s timeout
+            assert len(frames.times) > 30
+            print(f"relayed {injected.navdata_relayed}, dropped {injected.navdata_dropped}; link lost "
+                  f"{health.navdata_lost} in {health.navdata_gaps} gaps, longest {health.navdata_longest_gap_s:.3f} s")
+        finally:
+            await frames.close()
+            await link.stop()
+            await server.stop()
+
+    _run(scenario)
+
+
+@pytest.mark.slow
+def test_a_video_cut_in_flight_gives_frames_again_within_a_second_of_the_drone_accepting():
+    async def scenario():
+        server = _server()
+        await server.start()
+        link = _link(server, "video_cut=1000/1.5")  # cut by hand below, once flying
+        await link.start()
+        frames = _Frames(link)
+        try:
+            await _wait_for(lambda: len(frames.times) > 10, 15, "video")
+            link.send(TakeOff())
+            await _wait_for(lambda: link.state.flight_state is FlightState.HOVERING, 15, "hovering")
+            link._relay.cut_video(1.5)
+            cut_s = time.monotonic()
+            await _wait_for(lambda: link.health().injected.video_accepting_s is not None, 5, "accepting again")
+            accepting_s = link._relay._video_accepting_s
+            assert accepting_s - cut_s >= 1.5
+            await _wait_for(lambda: frames.times[-1] > accepting_s, 3, "frames after the cut")
+            again_s = next(t for t in frames.times if t > accepting_s) - accepting_s
+            print(f"frames again {again_s:.3f} s after the drone accepted connections")
+            assert again_s < 1.0
+            assert not any(cut_s + 0.05 < t < accepting_s for t in frames.times)  # it was cut
+            assert link.health().video_reconnects == 1
+        finally:
+            await frames.close()
+            await link.stop()
+            await server.stop()
+
+    _run(scenario)
+
+
+@pytest.mark.slow
+def test_a_drone_rebooted_in_flight_is_found_again_and_configured_again():
+    async def scenario():
+        server = _server()
+        await server.start()
+        link = _link(server, "reboot=1000/1")
+        await link.start()
+        frames = _Frames(link)
+        try:
+            await _wait_for(lambda: link.state is not None and link.state.truth is not None, 10, "full navdata")
+            link.send(TakeOff())
+            await _wait_for(lambda: link.state.flight_state is FlightState.HOVERING, 15, "hovering")
+            link._relay.reboot_drone(1.0)
+            rebooted_s = time.monotonic()
+            assert server.drone.counters.reboots == 1
+            await _wait_for(lambda: not link.health().connected, 3, "link down")
+            # Found again, and configured again: full navdata (IMU samples) with the truth option.
+            imu = frames.imu
+            await _wait_for(lambda: link.health().connected and frames.imu > imu + 100, 10, "IMU again")
+            await _wait_for(lambda: link.state.truth is not None, 5, "the truth option again")
+            frames_before = len(frames.times)
+            await _wait_for(lambda: len(frames.times) > frames_before + 5, 10, "video again")
+            health = link.health()
+            assert health.navdata_wakes >= 1 and health.video_reconnects >= 1
+            assert health.injected.drone_reboots == 1
+            print(f"after a reboot of 1 s: IMU and video again {time.monotonic() - rebooted_s:.2f} s after it")
+        finally:
+            await frames.close()
+            await link.stop()
+            await server.stop()
+
+    _run(scenario)

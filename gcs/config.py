@@ -236,8 +236,11 @@ class EkfConfig:
     init_tilt_sigma_rad: float = 0.02  # roll and pitch at start
     init_yaw_sigma_rad: float = 0.005  # W's heading is the start heading, as well as the drone is aimed
     imu_noise_scale: float = 1.0  # × ImuConfig densities (> 1: an IMU noisier in flight than its ImuConfig says)
-    max_imu_gap_s: float = 0.5  # longer gaps are integrated only up to this (held last sample)
-    gap_noise_scale: float = 10.0  # process noise std × this across an IMU gap
+    max_imu_gap_s: float = 0.5  # an IMU gap is bridged with the last sample held up to this, then coasted blind
+    gap_noise_scale: float = 10.0  # process noise std × this while the last sample is held
+    blind_accel_density: float = 0.5  # m/s²/√Hz: how unknown the motion is when coasting without IMU
+    blind_gyro_density: float = 0.05  # rad/s/√Hz: how unknown the turn is when coasting without IMU
+    blind_step_s: float = 0.05  # coasting is propagated in steps this long
     max_accel_mps2: float = 160.0  # samples beyond these (16 g, 2000 °/s) are dropped as corrupt
     max_gyro_rad_s: float = 35.0
 

@@ -30,6 +30,7 @@ the state: updates that would are refused, and the filter degrades to propagatio
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -108,6 +109,8 @@ class Ekf:
         self._start_samples: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, f_B, ω_B) of a tilted start
         self._P0 = np.diag(sigmas**2)
         self._last_u: tuple[np.ndarray, np.ndarray] | None = None
+        self._last_u_t = -math.inf  # when the last sample held in _last_u was measured
+        self._blind_s = 0.0  # time coasted without IMU (:meth:`_bridge`)
         self._next_id = 0
         self._rng = np.random.default_rng(e.ransac_seed)
         self._target_acquired = False
@@ -223,12 +226,11 @@ class Ekf:
             self._imu_dropped += 1
             return
         period = 1.0 / self._config.imu.rate_hz
-        if dt > 1.5 * period:  # a gap: bridge it with the last sample, then this one's period
-            self._bridge(min(dt - period, e.max_imu_gap_s))
-            self._state.t_s = t - period
-            dt = period
+        if dt > 1.5 * period:  # a gap: bridge it (the last sample held, then blind), then this one's period
+            self._bridge(dt - period)
+            dt = t - self._state.t_s
         propagate(self._state, a, w, dt, self._config.imu, e.imu_noise_scale)
-        self._last_u = (a, w)
+        self._last_u, self._last_u_t = (a, w), t
         self._imu_since_frame += 1
 
     def _start(self, t: float, a: np.ndarray, w: np.ndarray) -> None:
@@ -247,7 +249,7 @@ class Ekf:
         if yaw != 0.0:  # W's x along the camera's axis; the AR.Drone's looks along the body's x
             state.q_WB = euler_zyx_to_quat(0.0, 0.0, -yaw)
         self._state = state
-        self._last_u = (a, w)
+        self._last_u, self._last_u_t = (a, w), t
 
     def _starts_level(self, f_B: np.ndarray) -> bool:
         """The specific force ``f_B`` (3,) is within ``LEVEL_TOLERANCE_SIGMAS`` tilt priors of the
@@ -270,20 +272,44 @@ class Ekf:
         f_B = np.mean([a for _, a, _ in samples], axis=0)
         state = State(samples[0][0], self._P0.copy())
         state.q_WB = level_attitude(f_B, camera_mount(self._config.camera)[0][:, 2])
-        self._state, self._last_u = state, samples[0][1:]
+        self._state, self._last_u, self._last_u_t = state, samples[0][1:], samples[0][0]
         for t, a, w in samples[1:]:
             self._propagate_sample(t, a, w)
         log.info("EKF started tilted (%d samples of gravity): q_WB=%s", len(samples), np.round(state.q_WB, 4))
 
     def _bridge(self, duration_s: float) -> None:
-        """Integrate ``duration_s`` with the last sample held, in steps of one IMU period."""
+        """Propagate across ``duration_s`` without IMU samples, honestly.
+
+        Up to ``max_imu_gap_s`` after the last sample was measured, that sample is held (the
+        motion of a few ms rarely changes), with the process noise × ``gap_noise_scale``. Past
+        that nothing is known of the motion, so nothing is integrated as if it were: the filter
+        coasts (no acceleration, no turn: the held sample's specific force and rate would
+        extrapolate a manoeuvre for as long as the gap lasts) and its covariance grows as for
+        an unknown acceleration and turn rate of ``blind_accel_density`` and
+        ``blind_gyro_density``, so that a gap of seconds leaves a σ of metres, not centimetres.
+        """
         if duration_s <= 0.0 or self._last_u is None:
             return
+        e, state = self._ekf, self._state
         period = 1.0 / self._config.imu.rate_hz
-        steps = max(1, int(math.ceil(duration_s / period)))
-        scale = self._ekf.imu_noise_scale * self._ekf.gap_noise_scale
+        held_s = min(duration_s, max(0.0, self._last_u_t + e.max_imu_gap_s - state.t_s))
+        if held_s > 0.0:
+            steps = max(1, int(math.ceil(held_s / period - 1e-9)))
+            scale = e.imu_noise_scale * e.gap_noise_scale
+            for _ in range(steps):
+                propagate(state, *self._last_u, held_s / steps, self._config.imu, scale)
+        blind_s = duration_s - held_s
+        if blind_s <= 1e-12:
+            return
+        blind_imu = dataclasses.replace(self._config.imu, accel_noise_density=e.blind_accel_density,
+                                        gyro_noise_density=e.blind_gyro_density)
+        steps = max(1, int(math.ceil(blind_s / e.blind_step_s - 1e-9)))
         for _ in range(steps):
-            propagate(self._state, *self._last_u, duration_s / steps, self._config.imu, scale)
+            # The specific force of no acceleration, and no turn, each as the IMU would read it
+            # (propagate takes the bias estimates off).
+            f_B = quat_to_rotation(state.q_WB).T @ np.array([0.0, 0.0, GRAVITY_MPS2]) + state.b_a
+            propagate(state, f_B, state.b_g.copy(), blind_s / steps, blind_imu)
+        self._blind_s += blind_s
 
     # -------------------------------------------------------------------------------------------
     # Camera
@@ -328,7 +354,7 @@ class Ekf:
             state.t_s = t
             return
         if dt > 1.5 / self._config.imu.rate_hz:
-            self._bridge(min(dt, self._ekf.max_imu_gap_s))
+            self._bridge(dt)
         else:
             propagate(state, *self._last_u, dt, self._config.imu, self._ekf.imu_noise_scale)
         state.t_s = t

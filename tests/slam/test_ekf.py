@@ -279,3 +279,45 @@ def test_a_feature_that_disagrees_with_the_map_is_deleted():
     assert len(alive) >= 15 and np.linalg.norm(ekf.state.p_B_in_W_m) < 0.01
     on_square, alive, _ = track_with_a_moving_square(float("inf"))
     assert on_square & alive  # the rule is what deleted them
+
+
+def _imu_only(ekf: Ekf, t0: float, seconds: float, accel=AT_REST) -> None:
+    for k in range(1, int(round(seconds / IMU_DT)) + 1):
+        ekf.feed_imu(ImuSample(t0 + k * IMU_DT, np.asarray(accel, dtype=float).copy(), np.zeros(3)))
+
+
+def _position_sigma_m(ekf: Ekf) -> float:
+    return float(np.sqrt(np.trace(ekf.state.P[:3, :3])))
+
+
+def test_an_imu_gap_is_propagated_honestly_its_covariance_grown_not_a_manoeuvre_extrapolated():
+    """One lost sample costs almost nothing; a gap of seconds grows σ to metres, and the last
+    sample (here: 1 m/s² forward) is not integrated for the whole gap as if it had gone on.
+    Each against the same span with every sample there."""
+    pushing = AT_REST + np.array([1.0, 0.0, 0.0])
+    results = {}
+    for gap_s in (0.005, 0.3, 3.0):
+        runs = []
+        for lost in (False, True):
+            ekf = Ekf(Config())
+            _imu_only(ekf, 0.0, 0.5)  # at rest: the filter starts level
+            _imu_only(ekf, 0.5, 0.2, pushing)
+            p0, v0, t0 = ekf.state.p_B_in_W_m.copy(), ekf.state.v_B_in_W_mps.copy(), ekf.state.t_s
+            if lost:  # only the first sample after the gap
+                ekf.feed_imu(ImuSample(t0 + gap_s + IMU_DT, pushing.copy(), np.zeros(3)))
+            else:
+                _imu_only(ekf, t0, gap_s + IMU_DT, pushing)
+            assert ekf.state.t_s == pytest.approx(t0 + gap_s + IMU_DT)
+            runs.append((ekf.state.p_B_in_W_m - p0, ekf.state.v_B_in_W_mps - v0, _position_sigma_m(ekf)))
+        results[gap_s] = runs
+    (_, dv_all, sigma_all), (_, dv, sigma) = results[0.005]
+    assert dv[0] == pytest.approx(dv_all[0], abs=1e-6) and sigma == pytest.approx(sigma_all, rel=1e-3)
+    (_, dv_all, sigma_all), (_, dv, sigma) = results[0.3]
+    assert dv[0] == pytest.approx(dv_all[0], abs=1e-3)  # a short gap: the held sample is the best guess
+    assert sigma > sigma_all
+    (dp_all, dv_all, sigma_all), (dp, dv, sigma) = results[3.0]
+    # 0.5 s held (+0.5 m/s), then coasting: not the +3 m/s of holding 1 m/s² for 3 s.
+    assert dv_all[0] == pytest.approx(3.005, abs=0.01)
+    assert dv[0] == pytest.approx(0.505, abs=0.01)
+    assert dp[0] < 0.5 * dp_all[0]
+    assert 0.5 < sigma - sigma_all < 5.0, (sigma, sigma_all)

@@ -304,6 +304,7 @@ class ArDroneLinkConfig:
     control_port: int = 5559
     keepalive_s: float = 0.03  # REF/PCMD/COMWDG cadence: well under the 50 ms com watchdog
     navdata_timeout_s: float = 0.5  # silence after which navdata is woken again
+    hover_when_silent_s: float = 0.5  # no navdata this long during a move: hover (nobody sees where it goes)
     video_reconnect_s: float = 0.25  # between video connection attempts: frames again within ~0.3 s of the drone taking one
     full_navdata: bool = True  # navdata_demo FALSE: all options at ~200 Hz
 

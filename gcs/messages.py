@@ -228,6 +228,7 @@ class LinkHealth:
         navdata_longest_gap_s: the longest silence between two navdata packets [s].
         navdata_wakes: times navdata went silent and the drone was woken again.
         video_reconnects: times the video connection was made again after it failed or went quiet.
+        failsafe_hovers: moves turned into a hover because no navdata came for a while.
         injected: what a fault-injecting relay in the path did (``gcs serve --link-faults``), else
             ``None``.
     """
@@ -242,6 +243,7 @@ class LinkHealth:
     navdata_longest_gap_s: float = 0.0
     navdata_wakes: int = 0
     video_reconnects: int = 0
+    failsafe_hovers: int = 0
     injected: InjectedFaults | None = None
 
 

@@ -118,6 +118,7 @@ class LinkModel(BaseModel):
     navdata_longest_gap_s: float
     navdata_wakes: int
     video_reconnects: int
+    failsafe_hovers: int
     injected: InjectedFaultsModel | None
 
 

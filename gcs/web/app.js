@@ -264,6 +264,7 @@ async function pollStatus() {
   if (!result.ok) return;
   const s = result.data;
   $("st-camera").textContent = s.camera;
+  showLosses(s.link);
   $("st-source").textContent = s.replay ? `replay of ${s.source.split("/").pop()}` : s.simulated ? "simulated drone" : s.source;
   showRecording(s);
   showReplay(s.replay);
@@ -277,6 +278,26 @@ async function pollStatus() {
     scene.dataset.src = sceneUrl;
     scene.src = sceneUrl;
     $("scene-link").href = sceneUrl;
+  }
+}
+
+/** What the link lost, from the status's counters; a fault-injecting relay's doings in the tooltip. */
+function showLosses(l) {
+  const parts = [`nav ${l.navdata_lost}`];
+  if (l.navdata_gaps > 0) parts.push(`${l.navdata_gaps} gaps ≤ ${(l.navdata_longest_gap_s * 1000).toFixed(0)} ms`);
+  if (l.navdata_wakes > 0) parts.push(`${l.navdata_wakes} silent`);
+  if (l.video_reconnects > 0) parts.push(`video ↻${l.video_reconnects}`);
+  if (l.failsafe_hovers > 0) parts.push(`${l.failsafe_hovers} failsafe hover`);
+  const lost = $("st-lost");
+  lost.textContent = parts.join(" · ");
+  lost.classList.toggle("warn-text", l.navdata_gaps > 0 || l.video_reconnects > 0 || l.failsafe_hovers > 0);
+  const i = l.injected;
+  lost.dataset.injected = i ? "yes" : "no";
+  if (i) {
+    lost.textContent += " · faults injected";
+    lost.title = `a fault-injecting relay is in the link: navdata ${i.navdata_dropped} dropped, ${i.navdata_duplicated} `
+      + `duplicated, ${i.navdata_reordered} reordered; AT ${i.at_dropped} dropped; video ${i.video_cuts} cuts, `
+      + `${i.video_stalls} stalls; ${i.drone_reboots} reboots`;
   }
 }
 

@@ -9,7 +9,8 @@ shares: :class:`~gcs.link.ardrone.decoder.ArDroneDecoder` (received bytes → me
   ``navdata_timeout_s`` wakes it again, and the next packet may come from a rebooted drone, which
   is configured again.
 - commands (UDP): one datagram every ``keepalive_s`` (the commander's tick), at once for
-  emergency and land.
+  emergency and land. A move held while no navdata came for ``hover_when_silent_s`` becomes a
+  hover (a failsafe, counted): nobody can see where the drone goes; the operator moves it again.
 - video (TCP): PaVE + H.264, decoded in a worker thread so that the event loop stays free; the
   connection is remade after ``video_reconnect_s`` when it fails, ends or goes quiet (a drone whose
   video server is back gets a new connection within that, and the new stream starts on an IDR).
@@ -35,7 +36,7 @@ from gcs.link.ardrone.decoder import ArDroneDecoder
 from gcs.link.faults import FaultRelay, FaultSpec
 from gcs.link.stream import Broadcast
 from gcs.link.tap import RawTap
-from gcs.messages import Camera, ChannelHealth, Command, DroneState, Frame, ImuSample, LinkHealth
+from gcs.messages import Camera, ChannelHealth, Command, DroneState, Frame, Hover, ImuSample, LinkHealth
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +101,7 @@ class ArDroneLink:
         self._foreign_datagrams = 0
         self._sent_packets = self._sent_bytes = self._sent_drops = 0
         self._sent_last_s = float("-inf")
-        self._navdata_wakes = self._video_reconnects = 0
+        self._navdata_wakes = self._video_reconnects = self._failsafe_hovers = 0
         self._tasks: list[asyncio.Task] = []
         self._decoder_thread: concurrent.futures.ThreadPoolExecutor | None = None
         self._nav_transport: asyncio.DatagramTransport | None = None
@@ -204,6 +205,7 @@ class ArDroneLink:
             navdata_longest_gap_s=self._decoder.navdata_longest_gap_s,
             navdata_wakes=self._navdata_wakes,
             video_reconnects=self._video_reconnects,
+            failsafe_hovers=self._failsafe_hovers,
             injected=None if self._relay is None else self._relay.injected(),
         )
 
@@ -220,7 +222,12 @@ class ArDroneLink:
         if self._at_transport is None:
             return
         now = self._clock()
-        listening = self._decoder.navdata_health(now).age_s <= self._config.navdata_timeout_s
+        silence_s = self._decoder.navdata_health(now).age_s
+        listening = silence_s <= self._config.navdata_timeout_s
+        if silence_s > self._config.hover_when_silent_s and self._commander.moving and self._decoder.state is not None:
+            self._commander.send(Hover(), self._decoder.flags)
+            self._failsafe_hovers += 1
+            log.warning("no navdata for %.2f s during a move: hovering", silence_s)
         for datagram in self._commander.tick(now, self._decoder.flags, listening, urgent):
             try:
                 self._at_transport.sendto(datagram)

@@ -100,6 +100,11 @@ class ArDroneCommander:
                 raise TypeError(f"not a gcs command: {command!r}")
         return False
 
+    @property
+    def moving(self) -> bool:
+        """The sticks held are a move (not a hover)."""
+        return bool(self._sticks.flag & at.PCMD_PROGRESSIVE)
+
     def reconfigure(self) -> None:
         """The drone may have rebooted: queue the session's CONFIGs again (those not queued)."""
         self._configs.extend(c for c in self._session if c not in self._configs)

@@ -208,6 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "station's figures: frames per stage, latency, CPU per process")
     evaluate.add_argument("--viewers", type=int, default=1, metavar="N",
                           help="--live: video viewers connected during the flight (default 1)")
+    evaluate.add_argument("--link-faults", metavar="SPEC",
+                          help="--live: fly through a fault-injecting relay (gcs serve --link-faults SPEC)")
     evaluate.add_argument("--plot", metavar="DIR", help="write the paper's Figs 6-11 as PNG files into DIR")
     evaluate.add_argument("--record", metavar="FILE", help="record the lock-step flight to FILE (.mcap) as the "
                           "station records its flights")

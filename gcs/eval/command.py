@@ -27,6 +27,8 @@ def main(args: argparse.Namespace) -> int:
 
         # The recording's own config unless another is named: it is what was in force in flight.
         return offline_main(args, gcs_config.load(args.config) if args.config else None)
+    if getattr(args, "link_faults", None) is not None and not args.live:
+        raise EvalError("--link-faults is for --live flights: lock-step runs have no sockets to fault")
     config = gcs_config.load(getattr(args, "config", None))
     if args.euroc is not None:
         from gcs.eval.euroc import main as euroc_main  # a dataset replayed: no simulator, no known target

@@ -39,6 +39,7 @@ from gcs.eval import metrics
 from gcs.eval.pilot import PathPilot, PilotConfig, cruise_speed_mps
 from gcs.eval.scoring import EkfRow, EvalRun, Recorder, report
 from gcs.eval.station import ServeProcess
+from gcs.link.faults import parse_fault_spec
 from gcs.messages import PoseEstimate, SimTruth
 from gcs.sim.world import World, make_world
 
@@ -60,6 +61,8 @@ class LiveOptions:
         poll_hz: ``/api/status`` polls per second.
         command_hz: pilot commands per second.
         pilot: the pilot's gains and hover times.
+        link_faults: the station flies through a fault-injecting relay with this SPEC
+            (:mod:`gcs.link.faults`), or ``None``.
     """
 
     scenario: str = "corridor"
@@ -70,6 +73,7 @@ class LiveOptions:
     poll_hz: float = 10.0
     command_hz: float = 10.0
     pilot: PilotConfig = dataclasses.field(default_factory=PilotConfig)
+    link_faults: str | None = None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -279,6 +283,7 @@ def _station_figures(raw: dict, camera_fps: float) -> dict:
         "cpu_percent": cpu,
         "commands": flight.commands,
         "commands_refused": flight.refused,
+        "link": last["link"],  # what it lost (and what a fault relay did), at the end of the flight
     }
 
 
@@ -292,7 +297,9 @@ def fly_live(options: LiveOptions, config: Config | None = None) -> tuple[EvalRu
     world = make_world(options.scenario, options.seed)
     sections = {"sim": {"scenario": options.scenario, "seed": options.seed}}
     started = time.perf_counter()
-    with ServeProcess(config=sections) as station:
+    if options.link_faults is not None:
+        parse_fault_spec(options.link_faults)  # refused here, in one line, rather than by the station
+    with ServeProcess(config=sections, link_faults=options.link_faults) as station:
         raw = asyncio.run(_fly(station, options, config, world))
     recorder, seen = Recorder(), set()
     for received, message in raw["flight"].messages:
@@ -361,7 +368,7 @@ def main(args, config: Config) -> int:
     seeds = parse_seeds(args.seed) if args.seed is not None else [config.sim.seed]
     waits = parse_waits(args.wait)
     duration = args.duration if args.duration is not None else LiveOptions.duration_s
-    work = [LiveOptions(scenario, seed, duration, wait, viewers=args.viewers)
+    work = [LiveOptions(scenario, seed, duration, wait, viewers=args.viewers, link_faults=args.link_faults)
             for scenario in scenarios for seed in seeds for wait in waits]
     reports = []
     for k, options in enumerate(work, start=1):

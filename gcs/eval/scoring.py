@@ -252,17 +252,23 @@ def _round(x: float) -> float | None:
 def status_figures(run: EvalRun) -> dict:
     """How the EKF's lifecycle went: ``ok_fraction_after_acquisition`` (frames with status ok or
     target_acquired, from the target's acquisition on; ``None`` if never acquired),
-    ``phase_fraction`` (phase → fraction of the frames) and ``restarts`` (times it entered
-    ``recovering``)."""
+    ``phase_fraction`` (phase → fraction of the frames), ``restarts`` (times it entered
+    ``recovering``), and whether "ok" was honest: ``ok_error_max_m`` (the largest position
+    error of a frame with status ok or target_acquired; ``None`` without one) and ``ok_over_1m``
+    (how many such frames were more than 1 m off)."""
     phase = run.ekf_phase
     after = run.t_s >= run.target_acquired_s if run.target_acquired_s is not None else None
     ok = np.isin(run.ekf_status, ("ok", "target_acquired"))
+    error_m = np.linalg.norm(run.ekf.p_B_in_W_m - run.truth.p_B_in_W_m, axis=1) if len(ok) else np.zeros(0)
+    ok_errors = error_m[ok & np.isfinite(error_m)]
     names, counts = np.unique(phase.astype(str), return_counts=True) if len(phase) else ([], [])
     entered = (phase[1:] == EkfPhase.RECOVERING.value) & (phase[:-1] != EkfPhase.RECOVERING.value)
     return {
         "ok_fraction_after_acquisition": None if after is None or not after.any() else round(float(ok[after].mean()), 4),
         "phase_fraction": {str(n): round(int(c) / len(phase), 4) for n, c in zip(names, counts)},
         "restarts": int(entered.sum()),
+        "ok_error_max_m": round(float(ok_errors.max()), 4) if len(ok_errors) else None,
+        "ok_over_1m": int((ok_errors > 1.0).sum()),
     }
 
 

@@ -6,6 +6,7 @@ configured again."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 
 import pytest
@@ -14,7 +15,7 @@ from gcs.config import ArDroneLinkConfig, Config
 from gcs.errors import ConfigError
 from gcs.link.ardrone.client import ArDroneLink
 from gcs.link.faults import FaultSpec, parse_fault_spec
-from gcs.messages import FlightState, TakeOff
+from gcs.messages import FlightState, Move, TakeOff
 from gcs.sim.firmware import SimDrone, SimServer
 
 # ------------------------------------------------------------------------------------------------
@@ -235,6 +236,38 @@ def test_a_drone_rebooted_in_flight_is_found_again_and_configured_again():
             assert health.navdata_wakes >= 1 and health.video_reconnects >= 1
             assert health.injected.drone_reboots == 1
             print(f"after a reboot of 1 s: IMU and video again {time.monotonic() - rebooted_s:.2f} s after it")
+        finally:
+            await frames.close()
+            await link.stop()
+            await server.stop()
+
+    _run(scenario)
+
+
+@pytest.mark.slow
+def test_a_move_without_navdata_for_longer_than_configured_becomes_a_hover_and_a_short_burst_does_not():
+    async def scenario():
+        server = _server()
+        await server.start()
+        link = _link(server, "burst=0.2/1000")  # 0.2 s bursts: under hover_when_silent_s (0.5)
+        await link.start()
+        frames = _Frames(link)
+        try:
+            await _wait_for(lambda: link.state is not None and link.state.truth is not None, 10, "full navdata")
+            link.send(TakeOff())
+            await _wait_for(lambda: link.state.flight_state is FlightState.HOVERING, 15, "hovering")
+            link.send(Move(pitch=0.0, yaw=0.3))
+            await asyncio.sleep(0.3)
+            assert server.drone.dynamics.flight_state is FlightState.FLYING
+            link._relay.spec = dataclasses.replace(link._relay.spec, burst_every_s=link._relay._now() + 0.05)
+            await asyncio.sleep(0.6)  # the burst came and went
+            assert link.health().failsafe_hovers == 0 and link._commander.moving
+            link._relay.spec = dataclasses.replace(link._relay.spec, burst_s=0.9,
+                                                   burst_every_s=link._relay._now() + 0.05)
+            await _wait_for(lambda: link.health().failsafe_hovers == 1, 2, "the failsafe")
+            assert not link._commander.moving
+            await _wait_for(lambda: link.health().connected, 3, "navdata again")
+            await _wait_for(lambda: link.state.flight_state is FlightState.HOVERING, 3, "hovering again")
         finally:
             await frames.close()
             await link.stop()

@@ -205,6 +205,7 @@ class SimDrone:
         self._com_lost = False  # state bit 13: the link was lost, no command since
         self._emergency_bit = False
         self._laser_range_m = math.nan
+        self._boot_t_s = 0.0  # the clock it reports (navdata time, PaVE) starts at its last boot
 
     # ---------------------------------------------------------------------------------------
     # AT commands
@@ -298,7 +299,10 @@ class SimDrone:
 
         The vehicle is kept hovering where it is, which a real drone rebooting in the air would not
         do (it falls): the simulation is of what the link sees, so that the station's reconnection
-        and reconfiguration can be tested in flight. The clock runs on."""
+        and reconfiguration can be tested in flight. The clock it reports (navdata time option,
+        PaVE timestamps) starts again from 0, as a rebooted drone's does; the truth keeps the
+        simulation's time."""
+        self._boot_t_s = self.t_s
         self.counters.reboots += 1
         self._sequence = 0
         self._mode = "bootstrap"
@@ -355,7 +359,8 @@ class SimDrone:
         return True
 
     def render(self) -> tuple[float, int, Render]:
-        """Render the camera at the current pose: ``(t_s, frame_number, render)``."""
+        """Render the camera at the current pose: ``(t_s, frame_number, render)``, ``t_s`` on the
+        clock the drone reports (since its last boot)."""
         q_WB = self.dynamics.q_WB
         if self.camera == "bottom":
             q_WB = quat_multiply(q_WB, Q_FRONT_TO_BOTTOM)
@@ -365,7 +370,7 @@ class SimDrone:
         self.counters.frames_rendered += 1
         if self.camera == "front":
             self._laser_range_m = render.laser_range_m
-        return self.t_s, frame_number, render
+        return self.t_s - self._boot_t_s, frame_number, render
 
     def truth(self) -> SimTruth:
         """Ground truth now; the laser range is the last front frame's."""
@@ -440,7 +445,7 @@ class SimDrone:
         accs_lsb = tuple(int(np.clip(2048 - a / GRAVITY_MPS2 * 512, 0, 4095)) for a in accs_frd)
         gyros_lsb = tuple(int(np.clip(math.degrees(g) * 16.4, -32768, 32767)) for g in gyros_frd)
         return [
-            TimeOption(self.t_s % 2048.0),
+            TimeOption((self.t_s - self._boot_t_s) % 2048.0),
             RawMeasuresOption(accs_lsb, gyros_lsb, (0, 0), 12.0 * d.battery_percent / 100 + 0.6,
                               alt_temp_m=altitude_m),
             PhysMeasuresOption(35.0, 0, accs_frd, gyros_frd),

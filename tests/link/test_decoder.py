@@ -101,6 +101,35 @@ def test_old_and_repeated_sequences_are_dropped_until_a_silence():
     assert decoder.navdata_health(1.0).drops == 2
 
 
+def test_skipped_sequences_are_counted_lost_and_silences_as_gaps():
+    decoder = ArDroneDecoder()
+    for sequence, received_s in ((1, 0.0), (2, 0.005), (5, 0.02), (6, 0.2), (7, 0.205)):
+        decoder.navdata(_navdata(sequence, t_s=10.0 + received_s), received_s)
+    assert decoder.navdata_lost == 2  # 3 and 4
+    assert decoder.navdata_gaps == 1 and decoder.navdata_longest_gap_s == pytest.approx(0.18)
+
+
+def test_a_drone_whose_clock_started_again_after_a_silence_goes_on_in_time():
+    """A reboot: after the silence its sequence starts at 1 and its clock near 0; the IMU samples and
+    frames go on from the last time by the silence, never back (an integrator would drop them)."""
+    decoder = ArDroneDecoder()
+    before = decoder.navdata(_navdata(100, t_s=500.0), received_s=1000.0)
+    decoder.navdata_silent()
+    bootstrap = decoder.navdata(_navdata(1, t_s=None), received_s=1003.0)  # no time option yet
+    assert bootstrap is not None and bootstrap.imu is None
+    after = decoder.navdata(_navdata(2, t_s=0.5), received_s=1003.5)
+    assert decoder.clock_restarts == 1
+    assert after.imu.t_s == pytest.approx(before.imu.t_s + 3.5)
+    later = decoder.navdata(_navdata(3, t_s=0.505), received_s=1003.505)
+    assert later.imu.t_s == pytest.approx(after.imu.t_s + 0.005)
+    frames = [f for p in _video(2, t0_s=0.49) for f in decoder.video(p, 1003.51)]  # its video clock restarted too
+    assert frames and frames[0].t_s == pytest.approx(503.49, abs=1e-3)
+    # A silence without a reboot (the clock went on) changes nothing.
+    decoder.navdata_silent()
+    again = decoder.navdata(_navdata(1, t_s=2.0), received_s=1005.0)
+    assert decoder.clock_restarts == 1 and again.imu.t_s == pytest.approx(505.0)
+
+
 def test_foreign_datagrams_add_to_the_drops():
     decoder = ArDroneDecoder()
     assert decoder.navdata_health(0.0, foreign_drops=3).drops == 3

@@ -120,16 +120,20 @@ class _Frames:
 
     def __init__(self, link: ArDroneLink) -> None:
         self.times: list[float] = []
+        self.frame_t_s: list[float] = []
         self.imu = 0
+        self.imu_t_s: list[float] = []
         self._tasks = [asyncio.create_task(self._frames(link)), asyncio.create_task(self._imu(link))]
 
     async def _frames(self, link: ArDroneLink) -> None:
-        async for _ in link.frames():
+        async for frame in link.frames():
             self.times.append(time.monotonic())
+            self.frame_t_s.append(frame.t_s)
 
     async def _imu(self, link: ArDroneLink) -> None:
-        async for _ in link.imu():
+        async for sample in link.imu():
             self.imu += 1
+            self.imu_t_s.append(sample.t_s)
 
     async def close(self) -> None:
         for task in self._tasks:
@@ -235,6 +239,13 @@ def test_a_drone_rebooted_in_flight_is_found_again_and_configured_again():
             health = link.health()
             assert health.navdata_wakes >= 1 and health.video_reconnects >= 1
             assert health.injected.drone_reboots == 1
+            # Its clock started again, but time goes on for whatever integrates the samples, and
+            # the frames after the reboot are on the IMU's clock still.
+            assert link._decoder.clock_restarts == 1
+            assert all(b > a for a, b in zip(frames.imu_t_s, frames.imu_t_s[1:]))
+            steps = [b - a for a, b in zip(frames.imu_t_s, frames.imu_t_s[1:])]
+            assert 1.0 < max(steps) < 4.0  # the reboot's silence, as long as it was
+            assert abs(frames.frame_t_s[-1] - frames.imu_t_s[-1]) < 0.5
             print(f"after a reboot of 1 s: IMU and video again {time.monotonic() - rebooted_s:.2f} s after it")
         finally:
             await frames.close()

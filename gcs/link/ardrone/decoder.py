@@ -13,7 +13,9 @@ simulator (:class:`gcs.sim.firmware.Lockstep`) and recordings replayed from a fi
   fused (:meth:`ArDroneDecoder.frame_time`).
 
 Drops are counted, never raised; so are the packets that never came (the drone's sequence
-numbers skipped) and the gaps between those that did. :meth:`~ArDroneDecoder.navdata` runs on the event loop and
+numbers skipped) and the gaps between those that did. A drone back after a silence with its
+clock behind (it rebooted) has its times continued from the last ones, so that time never goes
+back for the estimators. :meth:`~ArDroneDecoder.navdata` runs on the event loop and
 :meth:`~ArDroneDecoder.video` may run on a decoder thread: the video side reads only the latest
 navdata time and the clock offset, each one attribute.
 """
@@ -83,6 +85,10 @@ class ArDroneDecoder:
         self.navdata_lost = 0  # packets missing from the drone's count (sequence numbers skipped)
         self.navdata_gaps = 0  # silences longer than NAVDATA_GAP_S between accepted packets
         self.navdata_longest_gap_s = 0.0
+        self.clock_restarts = 0  # times the drone's clock started again (a reboot)
+        self._epoch_s = 0.0  # added to the drone's times since its clock last started again
+        self._last_timed: tuple[float, float] | None = None  # (t_s, received_s) of the last packet with a time
+        self._timed_since_silence = True  # False from navdata_silent to the next packet with a time
         self.flags: DroneFlags | None = None
         self.state: DroneState | None = None
         self._last_sequence: int | None = None
@@ -136,7 +142,11 @@ class ArDroneDecoder:
         self.flags = navdata.flags
         self._nav_has_time = navdata.time is not None
         if self._nav_has_time:
-            t_s = self._nav_time(navdata.time.t_s)
+            t_s = self._nav_time(navdata.time.t_s) + self._epoch_s
+            if self._timed_since_silence is False and self._last_timed is not None and t_s < self._last_timed[0]:
+                t_s = self._clock_restarted(navdata.time.t_s, received_s - self._last_timed[1])
+            self._timed_since_silence = True
+            self._last_timed = (t_s, received_s)
             self._nav_clock.observe(t_s, received_s)
         else:
             t_s = received_s
@@ -144,10 +154,25 @@ class ArDroneDecoder:
         self.state = to_drone_state(navdata, t_s)
         return NavdataMessages(navdata, self.state, to_imu_sample(navdata, t_s), resumed)
 
+    def _clock_restarted(self, drone_t_s: float, silence_s: float) -> float:
+        """Back after a silence with the drone's clock behind the last time it gave: the drone
+        rebooted and its clock started again. Time goes on from the last one, by the silence,
+        so that IMU samples and frames stay in order for whatever integrates them; the clock
+        maps are learnt afresh (the video clock restarted too)."""
+        self._nav_time = Unwrapper(NAVDATA_TIME_PERIOD_S)
+        raw_s = self._nav_time(drone_t_s)
+        last_t_s = self._last_timed[0]
+        self._epoch_s = last_t_s + max(silence_s, 0.0) - raw_s
+        self._nav_clock, self._video_clock = ClockMap(), ClockMap()
+        self.clock_restarts += 1
+        log.info("the drone's clock started again (a reboot): its time goes on from %.3f s", last_t_s)
+        return raw_s + self._epoch_s
+
     def navdata_silent(self) -> None:
         """The link heard no navdata for a while: whatever answers next may be a rebooted drone
-        whose sequence count starts again."""
+        whose sequence count starts again, and whose clock may have started again."""
         self._last_sequence = None
+        self._timed_since_silence = False
 
     def navdata_health(self, now_s: float, foreign_drops: int = 0) -> ChannelHealth:
         """The navdata channel's counters; ``foreign_drops``: datagrams the link dropped before
@@ -197,8 +222,8 @@ class ArDroneDecoder:
             return None
         if not self._nav_has_time:
             return self._video_clock.to_local(pave_t_s)  # demo navdata: all on the receive clock
-        if abs(pave_t_s - nav_t) < SAME_CLOCK_S:
-            return pave_t_s  # one clock: the simulator's, or a drone whose clocks agree
+        if abs(pave_t_s + self._epoch_s - nav_t) < SAME_CLOCK_S:
+            return pave_t_s + self._epoch_s  # one clock: the simulator's, or a drone whose clocks agree
         return self._nav_clock.to_remote(self._video_clock.to_local(pave_t_s))
 
     def video_health(self, now_s: float, extra_drops: int = 0) -> ChannelHealth:

@@ -252,6 +252,8 @@ class LifecycleConfig:
     acquire_timeout_s: float = 5.0  # flying this long without the known target: VIO without its scale
     lost_after_s: float = 1.0  # no vision update this long: lost, restart at the current estimate
     max_position_sigma_m: float = 1.0  # position σ beyond this (what a room allows): lost too
+    ok_error_bound_m: float = 1.0  # status "ok" only while the filter's own bound on its position error...
+    ok_error_sigmas: float = 3.0  # ...(this many σ on the worst axis) is within this; else "uncertain"
     recovered_after_frames: int = 15  # vision updates in a row after a restart: tracking again
     restart_velocity_sigma_mps: float = 0.3  # a restart takes the drone's own velocity, this well known
     min_restart_position_sigma_m: float = 0.05  # a restart's position and attitude σ are at least these

@@ -19,6 +19,11 @@ so that none of this lets the estimate wander off silently. The phases (:class:`
   again after ``recovered_after_frames`` vision updates in a row. A restart resets the velocity,
   so the position's error grows at most linearly while vision is out: never kilometres.
 
+The status a snapshot gives is honest: ``ok`` (a vision update) only while the filter's own
+bound on its position error, ``ok_error_sigmas`` σ on its worst axis, is within
+``ok_error_bound_m`` (:func:`honest_status`); a vision update with a larger σ (after an IMU gap
+coasted blind, a restart that kept the covariance) is ``uncertain``.
+
 Whenever the filter is without the target's scale (recovering, or VIO) it looks for the target
 every ``target_search_every_frames`` frames where the target is predicted to be (a search of a
 whole textured frame costs tens of ms); found, it re-initialises from it: the PnP pose of the
@@ -37,7 +42,7 @@ import math
 import cv2
 import numpy as np
 
-from gcs.config import Config
+from gcs.config import Config, LifecycleConfig
 from gcs.geometry import quat_to_rotation
 from gcs.messages import DroneState, EkfPhase, EkfSnapshot, FlightState, Frame, ImuSample
 from gcs.slam.ekf import Ekf
@@ -215,4 +220,18 @@ class EkfLifecycle:
         self._phase, self._reason, self._phase_since_s = phase, reason, t_s
 
     def _with_phase(self, snapshot: EkfSnapshot) -> EkfSnapshot:
-        return dataclasses.replace(snapshot, phase=self._phase, phase_reason=self._reason)
+        status = honest_status(snapshot.status, snapshot.pose_covariance, self._life)
+        return dataclasses.replace(snapshot, phase=self._phase, phase_reason=self._reason, status=status)
+
+
+def honest_status(status: str, pose_covariance: np.ndarray, life: LifecycleConfig) -> str:
+    """``status`` as the EKF gave it, but ``uncertain`` for an ``ok`` whose position bound
+    (``life.ok_error_sigmas`` × the largest position σ, from the (6, 6) ``pose_covariance``
+    [m², rad²], position first) exceeds ``life.ok_error_bound_m``: a vision update alone does not
+    make a position an operator may trust to a metre."""
+    if status != "ok":
+        return status
+    P = np.asarray(pose_covariance, dtype=float)
+    variances = np.diag(P)[:3] if P.shape[:2] == (6, 6) else np.array([math.inf])
+    sigma_m = math.sqrt(float(np.max(variances))) if np.all(np.isfinite(variances)) else math.inf
+    return "ok" if life.ok_error_sigmas * sigma_m <= life.ok_error_bound_m else "uncertain"

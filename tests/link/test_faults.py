@@ -285,3 +285,31 @@ def test_a_move_without_navdata_for_longer_than_configured_becomes_a_hover_and_a
             await server.stop()
 
     _run(scenario)
+
+
+@pytest.mark.slow
+def test_a_stalled_video_stream_comes_back_on_its_connection_and_a_long_stall_is_reconnected():
+    async def scenario():
+        server = _server()
+        await server.start()
+        link = _link(server, "video_stall=1000/1")
+        await link.start()
+        frames = _Frames(link)
+        try:
+            await _wait_for(lambda: len(frames.times) > 10, 15, "video")
+            link._relay.stall_video(1.0)  # under VIDEO_SILENCE_S: the connection is kept
+            await asyncio.sleep(1.0)
+            count = len(frames.times)
+            await _wait_for(lambda: len(frames.times) > count + 3, 10, "frames after a short stall")
+            assert link.health().video_reconnects == 0
+            link._relay.stall_video(3.0)  # over it: the link gives up on the connection and makes another
+            await _wait_for(lambda: link.health().video_reconnects == 1, 6, "a reconnection")
+            count = len(frames.times)
+            await _wait_for(lambda: len(frames.times) > count + 3, 10, "frames after a long stall")
+            assert link.health().injected.video_stalls == 2
+        finally:
+            await frames.close()
+            await link.stop()
+            await server.stop()
+
+    _run(scenario)

@@ -313,3 +313,21 @@ def test_a_stalled_video_stream_comes_back_on_its_connection_and_a_long_stall_is
             await server.stop()
 
     _run(scenario)
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["serve", "--link-faults", "loss=2", "--no-record"], "link faults: 'loss=2': 2 is outside [0, 1]"),
+    (["serve", "--link-faults", "burst=1/1", "--no-record"], "leaves no link at all"),
+    (["serve", "--link-faults", "reboot=5", "--source", "ardrone://192.168.1.1", "--no-record"],
+     "reboot= needs the simulated drone"),
+    (["serve", "--link-faults", "loss=0.1", "--source", "corridor.mcap", "--no-record"],
+     "link faults are for a live drone"),
+    (["eval", "--link-faults", "loss=0.1", "--duration", "1"], "--link-faults is for --live flights"),
+])
+def test_a_bad_link_faults_option_exits_2_with_one_line_before_anything_starts(argv, says, capsys):
+    from gcs.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err, err
+    assert err.count("\n") == 1, err

@@ -95,3 +95,65 @@ def test_ten_percent_navdata_loss_and_bursts_are_flown_safely_counted_and_the_ek
     assert counters["imu_dropped"] == before["counters"]["imu_dropped"] == 0
     assert counters["estimator_errors"] == 0
     assert after["flight_state"] == "hovering"
+
+
+CUT_AT_S, REBOOT_AT_S = 35.0, 45.0  # from the station's start: it is flying by then (ready in 10-25 s)
+
+
+@pytest.mark.slow
+def test_a_video_cut_and_a_drone_reboot_in_flight_are_ridden_out_reconfigured_and_honest():
+    spec = f"video_cut={CUT_AT_S:g}/1,reboot={REBOOT_AT_S:g}/1"
+
+    async def fly(station: ServeProcess) -> tuple[list[dict], list[dict]]:
+        seen: list[dict] = []
+        polls: list[dict] = []
+
+        async def telemetry() -> None:
+            async with websockets.connect(f"{station.ws_url}/ws/telemetry") as ws:
+                async for text in ws:
+                    seen.append(json.loads(text))
+
+        task = asyncio.create_task(telemetry())
+        try:
+            async with httpx.AsyncClient(base_url=station.base_url, timeout=10.0) as api:
+                (await api.post("/api/commands/takeoff")).raise_for_status()
+                while True:
+                    status = (await api.get("/api/status")).json()
+                    polls.append(status)
+                    if status["uptime_s"] > REBOOT_AT_S + 12.0:
+                        break
+                    await asyncio.sleep(0.2)
+                assert station.process.poll() is None, "the station died"
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+        return seen, polls
+
+    with ServeProcess(record=False, link_faults=spec) as station:
+        seen, polls = asyncio.run(fly(station))
+    assert polls[0]["uptime_s"] < CUT_AT_S - 5.0, "the station took too long to start for this test's timeline"
+    last = polls[-1]
+    link = last["link"]
+    print(f"after a video cut and a reboot: {link['video_reconnects']} video reconnections, {link['navdata_wakes']} "
+          f"navdata wakes, longest navdata gap {link['navdata_longest_gap_s']:.2f} s, failsafe hovers "
+          f"{link['failsafe_hovers']}; IMU samples dropped {last['counters']['imu_dropped']}")
+    changes = []
+    for m in seen:
+        ekf = m["pose"]["ekf"]
+        step = None if ekf is None else (ekf["phase"], ekf["status"])
+        if step is not None and (not changes or changes[-1][1:] != step):
+            changes.append((round(m["t_s"] or 0.0, 2), *step))
+    print("EKF phase and status as they changed:", changes)
+    assert link["injected"]["video_cuts"] == 1 and link["injected"]["drone_reboots"] == 1
+    assert link["video_reconnects"] >= 2 and link["navdata_wakes"] >= 1
+    # Found again and configured again: full navdata with the simulator's truth, and video.
+    end = [m for m in seen if m["pose"]["truth"] is not None][-25:]
+    assert len(end) == 25 and all(m["link"]["connected"] for m in end)
+    assert last["link"]["video"]["age_s"] < 1.0 and last["counters"]["imu_dropped"] == 0
+    # The drone kept hovering; the EKF never said ok more than 1 m off.
+    assert last["flight_state"] == "hovering"
+    for m in seen:
+        ekf, truth = m["pose"]["ekf"], m["pose"]["truth"]
+        if ekf is not None and truth is not None and ekf["status"] == "ok":
+            error_m = float(np.linalg.norm(np.subtract(ekf["p_B_in_W_m"], truth["p_B_in_W_m"])))
+            assert error_m <= 1.0, (error_m, ekf["phase"], ekf["phase_reason"])

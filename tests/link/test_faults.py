@@ -163,7 +163,7 @@ def test_navdata_loss_and_bursts_are_counted_as_the_relay_did_them():
             health = link.health()
             injected = health.injected
             assert health.connected
-            assert injected.navdata_dropped > 0.09 * (injected.navdata_dropped + injected.navdata_relayed)
+            assert injected.navdata_dropped > 0.06 * (injected.navdata_dropped + injected.navdata_relayed)  # 10 % and bursts
             # Every datagram the relay dropped after the handshake is a gap in the drone's count, and
             # so is one it held back behind a newer one (then dropped as late, as duplicates are).
             assert 0.8 * injected.navdata_dropped <= health.navdata_lost

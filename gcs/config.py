@@ -291,6 +291,16 @@ class DynamicsConfig:
 
 
 @dataclass(frozen=True)
+class UltrasoundConfig:
+    """The AR.Drone 2.0's downward ultrasound range finder (``gcs.sim.ultrasound``), which its
+    altitude hold flies on: 40 kHz, a reading every 40 ms, echoes up to about 6 m."""
+
+    rate_hz: float = 25.0
+    noise_m: float = 0.01  # standard deviation of one reading
+    range_max_m: float = 6.0  # no echo from farther: the firmware keeps its last altitude
+
+
+@dataclass(frozen=True)
 class ArDroneLinkConfig:
     """Where the AR.Drone is and how the link keeps it talking."""
 
@@ -344,6 +354,7 @@ class Config:
     lifecycle: LifecycleConfig = field(default_factory=LifecycleConfig)
     drone: DroneLimitsConfig = field(default_factory=DroneLimitsConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    ultrasound: UltrasoundConfig = field(default_factory=UltrasoundConfig)
     ardrone: ArDroneLinkConfig = field(default_factory=ArDroneLinkConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)

@@ -11,7 +11,10 @@ The onboard controller, as the real drone behaves to a pilot:
   thrust balances gravity, so the tilt gives a horizontal acceleration ≈ ``g·tan(tilt)``, minus
   linear drag;
 - gaz sets the vertical speed ``gaz × vz_max_mps``; at gaz 0 the altitude is held, and the climb
-  stops at ``altitude_max_m``;
+  stops at ``altitude_max_m``. The altitude the loops fly on is the altimeter's
+  (:meth:`DroneDynamics.sense_altitude`: the firmware feeds it its ultrasound readings, so over a
+  box the drone climbs to keep its height above it, as the real one does); with no altimeter fed,
+  the true height above the floor;
 - the yaw stick sets the yaw rate ``yaw × yaw_rate_max_rad_s`` (first-order);
 - hovering (and taking off, and landing) brakes the horizontal velocity to zero, as the real drone
   does with its bottom camera.
@@ -129,6 +132,7 @@ class DroneDynamics:
         self._yaw_rate = 0.0  # ZYX yaw rate the yaw loop has reached [rad/s]
         self._sticks = np.zeros(4)  # roll, pitch, gaz, yaw fractions
         self._z_hold_m = 0.0
+        self._altitude_sensed_m: float | None = None  # the altimeter's last reading, if one feeds it
         self._state = FlightState.LANDED
         self._on_floor = self._p[2] <= 0.0
         self._collided = False
@@ -181,6 +185,12 @@ class DroneDynamics:
         """Re-level the attitude reference; accepted only when landed (the floor is level)."""
         return self._state == FlightState.LANDED
 
+    def sense_altitude(self, altitude_m: float) -> None:
+        """The altimeter's newest height above the surface below [m]; the altitude hold, the
+        take-off and the landing fly on it until the next one."""
+        if math.isfinite(altitude_m):
+            self._altitude_sensed_m = float(altitude_m)
+
     def set_limits(self, limits: DroneLimitsConfig) -> None:
         """Apply new control limits (the firmware's ``control:*`` configuration keys)."""
         self._limits = limits
@@ -216,7 +226,8 @@ class DroneDynamics:
     def _powered_motion(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The onboard controller's ``(a_W, ω_B)`` for this step, motors running."""
         limits, config = self._limits, self._config
-        z, vz = self._p[2], self._v[2]
+        z = self._p[2] if self._altitude_sensed_m is None else self._altitude_sensed_m
+        vz = self._v[2]
         if self._state == FlightState.FLYING:
             roll_s, pitch_s, gaz_s, yaw_s = self._sticks
             roll_cmd = roll_s * limits.euler_angle_max_rad
@@ -226,7 +237,7 @@ class DroneDynamics:
                 vz_cmd = gaz_s * limits.vz_max_mps
                 self._z_hold_m = min(z, limits.altitude_max_m)
             else:
-                vz_cmd = self._altitude_hold_vz(self._z_hold_m)
+                vz_cmd = self._altitude_hold_vz(self._z_hold_m, z)
         else:
             roll_cmd, pitch_cmd = self._braking_tilt()
             yaw_rate_cmd = 0.0
@@ -235,7 +246,7 @@ class DroneDynamics:
                     config.altitude_gain_per_s * z, config.touchdown_speed_mps, config.landing_speed_mps
                 )
             else:
-                vz_cmd = self._altitude_hold_vz(self._z_hold_m)
+                vz_cmd = self._altitude_hold_vz(self._z_hold_m, z)
         vz_cmd = min(vz_cmd, config.altitude_gain_per_s * (limits.altitude_max_m - z))
         a_z = (vz_cmd - vz) * _lag_gain(dt, config.vz_time_constant_s) / dt
         omega_B = self._attitude_rate(roll_cmd, pitch_cmd, yaw_rate_cmd, dt)
@@ -290,10 +301,10 @@ class DroneDynamics:
         a_floor[2] = -(z / (dt * dt) + 1.5 * vz / dt)
         return a_floor
 
-    def _altitude_hold_vz(self, z_target_m: float) -> float:
-        """Vertical speed command [m/s] of the altitude hold towards ``z_target_m``."""
+    def _altitude_hold_vz(self, z_target_m: float, z_m: float) -> float:
+        """Vertical speed command [m/s] of the altitude hold from altitude ``z_m`` towards ``z_target_m``."""
         vz_max = self._limits.vz_max_mps
-        return _clamp(self._config.altitude_gain_per_s * (z_target_m - self._p[2]), -vz_max, vz_max)
+        return _clamp(self._config.altitude_gain_per_s * (z_target_m - z_m), -vz_max, vz_max)
 
     def _braking_tilt(self) -> tuple[float, float]:
         """(roll, pitch) command [rad] that decelerates the horizontal velocity as dv/dt = −k·v."""
@@ -352,6 +363,8 @@ class DroneDynamics:
             self._state = state
             if state not in (FlightState.HOVERING, FlightState.FLYING):
                 self._sticks[:] = 0.0
+            if state not in _POWERED:
+                self._altitude_sensed_m = None  # a reading from before the motors stopped is stale
 
     def _drain_battery(self, dt: float) -> None:
         if self._state not in _POWERED:

@@ -78,6 +78,7 @@ from gcs.messages import DroneState, FlightState, Frame, ImuSample, SimTruth
 from gcs.sim.dynamics import DroneDynamics
 from gcs.sim.imu import ImuModel
 from gcs.sim.render import Render, Renderer
+from gcs.sim.ultrasound import Ultrasound
 from gcs.sim.world import make_world
 
 log = logging.getLogger(__name__)
@@ -178,6 +179,8 @@ class SimDrone:
             battery_drain_percent_per_min=config.sim.battery_drain_percent_per_min,
         )
         self.imu = ImuModel(config.imu, self.seed)
+        self.ultrasound = Ultrasound(self.world, config.ultrasound, self.seed)
+        self._altitude_m = 0.0  # the ultrasound's last height while the motors run, else 0
         self.counters = FirmwareCounters()
         self.t_s = 0.0
         self.ticks = 0
@@ -303,6 +306,7 @@ class SimDrone:
         self.ticks += 1
         self.t_s = self.ticks * TICK_S
         self.last_imu = self.imu.measure(self.t_s, f_B, omega_B, TICK_S)
+        self._sense_altitude()
         if self._link_t is not None and self.t_s - self._link_t > self.config.sim.watchdog_s:
             log.info("no AT command for %.1f s: link lost, hovering", self.t_s - self._link_t)
             self._link_t = None
@@ -316,6 +320,15 @@ class SimDrone:
             return None
         self.counters.navdata_sent += 1
         return encode_navdata(self._navdata(silence))
+
+    def _sense_altitude(self) -> None:
+        """The altitude hold's ultrasound: a new reading goes to the controller and to navdata."""
+        altitude_m = self.ultrasound.measure(self.t_s, self.dynamics.p_W_m, self.dynamics.q_WB)
+        if self.dynamics.flight_state not in _MOTORS_ON:
+            self._altitude_m = 0.0
+        elif altitude_m is not None:
+            self._altitude_m = altitude_m
+            self.dynamics.sense_altitude(altitude_m)
 
     def frame_due(self) -> bool:
         """Whether a camera frame is due at the current tick (30 fps on the 5 ms grid)."""
@@ -391,7 +404,7 @@ class SimDrone:
             pitch_rad=-pitch,
             roll_rad=roll,
             yaw_rad=-yaw,
-            altitude_m=round(max(d.altitude_m, 0.0), 3),
+            altitude_m=round(self._altitude_m, 3),
             velocity_mps=(vx, -vy, -vz),
             num_frames=self._frame_number,
         )
@@ -402,7 +415,7 @@ class SimDrone:
         f, w = sample.accel_mps2, sample.gyro_rad_s
         accs_frd = (float(f[0]), float(-f[1]), float(-f[2]))
         gyros_frd = (float(w[0]), float(-w[1]), float(-w[2]))
-        altitude_m = round(max(d.altitude_m, 0.0), 3)
+        altitude_m = round(self._altitude_m, 3)
         # Accelerometer tilt angles, as the drone computes them from gravity alone.
         theta_a = math.atan2(-accs_frd[0], -accs_frd[2])
         phi_a = math.atan2(accs_frd[1], -accs_frd[2])

@@ -198,7 +198,8 @@ def test_demo_option_reports_battery_attitude_and_altitude(hovering: Pilot):
     demo, d = navdata.demo, hovering.drone.dynamics
     assert demo.ctrl_major == CtrlState.HOVERING
     assert demo.battery_percent == round(d.battery_percent)
-    assert demo.altitude_m == pytest.approx(d.altitude_m, abs=0.002)
+    # The ultrasound's height: its noise, and up to 40 ms old while the climb ends.
+    assert demo.altitude_m == pytest.approx(d.altitude_m, abs=0.04)
     roll, pitch, yaw = d.euler_zyx_rad
     assert (demo.roll_rad, demo.pitch_rad, demo.yaw_rad) == pytest.approx((roll, -pitch, -yaw), abs=1e-4)
     assert navdata.flags & DroneFlags.FLYING
@@ -225,6 +226,58 @@ def test_truth_option_only_after_the_sim_truth_key(fresh: Pilot):
     assert truth.t_s == pytest.approx(pilot.drone.t_s)
     pilot.send(at.Config(SIM_TRUTH_CONFIG_KEY, "FALSE"))
     assert all(SIM_TRUTH_TAG not in n.options.tags for n in pilot.run(0.05))
+
+
+# ---------------------------------------------------------------------------------------------
+# Altitude hold on the ultrasound
+
+
+def _turn_right_to_the_corridor(pilot: Pilot) -> None:
+    """Yaw clockwise until the drone faces down the start corridor (W's −y), then hover."""
+    d = pilot.drone.dynamics
+    while d.euler_zyx_rad[2] > -np.pi / 2 + 0.03:  # the yaw loop's lag carries it the rest
+        pilot.send(at.Pcmd(at.PCMD_PROGRESSIVE, 0.0, 0.0, 0.0, 0.1))  # yaw > 0: clockwise
+        pilot.run(TICK_S)
+    pilot.send(at.Pcmd(0))
+    pilot.run(1.5)
+    assert abs(d.euler_zyx_rad[2] + np.pi / 2) < 0.03
+
+
+@pytest.mark.parametrize(("pitch", "roll"), [(0.15, 0.0), (1.0, 0.0), (0.0, 1.0)],
+                         ids=["pitch-15%", "pitch-max", "roll-max"])
+def test_altitude_holds_through_a_7_m_flight_at_any_tilt(hovering: Pilot, pitch: float, roll: float):
+    pilot, d = hovering, hovering.drone.dynamics
+    if pitch:
+        _turn_right_to_the_corridor(pilot)  # forward is down the corridor
+    else:  # rolling right from the start heading is down the corridor as well
+        pilot.run(1.5)  # the end of the climb
+    z_hold_m, y0_m = pilot.drone.config.drone.takeoff_altitude_m, d.p_W_m[1]
+    heights_m, errors_m = [], []
+    while y0_m - d.p_W_m[1] < 7.0:
+        pilot.send(at.Pcmd(at.PCMD_PROGRESSIVE, roll, -pitch, 0.0, 0.0))  # PCMD pitch < 0: forward
+        for navdata in pilot.run(10 * TICK_S):
+            heights_m.append(d.altitude_m)
+            errors_m.append(navdata.demo.altitude_m - d.altitude_m)
+        assert d.flight_state == FlightState.FLYING and pilot.drone.t_s < 60.0
+    tilt_rad = max(abs(a) for a in d.euler_zyx_rad[:2])
+    assert tilt_rad > 0.9 * max(pitch, roll) * pilot.drone.config.drone.euler_angle_max_rad
+    assert max(abs(h - z_hold_m) for h in heights_m) < 0.03
+    assert max(abs(e) for e in errors_m) < 0.04  # navdata's altitude is the ultrasound's
+    assert np.std(errors_m) > 0.003  # ...with its noise: not the truth copied
+
+
+def test_the_ultrasound_reads_the_height_at_its_rate(hovering: Pilot):
+    """Navdata's altitude changes only with a new reading, 25 a second, and reads 0 on the floor."""
+    readings, heights_m = [], []
+    for _ in range(400):  # 2 s
+        readings.append(hovering.run(TICK_S)[-1].demo.altitude_m)
+        heights_m.append(hovering.drone.dynamics.altitude_m)
+    changes = sum(a != b for a, b in zip(readings, readings[1:]))
+    assert 40 <= changes <= 50
+    assert np.mean(readings) == pytest.approx(np.mean(heights_m), abs=0.005)
+    hovering.send(at.Ref(0))  # land
+    hovering.run_until(FlightState.LANDED, 6.0)
+    assert hovering.run(0.1)[-1].demo.altitude_m == 0.0
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,59 @@
+"""The simulated AR.Drone 2.0's ultrasound altimeter: the pose in, the firmware's altitude out.
+
+The sensor sits under the hull and looks along the body's −z axis. Every ``1 / rate_hz`` it
+measures the range to the first surface along that ray (the floor, or the top of a box the drone
+flies over), with Gaussian noise; the firmware turns the slant range into a height with the
+attitude (``range · cos tilt``, exact over a flat floor). No echo (nothing within
+``range_max_m``) gives no reading: the firmware keeps the altitude it had. Deterministic for a
+seed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gcs.config import UltrasoundConfig
+from gcs.errors import SimError
+from gcs.geometry import quat_to_rotation
+from gcs.sim.world import World
+
+
+def height_from_slant_range(range_m: float, q_WB: np.ndarray) -> float:
+    """Height [m] of a range measured along body −z above a level surface, with attitude ``q_WB``."""
+    return range_m * float(quat_to_rotation(q_WB)[2, 2])
+
+
+class Ultrasound:
+    """The downward range finder the altitude hold flies on.
+
+    Args:
+        world: the scene whose surfaces echo.
+        config: rate, noise and range.
+        seed: seeds the noise.
+
+    Raises:
+        SimError: a rate that is not a positive number.
+    """
+
+    def __init__(self, world: World, config: UltrasoundConfig, seed: int) -> None:
+        if not (math.isfinite(config.rate_hz) and config.rate_hz > 0.0):
+            raise SimError(f"ultrasound rate must be a positive number of Hz, got {config.rate_hz!r}")
+        self._world = world
+        self._config = config
+        self._rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x5553])  # its own stream
+        self._next_t_s = 0.0
+
+    def measure(self, t_s: float, p_W_m: np.ndarray, q_WB: np.ndarray) -> float | None:
+        """The firmware's altitude [m] from a reading due at ``t_s``; ``None`` when no reading is
+        due or no echo came back."""
+        if t_s + 1e-9 < self._next_t_s:
+            return None
+        self._next_t_s += 1.0 / self._config.rate_hz
+        down_W = -quat_to_rotation(q_WB)[:, 2]
+        range_m = float(self._world.ray_cast(np.asarray(p_W_m, dtype=float)[None, :], down_W[None, :])[0])
+        if not range_m <= self._config.range_max_m:
+            return None
+        range_m = max(0.0, range_m + self._config.noise_m * float(self._rng.standard_normal()))
+        return height_from_slant_range(range_m, q_WB)

@@ -11,10 +11,14 @@ The onboard controller, as the real drone behaves to a pilot:
   thrust balances gravity, so the tilt gives a horizontal acceleration ≈ ``g·tan(tilt)``, minus
   linear drag;
 - gaz sets the vertical speed ``gaz × vz_max_mps``; at gaz 0 the altitude is held, and the climb
-  stops at ``altitude_max_m``. The altitude the loops fly on is the altimeter's
-  (:meth:`DroneDynamics.sense_altitude`: the firmware feeds it its ultrasound readings, so over a
-  box the drone climbs to keep its height above it, as the real one does); with no altimeter fed,
-  the true height above the floor;
+  stops at ``altitude_max_m``. The altitude the loops fly on is the firmware's estimate
+  (:attr:`DroneDynamics.altitude_estimate_m`): each altimeter reading
+  (:meth:`DroneDynamics.sense_altitude`, the ultrasound's, fed by the firmware) sets it, and between
+  readings, or with no echo, it moves with the vertical velocity, as the real firmware carries it
+  on with its accelerometers and pressure sensor. So over a box the drone climbs to keep its height
+  above the box, as the real one does, and it keeps its altitude where the ultrasound hears
+  nothing. Until a first reading after the motors start, the estimate is the true height above
+  the floor;
 - the yaw stick sets the yaw rate ``yaw × yaw_rate_max_rad_s`` (first-order);
 - hovering (and taking off, and landing) brakes the horizontal velocity to zero, as the real drone
   does with its bottom camera.
@@ -132,7 +136,7 @@ class DroneDynamics:
         self._yaw_rate = 0.0  # ZYX yaw rate the yaw loop has reached [rad/s]
         self._sticks = np.zeros(4)  # roll, pitch, gaz, yaw fractions
         self._z_hold_m = 0.0
-        self._altitude_sensed_m: float | None = None  # the altimeter's last reading, if one feeds it
+        self._altitude_est_m: float | None = None  # the firmware's altitude once an altimeter fed it
         self._state = FlightState.LANDED
         self._on_floor = self._p[2] <= 0.0
         self._collided = False
@@ -186,10 +190,11 @@ class DroneDynamics:
         return self._state == FlightState.LANDED
 
     def sense_altitude(self, altitude_m: float) -> None:
-        """The altimeter's newest height above the surface below [m]; the altitude hold, the
-        take-off and the landing fly on it until the next one."""
-        if math.isfinite(altitude_m):
-            self._altitude_sensed_m = float(altitude_m)
+        """The altimeter's newest height above the surface below [m]: the altitude estimate the
+        altitude hold, the take-off and the landing fly on starts again from it. Ignored with the
+        motors off (the estimate is reset then) and when not a finite number."""
+        if self._state in _POWERED and math.isfinite(altitude_m):
+            self._altitude_est_m = float(altitude_m)
 
     def set_limits(self, limits: DroneLimitsConfig) -> None:
         """Apply new control limits (the firmware's ``control:*`` configuration keys)."""
@@ -218,7 +223,10 @@ class DroneDynamics:
             a_W, omega_B = self._unpowered_motion(dt)
         a_W = self._floor_contact(a_W, dt)
         f_B = specific_force_B(self._q, a_W)
+        z_before_m = self._p[2]
         self._p, self._v, self._q = strapdown_step(self._p, self._v, self._q, f_B, omega_B, dt)
+        if self._altitude_est_m is not None:  # carried on with the climb between readings
+            self._altitude_est_m += self._p[2] - z_before_m
         self._omega_B = omega_B
         self._drain_battery(dt)
         return f_B, omega_B
@@ -226,8 +234,7 @@ class DroneDynamics:
     def _powered_motion(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The onboard controller's ``(a_W, ω_B)`` for this step, motors running."""
         limits, config = self._limits, self._config
-        z = self._p[2] if self._altitude_sensed_m is None else self._altitude_sensed_m
-        vz = self._v[2]
+        z, vz = self.altitude_estimate_m, self._v[2]
         if self._state == FlightState.FLYING:
             roll_s, pitch_s, gaz_s, yaw_s = self._sticks
             roll_cmd = roll_s * limits.euler_angle_max_rad
@@ -364,7 +371,7 @@ class DroneDynamics:
             if state not in (FlightState.HOVERING, FlightState.FLYING):
                 self._sticks[:] = 0.0
             if state not in _POWERED:
-                self._altitude_sensed_m = None  # a reading from before the motors stopped is stale
+                self._altitude_est_m = None  # a reading from before the motors stopped is stale
 
     def _drain_battery(self, dt: float) -> None:
         if self._state not in _POWERED:
@@ -415,6 +422,12 @@ class DroneDynamics:
     def altitude_m(self) -> float:
         """Height of the body origin above the floor [m] (never negative)."""
         return max(0.0, float(self._p[2]))
+
+    @property
+    def altitude_estimate_m(self) -> float:
+        """The firmware's altitude [m], what its loops fly on (module docstring): the last
+        altimeter reading carried on with the climb since; the true height before any reading."""
+        return float(self._p[2]) if self._altitude_est_m is None else self._altitude_est_m
 
     @property
     def battery_percent(self) -> float:

@@ -180,7 +180,8 @@ class SimDrone:
         )
         self.imu = ImuModel(config.imu, self.seed)
         self.ultrasound = Ultrasound(self.world, config.ultrasound, self.seed)
-        self._altitude_m = 0.0  # the ultrasound's last height while the motors run, else 0
+        self._raw_altitude_m = 0.0  # the ultrasound's last height while the motors run, else 0
+        self._echo = False  # its last measurement heard an echo
         self.counters = FirmwareCounters()
         self.t_s = 0.0
         self.ticks = 0
@@ -323,12 +324,20 @@ class SimDrone:
 
     def _sense_altitude(self) -> None:
         """The altitude hold's ultrasound: a new reading goes to the controller and to navdata."""
-        altitude_m = self.ultrasound.measure(self.t_s, self.dynamics.p_W_m, self.dynamics.q_WB)
-        if self.dynamics.flight_state not in _MOTORS_ON:
-            self._altitude_m = 0.0
-        elif altitude_m is not None:
-            self._altitude_m = altitude_m
-            self.dynamics.sense_altitude(altitude_m)
+        d = self.dynamics
+        reading = self.ultrasound.measure(self.t_s, d.p_B_in_W_m, d.q_WB)
+        if d.flight_state not in _MOTORS_ON:
+            self._raw_altitude_m, self._echo = 0.0, False
+        elif reading is not None:
+            self._echo = reading.echo
+            if reading.echo:
+                self._raw_altitude_m = reading.height_m
+                d.sense_altitude(reading.height_m)
+
+    def _altitude_m(self) -> float:
+        """Navdata's altitude [m]: the firmware's estimate with the motors on, else 0."""
+        d = self.dynamics
+        return round(max(d.altitude_estimate_m, 0.0), 3) if d.flight_state in _MOTORS_ON else 0.0
 
     def frame_due(self) -> bool:
         """Whether a camera frame is due at the current tick (30 fps on the 5 ms grid)."""
@@ -404,7 +413,7 @@ class SimDrone:
             pitch_rad=-pitch,
             roll_rad=roll,
             yaw_rad=-yaw,
-            altitude_m=round(self._altitude_m, 3),
+            altitude_m=self._altitude_m(),
             velocity_mps=(vx, -vy, -vz),
             num_frames=self._frame_number,
         )
@@ -415,7 +424,7 @@ class SimDrone:
         f, w = sample.accel_mps2, sample.gyro_rad_s
         accs_frd = (float(f[0]), float(-f[1]), float(-f[2]))
         gyros_frd = (float(w[0]), float(-w[1]), float(-w[2]))
-        altitude_m = round(self._altitude_m, 3)
+        altitude_m, raw_m = self._altitude_m(), round(self._raw_altitude_m, 3)
         # Accelerometer tilt angles, as the drone computes them from gravity alone.
         theta_a = math.atan2(-accs_frd[0], -accs_frd[2])
         phi_a = math.atan2(accs_frd[1], -accs_frd[2])
@@ -425,10 +434,10 @@ class SimDrone:
         return [
             TimeOption(self.t_s % 2048.0),
             RawMeasuresOption(accs_lsb, gyros_lsb, (0, 0), 12.0 * d.battery_percent / 100 + 0.6,
-                              alt_temp_m=altitude_m),
+                              nb_echo=int(self._echo), alt_temp_m=raw_m),
             PhysMeasuresOption(35.0, 0, accs_frd, gyros_frd),
             EulerAnglesOption(theta_a, phi_a),
-            AltitudeOption(altitude_m, -float(d.v_W_mps[2]), altitude_m, altitude_m),
+            AltitudeOption(altitude_m, -float(d.v_W_mps[2]), altitude_m, raw_m),
         ]
 
 

@@ -11,6 +11,7 @@ seed.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,6 +24,19 @@ from gcs.sim.world import World
 def height_from_slant_range(range_m: float, q_WB: np.ndarray) -> float:
     """Height [m] of a range measured along body −z above a level surface, with attitude ``q_WB``."""
     return range_m * float(quat_to_rotation(q_WB)[2, 2])
+
+
+@dataclass(frozen=True, slots=True)
+class UltrasoundReading:
+    """One measurement.
+
+    Attributes:
+        echo: an echo came back within the sensor's range.
+        height_m: the height above the surface below [m] it gives; ``nan`` without an echo.
+    """
+
+    echo: bool
+    height_m: float
 
 
 class Ultrasound:
@@ -45,15 +59,17 @@ class Ultrasound:
         self._rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x5553])  # its own stream
         self._next_t_s = 0.0
 
-    def measure(self, t_s: float, p_W_m: np.ndarray, q_WB: np.ndarray) -> float | None:
-        """The firmware's altitude [m] from a reading due at ``t_s``; ``None`` when no reading is
-        due or no echo came back."""
+    def measure(self, t_s: float, p_B_in_W_m: np.ndarray, q_WB: np.ndarray) -> UltrasoundReading | None:
+        """The measurement due at ``t_s`` from the body pose ``(p_B_in_W_m, q_WB)``; ``None`` when
+        none is due (one every ``1 / rate_hz`` on the caller's clock)."""
         if t_s + 1e-9 < self._next_t_s:
             return None
         self._next_t_s += 1.0 / self._config.rate_hz
         down_W = -quat_to_rotation(q_WB)[:, 2]
-        range_m = float(self._world.ray_cast(np.asarray(p_W_m, dtype=float)[None, :], down_W[None, :])[0])
+        if down_W[2] >= 0.0:  # on its side or upside down: the floor is not below the sensor
+            return UltrasoundReading(echo=False, height_m=math.nan)
+        range_m = float(self._world.ray_cast(np.asarray(p_B_in_W_m, dtype=float)[None, :], down_W[None, :])[0])
         if not range_m <= self._config.range_max_m:
-            return None
+            return UltrasoundReading(echo=False, height_m=math.nan)
         range_m = max(0.0, range_m + self._config.noise_m * float(self._rng.standard_normal()))
-        return height_from_slant_range(range_m, q_WB)
+        return UltrasoundReading(echo=True, height_m=height_from_slant_range(range_m, q_WB))

@@ -222,6 +222,40 @@ def test_hard_floor_contact_is_a_crash_a_soft_one_a_landing():
     assert abs(hard.p_B_in_W_m[2]) < 1e-9
 
 
+def test_the_altitude_hold_flies_on_the_altimeter_and_carries_it_on_between_readings():
+    """A reading 0.2 m short (a box top below, as the ultrasound sees it) makes the hold climb
+    0.2 m; with no reading after it the estimate follows the climb, so the hold stops there."""
+    drone = hovering_drone()
+    run(drone, 2.0)
+    z0_m = drone.p_B_in_W_m[2]
+    assert drone.altitude_estimate_m == z0_m  # no altimeter yet: the true height
+    drone.sense_altitude(z0_m - 0.2)
+    assert drone.altitude_estimate_m == pytest.approx(z0_m - 0.2)
+    run(drone, 6.0)
+    assert drone.p_B_in_W_m[2] == pytest.approx(z0_m + 0.2, abs=0.005)
+    assert drone.altitude_estimate_m == pytest.approx(drone.p_B_in_W_m[2] - 0.2, abs=1e-9)
+    assert drone.flight_state == FlightState.HOVERING
+
+
+@pytest.mark.parametrize("reading_m", [math.nan, math.inf, -math.inf])
+def test_a_reading_that_is_no_number_is_ignored(reading_m: float):
+    drone = hovering_drone()
+    drone.sense_altitude(0.5)
+    drone.sense_altitude(reading_m)
+    assert drone.altitude_estimate_m == pytest.approx(0.5)
+
+
+def test_no_altimeter_reading_counts_with_the_motors_off():
+    drone = DroneDynamics(LIMITS, CONFIG)
+    drone.sense_altitude(3.0)  # landed: ignored
+    assert drone.altitude_estimate_m == 0.0
+    drone = hovering_drone()
+    drone.sense_altitude(0.4)
+    drone.emergency()  # a stale reading must not outlive the motors
+    run(drone, 2.0)
+    assert drone.altitude_estimate_m == drone.p_B_in_W_m[2] == pytest.approx(0.0, abs=1e-9)
+
+
 @pytest.mark.parametrize(
     "sticks",
     [(math.nan, 0.0, 0.0, 0.0), (0.0, math.inf, 0.0, 0.0), (0.0, 0.0, -math.inf, math.nan)],

@@ -243,17 +243,20 @@ def _turn_right_to_the_corridor(pilot: Pilot) -> None:
     assert abs(d.euler_zyx_rad[2] + np.pi / 2) < 0.03
 
 
-@pytest.mark.parametrize(("pitch", "roll"), [(0.15, 0.0), (1.0, 0.0), (0.0, 1.0)],
-                         ids=["pitch-15%", "pitch-max", "roll-max"])
+@pytest.mark.parametrize(("pitch", "roll"), [
+    (0.15, 0.0),
+    pytest.param(1.0, 0.0, marks=pytest.mark.slow),  # the same at other tilts: enough in the slow run
+    pytest.param(0.0, 1.0, marks=pytest.mark.slow),
+], ids=["pitch-15%", "pitch-max", "roll-max"])
 def test_altitude_holds_through_a_7_m_flight_at_any_tilt(hovering: Pilot, pitch: float, roll: float):
     pilot, d = hovering, hovering.drone.dynamics
     if pitch:
         _turn_right_to_the_corridor(pilot)  # forward is down the corridor
     else:  # rolling right from the start heading is down the corridor as well
         pilot.run(1.5)  # the end of the climb
-    z_hold_m, y0_m = pilot.drone.config.drone.takeoff_altitude_m, d.p_W_m[1]
+    z_hold_m, y0_m = pilot.drone.config.drone.takeoff_altitude_m, d.p_B_in_W_m[1]
     heights_m, errors_m = [], []
-    while y0_m - d.p_W_m[1] < 7.0:
+    while y0_m - d.p_B_in_W_m[1] < 7.0:
         pilot.send(at.Pcmd(at.PCMD_PROGRESSIVE, roll, -pitch, 0.0, 0.0))  # PCMD pitch < 0: forward
         for navdata in pilot.run(10 * TICK_S):
             heights_m.append(d.altitude_m)
@@ -262,22 +265,104 @@ def test_altitude_holds_through_a_7_m_flight_at_any_tilt(hovering: Pilot, pitch:
     tilt_rad = max(abs(a) for a in d.euler_zyx_rad[:2])
     assert tilt_rad > 0.9 * max(pitch, roll) * pilot.drone.config.drone.euler_angle_max_rad
     assert max(abs(h - z_hold_m) for h in heights_m) < 0.03
-    assert max(abs(e) for e in errors_m) < 0.04  # navdata's altitude is the ultrasound's
-    assert np.std(errors_m) > 0.003  # ...with its noise: not the truth copied
+    assert max(abs(e) for e in errors_m) < 0.04  # navdata's altitude is the firmware's estimate
+    assert np.std(errors_m) > 0.003  # ...made of the ultrasound's noisy readings: not the truth copied
 
 
 def test_the_ultrasound_reads_the_height_at_its_rate(hovering: Pilot):
-    """Navdata's altitude changes only with a new reading, 25 a second, and reads 0 on the floor."""
-    readings, heights_m = [], []
+    """The raw ultrasound altitude changes only with a new reading, 25 a second; navdata's
+    altitude follows it, and both read 0 on the floor."""
+    raw_m, altitude_m, heights_m = [], [], []
     for _ in range(400):  # 2 s
-        readings.append(hovering.run(TICK_S)[-1].demo.altitude_m)
+        navdata = hovering.run(TICK_S)[-1]
+        raw_m.append(navdata.option(AltitudeOption).raw_m)
+        assert navdata.option(RawMeasuresOption).alt_temp_m == raw_m[-1]
+        assert navdata.option(RawMeasuresOption).nb_echo == 1
+        altitude_m.append(navdata.demo.altitude_m)
         heights_m.append(hovering.drone.dynamics.altitude_m)
-    changes = sum(a != b for a, b in zip(readings, readings[1:]))
+    changes = sum(a != b for a, b in zip(raw_m, raw_m[1:]))
     assert 40 <= changes <= 50
-    assert np.mean(readings) == pytest.approx(np.mean(heights_m), abs=0.005)
+    assert np.mean(raw_m) == pytest.approx(np.mean(heights_m), abs=0.005)
+    assert np.mean(altitude_m) == pytest.approx(np.mean(heights_m), abs=0.005)
     hovering.send(at.Ref(0))  # land
     hovering.run_until(FlightState.LANDED, 6.0)
-    assert hovering.run(0.1)[-1].demo.altitude_m == 0.0
+    navdata = hovering.run(0.1)[-1]
+    assert navdata.demo.altitude_m == navdata.option(AltitudeOption).raw_m == 0.0
+
+
+def _fly_to(pilot: Pilot, goal_xy: tuple[float, float], timeout_s: float = 20.0) -> list[tuple[np.ndarray, float]]:
+    """Fly a drone facing W's x to ``goal_xy`` [m] on roll and pitch alone (a PD law on the truth),
+    hover there 2 s; returns ``(p_B_in_W_m, navdata altitude)`` every 50 ms on the way."""
+    d, goal, start_s = pilot.drone.dynamics, np.asarray(goal_xy, dtype=float), pilot.drone.t_s
+    assert abs(d.euler_zyx_rad[2]) < 0.01  # body x is W's x, body y is W's y
+    track, arrived_s = [], None
+    while arrived_s is None or pilot.drone.t_s - arrived_s < 2.0:
+        error, v = goal - d.p_B_in_W_m[:2], d.v_W_mps[:2]
+        stick = np.clip(0.6 * error - 0.9 * v, -0.4, 0.4)  # stick fractions for W's x, y
+        if arrived_s is None and np.linalg.norm(error) < 0.05 and np.linalg.norm(v) < 0.05:
+            arrived_s = pilot.drone.t_s
+        # PCMD roll > 0 moves right (−y), pitch < 0 moves forward (+x)
+        pilot.send(at.Pcmd(at.PCMD_PROGRESSIVE, -float(stick[1]), -float(stick[0]), 0.0, 0.0))
+        navdata = pilot.run(10 * TICK_S)[-1]
+        track.append((d.p_B_in_W_m, navdata.demo.altitude_m))
+        assert d.flight_state in (FlightState.FLYING, FlightState.HOVERING) and not d.collided
+        assert pilot.drone.t_s - start_s < timeout_s
+    return track
+
+
+def _a_box_to_fly_over(world) -> tuple[np.ndarray, float]:
+    """The centre (x, y) and height of a box top in ``world`` reachable from the start in a
+    straight line at 1 m without coming near anything else."""
+    for top in (s for s in world.surfaces if s.name == "box" and s.normal_W[2] != 0.0):
+        centre_W = top.p0_W + 0.5 * (top.u_W + top.v_W)
+        line = [np.array([*(k * centre_W[:2]), 1.0]) for k in np.linspace(0.0, 1.0, 50)]
+        if min(world.distance_to_surfaces(p) for p in line) > 0.5:
+            return centre_W[:2], float(centre_W[2])
+    raise AssertionError("no box to fly over in this world")
+
+
+@pytest.mark.slow  # 20 s of flight
+def test_over_a_box_the_drone_keeps_its_height_above_the_box():
+    """As the real one does: the ultrasound hears the box top, so the hold climbs by the box's
+    height over it, and comes down again past it; navdata's altitude is the height above what is
+    below."""
+    pilot = _woken(Pilot(SimDrone(Config(), scenario="office", seed=0)))
+    pilot.send(at.Ref(at.REF_TAKEOFF))
+    pilot.run_until(FlightState.HOVERING, 4.0)
+    pilot.run(1.5)
+    box_xy, box_top_m = _a_box_to_fly_over(pilot.drone.world)
+    assert box_top_m > 0.3
+    over = _fly_to(pilot, tuple(box_xy))
+    z_m, altitude_m = over[-1][0][2], over[-1][1]
+    assert z_m == pytest.approx(box_top_m + 1.0, abs=0.03)  # true height above the floor
+    assert altitude_m == pytest.approx(1.0, abs=0.04)  # what navdata says: above the box
+    back = _fly_to(pilot, (0.0, 0.0))
+    assert back[-1][0][2] == pytest.approx(1.0, abs=0.03)
+    assert back[-1][1] == pytest.approx(1.0, abs=0.04)
+
+
+def test_without_an_echo_the_altitude_is_carried_on():
+    """An ultrasound that hears nothing above 0.6 m: the take-off still ends at 1 m and the hold
+    still holds it through a flight, on the altitude carried on from the last echo (a firmware
+    that kept the last reading would climb into the ceiling)."""
+    config = Config()
+    config = dataclasses.replace(config, ultrasound=dataclasses.replace(config.ultrasound, range_max_m=0.6))
+    pilot = _woken(Pilot(SimDrone(config)))
+    pilot.send(at.Ref(at.REF_TAKEOFF))
+    pilot.run_until(FlightState.HOVERING, 4.0)
+    d, z_hold_m = pilot.drone.dynamics, config.drone.takeoff_altitude_m
+    heights_m, altitudes_m, echoes = [], [], []
+    for _ in range(60):  # 3 s of hover, then 3 s rolling right down the corridor
+        roll = 0.0 if len(heights_m) < 30 else 0.5
+        pilot.send(at.Pcmd(at.PCMD_PROGRESSIVE if roll else 0, roll, 0.0, 0.0, 0.0))
+        navdata = pilot.run(20 * TICK_S)[-1]
+        heights_m.append(d.altitude_m)
+        altitudes_m.append(navdata.demo.altitude_m)
+        echoes.append(navdata.option(RawMeasuresOption).nb_echo)
+    assert d.flight_state == FlightState.FLYING and d.p_B_in_W_m[1] < -2.0
+    assert not any(echoes)
+    assert max(abs(h - z_hold_m) for h in heights_m[15:]) < 0.04  # from 1.5 s after the take-off
+    np.testing.assert_allclose(altitudes_m, heights_m, atol=0.04)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,10 +17,12 @@ from gcs.sim.world import make_world
 LEVEL = euler_zyx_to_quat(0.0, 0.0, 0.0)
 
 
-def _readings(sensor: Ultrasound, p_W_m, q_WB, n: int = 200) -> np.ndarray:
+def _readings(sensor: Ultrasound, p_B_in_W_m, q_WB, n: int = 200) -> np.ndarray:
+    """Heights of ``n`` readings at the sensor's rate; ``nan`` for those without an echo."""
     period_s = 1.0 / UltrasoundConfig().rate_hz
-    values = [sensor.measure(k * period_s, np.asarray(p_W_m, float), q_WB) for k in range(n)]
-    return np.array([np.nan if v is None else v for v in values])
+    readings = [sensor.measure(k * period_s, np.asarray(p_B_in_W_m, float), q_WB) for k in range(n)]
+    assert all(r is not None and r.echo == np.isfinite(r.height_m) for r in readings)
+    return np.array([r.height_m for r in readings])
 
 
 def test_level_over_the_floor_reads_the_height_with_its_noise():
@@ -59,6 +61,16 @@ def test_no_echo_beyond_its_range_or_with_nothing_below():
     assert np.isnan(_readings(Ultrasound(world, short, seed=1), (0.5, -3.0, 1.0), LEVEL, n=1)[0])
     outside = _readings(Ultrasound(world, UltrasoundConfig(), seed=1), (50.0, 50.0, 1.0), LEVEL, n=1)
     assert np.isnan(outside[0])
+    upside_down = euler_zyx_to_quat(np.pi, 0.0, 0.0)  # the sensor faces the ceiling
+    assert np.isnan(_readings(Ultrasound(world, UltrasoundConfig(), seed=1), (0.5, -3.0, 1.0), upside_down, n=1)[0])
+
+
+def test_the_noise_is_deterministic_for_a_seed():
+    world = make_world("corridor", 0)
+    a, b, c = (_readings(Ultrasound(world, UltrasoundConfig(), seed=s), (0.5, -3.0, 1.0), LEVEL, n=20)
+               for s in (4, 4, 5))
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
 
 
 @pytest.mark.parametrize("rate_hz", [0.0, -25.0, float("nan"), float("inf")])

@@ -25,7 +25,8 @@ import numpy as np
 
 from gcs.errors import SimError
 
-SCENARIOS: tuple[str, ...] = ("corridor", "office", "l_turn", "t_junction", "dead_end")
+# New scenarios go at the end: a scenario's index seeds its randomness, so the others stay as they were.
+SCENARIOS: tuple[str, ...] = ("corridor", "office", "l_turn", "t_junction", "dead_end", "door")
 
 CEILING_HEIGHT_M = 2.5
 TEXELS_PER_M = 100.0  # wall/floor texture resolution: 1 cm texels
@@ -176,6 +177,7 @@ def make_world(name: str, seed: int) -> World:
         "l_turn": _l_turn,
         "t_junction": _t_junction,
         "dead_end": _dead_end,
+        "door": _door,
     }
     if name not in builders:
         raise SimError(f"unknown scenario {name!r}; expected one of {', '.join(SCENARIOS)}")
@@ -342,6 +344,21 @@ class _Builder:
         self.rect("box", [x0, y1, sz], [0, -sy, 0], [0, 0, -sz], _box_texture)
         self.rect("box", [x1, y0, sz], [0, sy, 0], [0, 0, -sz], _box_texture)
 
+    def door_leaf(self, edges_xy: tuple[np.ndarray, np.ndarray], height_m: float, thickness_m: float) -> None:
+        """A door leaf standing on the floor between ``edges_xy`` = (hinge, free edge) (x, y of its
+        centre plane [m]): its two faces, its free edge and its top."""
+        hinge, edge = (np.asarray(e, dtype=float) for e in edges_xy)
+        along = edge - hinge
+        width_m = float(np.linalg.norm(along))
+        normal = np.array([-along[1], along[0]]) / width_m * (0.5 * thickness_m)
+        for side in (+1.0, -1.0):
+            start, end = (hinge + side * normal, edge + side * normal)
+            if side > 0:  # u runs to the right of a viewer facing the face: textures not mirrored
+                start, end = end, start
+            self.rect("door", [*start, height_m], [*(end - start), 0.0], [0.0, 0.0, -height_m], _door_texture)
+        self.rect("door", [*(edge - normal), height_m], [*(2.0 * normal), 0.0], [0.0, 0.0, -height_m], _box_texture)
+        self.rect("door", [*(hinge - normal), height_m], [*along, 0.0], [*(2.0 * normal), 0.0], _box_texture)
+
     def alcove(self, axis: str, c: float, a: float, b: float, depth: float) -> None:
         """A side opening: a recess behind the gap ``(a, b)`` of wall ``axis = c``, ``depth`` deep
         (signed: the recess lies towards ``c + depth``)."""
@@ -449,6 +466,67 @@ def _t_junction(b: _Builder) -> np.ndarray:
     b.wall("x", x_left, y_far, y_cross, facing=-1)
     b.floor_and_ceiling(x_right, x_left, y_far, y_cross)
     return _path((0.0, 0.0), (_MID_X, -1.0), (_MID_X, y_cross - width / 2), (x_right + 1.0, y_cross - width / 2))
+
+
+DOOR_LEAF_WIDTH_M = 0.85  # the leaf, hinge to free edge
+DOOR_LEAF_HEIGHT_M = 2.0
+DOOR_LEAF_THICKNESS_M = 0.04
+DOOR_OPENING_RAD = (np.radians(45.0), np.radians(90.0))  # how far the leaf stands open, from the wall
+_DOORWAY_M = DOOR_LEAF_WIDTH_M + 0.05  # the frame's clear width
+
+
+def door_leaf_edges_W(hinge_xy: tuple[float, float], opening_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """The leaf's centre plane at floor level: ``(hinge, free edge)``, each (2,) x, y [m] in W.
+
+    The leaf is hinged at ``hinge_xy`` on the wall ``x = 1.6`` and closes the doorway that runs from
+    the hinge towards +y; open by ``opening_rad`` from the wall, it stands in the corridor (−x).
+    """
+    hinge = np.asarray(hinge_xy, dtype=float)
+    return hinge, hinge + DOOR_LEAF_WIDTH_M * np.array([-np.sin(opening_rad), np.cos(opening_rad)])
+
+
+def _door(b: _Builder) -> np.ndarray:
+    """The paper's Fig. 5: a corridor with an open door leaf swung into it, a passage beside it.
+
+    The doorway is in the corridor's left wall (``x = 1.6``, on the left of a drone flying down the
+    corridor towards −y), with a small room behind it; the leaf is hinged on the doorway's far jamb
+    and stands open into the corridor by 45–90° (per seed), its free edge towards the start, so the
+    drone meets its face and passes between its edge and the right wall. The leaf is a slab: both
+    faces textured like the walls, its free edge and top.
+    """
+    xa, xb = _CORRIDOR_X
+    y_end = -14.0
+    hinge_y = -7.0 + float(b.rng.uniform(-1.0, 1.0))
+    opening_rad = float(b.rng.uniform(*DOOR_OPENING_RAD))
+    doorway = (hinge_y, hinge_y + _DOORWAY_M)
+    b.alcove("x", xb, doorway[0], doorway[1], depth=+2.0)
+    _start_corridor(b, y_end, x_gaps=[_alcove_at(b, -11.0, "back")], front_gaps=[doorway])
+    lintel_m = CEILING_HEIGHT_M - DOOR_LEAF_HEIGHT_M - 0.05  # the wall over the doorway
+    b.rect("wall", [xb, doorway[1], CEILING_HEIGHT_M], [0.0, -_DOORWAY_M, 0.0], [0.0, 0.0, -lintel_m], _lintel_texture)
+    b.door_leaf(door_leaf_edges_W((xb, hinge_y), opening_rad), DOOR_LEAF_HEIGHT_M, DOOR_LEAF_THICKNESS_M)
+    # the passage: between the leaf's free edge and the right wall, where the leaf stands out most
+    _, edge = door_leaf_edges_W((xb, hinge_y), opening_rad)
+    x_pass = 0.5 * (xa + edge[0] - DOOR_LEAF_THICKNESS_M)
+    return _path((0.0, 0.0), (_MID_X, -1.0), (_MID_X, edge[1] + 2.0), (x_pass, edge[1] + 0.5),
+                 (x_pass, hinge_y - 0.5), (_MID_X, hinge_y - 2.0), (_MID_X, y_end + 1.0))
+
+
+def _lintel_texture(rng: np.random.Generator, rows: int, cols: int) -> np.ndarray:
+    image = _textured(rng, rows, cols, tuple(int(c) for c in rng.integers(150, 215, size=3)), density=7.0)
+    cv2.rectangle(image, (0, rows - 6), (cols, rows), (235, 235, 235), -1)  # the frame's head
+    return image
+
+
+def _door_texture(rng: np.random.Generator, rows: int, cols: int) -> np.ndarray:
+    """A door leaf's face: its paint, the clutter of a used door (notices, stickers), two panels
+    and a handle, so that it has corners to track like the walls."""
+    colour = _random_colour(rng, 60, 180)
+    image = _textured(rng, rows, cols, colour, density=9.0)
+    dark = tuple(c // 2 for c in colour)
+    cv2.rectangle(image, (8, 8), (cols - 8, rows // 2 - 8), dark, 2)
+    cv2.rectangle(image, (8, rows // 2 + 8), (cols - 8, rows - 8), dark, 2)
+    cv2.rectangle(image, (cols - 16, rows // 2 - 4), (cols - 6, rows // 2 + 4), (30, 30, 30), -1)
+    return image
 
 
 def _office(b: _Builder) -> np.ndarray:

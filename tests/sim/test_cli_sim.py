@@ -147,6 +147,24 @@ def test_gcs_sim_prints_its_ports_serves_them_and_stops_after_the_duration(empty
     assert "Traceback" not in err and "ERROR" not in err, err
 
 
+@pytest.mark.slow
+def test_gcs_sim_flies_the_scenario_it_is_given_and_names_the_known_ones_for_another(empty_config: Path):
+    base = _free_port_base()
+    args = ("--scenario", "door", "--seed", "3", "--port-base", str(base), "--duration", "1",
+            "--config", str(empty_config))
+    with gcs_sim(*args) as (process, ready):
+        assert (ready["scenario"], ready["seed"]) == ("door", 3)
+        np.testing.assert_array_equal(ready["target_corners_W"], make_world("door", 3).target_corners_W)
+        process.communicate(timeout=15)
+    assert process.returncode == 0
+    env = {k: v for k, v in os.environ.items() if k != "GCS_CONFIG"}
+    unknown = subprocess.run([sys.executable, "-m", "gcs.cli", "sim", "--scenario", "moon", "--port-base", str(base),
+                              "--config", str(empty_config)], env=env, capture_output=True, text=True, timeout=60)
+    assert unknown.returncode == 2
+    assert "unknown scenario 'moon'" in unknown.stderr and "door" in unknown.stderr
+    assert "Traceback" not in unknown.stderr
+
+
 def _control_file(port: int) -> str:
     """The configuration ``gcs sim`` sends a control-port client (all of it: it comes at once)."""
     with socket.create_connection(("127.0.0.1", port), timeout=2.0) as control:

@@ -1,5 +1,6 @@
 """The simulated indoor worlds: determinism, layout sanity and the geometric queries."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -112,3 +113,66 @@ def test_distance_to_surfaces_hand_cases():
 def test_surfaces_must_be_rectangles():
     with pytest.raises(SimError, match="rectangles"):
         _world_of(_square([0, 0, 0], [1.0, 0, 0], [1.0, 1.0, 0]))
+
+
+def _door_leaf(world: World) -> World:
+    """The door scenario's leaf alone, as a world of its own."""
+    leaf = tuple(s for s in world.surfaces if s.name == "door")
+    empty = np.zeros((0, 3))
+    return World("leaf", 0, leaf, empty, np.zeros((0, 2)), empty)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_door_leaf_stands_open_in_the_corridor_with_a_passage_beside_it(seed: int):
+    world = make_world("door", seed)
+    leaf = _door_leaf(world)
+    assert len(leaf.surfaces) == 4  # two faces, the free edge, the top
+    down_corridor = np.array([[0.0, -1.0, 0.0]])
+    # Down the corridor near the left wall (x = 1.6), the leaf is what the drone meets first.
+    near_wall = np.array([[1.3, -2.0, 1.0]])
+    hit_m = world.ray_cast(near_wall, down_corridor)[0]
+    assert hit_m == pytest.approx(leaf.ray_cast(near_wall, down_corridor)[0])
+    assert 2.0 < hit_m < 8.0
+    # It stands open 45–90° from the wall, 0.6–0.85 m out into the 2.2 m corridor: across the
+    # corridor at its free edge, from the right wall, the leaf is 1.3–1.6 m away.
+    corners = np.concatenate([s.corners_W for s in leaf.surfaces])
+    hinge_y, edge_y = corners[:, 1].min(), corners[:, 1].max()
+    reach_m = 1.6 - corners[:, 0].min()
+    assert 0.6 <= reach_m <= 0.85 + 0.04
+    assert 0.0 <= edge_y - hinge_y <= 0.85 * np.cos(np.radians(45.0)) + 0.04
+    across = np.array([[-0.59, edge_y - 0.03, 1.0]])
+    passage_m = world.ray_cast(across, np.array([[1.0, 0.0, 0.0]]))[0] + 0.01
+    assert passage_m == pytest.approx(leaf.ray_cast(across, np.array([[1.0, 0.0, 0.0]]))[0] + 0.01)
+    assert passage_m == pytest.approx(2.2 - reach_m, abs=0.06)
+    assert 1.3 <= passage_m <= 1.65
+    beside = np.array([[-0.1, -2.0, 1.0]])
+    assert world.ray_cast(beside, down_corridor)[0] > 10.0  # free to the end of the corridor
+    assert np.isinf(leaf.ray_cast(beside, down_corridor)[0])
+    # The leaf is a door's height, the lintel over it: a ray above it passes
+    assert np.isinf(leaf.ray_cast(np.array([[1.3, -2.0, 2.2]]), down_corridor)[0])
+    # ... and the drone's free path goes through the passage, not through the leaf
+    assert min(leaf.distance_to_surfaces(p) for p in _densely(world.path_W)) > 0.5
+
+
+def _densely(path_W: np.ndarray, step_m: float = 0.05) -> list[np.ndarray]:
+    points = []
+    for a, b in zip(path_W[:-1], path_W[1:]):
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) / step_m)))
+        points += [a + s * (b - a) for s in np.linspace(0.0, 1.0, n)]
+    return points
+
+
+def _corners_per_m2(surface: Surface) -> float:
+    gray = cv2.cvtColor(surface.texture, cv2.COLOR_BGR2GRAY)
+    corners = cv2.goodFeaturesToTrack(gray, 5000, 0.01, 5)
+    area_m2 = np.linalg.norm(surface.u_W) * np.linalg.norm(surface.v_W)
+    return (0 if corners is None else len(corners)) / area_m2
+
+
+def test_door_leaf_is_textured_like_the_walls():
+    world = make_world("door", 0)
+    faces = [s for s in world.surfaces if s.name == "door" and min(s.texture.shape[:2]) >= 50]
+    assert len(faces) == 2
+    walls_per_m2 = np.median([_corners_per_m2(s) for s in world.surfaces if s.name == "wall"])
+    for face in faces:
+        assert _corners_per_m2(face) > 0.7 * walls_per_m2

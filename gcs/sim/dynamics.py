@@ -56,7 +56,8 @@ from gcs.messages import FlightState, SimTruth
 logger = logging.getLogger(__name__)
 
 DistanceFn = Callable[[np.ndarray], float]
-"""Distance [m] from a point in W to the nearest surface of the world (walls, obstacles)."""
+"""Distance [m] from a point in W to the nearest surface of the world (walls, obstacles); the
+surfaces stand still (a true distance, so it changes no faster than the point moves)."""
 
 _POWERED = frozenset(
     {FlightState.TAKING_OFF, FlightState.HOVERING, FlightState.FLYING, FlightState.LANDING}
@@ -141,6 +142,11 @@ class DroneDynamics:
         self._on_floor = self._p[2] <= 0.0
         self._collided = False
         self._battery_percent = float(battery_percent)
+        # Where distance_fn was last asked and what it said: the distance changes no faster than
+        # the position (it is 1-Lipschitz), so until the drone has moved that far, less the radius,
+        # no surface can be within the radius, and it need not be asked again (it is most of a step).
+        self._clear_p = np.full(3, np.nan)
+        self._clear_m = -math.inf
 
     # ---------------------------------------------------------------------------------------
     # Commands
@@ -345,7 +351,14 @@ class DroneDynamics:
 
     def _touching_surface(self) -> bool:
         """A surface other than the floor is nearer than the rotor radius (module docstring)."""
-        return self._distance_m(self._p) < min(self._config.radius_m, self._p[2])
+        radius_m = self._config.radius_m
+        moved_m = float(np.linalg.norm(self._p - self._clear_p))  # nan before the first ask
+        if moved_m + 1e-9 < self._clear_m - radius_m:
+            return False  # distance ≥ clear − moved > radius ≥ min(radius, z)
+        distance_m = self._distance_m(self._p)
+        if self._distance_fn is None or math.isfinite(distance_m):  # a nonsense answer holds for one step only
+            self._clear_p, self._clear_m = self._p.copy(), distance_m
+        return distance_m < min(radius_m, self._p[2])
 
     def _surface_normal(self) -> np.ndarray:
         """(3,) unit normal of the touched surface, pointing away from it (distance gradient)."""

@@ -24,7 +24,9 @@ visible from the camera, a green Gaussian spot is blended in at the hit's projec
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -51,17 +53,22 @@ class Render:
 
     Attributes:
         image: (360, 640, 3) uint8 BGR, distorted like the real lens.
-        depth_m: (360, 640) float32 z-depth along the optical axis of the surface seen at each
-            (distorted) pixel [m]; ``inf`` where nothing is seen.
         laser_pixel: (x, y) sub-pixel position of the laser dot in the distorted image, or None
             when no dot is drawn (no hit, beyond range, hidden, or outside the image).
         laser_range_m: true range along the laser ray [m]; nan beyond ``max_range_m`` or no hit.
+        depth_fn: makes :attr:`depth_m` (on first access: the flights of ``gcs eval`` never ask).
     """
 
     image: np.ndarray
-    depth_m: np.ndarray
     laser_pixel: tuple[float, float] | None
     laser_range_m: float
+    depth_fn: Callable[[], np.ndarray] = field(repr=False, compare=False)
+
+    @cached_property
+    def depth_m(self) -> np.ndarray:
+        """(360, 640) float32 z-depth along the optical axis of the surface seen at each
+        (distorted) pixel [m]; ``inf`` where nothing is seen."""
+        return self.depth_fn()
 
 
 @dataclass(frozen=True)
@@ -147,9 +154,6 @@ class Renderer:
         R_WC = quat_to_rotation(np.asarray(q_WB, dtype=float)) @ R_BC
         canvas, inv_z = self._rasterize(p_C_in_W_m, R_WC.T)
         image = cv2.remap(canvas, self._map1, self._map2, cv2.INTER_LINEAR)
-        inv_z_img = cv2.remap(inv_z, self._map_x, self._map_y, cv2.INTER_LINEAR)
-        depth = np.full(inv_z_img.shape, np.inf, np.float32)
-        np.divide(1.0, inv_z_img, out=depth, where=inv_z_img > 1e-6)
         image = cv2.multiply(image, self._vignette, scale=1.0 / 255.0)
         laser_pixel, laser_range_m = self._laser(image, p_C_in_W_m, R_WC)
         rng = np.random.default_rng([self.seed & 0xFFFFFFFF, int(frame_index) & 0xFFFFFFFF])
@@ -157,7 +161,14 @@ class Renderer:
         h, w = image.shape[:2]
         cv2.add(image, self._noise_pos[bank, dy : dy + h, dx : dx + w], dst=image)
         cv2.subtract(image, self._noise_neg[bank, dy : dy + h, dx : dx + w], dst=image)
-        return Render(image, depth, laser_pixel, laser_range_m)
+        return Render(image, laser_pixel, laser_range_m, lambda: self._depth(inv_z))
+
+    def _depth(self, inv_z: np.ndarray) -> np.ndarray:
+        """The distorted image's depth [m] from the canvas's inverse depth (:class:`Render`)."""
+        inv_z_img = cv2.remap(inv_z, self._map_x, self._map_y, cv2.INTER_LINEAR)
+        depth = np.full(inv_z_img.shape, np.inf, np.float32)
+        np.divide(1.0, inv_z_img, out=depth, where=inv_z_img > 1e-6)
+        return depth
 
     def _rasterize(self, p_C_in_W_m: np.ndarray, R_CW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Draw every visible rectangle into the undistorted canvas with a z-buffer.

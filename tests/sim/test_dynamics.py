@@ -208,6 +208,38 @@ def test_a_wall_beside_the_landed_drone_is_no_crash():
     assert drone.collided
 
 
+def test_the_surfaces_are_asked_only_when_the_drone_may_have_come_near_one():
+    """Far from the wall the distance is asked again only once the drone has moved as far as it
+    was from it, less its radius; the flight into the wall is the one of a drone that asks at
+    every step, to the last bit."""
+    asked = []
+
+    def counted(point_W_m):
+        asked.append(point_W_m)
+        return wall_at_x3(point_W_m)
+
+    def into_the_wall(drone, forget: bool) -> tuple[list[float], int, int]:
+        """x at each step flying into the wall, the step it crashed at, the asks until then."""
+        asked.clear()
+        run(drone, 2.0)  # hovering 3 m from the wall
+        drone.set_sticks(0.0, 1.0, 0.0, 0.0)
+        xs, crash_step, asks = [], -1, -1
+        for k in range(int(4.0 / DT)):
+            if forget:
+                drone._clear_m = -math.inf  # what it knew of the distance: forgotten
+            drone.step(DT)
+            xs.append(drone.p_B_in_W_m[0])
+            if drone.collided and crash_step < 0:
+                crash_step, asks = k, len(asked)
+        return xs, crash_step, asks
+
+    xs, crash_step, asks = into_the_wall(hovering_drone(distance_fn=counted), forget=False)
+    reference, reference_step, reference_asks = into_the_wall(hovering_drone(distance_fn=counted), forget=True)
+    assert crash_step > 0 and (xs, crash_step) == (reference, reference_step)
+    assert reference_asks >= crash_step  # asked at every step of the approach
+    assert asks < 0.1 * reference_asks  # 10 of 438 on this flight
+
+
 def test_hard_floor_contact_is_a_crash_a_soft_one_a_landing():
     soft = hovering_drone()
     soft.set_sticks(0.0, 0.0, -1.0, 0.0)  # 0.7 m/s into the floor

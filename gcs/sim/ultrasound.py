@@ -4,8 +4,10 @@ The sensor sits under the hull and looks along the body's −z axis. Every ``1 /
 measures the range to the first surface along that ray (the floor, or the top of a box the drone
 flies over), with Gaussian noise; the firmware turns the slant range into a height with the
 attitude (``range · cos tilt``, exact over a flat floor). No echo (nothing within
-``range_max_m``) gives no reading: the firmware keeps the altitude it had. Deterministic for a
-seed.
+``range_max_m``, or the sensor not facing down) gives a reading without a height: the firmware
+then carries its altitude on without it (:class:`gcs.sim.dynamics.DroneDynamics`). One ray, not
+the real transducer's cone of some 25°: an edge below is seen where the body crosses it.
+Deterministic for a seed.
 """
 
 from __future__ import annotations

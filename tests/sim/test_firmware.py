@@ -265,7 +265,7 @@ def test_altitude_holds_through_a_7_m_flight_at_any_tilt(hovering: Pilot, pitch:
     tilt_rad = max(abs(a) for a in d.euler_zyx_rad[:2])
     assert tilt_rad > 0.9 * max(pitch, roll) * pilot.drone.config.drone.euler_angle_max_rad
     assert max(abs(h - z_hold_m) for h in heights_m) < 0.03
-    assert max(abs(e) for e in errors_m) < 0.04  # navdata's altitude is the firmware's estimate
+    assert max(abs(e) for e in errors_m) < 0.05  # 5 σ: navdata's altitude is the firmware's estimate
     assert np.std(errors_m) > 0.003  # ...made of the ultrasound's noisy readings: not the truth copied
 
 

@@ -222,6 +222,15 @@ def _fly_and_report(config: Config, scenario: str, seed: int, duration_s: float,
     return report(run), frame_nees(run, run.ekf)["nees_mean"]
 
 
+def single_threaded_worker() -> None:
+    """A table's worker process: OpenCV on one thread. The workers already fill the cores; OpenCV's
+    own threads on top only contend (a lock-step run took 22 % less CPU on one thread than on
+    two, with the same results to the last digit)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
 def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s: float, jobs: int = 1,
               progress=None, wait_s: float = 0.0, place_start: bool = True, target: bool = True) -> dict:
     """Every scenario × seed (:func:`fly` and :func:`report` each), ``jobs`` at a time in worker
@@ -242,7 +251,8 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         # spawn, not fork: a forked child of a process with threads (OpenCV's, a server's) can hang
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=single_threaded_worker) as pool:
             futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s, wait_s, place_start, target): i
                        for i, (scenario, seed) in enumerate(work)}
             for done, future in enumerate(as_completed(futures), start=1):
@@ -253,5 +263,6 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
     return {"runs": reports, "summary": summarize(reports, [r[1] for r in results])}
 
 
-__all__ = ["DEFAULT_DURATION_S", "fly", "fly_table", "parse_scenarios", "parse_seeds", "parse_waits", "tum_paths", "write_tum_files"]
+__all__ = ["DEFAULT_DURATION_S", "fly", "fly_table", "parse_scenarios", "parse_seeds", "parse_waits", "single_threaded_worker",
+           "tum_paths", "write_tum_files"]
 

@@ -429,8 +429,9 @@ class SimDrone:
         theta_a = math.atan2(-accs_frd[0], -accs_frd[2])
         phi_a = math.atan2(accs_frd[1], -accs_frd[2])
         # Raw counts: ≈2048 at 0 g and ≈512 LSB per g (inverted), ~16.4 LSB per °/s.
-        accs_lsb = tuple(int(np.clip(2048 - a / GRAVITY_MPS2 * 512, 0, 4095)) for a in accs_frd)
-        gyros_lsb = tuple(int(np.clip(math.degrees(g) * 16.4, -32768, 32767)) for g in gyros_frd)
+        # (min/max, not np.clip: the same numbers, and six scalar np.clip calls were ~8 % of a tick)
+        accs_lsb = tuple(int(min(max(2048 - a / GRAVITY_MPS2 * 512, 0), 4095)) for a in accs_frd)
+        gyros_lsb = tuple(int(min(max(math.degrees(g) * 16.4, -32768), 32767)) for g in gyros_frd)
         return [
             TimeOption(self.t_s % 2048.0),
             RawMeasuresOption(accs_lsb, gyros_lsb, (0, 0), 12.0 * d.battery_percent / 100 + 0.6,

@@ -18,7 +18,8 @@ from gcs.sim.world import World
 COMMAND_EVERY_TICKS = 6  # the evaluation commands once a frame: 30 Hz on the 5 ms ticks
 
 
-@pytest.mark.parametrize("seed", [0, *(pytest.param(k, marks=pytest.mark.slow) for k in range(1, 5))])
+@pytest.mark.slow  # 5 s a seed; the fast suite has the leaf's geometry (tests/sim/test_world.py)
+@pytest.mark.parametrize("seed", range(5))
 def test_the_drone_passes_the_open_door_leaf_beside_it(seed: int):
     config = Config()
     drone = SimDrone(config, "door", seed)

@@ -84,6 +84,7 @@ from gcs.messages import DroneState, FlightState, Frame, ImuSample, SimTruth
 from gcs.sim.dynamics import DroneDynamics
 from gcs.sim.imu import ImuModel
 from gcs.sim.render import Render, Renderer
+from gcs.sim.ultrasound import Ultrasound
 from gcs.sim.world import make_world
 
 log = logging.getLogger(__name__)
@@ -185,6 +186,9 @@ class SimDrone:
             battery_drain_percent_per_min=config.sim.battery_drain_percent_per_min,
         )
         self.imu = ImuModel(config.imu, self.seed)
+        self.ultrasound = Ultrasound(self.world, config.ultrasound, self.seed)
+        self._raw_altitude_m = 0.0  # the ultrasound's last height while the motors run, else 0
+        self._echo = False  # its last measurement heard an echo
         self.counters = FirmwareCounters()
         self.t_s = 0.0
         self.ticks = 0
@@ -337,6 +341,7 @@ class SimDrone:
         self.ticks += 1
         self.t_s = self.ticks * TICK_S
         self.last_imu = self.imu.measure(self.t_s, f_B, omega_B, TICK_S)
+        self._sense_altitude()
         if self._link_t is not None and self.t_s - self._link_t > self.config.sim.watchdog_s:
             log.info("no AT command for %.1f s: link lost, hovering", self.t_s - self._link_t)
             self._link_t = None
@@ -350,6 +355,23 @@ class SimDrone:
             return None
         self.counters.navdata_sent += 1
         return encode_navdata(self._navdata(silence))
+
+    def _sense_altitude(self) -> None:
+        """The altitude hold's ultrasound: a new reading goes to the controller and to navdata."""
+        d = self.dynamics
+        reading = self.ultrasound.measure(self.t_s, d.p_B_in_W_m, d.q_WB)
+        if d.flight_state not in _MOTORS_ON:
+            self._raw_altitude_m, self._echo = 0.0, False
+        elif reading is not None:
+            self._echo = reading.echo
+            if reading.echo:
+                self._raw_altitude_m = reading.height_m
+                d.sense_altitude(reading.height_m)
+
+    def _altitude_m(self) -> float:
+        """Navdata's altitude [m]: the firmware's estimate with the motors on, else 0."""
+        d = self.dynamics
+        return round(max(d.altitude_estimate_m, 0.0), 3) if d.flight_state in _MOTORS_ON else 0.0
 
     def frame_due(self) -> bool:
         """Whether a camera frame is due at the current tick (30 fps on the 5 ms grid)."""
@@ -426,7 +448,7 @@ class SimDrone:
             pitch_rad=-pitch,
             roll_rad=roll,
             yaw_rad=-yaw,
-            altitude_m=round(max(d.altitude_m, 0.0), 3),
+            altitude_m=self._altitude_m(),
             velocity_mps=(vx, -vy, -vz),
             num_frames=self._frame_number,
         )
@@ -437,20 +459,21 @@ class SimDrone:
         f, w = sample.accel_mps2, sample.gyro_rad_s
         accs_frd = (float(f[0]), float(-f[1]), float(-f[2]))
         gyros_frd = (float(w[0]), float(-w[1]), float(-w[2]))
-        altitude_m = round(max(d.altitude_m, 0.0), 3)
+        altitude_m, raw_m = self._altitude_m(), round(self._raw_altitude_m, 3)
         # Accelerometer tilt angles, as the drone computes them from gravity alone.
         theta_a = math.atan2(-accs_frd[0], -accs_frd[2])
         phi_a = math.atan2(accs_frd[1], -accs_frd[2])
         # Raw counts: ≈2048 at 0 g and ≈512 LSB per g (inverted), ~16.4 LSB per °/s.
-        accs_lsb = tuple(int(np.clip(2048 - a / GRAVITY_MPS2 * 512, 0, 4095)) for a in accs_frd)
-        gyros_lsb = tuple(int(np.clip(math.degrees(g) * 16.4, -32768, 32767)) for g in gyros_frd)
+        # (min/max, not np.clip: the same numbers, and six scalar np.clip calls were ~8 % of a tick)
+        accs_lsb = tuple(int(min(max(2048 - a / GRAVITY_MPS2 * 512, 0), 4095)) for a in accs_frd)
+        gyros_lsb = tuple(int(min(max(math.degrees(g) * 16.4, -32768), 32767)) for g in gyros_frd)
         return [
             TimeOption((self.t_s - self._boot_t_s) % 2048.0),
             RawMeasuresOption(accs_lsb, gyros_lsb, (0, 0), 12.0 * d.battery_percent / 100 + 0.6,
-                              alt_temp_m=altitude_m),
+                              nb_echo=int(self._echo), alt_temp_m=raw_m),
             PhysMeasuresOption(35.0, 0, accs_frd, gyros_frd),
             EulerAnglesOption(theta_a, phi_a),
-            AltitudeOption(altitude_m, -float(d.v_W_mps[2]), altitude_m, altitude_m),
+            AltitudeOption(altitude_m, -float(d.v_W_mps[2]), altitude_m, raw_m),
         ]
 
 

@@ -128,6 +128,9 @@ def test_dashboard_loads_offline_and_video_keeps_arriving(dashboard: Dashboard, 
     # every telemetry field the page reads is in the station's schema of the message
     page.wait_for_function("() => document.body.dataset.telemetrySchema === 'ok'", timeout=WAIT_MS)
     assert page.inner_text("#st-link").startswith("connected")
+    # what the link lost, from the status (nothing is injected here)
+    page.wait_for_function("() => document.getElementById('st-lost').textContent.startsWith('nav ')", timeout=WAIT_MS)
+    assert page.get_attribute("#st-lost", "data-injected") == "no"
     assert page.inner_text("#st-battery").endswith("%")
     assert page.inner_text("#st-flight") == "landed"
     assert page.inner_text("#ro-alt").endswith(" m")

@@ -513,6 +513,11 @@ class Pipeline:
         with self._lock:
             return self._pending is None and not self._in_vision and self._seen is None
 
+    def backlog(self) -> int:
+        """IMU samples and drone states waiting for either stage (bounded by ``BACKLOG`` each)."""
+        with self._lock:
+            return len(self._imu) + len(self._states) + len(self._estimator_imu) + len(self._estimator_states)
+
     @property
     def laser(self) -> LaserConfig:
         return self._vision.laser_config

@@ -31,7 +31,7 @@ from gcs.link import EUROC, open_link
 from gcs.record.library import RecordingLibrary, default_directory
 from gcs.resources import web_dir
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
-from gcs.server.hub import Client
+from gcs.server.hub import STALL_S, Client
 from gcs.server.security import StationGuard, is_loopback, new_token
 from gcs.server.commands import CommandRefused
 from gcs.server.station import Station, StationSettings
@@ -45,6 +45,10 @@ MAX_WS_MESSAGE = 4096  # a layer toggle is a few dozen bytes
 # the station stops anyway. Unbounded (uvicorn's default), one viewer that stopped reading kept
 # the station up for good: the close of a socket with unsent data waits for the peer to read it.
 GRACEFUL_SHUTDOWN_S = 1
+# Once a WebSocket's handler has ended, its peer gets this long to take the last bytes and close;
+# then the connection is cut. A plain close waits for the peer to read what is buffered, so a
+# viewer that stopped reading kept its socket open for as long as it lived.
+WS_CLOSE_GRACE_S = 2.0
 
 Stick = Annotated[float, Field(ge=-1.0, le=1.0)]
 
@@ -144,11 +148,31 @@ class RecordingsModel(BaseModel):
     files: list[RecordingFileModel]
 
 
+class ViewersModel(BaseModel):
+    video: int
+    telemetry: int
+    pending: int
+
+
+class ResourcesModel(BaseModel):
+    """What the station holds now, counted on the objects themselves: a leak shows as growth."""
+
+    tasks: int
+    fds: int | None
+    threads: int
+    rss_bytes: int | None
+    pipeline_backlog: int
+    scene_pending: int
+    scene_points: int
+    recording_queued: int | None
+
+
 class StatusModel(BaseModel):
     source: str
     simulated: bool
     mode: Literal["manual", "autonomous"]
     flight_state: str
+    flight_state_received_s: float | None
     battery_percent: float | None
     camera: str
     fps: float
@@ -156,7 +180,8 @@ class StatusModel(BaseModel):
     uptime_s: float
     link: LinkModel
     counters: dict[str, float | int | None]
-    viewers: dict[str, int]
+    viewers: ViewersModel
+    resources: ResourcesModel
     viser_port: int
     processes: dict[str, int | None]
     recording: RecordingModel | None
@@ -383,7 +408,12 @@ async def _serve_client(ws: WebSocket, clients: set[Client], client: Client, sen
 
     async def sender() -> None:
         while True:
-            await send(await client.get())
+            item = await client.get()
+            try:
+                await asyncio.wait_for(send(item), STALL_S)
+            except TimeoutError:
+                log.info("WebSocket client %d stopped reading (a send waited %.0f s): dropped", client.id, STALL_S)
+                return
 
     async def reader() -> None:
         while True:
@@ -500,8 +530,19 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
 def _server(app: FastAPI, station: Station, **options):
     """The uvicorn server of ``gcs serve``, whose shutdown (SIGTERM, Ctrl-C) is bounded, cuts a start
     in progress short and starts stopping the station at once (landing a flying drone first),
-    while the connections close, not after them."""
+    while the connections close, not after them; its WebSockets are cut ``WS_CLOSE_GRACE_S`` after
+    their handler ends if the peer has not closed by then."""
     import uvicorn
+    from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+
+    class StationWebSocket(WebSocketsSansIOProtocol):
+        async def run_asgi(self) -> None:
+            await super().run_asgi()
+            self.loop.call_later(WS_CLOSE_GRACE_S, self._cut)
+
+        def _cut(self) -> None:
+            if not self.disconnected:
+                self.transport.abort()
 
     class StationServer(uvicorn.Server):
         def handle_exit(self, sig, frame) -> None:
@@ -513,7 +554,8 @@ def _server(app: FastAPI, station: Station, **options):
                 station.begin_stopping()
             await super().shutdown(sockets)
 
-    return StationServer(uvicorn.Config(app, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, **options))
+    return StationServer(uvicorn.Config(app, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, ws=StationWebSocket,
+                                        **options))
 
 
 def main(args) -> int:

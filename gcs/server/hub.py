@@ -1,8 +1,9 @@
 """Fan-out of video and telemetry to the browsers, latest wins per client.
 
 A slow viewer never stalls the pipeline or the other viewers: each client has a one-item slot
-that a newer item overwrites, and its own sender task. JPEGs are encoded on the pipeline thread,
-once per distinct set of overlay layers among the clients (most share the default).
+that a newer item overwrites, and its own sender task. A viewer that stops reading altogether is
+dropped once one send has waited ``STALL_S`` (its socket's buffers full). JPEGs are encoded on the
+pipeline thread, once per distinct set of overlay layers among the clients (most share the default).
 """
 
 from __future__ import annotations
@@ -25,6 +26,10 @@ log = logging.getLogger(__name__)
 
 JPEG_QUALITY = 80
 LATENCY_WINDOW = 600  # sends over which the latency median is taken
+# A send that waits this long (the viewer's socket full: it stopped reading) drops the viewer. A
+# slow viewer's sends go out within a frame time or two, latest wins; a stalled one would keep its
+# task, socket and buffered frame for as long as its peer keeps the connection open.
+STALL_S = 3.0
 
 
 class Client:
@@ -39,6 +44,11 @@ class Client:
         self._ready = asyncio.Event()
         self.sent = 0
         self.replaced = 0  # items overwritten before they were sent: this client is slow
+
+    @property
+    def pending(self) -> bool:
+        """Whether an item waits in the slot."""
+        return self._item is not None
 
     def put(self, item: object) -> None:
         if self._item is not None:
@@ -106,6 +116,12 @@ class Hub:
         """A JPEG of the frame received at ``received_s`` has just left the server."""
         if received_s > 0:
             self._latencies_ms.append((self._clock() - received_s) * 1000.0)
+
+    def clients(self) -> dict[str, int]:
+        """How many viewers of each kind are connected, and how many slots hold an item."""
+        everyone = [*self.video_clients, *self.telemetry_clients]
+        return {"video": len(self.video_clients), "telemetry": len(self.telemetry_clients),
+                "pending": sum(client.pending for client in everyone)}
 
     def latency_ms_median(self) -> float:
         values = sorted(self._latencies_ms)

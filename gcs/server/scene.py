@@ -411,6 +411,11 @@ class Scene:
     # ---------------------------------------------------------------------------------------
     # For the app, the tests and the layers added later
 
+    def held(self) -> tuple[int, int]:
+        """``(pending, points)``: updates waiting for the publisher, trajectory points kept (both
+        bounded: ``PENDING_MAX``, ``TRAJECTORY_MAX_POINTS`` per trajectory)."""
+        return len(self._pending), sum(len(layer.buffer) for layer in list(self._trajectories.values()))
+
     @property
     def port(self) -> int:
         """The port bound (the one requested before :meth:`start`)."""

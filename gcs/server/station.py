@@ -13,6 +13,7 @@ import dataclasses
 import logging
 import math
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -89,6 +90,8 @@ class Station:
         self._tasks: list[asyncio.Task] = []
         self._frame_times: list[float] = []
         self._last_phase: EkfPhase | None = None
+        self._flight_state: FlightState | None = None
+        self.flight_state_received_s: float | None = None  # time.monotonic(): first navdata in this state
         self._stopping: asyncio.Task | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._starting: asyncio.Task | None = None
@@ -281,6 +284,8 @@ class Station:
 
     async def _pump_states(self) -> None:
         async for state in self.link.states():
+            if state.flight_state != self._flight_state:
+                self._flight_state, self.flight_state_received_s = state.flight_state, time.monotonic()
             self.pipeline.feed_state(state)
 
     def _on_snapshot(self, snapshot) -> None:
@@ -351,6 +356,7 @@ class Station:
             "simulated": self.simulated,
             "mode": self.commands.mode,
             "flight_state": state.flight_state.value if state else FlightState.UNKNOWN.value,
+            "flight_state_received_s": self.flight_state_received_s,
             "battery_percent": state.battery_percent if state else None,
             "camera": self.link.camera,
             "fps": self.fps,
@@ -358,13 +364,25 @@ class Station:
             "uptime_s": time.monotonic() - self.started_s,
             "link": dataclasses.asdict(health),
             "counters": dataclasses.asdict(counters),
-            "viewers": {"video": len(self.hub.video_clients), "telemetry": len(self.hub.telemetry_clients)},
+            "viewers": self.hub.clients(),
+            "resources": self.resources(),
             "viser_port": self.scene.port,
             "processes": {"station": os.getpid(), "estimators": self.pipeline.estimator_pid,
                           "simulator": self.link.child_pid},
             "recording": self.recording_status(),
             "replay": None if self.link.replay is None else self.link.replay.status(),
         })
+
+    def resources(self) -> dict:
+        """What the station holds, counted on the objects: tasks on the loop, open file descriptors,
+        threads, resident memory, and the queues between its parts. A viewer, a request or a long
+        flight that leaves something behind shows as one of them growing."""
+        scene_pending, scene_points = self.scene.held()
+        recorder = self.recorder
+        return {"tasks": len(asyncio.all_tasks()), "fds": _open_fds(), "threads": threading.active_count(),
+                "rss_bytes": _rss_bytes(), "pipeline_backlog": self.pipeline.backlog(),
+                "scene_pending": scene_pending, "scene_points": scene_points,
+                "recording_queued": None if recorder is None else recorder.stats.queued}
 
     def recording_status(self) -> dict | None:
         recorder = self.recorder
@@ -394,6 +412,23 @@ async def _each_logged(parts: list[tuple[str, object]]) -> None:
         log.log(logging.WARNING if slow else logging.INFO, "stopping: the %s took %.2f s", name, took_s)
 
     await asyncio.gather(*(timed(name, coroutine) for name, coroutine in parts))
+
+
+def _open_fds() -> int | None:
+    """This process's open file descriptors (``None`` where ``/proc`` does not say)."""
+    try:
+        return len(os.listdir("/proc/self/fd")) - 1  # less the one listdir holds open
+    except OSError:
+        return None
+
+
+def _rss_bytes() -> int | None:
+    """This process's resident memory [bytes] (``None`` where ``/proc`` does not say)."""
+    try:
+        with open("/proc/self/statm") as file:
+            return int(file.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _finite(value):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from gcs import __version__
@@ -30,6 +31,7 @@ HANDLERS = {
     "bench slam": "gcs.bench.slam:main",
     "bench serve": "gcs.bench.serve:main",
     "bench replay": "gcs.bench.replay:main",
+    "bench faults": "gcs.bench.faults:main",
     "eval": "gcs.eval.command:main",
     "export": "gcs.eval.euroc:export_main",
     "laser calibrate": "gcs.vision.calibrate:main",
@@ -168,6 +170,25 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "replay":
             target.add_argument("--seconds", type=float, default=60.0, metavar="S",
                                 help="the recorded flight's length (default 60)")
+    faults = targets.add_parser(
+        "faults", help="the station when things go wrong: EMERGENCY under load, a viewer storm, a long flight",
+        description="Three parts, each on a gcs serve of its own: EMERGENCY's latency with video viewers, REST "
+        "commands and CPU load; WebSocket clients connecting and leaving in a loop (what is left behind, the "
+        "frame rate of a viewer that stays, a viewer that stops reading); a long flight's memory and queues.")
+    for flag, kind, default, text in (
+        ("--tries", int, 20, "EMERGENCY: take-offs, each ended by an EMERGENCY"),
+        ("--viewers", int, 20, "EMERGENCY: video viewers connected"),
+        ("--rest-hz", float, 100.0, "EMERGENCY: REST commands a second from other clients"),
+        ("--cpu-load", int, os.cpu_count() or 2, "EMERGENCY: processes spinning on the CPU beside the station"),
+        ("--storm-clients", int, 100, "storm: clients connecting and leaving at once"),
+        ("--storm-seconds", float, 60.0, "storm: how long"),
+        ("--flight-seconds", float, 1800.0, "long flight: how long (0 leaves it out)"),
+        ("--memory-at", float, 300.0, "long flight: the time of the memory compared with the end's"),
+        ("--sample", float, 10.0, "long flight: seconds between samples of the station's status"),
+    ):
+        faults.add_argument(flag, type=kind, default=default, metavar="N" if kind is int else "X",
+                            help=f"{text} (default {default})")
+    _add_json(faults, "the figures")
 
     # gcs eval
     evaluate = commands.add_parser(

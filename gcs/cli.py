@@ -188,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         faults.add_argument(flag, type=kind, default=default, metavar="N" if kind is int else "X",
                             help=f"{text} (default {default})")
+    faults.add_argument("--parts", default="emergency,storm,flight", metavar="LIST",
+                        help="the parts to run, comma-separated (default emergency,storm,flight)")
     _add_json(faults, "the figures")
 
     # gcs eval

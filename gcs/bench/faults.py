@@ -32,6 +32,7 @@ import base64
 import contextlib
 import dataclasses
 import json
+import logging
 import os
 import random
 import select
@@ -48,14 +49,18 @@ from gcs.bench.common import cpu_name
 from gcs.errors import GcsError
 from gcs.eval.station import ServeProcess
 
+log = logging.getLogger(__name__)
+
 GOAL_EMERGENCY_MEDIAN_MS = 100.0
 GOAL_EMERGENCY_MAX_MS = 250.0
 GOAL_STEADY_RATIO = 0.9
 GOAL_MEMORY_GROWTH = 0.10
 FLYING = ("hovering", "flying")
 ON_THE_FLOOR = ("landed", "emergency")
-STATE_TIMEOUT_S = 20.0  # for a take-off, or an emergency to show
+START_TIMEOUT_S = 300.0  # for a station to be ready: the shared machine may be loaded many times over
+STATE_TIMEOUT_S = 60.0  # for a take-off, or an emergency to show (the machine may be loaded)
 SETTLE_S = 15.0  # after the storm, for the station to let go of what the clients held
+PARTS = ("emergency", "storm", "flight")
 STALL_RCVBUF = 4096  # the stalled viewer's receive buffer [bytes]: its window fills within a frame
 
 
@@ -72,6 +77,7 @@ class FaultOptions:
     flight_s: float
     memory_at_s: float
     sample_s: float
+    parts: tuple[str, ...] = PARTS
 
 
 # ------------------------------------------------------------------------------------------------
@@ -108,16 +114,31 @@ async def _take_off(api: httpx.AsyncClient) -> None:
 
 
 class _Viewer:
-    """A video or telemetry WebSocket that reads everything, counting messages with their times."""
+    """A video or telemetry WebSocket that reads everything, counting messages with their times.
 
-    def __init__(self, url: str) -> None:
+    With ``reconnect``, a connection the station ends is made again and counted (``reconnects``):
+    a long flight must not end because its viewer once was; otherwise the end is an error.
+    """
+
+    def __init__(self, url: str, reconnect: bool = False) -> None:
         self.url = url
+        self.reconnect = reconnect
+        self.reconnects = 0
         self.times: list[float] = []
 
     async def run(self) -> None:
-        async with websockets.connect(self.url, max_size=2**23) as ws:
-            async for _ in ws:
-                self.times.append(time.monotonic())
+        while True:
+            try:
+                async with websockets.connect(self.url, max_size=2**23) as ws:
+                    async for _ in ws:
+                        self.times.append(time.monotonic())
+            except (OSError, websockets.WebSocketException):
+                if not self.reconnect:
+                    raise
+            if not self.reconnect:
+                raise GcsError(f"the station closed the viewer of {self.url}")
+            self.reconnects += 1
+            await asyncio.sleep(0.5)
 
     def rate(self, t0: float, t1: float) -> float:
         return sum(t0 <= t < t1 for t in self.times) / (t1 - t0)
@@ -363,12 +384,16 @@ async def _pilot(api: httpx.AsyncClient, flight: dict) -> None:
         for (roll, pitch, gaz, yaw), seconds in PATTERN:
             end = time.monotonic() + seconds
             while time.monotonic() < end:
-                response = await api.post("/api/commands/move", json={
-                    "roll": roll, "pitch": pitch, "gaz": gaz, "yaw": yaw, "duration_s": 2 * period})
-                if response.status_code == 409:  # on the floor (a wall, an emergency): up again
-                    flight["takeoffs"] += 1
-                    await _take_off(api)
-                flight["moves"] += 1
+                try:
+                    response = await api.post("/api/commands/move", json={
+                        "roll": roll, "pitch": pitch, "gaz": gaz, "yaw": yaw, "duration_s": 2 * period})
+                    if response.status_code == 409:  # on the floor (a wall, an emergency): up again
+                        flight["takeoffs"] += 1
+                        await _take_off(api)
+                    flight["moves"] += 1
+                except (httpx.HTTPError, GcsError) as exc:  # a slow answer or take-off: say so, fly on
+                    flight["pilot_errors"] += 1
+                    log.info("long flight: %r", exc)
                 await asyncio.sleep(period)
 
 
@@ -380,10 +405,10 @@ def _third_median(samples: list[dict], key, which: int) -> float | None:
 
 async def long_flight(station: ServeProcess, options: FaultOptions) -> dict:
     """The long flight of the module docstring."""
-    viewer = _Viewer(f"{station.ws_url}/ws/video")
-    telemetry = _Viewer(f"{station.ws_url}/ws/telemetry")
+    viewer = _Viewer(f"{station.ws_url}/ws/video", reconnect=True)
+    telemetry = _Viewer(f"{station.ws_url}/ws/telemetry", reconnect=True)
     tasks = [asyncio.create_task(viewer.run()), asyncio.create_task(telemetry.run())]
-    flight = {"takeoffs": 1, "moves": 0}
+    flight = {"takeoffs": 1, "moves": 0, "pilot_errors": 0, "status_errors": 0}
     samples: list[dict] = []
     try:
         async with httpx.AsyncClient(base_url=station.base_url, timeout=10.0) as api:
@@ -393,7 +418,12 @@ async def long_flight(station: ServeProcess, options: FaultOptions) -> dict:
             while (t := time.monotonic() - t0) < options.flight_s:
                 await asyncio.sleep(min(options.sample_s, max(0.0, options.flight_s - t)))
                 sent = time.monotonic()
-                status = await _status(api)
+                try:
+                    status = await _status(api)
+                except httpx.HTTPError as exc:
+                    flight["status_errors"] += 1
+                    log.info("long flight: status: %r", exc)
+                    continue
                 status["t_s"], status["rest_ms"] = time.monotonic() - t0, (time.monotonic() - sent) * 1000.0
                 samples.append(status)
                 for task in tasks:
@@ -433,6 +463,10 @@ async def long_flight(station: ServeProcess, options: FaultOptions) -> dict:
         "viewer_fps": round(viewer.rate(t0, t0 + end["t_s"]), 2),
         "telemetry_hz": round(telemetry.rate(t0, t0 + end["t_s"]), 2),
         "takeoffs": flight["takeoffs"],
+        "pilot_errors": flight["pilot_errors"],
+        "status_errors": flight["status_errors"],
+        "viewer_reconnects": viewer.reconnects,
+        "telemetry_reconnects": telemetry.reconnects,
         "moves": flight["moves"],
         "goal_rss_growth": GOAL_MEMORY_GROWTH,
     }
@@ -444,17 +478,15 @@ async def long_flight(station: ServeProcess, options: FaultOptions) -> dict:
 
 def _part(run, options: FaultOptions) -> dict:
     """One part on a station of its own."""
-    with ServeProcess() as station:
+    with ServeProcess(start_timeout_s=START_TIMEOUT_S) as station:
         return asyncio.run(run(station, options))
 
 
 def bench_faults(options: FaultOptions) -> dict:
     """Every part (module docstring); one JSON-able dict."""
-    result = {
-        "emergency": _part(emergency_under_load, options),
-        "storm": _part(viewer_storm, options),
-        "flight": _part(long_flight, options) if options.flight_s > 0 else None,
-    }
+    runs = {"emergency": emergency_under_load, "storm": viewer_storm, "flight": long_flight}
+    result = {name: _part(run, options) if name in options.parts and not (name == "flight" and options.flight_s == 0)
+              else None for name, run in runs.items()}
     # Link faults (a relay that drops, delays and cuts the drone's traffic) have a bench of their
     # own, gcs.bench.linkfaults; its dict goes in here as result["link"].
     result["cpu"] = cpu_name()
@@ -465,7 +497,11 @@ def main(args: argparse.Namespace) -> int:
     """Run the bench and print its figures (one JSON object with ``--json``)."""
     options = FaultOptions(tries=args.tries, viewers=args.viewers, rest_hz=args.rest_hz, cpu_load=args.cpu_load,
                            storm_clients=args.storm_clients, storm_s=args.storm_seconds,
-                           flight_s=args.flight_seconds, memory_at_s=args.memory_at, sample_s=args.sample)
+                           flight_s=args.flight_seconds, memory_at_s=args.memory_at, sample_s=args.sample,
+                           parts=tuple(args.parts.split(",")))
+    unknown = set(options.parts) - set(PARTS)
+    if unknown or not options.parts:
+        raise GcsError(f"--parts takes a comma-separated list of {', '.join(PARTS)}; got {args.parts!r}")
     for name, value in (("tries", options.tries), ("viewers", options.viewers), ("storm-clients", options.storm_clients)):
         if value < 1:
             raise GcsError(f"--{name} must be at least 1, got {value}")
@@ -479,15 +515,18 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(result))
         return 0
     e, s, f = result["emergency"], result["storm"], result["flight"]
-    print(f"EMERGENCY under load ({e['viewers']} video viewers, REST at {e['rest_hz']:.0f}/s, "
-          f"{e['cpu_load_processes']} CPU spinners; {result['cpu']}):\n"
-          f"  POST to the emergency state received: median {e['latency_ms_median']} ms, max {e['latency_ms_max']} ms "
-          f"over {e['tries']} tries (goal ≤ {GOAL_EMERGENCY_MEDIAN_MS:.0f} / ≤ {GOAL_EMERGENCY_MAX_MS:.0f})")
-    print(f"viewer storm ({s['clients']} clients, {s['seconds']:.0f} s, {s['connects']} connections, "
-          f"{s['left_without_close']} left without a close frame):\n"
-          f"  left behind {s['left_behind']}\n"
-          f"  the staying viewer got {s['steady_ratio']} of its frame rate (goal ≥ {GOAL_STEADY_RATIO}); "
-          f"the stalled viewer was cut after {s['stalled_viewer_cut_after_s']} s")
+    if e is not None:
+        print(f"EMERGENCY under load ({e['viewers']} video viewers, REST at {e['rest_hz']:.0f}/s, "
+              f"{e['cpu_load_processes']} CPU spinners; {result['cpu']}):\n"
+              f"  POST to the emergency state received: median {e['latency_ms_median']} ms, max "
+              f"{e['latency_ms_max']} ms over {e['tries']} tries (goal ≤ {GOAL_EMERGENCY_MEDIAN_MS:.0f} / "
+              f"≤ {GOAL_EMERGENCY_MAX_MS:.0f})")
+    if s is not None:
+        print(f"viewer storm ({s['clients']} clients, {s['seconds']:.0f} s, {s['connects']} connections, "
+              f"{s['left_without_close']} left without a close frame):\n"
+              f"  left behind {s['left_behind']}\n"
+              f"  the staying viewer got {s['steady_ratio']} of its frame rate (goal ≥ {GOAL_STEADY_RATIO}); "
+              f"the stalled viewer was cut after {s['stalled_viewer_cut_after_s']} s")
     if f is not None:
         print(f"long flight ({f['seconds']:.0f} s): resident memory {f['rss_mb_at_mark']} MB at "
               f"{f['memory_mark_s']:.0f} s, {f['rss_mb_end']} MB at the end ({100 * f['rss_growth']:+.1f} %, "

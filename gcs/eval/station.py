@@ -79,6 +79,8 @@ class ServeProcess:
         record: record the session (into :attr:`record_dir`), as ``gcs serve`` does by default.
         process_group: start the station in a process group of its own, which its children join,
             so that a test can signal the group as a terminal's Ctrl-C does.
+        start_timeout_s: how long :meth:`start` waits for the station to be ready (a machine
+            oversubscribed many times over takes minutes to start one).
         port, viser_port, sim_port_base: chosen free by :meth:`start`.
         home: the station's home: a new temporary folder unless given before :meth:`start` (a
             test's, prepared with a drone profile); removed by :meth:`stop` either way.
@@ -91,6 +93,7 @@ class ServeProcess:
     program: tuple[str, ...] = ()
     record: bool = True
     process_group: bool = False
+    start_timeout_s: float = START_TIMEOUT_S
     port: int = 0
     viser_port: int = 0
     sim_port_base: int = 0
@@ -148,7 +151,7 @@ class ServeProcess:
                                             process_group=0 if self.process_group else None)
         if not wait:
             return
-        deadline = time.monotonic() + START_TIMEOUT_S
+        deadline = time.monotonic() + self.start_timeout_s
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
                 code, output = self.process.returncode, self.output()
@@ -163,7 +166,7 @@ class ServeProcess:
             time.sleep(0.2)
         output = self.output()
         self.stop()
-        raise GcsError(f"gcs serve was not ready in {START_TIMEOUT_S:.0f} s: {output}")
+        raise GcsError(f"gcs serve was not ready in {self.start_timeout_s:.0f} s: {output}")
 
     def stop(self) -> None:
         """Stop the station as Ctrl-C does (its lifespan stops the simulated drone), kill if stuck;

@@ -83,6 +83,7 @@ from gcs.sim.world import make_world
 log = logging.getLogger(__name__)
 
 TICK_S = 0.005  # navdata and physics at 200 Hz
+FRAME_LAG_S = 0.033  # a frame due further behind the wall clock than one frame time is skipped
 DEMO_EVERY_TICKS = 13  # demo navdata at ~15 Hz
 COM_WATCHDOG_S = 0.05
 GOP = 15
@@ -544,7 +545,13 @@ class SimServer:
         self._render_thread.shutdown(wait=True, cancel_futures=True)
 
     async def _run(self) -> None:
-        """The drone's clock: tick every 5 ms of wall time, catching up after a stall."""
+        """The drone's clock: tick every 5 ms of wall time, catching up after a stall.
+
+        The loop is given back after every tick, so that an AT command (an EMERGENCY) is obeyed
+        within one tick's work even while the clock catches up: a starved simulator once ran
+        seconds of ticks in one go and took the emergency only after them. A frame falling due
+        more than ``FRAME_LAG_S`` behind the wall clock is not rendered (counted in
+        ``frames_skipped``): it shows a past moment, and rendering it kept the clock behind."""
         start = time.monotonic()
         while True:
             due = int((time.monotonic() - start) / TICK_S)
@@ -553,7 +560,11 @@ class SimServer:
                 if datagram is not None and self.navdata_client is not None and self._navdata is not None:
                     self._navdata.sendto(datagram, self.navdata_client)
                 if self.drone.frame_due():
-                    self._start_frame()
+                    if time.monotonic() - (start + self.drone.ticks * TICK_S) > FRAME_LAG_S:
+                        self.frames_skipped += 1
+                    else:
+                        self._start_frame()
+                await asyncio.sleep(0)
             await asyncio.sleep(max(0.0, start + (self.drone.ticks + 1) * TICK_S - time.monotonic()))
 
     def _start_frame(self) -> None:

@@ -13,6 +13,8 @@ import dataclasses
 import json
 import logging
 import math
+import socket
+import struct
 import sys
 from pathlib import Path
 from typing import Annotated, Literal
@@ -49,6 +51,10 @@ GRACEFUL_SHUTDOWN_S = 1
 # then the connection is cut. A plain close waits for the peer to read what is buffered, so a
 # viewer that stopped reading kept its socket open for as long as it lived.
 WS_CLOSE_GRACE_S = 2.0
+# A WebSocket's kernel send buffer [bytes; Linux doubles it]. Autotuned, loopback's grew to 4 MB:
+# a hundred JPEGs queued behind a slow viewer (seconds of stale video, defeating latest wins) and
+# some 20 s before a viewer that stopped reading filled it and was noticed.
+WS_SEND_BUFFER_BYTES = 256 * 1024
 
 Stick = Annotated[float, Field(ge=-1.0, le=1.0)]
 
@@ -536,13 +542,27 @@ def _server(app: FastAPI, station: Station, **options):
     from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 
     class StationWebSocket(WebSocketsSansIOProtocol):
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            sock = transport.get_extra_info("socket")
+            if sock is not None:
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, WS_SEND_BUFFER_BYTES)
+
         async def run_asgi(self) -> None:
             await super().run_asgi()
             self.loop.call_later(WS_CLOSE_GRACE_S, self._cut)
 
         def _cut(self) -> None:
-            if not self.disconnected:
-                self.transport.abort()
+            if self.disconnected:
+                return
+            # A reset, not a close: a closed socket with unsent data lingers in the kernel, its
+            # buffer held and its peer never told, for as long as the peer keeps its window shut.
+            sock = self.transport.get_extra_info("socket")
+            if sock is not None:
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            self.transport.abort()
 
     class StationServer(uvicorn.Server):
         def handle_exit(self, sig, frame) -> None:

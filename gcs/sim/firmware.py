@@ -83,7 +83,6 @@ from gcs.sim.world import make_world
 log = logging.getLogger(__name__)
 
 TICK_S = 0.005  # navdata and physics at 200 Hz
-FRAME_LAG_S = 0.033  # a frame due further behind the wall clock than one frame time is skipped
 DEMO_EVERY_TICKS = 13  # demo navdata at ~15 Hz
 COM_WATCHDOG_S = 0.05
 GOP = 15
@@ -549,9 +548,9 @@ class SimServer:
 
         The loop is given back after every tick, so that an AT command (an EMERGENCY) is obeyed
         within one tick's work even while the clock catches up: a starved simulator once ran
-        seconds of ticks in one go and took the emergency only after them. A frame falling due
-        more than ``FRAME_LAG_S`` behind the wall clock is not rendered (counted in
-        ``frames_skipped``): it shows a past moment, and rendering it kept the clock behind."""
+        seconds of ticks in one go and took the emergency only after them. (Skipping the frames
+        that fell due behind the wall clock, tried too, starved the station of video for seconds
+        on a loaded machine: the render thread's own busy-skip is the throttle.)"""
         start = time.monotonic()
         while True:
             due = int((time.monotonic() - start) / TICK_S)
@@ -560,10 +559,7 @@ class SimServer:
                 if datagram is not None and self.navdata_client is not None and self._navdata is not None:
                     self._navdata.sendto(datagram, self.navdata_client)
                 if self.drone.frame_due():
-                    if time.monotonic() - (start + self.drone.ticks * TICK_S) > FRAME_LAG_S:
-                        self.frames_skipped += 1
-                    else:
-                        self._start_frame()
+                    self._start_frame()
                 await asyncio.sleep(0)
             await asyncio.sleep(max(0.0, start + (self.drone.ticks + 1) * TICK_S - time.monotonic()))
 

@@ -40,6 +40,7 @@ import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 import httpx
@@ -59,7 +60,8 @@ FLYING = ("hovering", "flying")
 ON_THE_FLOOR = ("landed", "emergency")
 START_TIMEOUT_S = 300.0  # for a station to be ready: the shared machine may be loaded many times over
 STATE_TIMEOUT_S = 60.0  # for a take-off, or an emergency to show (the machine may be loaded)
-SETTLE_S = 15.0  # after the storm, for the station to let go of what the clients held
+BASELINE_S = 10.0  # the staying viewer's frame rate before the storm, measured over this long
+SETTLE_S = 30.0  # after the storm, for the station to let go of what the clients held
 PARTS = ("emergency", "storm", "flight")
 STALL_RCVBUF = 4096  # the stalled viewer's receive buffer [bytes]: its window fills within a frame
 
@@ -91,11 +93,15 @@ async def _status(api: httpx.AsyncClient) -> dict:
 
 
 async def _wait_state(api: httpx.AsyncClient, states: tuple[str, ...], timeout_s: float = STATE_TIMEOUT_S,
-                      period_s: float = 0.05) -> dict:
+                      period_s: float = 0.05, since_s: float | None = None) -> dict:
+    """The first status in one of ``states``; with ``since_s``, also with ``flight_state_received_s``
+    after it: the flight state is the link's latest, its time the station's own intake of it, which
+    can come a moment later."""
     deadline = time.monotonic() + timeout_s
     while True:
         status = await _status(api)
-        if status["flight_state"] in states:
+        received_s = status["flight_state_received_s"]
+        if status["flight_state"] in states and (since_s is None or (received_s is not None and received_s > since_s)):
             return status
         if time.monotonic() > deadline:
             raise GcsError(f"the drone was {status['flight_state']}, not {'/'.join(states)}, after {timeout_s:.0f} s")
@@ -207,7 +213,7 @@ async def emergency_under_load(station: ServeProcess, options: FaultOptions) -> 
                 response = await api.post("/api/commands/emergency")
                 answers_ms.append((time.monotonic() - sent) * 1000.0)
                 response.raise_for_status()
-                status = await _wait_state(api, ("emergency",), period_s=0.01)
+                status = await _wait_state(api, ("emergency",), period_s=0.01, since_s=sent)
                 latencies_ms.append((status["flight_state_received_s"] - sent) * 1000.0)
             last = await _status(api)
             t_last = time.monotonic()
@@ -302,17 +308,58 @@ def _held(status: dict) -> dict:
             "filled_slots": viewers["pending"]}
 
 
+# The staying viewer, in a process of its own: in the storm's process its reads would wait behind
+# the hundred others', and what it got would measure this bench, not the station. It prints the
+# time.monotonic() of each message (one clock for every process of the machine).
+STEADY_VIEWER = """
+import sys, time
+from websockets.sync.client import connect
+with connect(sys.argv[1], max_size=2**23) as ws:
+    for _ in ws:
+        print(f"{time.monotonic():.4f}", flush=True)
+"""
+
+
+class _SteadyViewer:
+    """:data:`STEADY_VIEWER` in a subprocess, its message times read back from a file."""
+
+    def __init__(self, url: str, path) -> None:
+        self._path = path
+        with open(path, "w") as out:
+            self._process = subprocess.Popen([sys.executable, "-c", STEADY_VIEWER, url], stdin=subprocess.DEVNULL,
+                                             stdout=out, stderr=subprocess.DEVNULL)
+
+    @property
+    def times(self) -> list[float]:
+        with open(self._path) as file:
+            return [float(line) for line in file.read().splitlines()[:-1]]  # the last may be half written
+
+    def rate(self, t0: float, t1: float) -> float:
+        return sum(t0 <= t < t1 for t in self.times) / (t1 - t0)
+
+    def alive(self) -> bool:
+        return self._process.poll() is None
+
+    def stop(self) -> None:
+        self._process.kill()
+        self._process.wait()
+
+
 async def viewer_storm(station: ServeProcess, options: FaultOptions) -> dict:
     """The storm of the module docstring; what it left behind and what the staying viewer got."""
-    steady = _Viewer(f"{station.ws_url}/ws/video")
-    tasks = [asyncio.create_task(steady.run())]
+    tasks: list[asyncio.Task] = []
     counts = {"connects": 0, "aborted": 0, "errors": 0, "last_error": None}
+    folder = tempfile.TemporaryDirectory(prefix="gcs-bench-storm-")
+    steady = _SteadyViewer(f"{station.ws_url}/ws/video", os.path.join(folder.name, "steady"))
     try:
         async with httpx.AsyncClient(base_url=station.base_url, timeout=10.0) as api:
+            deadline = time.monotonic() + STATE_TIMEOUT_S
             while not steady.times:
+                if not steady.alive() or time.monotonic() > deadline:
+                    raise GcsError("the staying viewer got no video")
                 await asyncio.sleep(0.1)
             t0 = time.monotonic()
-            await asyncio.sleep(3.0)
+            await asyncio.sleep(BASELINE_S)
             before = _held(await _status(api))
             t_storm = time.monotonic()
             stalled = await asyncio.to_thread(_stalled_socket, station)
@@ -329,7 +376,7 @@ async def viewer_storm(station: ServeProcess, options: FaultOptions) -> dict:
                 peak = {k: max(peak[k], now[k]) for k in peak}
                 if stalled_cut_s is None and _cut_by_peer(stalled):
                     stalled_cut_s = round(time.monotonic() - t_storm, 2)
-            await asyncio.gather(*tasks[1:])
+            await asyncio.gather(*tasks)
             t_end = time.monotonic()
             # the steady viewer's share, and the station letting go of the stalled one, settle now
             settle_deadline = t_end + SETTLE_S
@@ -342,12 +389,14 @@ async def viewer_storm(station: ServeProcess, options: FaultOptions) -> dict:
                     break
                 await asyncio.sleep(0.25)
             stalled.close()
-            if tasks[0].done():
-                tasks[0].result()
+            if not steady.alive():
+                raise GcsError("the station dropped the staying viewer")
+        baseline_fps = steady.rate(t0, t_storm)
+        storm_fps = steady.rate(t_storm, t_end)
     finally:
         await _cancel(tasks)
-    baseline_fps = steady.rate(t0, t_storm)
-    storm_fps = steady.rate(t_storm, t_end)
+        steady.stop()
+        folder.cleanup()
     return {
         "clients": options.storm_clients,
         "seconds": options.storm_s,

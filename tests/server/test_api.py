@@ -59,7 +59,12 @@ def test_status_reports_link_flight_and_counters(api, station):
     assert counters["frames_in"] >= counters["frames_processed"] > 0
     assert counters["imu_samples"] > 0
     assert counters["processing_ms_median"] > 0
-    assert set(status["viewers"]) == {"video", "telemetry"}
+    assert set(status["viewers"]) == {"video", "telemetry", "pending"}
+    resources = status["resources"]
+    assert resources["tasks"] > 0 and resources["fds"] > 0 and resources["threads"] > 1
+    assert resources["rss_bytes"] > 10e6  # a Python with numpy, OpenCV and FastAPI loaded
+    assert resources["pipeline_backlog"] >= 0 and resources["scene_pending"] >= 0
+    assert status["flight_state_received_s"] is not None  # navdata came, in some state
 
 
 # ------------------------------------------------------------------------------------------------

@@ -85,15 +85,16 @@ class Viewers:
 
     def wait_stalled(self, timeout_s: float = 60.0) -> None:
         """Until the kernel's buffers towards every stalled viewer are full (their unsent bytes stay
-        the same for 1 s): the station's own buffers fill from then on, and closing such a socket
-        waits for the viewer to read. A few MB at the video's rate: ~15 s."""
+        the same for 0.5 s): the station's own buffers fill from then on, and closing such a socket
+        waits for the viewer to read. Half a MB at the video's rate: a second or two; the station
+        drops such a viewer 3 s after that, so stall them just before this."""
         def queues() -> list[int | None]:
             return [send_queue(self.station.port, sock) for sock in self.stalled]
 
         deadline = time.monotonic() + timeout_s
         before = queues()
         while time.monotonic() < deadline:
-            time.sleep(1.0)
+            time.sleep(0.5)
             now = queues()
             if all(q is not None and q > 0 and q == b for q, b in zip(now, before)):
                 return
@@ -201,7 +202,6 @@ def test_sigterm_in_flight_with_every_kind_of_viewer_lands_and_exits_within_5_s(
     station = start_station()
     viewers = Viewers(station)
     try:
-        viewers.stall(2)
         viewers.read("/ws/video", 3)
         viewers.read("/ws/telemetry", 2)
         viewers.reset("/ws/video", 3)
@@ -211,6 +211,7 @@ def test_sigterm_in_flight_with_every_kind_of_viewer_lands_and_exits_within_5_s(
         with httpx.Client(base_url=station.base_url, timeout=10.0) as api:
             assert api.post("/api/commands/takeoff").status_code == 200
             wait_until(lambda: api.get("/api/status").json()["flight_state"] == "hovering", 15.0, "hovering")
+            viewers.stall(2)
             status = api.get("/api/status").json()
         viewers.wait_stalled()
         assert status["viewers"]["video"] >= 5 and status["viewers"]["telemetry"] >= 2

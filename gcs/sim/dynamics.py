@@ -11,7 +11,14 @@ The onboard controller, as the real drone behaves to a pilot:
   thrust balances gravity, so the tilt gives a horizontal acceleration ≈ ``g·tan(tilt)``, minus
   linear drag;
 - gaz sets the vertical speed ``gaz × vz_max_mps``; at gaz 0 the altitude is held, and the climb
-  stops at ``altitude_max_m``;
+  stops at ``altitude_max_m``. The altitude the loops fly on is the firmware's estimate
+  (:attr:`DroneDynamics.altitude_estimate_m`): each altimeter reading
+  (:meth:`DroneDynamics.sense_altitude`, the ultrasound's, fed by the firmware) sets it, and between
+  readings, or with no echo, it moves with the vertical velocity, as the real firmware carries it
+  on with its accelerometers and pressure sensor. So over a box the drone climbs to keep its height
+  above the box, as the real one does, and it keeps its altitude where the ultrasound hears
+  nothing. Until a first reading after the motors start, the estimate is the true height above
+  the floor;
 - the yaw stick sets the yaw rate ``yaw × yaw_rate_max_rad_s`` (first-order);
 - hovering (and taking off, and landing) brakes the horizontal velocity to zero, as the real drone
   does with its bottom camera.
@@ -49,7 +56,8 @@ from gcs.messages import FlightState, SimTruth
 logger = logging.getLogger(__name__)
 
 DistanceFn = Callable[[np.ndarray], float]
-"""Distance [m] from a point in W to the nearest surface of the world (walls, obstacles)."""
+"""Distance [m] from a point in W to the nearest surface of the world (walls, obstacles); the
+surfaces stand still (a true distance, so it changes no faster than the point moves)."""
 
 _POWERED = frozenset(
     {FlightState.TAKING_OFF, FlightState.HOVERING, FlightState.FLYING, FlightState.LANDING}
@@ -129,10 +137,16 @@ class DroneDynamics:
         self._yaw_rate = 0.0  # ZYX yaw rate the yaw loop has reached [rad/s]
         self._sticks = np.zeros(4)  # roll, pitch, gaz, yaw fractions
         self._z_hold_m = 0.0
+        self._altitude_est_m: float | None = None  # the firmware's altitude once an altimeter fed it
         self._state = FlightState.LANDED
         self._on_floor = self._p[2] <= 0.0
         self._collided = False
         self._battery_percent = float(battery_percent)
+        # Where distance_fn was last asked and what it said: the distance changes no faster than
+        # the position (it is 1-Lipschitz), so until the drone has moved that far, less the radius,
+        # no surface can be within the radius, and it need not be asked again (it is most of a step).
+        self._clear_p = np.full(3, np.nan)
+        self._clear_m = -math.inf
 
     # ---------------------------------------------------------------------------------------
     # Commands
@@ -181,6 +195,13 @@ class DroneDynamics:
         """Re-level the attitude reference; accepted only when landed (the floor is level)."""
         return self._state == FlightState.LANDED
 
+    def sense_altitude(self, altitude_m: float) -> None:
+        """The altimeter's newest height above the surface below [m]: the altitude estimate the
+        altitude hold, the take-off and the landing fly on starts again from it. Ignored with the
+        motors off (the estimate is reset then) and when not a finite number."""
+        if self._state in _POWERED and math.isfinite(altitude_m):
+            self._altitude_est_m = float(altitude_m)
+
     def set_limits(self, limits: DroneLimitsConfig) -> None:
         """Apply new control limits (the firmware's ``control:*`` configuration keys)."""
         self._limits = limits
@@ -208,7 +229,10 @@ class DroneDynamics:
             a_W, omega_B = self._unpowered_motion(dt)
         a_W = self._floor_contact(a_W, dt)
         f_B = specific_force_B(self._q, a_W)
+        z_before_m = self._p[2]
         self._p, self._v, self._q = strapdown_step(self._p, self._v, self._q, f_B, omega_B, dt)
+        if self._altitude_est_m is not None:  # carried on with the climb between readings
+            self._altitude_est_m += self._p[2] - z_before_m
         self._omega_B = omega_B
         self._drain_battery(dt)
         return f_B, omega_B
@@ -216,7 +240,7 @@ class DroneDynamics:
     def _powered_motion(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The onboard controller's ``(a_W, ω_B)`` for this step, motors running."""
         limits, config = self._limits, self._config
-        z, vz = self._p[2], self._v[2]
+        z, vz = self.altitude_estimate_m, self._v[2]
         if self._state == FlightState.FLYING:
             roll_s, pitch_s, gaz_s, yaw_s = self._sticks
             roll_cmd = roll_s * limits.euler_angle_max_rad
@@ -226,7 +250,7 @@ class DroneDynamics:
                 vz_cmd = gaz_s * limits.vz_max_mps
                 self._z_hold_m = min(z, limits.altitude_max_m)
             else:
-                vz_cmd = self._altitude_hold_vz(self._z_hold_m)
+                vz_cmd = self._altitude_hold_vz(self._z_hold_m, z)
         else:
             roll_cmd, pitch_cmd = self._braking_tilt()
             yaw_rate_cmd = 0.0
@@ -235,7 +259,7 @@ class DroneDynamics:
                     config.altitude_gain_per_s * z, config.touchdown_speed_mps, config.landing_speed_mps
                 )
             else:
-                vz_cmd = self._altitude_hold_vz(self._z_hold_m)
+                vz_cmd = self._altitude_hold_vz(self._z_hold_m, z)
         vz_cmd = min(vz_cmd, config.altitude_gain_per_s * (limits.altitude_max_m - z))
         a_z = (vz_cmd - vz) * _lag_gain(dt, config.vz_time_constant_s) / dt
         omega_B = self._attitude_rate(roll_cmd, pitch_cmd, yaw_rate_cmd, dt)
@@ -290,10 +314,10 @@ class DroneDynamics:
         a_floor[2] = -(z / (dt * dt) + 1.5 * vz / dt)
         return a_floor
 
-    def _altitude_hold_vz(self, z_target_m: float) -> float:
-        """Vertical speed command [m/s] of the altitude hold towards ``z_target_m``."""
+    def _altitude_hold_vz(self, z_target_m: float, z_m: float) -> float:
+        """Vertical speed command [m/s] of the altitude hold from altitude ``z_m`` towards ``z_target_m``."""
         vz_max = self._limits.vz_max_mps
-        return _clamp(self._config.altitude_gain_per_s * (z_target_m - self._p[2]), -vz_max, vz_max)
+        return _clamp(self._config.altitude_gain_per_s * (z_target_m - z_m), -vz_max, vz_max)
 
     def _braking_tilt(self) -> tuple[float, float]:
         """(roll, pitch) command [rad] that decelerates the horizontal velocity as dv/dt = −k·v."""
@@ -327,7 +351,14 @@ class DroneDynamics:
 
     def _touching_surface(self) -> bool:
         """A surface other than the floor is nearer than the rotor radius (module docstring)."""
-        return self._distance_m(self._p) < min(self._config.radius_m, self._p[2])
+        radius_m = self._config.radius_m
+        moved_m = float(np.linalg.norm(self._p - self._clear_p))  # nan before the first ask
+        if moved_m + 1e-9 < self._clear_m - radius_m:
+            return False  # distance ≥ clear − moved > radius ≥ min(radius, z)
+        distance_m = self._distance_m(self._p)
+        if self._distance_fn is None or math.isfinite(distance_m):  # a nonsense answer holds for one step only
+            self._clear_p, self._clear_m = self._p.copy(), distance_m
+        return distance_m < min(radius_m, self._p[2])
 
     def _surface_normal(self) -> np.ndarray:
         """(3,) unit normal of the touched surface, pointing away from it (distance gradient)."""
@@ -352,6 +383,8 @@ class DroneDynamics:
             self._state = state
             if state not in (FlightState.HOVERING, FlightState.FLYING):
                 self._sticks[:] = 0.0
+            if state not in _POWERED:
+                self._altitude_est_m = None  # a reading from before the motors stopped is stale
 
     def _drain_battery(self, dt: float) -> None:
         if self._state not in _POWERED:
@@ -402,6 +435,12 @@ class DroneDynamics:
     def altitude_m(self) -> float:
         """Height of the body origin above the floor [m] (never negative)."""
         return max(0.0, float(self._p[2]))
+
+    @property
+    def altitude_estimate_m(self) -> float:
+        """The firmware's altitude [m], what its loops fly on (module docstring): the last
+        altimeter reading carried on with the climb since; the true height before any reading."""
+        return float(self._p[2]) if self._altitude_est_m is None else self._altitude_est_m
 
     @property
     def battery_percent(self) -> float:

@@ -79,6 +79,8 @@ class ServeProcess:
         record: record the session (into :attr:`record_dir`), as ``gcs serve`` does by default.
         process_group: start the station in a process group of its own, which its children join,
             so that a test can signal the group as a terminal's Ctrl-C does.
+        start_timeout_s: how long :meth:`start` waits for the station to be ready (a machine
+            oversubscribed many times over takes minutes to start one).
         port, viser_port, sim_port_base: chosen free by :meth:`start`; a ``port`` given before
             it keeps the station on ``port``, the 3D view on ``port + 1``, the drone on ``port + 2``
             on (a station started again where a crashed one was).
@@ -94,6 +96,7 @@ class ServeProcess:
     program: tuple[str, ...] = ()
     record: bool = True
     process_group: bool = False
+    start_timeout_s: float = START_TIMEOUT_S
     port: int = 0
     viser_port: int = 0
     sim_port_base: int = 0
@@ -154,7 +157,7 @@ class ServeProcess:
                                             process_group=0 if self.process_group else None)
         if not wait:
             return
-        deadline = time.monotonic() + START_TIMEOUT_S
+        deadline = time.monotonic() + self.start_timeout_s
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
                 code, output = self.process.returncode, self.output()
@@ -169,7 +172,7 @@ class ServeProcess:
             time.sleep(0.2)
         output = self.output()
         self.stop()
-        raise GcsError(f"gcs serve was not ready in {START_TIMEOUT_S:.0f} s: {output}")
+        raise GcsError(f"gcs serve was not ready in {self.start_timeout_s:.0f} s: {output}")
 
     def stop(self) -> None:
         """Stop the station as Ctrl-C does (its lifespan stops the simulated drone), kill if stuck;

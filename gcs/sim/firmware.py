@@ -619,7 +619,13 @@ class SimServer:
         self._render_thread.shutdown(wait=True, cancel_futures=True)
 
     async def _run(self) -> None:
-        """The drone's clock: tick every 5 ms of wall time, catching up after a stall."""
+        """The drone's clock: tick every 5 ms of wall time, catching up after a stall.
+
+        The loop is given back after every tick, so that an AT command (an EMERGENCY) is obeyed
+        within one tick's work even while the clock catches up: a starved simulator once ran
+        seconds of ticks in one go and took the emergency only after them. (Skipping the frames
+        that fell due behind the wall clock, tried too, starved the station of video for seconds
+        on a loaded machine: the render thread's own busy-skip is the throttle.)"""
         start = time.monotonic()
         while True:
             due = int((time.monotonic() - start) / TICK_S)
@@ -629,6 +635,7 @@ class SimServer:
                     self._navdata.sendto(datagram, self.navdata_client)
                 if self.drone.frame_due():
                     self._start_frame()
+                await asyncio.sleep(0)
             await asyncio.sleep(max(0.0, start + (self.drone.ticks + 1) * TICK_S - time.monotonic()))
 
     def _start_frame(self) -> None:

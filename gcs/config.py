@@ -279,8 +279,11 @@ class EkfConfig:
     init_tilt_sigma_rad: float = 0.02  # roll and pitch at start
     init_yaw_sigma_rad: float = 0.005  # W's heading is the start heading, as well as the drone is aimed
     imu_noise_scale: float = 1.0  # × ImuConfig densities (> 1: an IMU noisier in flight than its ImuConfig says)
-    max_imu_gap_s: float = 0.5  # longer gaps are integrated only up to this (held last sample)
-    gap_noise_scale: float = 10.0  # process noise std × this across an IMU gap
+    max_imu_gap_s: float = 0.5  # an IMU gap is bridged with the last sample held up to this, then coasted blind
+    gap_noise_scale: float = 10.0  # process noise std × this while the last sample is held
+    blind_accel_density: float = 0.5  # m/s²/√Hz: how unknown the motion is when coasting without IMU
+    blind_gyro_density: float = 0.05  # rad/s/√Hz: how unknown the turn is when coasting without IMU
+    blind_step_s: float = 0.05  # coasting is propagated in steps this long
     max_accel_mps2: float = 160.0  # samples beyond these (16 g, 2000 °/s) are dropped as corrupt
     max_gyro_rad_s: float = 35.0
 
@@ -292,6 +295,8 @@ class LifecycleConfig:
     acquire_timeout_s: float = 5.0  # flying this long without the known target: VIO without its scale
     lost_after_s: float = 1.0  # no vision update this long: lost, restart at the current estimate
     max_position_sigma_m: float = 1.0  # position σ beyond this (what a room allows): lost too
+    ok_error_bound_m: float = 1.0  # status "ok" only while the filter's own bound on its position error...
+    ok_error_sigmas: float = 3.0  # ...(this many σ on the worst axis) is within this; else "uncertain"
     recovered_after_frames: int = 15  # vision updates in a row after a restart: tracking again
     restart_velocity_sigma_mps: float = 0.3  # a restart takes the drone's own velocity, this well known
     min_restart_position_sigma_m: float = 0.05  # a restart's position and attitude σ are at least these
@@ -334,6 +339,16 @@ class DynamicsConfig:
 
 
 @dataclass(frozen=True)
+class UltrasoundConfig:
+    """The AR.Drone 2.0's downward ultrasound range finder (``gcs.sim.ultrasound``), which its
+    altitude hold flies on: 40 kHz, a reading every 40 ms, echoes up to about 6 m."""
+
+    rate_hz: float = 25.0
+    noise_m: float = 0.01  # standard deviation of one reading
+    range_max_m: float = 6.0  # no echo from farther: the firmware keeps its last altitude
+
+
+@dataclass(frozen=True)
 class ArDroneLinkConfig:
     """Where the AR.Drone is and how the link keeps it talking."""
 
@@ -344,7 +359,8 @@ class ArDroneLinkConfig:
     control_port: int = 5559
     keepalive_s: float = 0.03  # REF/PCMD/COMWDG cadence: well under the 50 ms com watchdog
     navdata_timeout_s: float = 0.5  # silence after which navdata is woken again
-    video_reconnect_s: float = 1.0
+    hover_when_silent_s: float = 0.5  # no navdata this long during a move: hover (nobody sees where it goes)
+    video_reconnect_s: float = 0.25  # between video connection attempts: frames again within ~0.3 s of the drone taking one
     full_navdata: bool = True  # navdata_demo FALSE: all options at ~200 Hz
 
 
@@ -388,6 +404,7 @@ class Config:
     lifecycle: LifecycleConfig = field(default_factory=LifecycleConfig)
     drone: DroneLimitsConfig = field(default_factory=DroneLimitsConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    ultrasound: UltrasoundConfig = field(default_factory=UltrasoundConfig)
     ardrone: ArDroneLinkConfig = field(default_factory=ArDroneLinkConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)

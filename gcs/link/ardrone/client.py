@@ -9,9 +9,11 @@ shares: :class:`~gcs.link.ardrone.decoder.ArDroneDecoder` (received bytes → me
   ``navdata_timeout_s`` wakes it again, and the next packet may come from a rebooted drone, which
   is configured again.
 - commands (UDP): one datagram every ``keepalive_s`` (the commander's tick), at once for
-  emergency and land.
+  emergency and land. A move held while no navdata came for ``hover_when_silent_s`` becomes a
+  hover (a failsafe, counted): nobody can see where the drone goes; the operator moves it again.
 - video (TCP): PaVE + H.264, decoded in a worker thread so that the event loop stays free; the
-  connection is remade after ``video_reconnect_s`` when it fails or goes quiet.
+  connection is remade after ``video_reconnect_s`` when it fails, ends or goes quiet (a drone whose
+  video server is back gets a new connection within that, and the new stream starts on an IDR).
 
 Consumers read async streams (:meth:`frames`, :meth:`imu`, :meth:`states`): frames are latest
 wins, IMU samples and states are kept in order (bounded, drops counted).
@@ -22,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import dataclasses
 import logging
 import socket
 import time
@@ -30,14 +33,16 @@ from collections.abc import AsyncIterator, Callable
 from gcs.config import ArDroneLinkConfig
 from gcs.link.ardrone.commander import ArDroneCommander, session_configs
 from gcs.link.ardrone.decoder import ArDroneDecoder
+from gcs.link.faults import FaultRelay, FaultSpec
 from gcs.link.stream import Broadcast
 from gcs.link.tap import RawTap
-from gcs.messages import Camera, ChannelHealth, Command, DroneState, Frame, ImuSample, LinkHealth
+from gcs.messages import Camera, ChannelHealth, Command, DroneState, Frame, Hover, ImuSample, LinkHealth
 
 log = logging.getLogger(__name__)
 
 WAKE_UP = b"\x01\x00\x00\x00"
 VIDEO_SILENCE_S = 2.0  # no video bytes this long on an open connection: reconnect
+VIDEO_CONNECT_TIMEOUT_S = 2.0  # a connection not made by then is tried again
 CONNECTED_WITHIN_S = 1.0  # navdata this recent means the link is up
 IMU_BUFFER = 4000  # 20 s of 200 Hz samples per consumer before the oldest are dropped
 STATE_BUFFER = 400
@@ -62,6 +67,11 @@ class ArDroneLink:
         sim_truth: ask for the simulator's truth option (only ``gcs sim`` knows the key; a real
             drone ignores it).
         clock: the receive clock, monotonic seconds (injectable for tests).
+        faults: talk to the drone through a fault-injecting relay (:mod:`gcs.link.faults`).
+        reboot: what reboots the drone, for a ``reboot=`` fault (the simulated drone's).
+
+    Raises:
+        ConfigError: ``faults`` asks for a reboot and ``reboot`` is ``None``.
     """
 
     simulated = False
@@ -75,10 +85,14 @@ class ArDroneLink:
         *,
         sim_truth: bool = False,
         clock: Callable[[], float] = time.monotonic,
+        faults: FaultSpec | None = None,
+        reboot: Callable[[], None] | None = None,
     ) -> None:
         self._config = config
         self._clock = clock
         self._host_ip = socket.gethostbyname(config.host)
+        self._relay = None if faults is None else FaultRelay(
+            faults, self._host_ip, config.navdata_port, config.video_port, config.at_port, reboot=reboot, clock=clock)
         self._decoder = ArDroneDecoder(full_navdata=config.full_navdata)
         self._commander = ArDroneCommander(session_configs(config.full_navdata, sim_truth))
         self._frames: Broadcast[Frame] = Broadcast(1)
@@ -87,7 +101,7 @@ class ArDroneLink:
         self._foreign_datagrams = 0
         self._sent_packets = self._sent_bytes = self._sent_drops = 0
         self._sent_last_s = float("-inf")
-        self._reconnects = 0
+        self._navdata_wakes = self._video_reconnects = self._failsafe_hovers = 0
         self._tasks: list[asyncio.Task] = []
         self._decoder_thread: concurrent.futures.ThreadPoolExecutor | None = None
         self._nav_transport: asyncio.DatagramTransport | None = None
@@ -100,6 +114,12 @@ class ArDroneLink:
     async def start(self) -> None:
         """Open the sockets and start talking; returns at once (the drone may not answer yet)."""
         loop = asyncio.get_running_loop()
+        if self._relay is not None:  # the relay is the drone now, as far as the sockets go
+            await self._relay.start()
+            ports = self._relay.ports
+            self._host_ip = "127.0.0.1"
+            self._config = dataclasses.replace(self._config, navdata_port=ports["navdata"], video_port=ports["video"],
+                                               at_port=ports["at"])
         self._decoder_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="h264")
         self._nav_transport, _ = await loop.create_datagram_endpoint(
             lambda: _NavdataProtocol(self._on_navdata), local_addr=("0.0.0.0", 0)
@@ -127,6 +147,8 @@ class ArDroneLink:
                 transport.close()
         if self._decoder_thread is not None:
             self._decoder_thread.shutdown(wait=True, cancel_futures=True)
+        if self._relay is not None:
+            await self._relay.stop()
         for stream in (self._frames, self._imu, self._states):
             stream.close()
 
@@ -178,7 +200,13 @@ class ArDroneLink:
             video=self._decoder.video_health(now, self._frames.dropped),
             commands=ChannelHealth(now - self._sent_last_s, self._sent_packets, self._sent_bytes, self._sent_drops),
             checksum_failures=self._decoder.checksum_failures,
-            reconnects=self._reconnects,
+            navdata_lost=self._decoder.navdata_lost,
+            navdata_gaps=self._decoder.navdata_gaps,
+            navdata_longest_gap_s=self._decoder.navdata_longest_gap_s,
+            navdata_wakes=self._navdata_wakes,
+            video_reconnects=self._video_reconnects,
+            failsafe_hovers=self._failsafe_hovers,
+            injected=None if self._relay is None else self._relay.injected(),
         )
 
     # ---------------------------------------------------------------------------------------
@@ -194,7 +222,12 @@ class ArDroneLink:
         if self._at_transport is None:
             return
         now = self._clock()
-        listening = self._decoder.navdata_health(now).age_s <= self._config.navdata_timeout_s
+        silence_s = self._decoder.navdata_health(now).age_s
+        listening = silence_s <= self._config.navdata_timeout_s
+        if silence_s > self._config.hover_when_silent_s and self._commander.moving and self._decoder.state is not None:
+            self._commander.send(Hover(), self._decoder.flags)
+            self._failsafe_hovers += 1
+            log.warning("no navdata for %.2f s during a move: hovering", silence_s)
         for datagram in self._commander.tick(now, self._decoder.flags, listening, urgent):
             try:
                 self._at_transport.sendto(datagram)
@@ -228,7 +261,7 @@ class ArDroneLink:
                 if heard:
                     # Lost: whatever answers next may be a rebooted drone with a new count and
                     # its configuration reset.
-                    self._reconnects += 1
+                    self._navdata_wakes += 1
                     self._decoder.navdata_silent()
                     if self.tap is not None:
                         self.tap.link_event("navdata_silent", now)
@@ -259,20 +292,19 @@ class ArDroneLink:
 
     async def _video_loop(self) -> None:
         loop = asyncio.get_running_loop()
-        first = True
+        first, connected_before = True, False
         while True:
             if not first:
-                self._reconnects += 1
                 await asyncio.sleep(self._config.video_reconnect_s)
             first = False
             try:
                 reader, writer = await asyncio.wait_for(
-                    asyncio.open_connection(self._host_ip, self._config.video_port),
-                    timeout=self._config.video_reconnect_s * 2,
-                )
+                    asyncio.open_connection(self._host_ip, self._config.video_port), timeout=VIDEO_CONNECT_TIMEOUT_S)
             except (OSError, asyncio.TimeoutError) as exc:
                 log.debug("video connect failed: %s", exc)
                 continue
+            self._video_reconnects += connected_before
+            connected_before = True
             self._decoder.new_video_stream()
             tapped_camera = None
             if self.tap is not None:

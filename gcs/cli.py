@@ -195,6 +195,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--exact-start", action="store_true",
                           help="start the simulated drone exactly at W's origin, as gcs serve's does, instead of "
                           "drawing its start from the filter's start prior (to compare with --live)")
+    evaluate.add_argument("--ideal", action="store_true",
+                          help="lock-step: fly the ideal drone, exactly the filter's model (its IMU noise, its "
+                          "camera, no clock offset, no lost navdata), instead of the real-drone plant with the "
+                          "filter's calibration drawn round it per seed ([plant], [plant_camera], "
+                          "[calibration_spread] of the config)")
     evaluate.add_argument("--live", action="store_true",
                           help="fly a real gcs serve in real time over REST instead of lock-step, and add the "
                           "station's figures: frames per stage, latency, CPU per process")

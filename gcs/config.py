@@ -190,6 +190,69 @@ class ImuConfig:
 
 
 @dataclass(frozen=True)
+class PlantConfig:
+    """What the simulated drone *is* (the plant), apart from its camera (``[plant_camera]``):
+    its IMU as built, its clocks and its navdata link. The filter never reads it; what the filter
+    believes is :class:`ImuConfig`, :class:`CameraConfig` and :class:`EkfConfig`.
+
+    Per-unit values (turn-on biases, scale factors, misalignment) are drawn once per seed from
+    the spreads below, as one drone off the production line differs from the next. The defaults
+    are a real AR.Drone 2.0 as far as measurements of one and the datasheets of its parts go;
+    each number says where it comes from.
+    """
+
+    rate_hz: float = 200.0  # navdata full mode: 200 Hz (the SDK's navdata_demo FALSE rate)
+    # Noise densities: datasheet class of the navboard's MEMS parts (accelerometer 400–500 µg/√Hz;
+    # gyro 0.005–0.01 °/s/√Hz, raised for motor vibration in flight), as ImuConfig's.
+    accel_noise_density: float = 4.0e-3  # m/s²/√Hz
+    gyro_noise_density: float = 3.0e-4  # rad/s/√Hz
+    accel_bias_walk: float = 3.0e-4  # m/s³/√Hz (consumer MEMS in-run stability class)
+    gyro_bias_walk: float = 2.0e-5  # rad/s²/√Hz
+    # Accelerometer turn-on bias: mean and σ per axis (B, FLU). z: real AR.Drone 2.0s at rest read
+    # |a| = 0.920 g (a 2020 OptiTrack-lab flight through ardrone_autonomy) and 0.946 g (the navdata
+    # capture in npm ar-drone), i.e. −0.78 and −0.53 m/s²: mean −0.65, σ 0.15 (their half spread,
+    # rounded up). x, y: Parrot's ±50 mg accelerometer spec taken as 2σ (0.25 m/s²).
+    accel_bias_mean_mps2: tuple[float, float, float] = (0.0, 0.0, -0.65)
+    accel_bias_sigma_mps2: tuple[float, float, float] = (0.25, 0.25, 0.15)
+    # Gyro turn-on bias σ: the ar-drone capture reads ≈ 0.1 °/s at rest after the firmware's own
+    # offset calibration; 0.3 °/s leaves room for temperature drift since that calibration.
+    gyro_bias_sigma_rad_s: float = 5.0e-3
+    # Scale factors (1 + N(0, σ²) per axis) and axis misalignment (a small rotation, σ per axis):
+    # consumer MEMS sensitivity tolerance is ±2–3 % (accelerometer) and ±1–6 % (gyro, before any
+    # factory trim); board mounting to within ~0.3°.
+    accel_scale_sigma: float = 0.02
+    gyro_scale_sigma: float = 0.01
+    misalignment_sigma_rad: float = 0.005
+    # The camera's clock against the IMU's: a frame stamped t (PaVE time on the navdata clock) was
+    # exposed at t − offset. Not measured on a real drone (PaVE and navdata run on different drone
+    # clocks); 0 is the nominal, the evaluation draws the filter's error of it.
+    camera_time_offset_s: float = 0.0
+    # Navdata over the drone's WiFi (a real AR.Drone 2.0's capture: 198 Hz effective, inter-arrival
+    # median 5.2 ms, p99 11.8 ms, max 39 ms, 10 gaps over 20 ms in 73 s): single datagrams lost at
+    # 1 % (200 → 198 Hz) and bursts at 10 per 73 s, each a silence of U(20 ms, max) (the largest
+    # inter-arrival seen: 39 ms). The receive-time jitter itself is not modelled: in lock-step the
+    # decoder's clock is the simulator's, and the IMU's time is the drone's own.
+    navdata_loss_fraction: float = 0.01
+    navdata_gap_rate_per_s: float = 10.0 / 73.0
+    navdata_gap_max_s: float = 0.039
+
+
+@dataclass(frozen=True)
+class CalibrationSpreadConfig:
+    """How far the filter's calibration is from the plant's in a ``gcs eval`` run (drawn per seed,
+    as OpenVINS's simulator perturbs its estimator's calibration), and what the filter is told of it.
+
+    The filter starts from the plant's camera with each intrinsic (fx, fy, cx, cy) scaled by
+    1 + U(−r, r), its mount rotated by U(−a, a) about each axis, and a camera–IMU time offset wrong
+    by U(0, t_max). It knows these spreads (a calibration's stated accuracy), not the draws.
+    """
+
+    intrinsics_ratio: float = 0.01
+    rotation_rad: float = math.radians(0.5)
+    time_offset_max_s: float = 0.030
+
+
+@dataclass(frozen=True)
 class EkfConfig:
     """The EKF visual-inertial odometry (paper §4–§5, ``gcs.slam``).
 
@@ -235,6 +298,14 @@ class EkfConfig:
     init_velocity_sigma_mps: float = 0.02
     init_tilt_sigma_rad: float = 0.02  # roll and pitch at start
     init_yaw_sigma_rad: float = 0.005  # W's heading is the start heading, as well as the drone is aimed
+    # What the filter is told of its calibration's accuracy and of the IMU's spread (0: nothing
+    # beyond the matching noise and ImuConfig's turn-on biases). gcs eval's real-drone runs set
+    # them from CalibrationSpreadConfig.
+    calibration_pixel_sigma_px: float = 0.0  # intrinsics and mount errors, as white pixel noise
+    mount_attitude_sigma_rad: float = 0.0  # R_BC's (and the principal point's) error, in the reported body attitude
+    camera_time_offset_s: float = 0.0  # a frame stamped t was exposed at t − this: vision measures that pose
+    camera_time_offset_sigma_s: float = 0.0  # the offset's error (σ)
+    accel_bias_prior_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)  # σ per axis of B; 0: ImuConfig's turn-on
     imu_noise_scale: float = 1.0  # × ImuConfig densities (> 1: an IMU noisier in flight than its ImuConfig says)
     max_imu_gap_s: float = 0.5  # longer gaps are integrated only up to this (held last sample)
     gap_noise_scale: float = 10.0  # process noise std × this across an IMU gap
@@ -330,16 +401,22 @@ class RecordingConfig:
     max_total_mb: int = 4000  # beyond this, the oldest recordings are removed (never the one being written)
 
 
+# The AR.Drone 2.0's front camera as the plant: the intrinsics are CameraConfig's (Parrot's 93°
+# diagonal lens at 640×360); the camera sits in the hull's nose, ahead of the navboard's IMU under
+# the hull's centre: 9 cm forward is an estimate from the hull's drawings, not a measurement.
+PLANT_CAMERA = CameraConfig(p_C_in_B_m=(0.09, 0.0, 0.0))
+
+
 @dataclass(frozen=True)
 class Config:
     """Every component's options."""
 
-    camera: CameraConfig = field(default_factory=CameraConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)  # the filter's (and vision's) camera model
     laser: LaserConfig = field(default_factory=LaserConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
     laser_finder: LaserFinderConfig = field(default_factory=LaserFinderConfig)
     overlay: OverlayConfig = field(default_factory=OverlayConfig)
-    imu: ImuConfig = field(default_factory=ImuConfig)
+    imu: ImuConfig = field(default_factory=ImuConfig)  # the filter's IMU model
     ekf: EkfConfig = field(default_factory=EkfConfig)
     lifecycle: LifecycleConfig = field(default_factory=LifecycleConfig)
     drone: DroneLimitsConfig = field(default_factory=DroneLimitsConfig)
@@ -347,6 +424,10 @@ class Config:
     ardrone: ArDroneLinkConfig = field(default_factory=ArDroneLinkConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
+    # The simulated drone as it is; the filter's model of it is camera, imu and ekf above.
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    plant_camera: CameraConfig = field(default_factory=lambda: PLANT_CAMERA)
+    calibration_spread: CalibrationSpreadConfig = field(default_factory=CalibrationSpreadConfig)
 
 
 def config_dir() -> Path:

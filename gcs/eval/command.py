@@ -20,14 +20,17 @@ def main(args: argparse.Namespace) -> int:
     """``gcs eval``: fly, score, and print (one JSON object with ``--json``); several scenarios or
     seeds: the table of runs and its summary (:func:`fly_table`)."""
     if args.file is not None:
-        if args.live or args.scenario or args.seed is not None or args.plot or args.tum or args.record:
+        if args.live or args.scenario or args.seed is not None or args.plot or args.tum or args.record or args.ideal:
             raise EvalError("a recording is evaluated alone: FILE takes no --live, --scenario, --seed, --plot, "
-                            "--tum or --record")
+                            "--tum, --record or --ideal")
         from gcs.eval.offline import main as offline_main
 
         # The recording's own config unless another is named: it is what was in force in flight.
         return offline_main(args, gcs_config.load(args.config) if args.config else None)
     config = gcs_config.load(getattr(args, "config", None))
+    if args.ideal and (args.euroc is not None or args.live):
+        raise EvalError("--ideal is for lock-step runs: a dataset is what it is, and --live flies gcs serve's "
+                        "simulated drone, which is the ideal one")
     if args.euroc is not None:
         from gcs.eval.euroc import main as euroc_main  # a dataset replayed: no simulator, no known target
 
@@ -59,7 +62,7 @@ def main(args: argparse.Namespace) -> int:
                   f"NEES {text(e['nees_mean'], 1)} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
 
         result = fly_table(config, scenarios, seeds, duration, jobs, progress, wait, not args.exact_start,
-                           not args.no_target)
+                           not args.no_target, ideal=args.ideal)
         if args.json:
             print(json.dumps(result))
         else:
@@ -67,7 +70,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
     scenario, seed = scenarios[0], seeds[0]
     run = fly(config, scenario, seed, duration, wait_s=wait, place_start=not args.exact_start,
-              target=not args.no_target, record=args.record)
+              target=not args.no_target, record=args.record, ideal=args.ideal)
     result = report(run)
     if args.plot:
         from gcs.eval.plots import write_figures  # matplotlib only when plotting

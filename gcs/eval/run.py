@@ -15,6 +15,7 @@ drawn start placement. Several scenarios and seeds run in worker processes (:fun
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -25,6 +26,7 @@ import numpy as np
 from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval import metrics
+from gcs.eval.perturb import ideal_world, real_world
 from gcs.eval.pilot import PathPilot, PilotConfig, cruise_speed_mps, start_placement
 from gcs.eval.scoring import EkfRow, EvalRun, Recorder, frame_nees, report, summarize
 from gcs.eval.tum import write_tum
@@ -40,7 +42,7 @@ DEFAULT_DURATION_S = 60.0
 
 def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: PilotConfig | None = None,
         wait_s: float = 0.0, place_start: bool = True, target: bool = True,
-        record: str | Path | None = None) -> EvalRun:
+        record: str | Path | None = None, ideal: bool = True) -> EvalRun:
     """Fly one evaluation run in lock-step through the station's pipeline (module doc).
 
     Args:
@@ -59,6 +61,10 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         target: give the EKF the known target's corners; False runs it as monocular VIO (the
             board is still on the wall, as texture), and the pilot leaves the hover after
             ``PilotConfig.hover_s`` with nothing to wait for.
+        ideal: the simulated drone is exactly the filter's model (``config.imu``,
+            ``config.camera``); False flies the real-drone plant (``config.plant``,
+            ``config.plant_camera``, navdata losses) with the filter's calibration drawn round it
+            per seed (:func:`gcs.eval.perturb.real_world`). The run's ``draws`` say which.
 
     Raises:
         EvalError: a non-positive duration or a negative wait, or a run without a single frame.
@@ -71,7 +77,9 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         raise EvalError(f"the wait on the ground must be ≥ 0 s, got {wait_s!r}")
     pilot = pilot or PilotConfig()
     started = time.perf_counter()
-    drone = SimDrone(config, scenario, seed)
+    world = ideal_world(config) if ideal else real_world(config, seed)
+    config = world.filter_config  # from here on, what the station knows
+    drone = SimDrone(world.sim_config, scenario, seed, plant=world.real)
     path_length = metrics.path_length_m(drone.world.path_W)
     navigator = PathPilot(drone.world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
                           cruise_speed_mps(path_length, duration_s, pilot))
@@ -126,10 +134,15 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     if target and recorder.target_acquired_s is None:
         log.warning("%s seed %d: the EKF never acquired the known target", scenario, seed)
     counters = pipeline.counters()
-    return recorder.run(drone.scenario, drone.seed, duration_s, time.perf_counter() - started, start,
+    draws = dict(world.draws)
+    if world.real:
+        draws["imu_unit"] = drone.imu.unit.as_dict()
+        draws["navdata_lost"] = lockstep.navdata_loss.lost
+        draws["navdata_gaps"] = lockstep.navdata_loss.gaps
+    return dataclasses.replace(recorder.run(drone.scenario, drone.seed, duration_s, time.perf_counter() - started, start,
                         legs=navigator.legs, cruise_mps=navigator.cruise_mps, frames_in=counters.frames_in,
                         frames_processed=counters.frames_processed, frames_estimated=counters.estimator_frames,
-                        known_target=target)
+                        known_target=target), draws=draws)
 
 
 def tum_paths(path: str | Path) -> dict[str, Path]:
@@ -215,15 +228,16 @@ def parse_scenarios(text: str) -> list[str]:
 
 
 def _fly_and_report(config: Config, scenario: str, seed: int, duration_s: float, wait_s: float = 0.0,
-                    place_start: bool = True, target: bool = True) -> tuple[dict, np.ndarray]:
+                    place_start: bool = True, target: bool = True, ideal: bool = True) -> tuple[dict, np.ndarray]:
     """One run of a table (module level, so that a worker process can run it): its report and
     the EKF's per-frame pose NEES."""
-    run = fly(config, scenario, seed, duration_s, wait_s=wait_s, place_start=place_start, target=target)
+    run = fly(config, scenario, seed, duration_s, wait_s=wait_s, place_start=place_start, target=target, ideal=ideal)
     return report(run), frame_nees(run, run.ekf)["nees_mean"]
 
 
 def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s: float, jobs: int = 1,
-              progress=None, wait_s: float = 0.0, place_start: bool = True, target: bool = True) -> dict:
+              progress=None, wait_s: float = 0.0, place_start: bool = True, target: bool = True,
+              ideal: bool = True) -> dict:
     """Every scenario × seed (:func:`fly` and :func:`report` each), ``jobs`` at a time in worker
     processes, and their summary (:func:`summarize`): ``{"runs": [...], "summary": {...}}``.
 
@@ -234,7 +248,7 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
     results: list[tuple[dict, np.ndarray] | None] = [None] * len(work)
     if jobs <= 1:
         for i, (scenario, seed) in enumerate(work):
-            results[i] = _fly_and_report(config, scenario, seed, duration_s, wait_s, place_start, target)
+            results[i] = _fly_and_report(config, scenario, seed, duration_s, wait_s, place_start, target, ideal)
             if progress:
                 progress(i + 1, len(work), results[i][0])
     else:
@@ -243,7 +257,7 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
 
         # spawn, not fork: a forked child of a process with threads (OpenCV's, a server's) can hang
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s, wait_s, place_start, target): i
+            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s, wait_s, place_start, target, ideal): i
                        for i, (scenario, seed) in enumerate(work)}
             for done, future in enumerate(as_completed(futures), start=1):
                 results[futures[future]] = future.result()

@@ -72,6 +72,9 @@ class EvalRun:
             (at W's origin, as ``gcs serve``'s simulated drone starts).
         known_target: the EKF was given the known target; without it, it is monocular VIO
             whose scale only the IMU gives, and :func:`score` adds the Sim(3)-aligned figures.
+        draws: the world flown (``{"world": "ideal"}``, or the real drone's calibration errors and
+            per-unit IMU errors: :func:`gcs.eval.perturb.real_world`); ``None``: not known (a
+            recording's).
     """
 
     scenario: str
@@ -97,6 +100,7 @@ class EvalRun:
     frames_estimated: int = 0
     start: str = "exact"
     known_target: bool = True
+    draws: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -300,6 +304,7 @@ def report(run: EvalRun, rpe_delta_s: float = RPE_DELTA_S) -> dict:
         "alignment": "none (W fixed at take-off); ate_rmse_se3_m after SE(3) Umeyama"
                      + ("" if run.known_target else ", ate_rmse_sim3_m after Sim(3) Umeyama (sim3_scale)"),
         "start": run.start,
+        **({} if run.draws is None else {"world": run.draws["world"], "draws": run.draws}),
         "wall_s": round(run.wall_s, 3),
         "imu": score(run, run.imu, rpe_delta_s),
         "ekf": ekf,

@@ -22,6 +22,10 @@ def print_report(result: dict, title: str) -> None:
               f"the target's acquisition at {text(e['target_acquired_s'], 1)} s")
     print(f"{ok}; {e['restarts']} restarts; "
           f"phases {', '.join(f'{k} {100 * v:.0f} %' for k, v in e['phase_fraction'].items())}")
+    if result.get("world") == "real":
+        print(f"  real-drone plant: {draws_text(result['draws'])}")
+    elif result.get("world") == "ideal":
+        print("  ideal drone: the plant is the filter's model")
 
 
 def print_table(result: dict) -> None:
@@ -34,6 +38,21 @@ def print_table(result: dict) -> None:
         print(f"| {r['scenario']} | {r['seed']} | {r['distance_m']:.1f} | {text(e['ate_rmse_m'], 3)} "
               f"| {text(e['rpe_m'], 3)} | {text(e['drift_percent'], 2)} | {text(e['nees_mean'], 1)} "
               f"| {text(i['ate_rmse_m'], _digits(i['ate_rmse_m']))} | {text(i['drift_percent'], 0)} |")
+    real = [r for r in result["runs"] if r.get("world") == "real"]
+    if real:
+        print("\nThe real-drone plant: each run's draws (the filter's calibration error, the IMU unit's errors)\n")
+        print("| scenario | seed | fx, fy, cx, cy × | camera rotation [°] | time offset [ms] | accel bias [m/s²] "
+              "| accel scale − 1 [%] | navdata lost (gaps) |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in real:
+            d = r["draws"]
+            u = d["imu_unit"]
+            print(f"| {r['scenario']} | {r['seed']} | {_vector(d['intrinsics_factors'], 4)} "
+                  f"| {_vector(d['camera_rotation_deg'], 2)} | {1000 * d['time_offset_error_s']:.1f} "
+                  f"| {_vector(u['accel_bias_mps2'], 2)} | {_vector([100 * (x - 1) for x in u['accel_scale']], 1)} "
+                  f"| {d['navdata_lost']} ({d['navdata_gaps']}) |")
+    elif result["runs"] and result["runs"][0].get("world") == "ideal":
+        print("\nThe ideal drone: the plant is the filter's model.")
     s = result["summary"]
     d, n, mc = s["ekf_drift_percent"], s["ekf_nees_mean"], s["ekf_monte_carlo_nees"]
     print(f"\n{s['runs']} runs. EKF drift median {text(d['median'], 2)} % ({text(d['min'], 2)}–"
@@ -46,6 +65,19 @@ def print_table(result: dict) -> None:
           f"in {text(100 * mc['inside_fraction'], 0)} % of frames ({text(100 * mc['above_fraction'], 0)} % "
           f"above, {text(100 * mc['below_fraction'], 0)} % below). EKF CPU median "
           f"{text(s['ekf_cpu_ms_per_frame_median'], 1)} ms/frame.")
+
+
+def draws_text(draws: dict) -> str:
+    """A real-drone run's draws (:func:`gcs.eval.perturb.real_world`) on one line."""
+    u = draws["imu_unit"]
+    return (f"intrinsics × {_vector(draws['intrinsics_factors'], 4)}, camera rotation "
+            f"{_vector(draws['camera_rotation_deg'], 2)}°, time offset {1000 * draws['time_offset_error_s']:.1f} ms, "
+            f"accel bias {_vector(u['accel_bias_mps2'], 2)} m/s², accel scale {_vector(u['accel_scale'], 3)}, "
+            f"navdata lost {draws['navdata_lost']} in {draws['navdata_gaps']} gaps and singles")
+
+
+def _vector(values: list[float], digits: int) -> str:
+    return "(" + ", ".join(f"{x:.{digits}f}" for x in values) + ")"
 
 
 def _percent(fraction: float | None) -> float | None:
@@ -61,4 +93,4 @@ def _digits(value: float | None) -> int:
     return 0 if value is not None and abs(value) >= 10 else 3
 
 
-__all__ = ["print_report", "print_table", "text"]
+__all__ = ["draws_text", "print_report", "print_table", "text"]

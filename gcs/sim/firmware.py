@@ -77,6 +77,7 @@ from gcs.link.video import H264Encoder
 from gcs.messages import DroneState, FlightState, Frame, ImuSample, SimTruth
 from gcs.sim.dynamics import DroneDynamics
 from gcs.sim.imu import ImuModel
+from gcs.sim.plant import NavdataLoss, PoseHistory
 from gcs.sim.render import Render, Renderer
 from gcs.sim.world import make_world
 
@@ -163,21 +164,31 @@ class SimDrone:
     Args:
         config: every option; the scenario, seed, camera, laser, IMU and limits come from here.
         scenario, seed: override ``config.sim``'s.
+        plant: the drone as built (``config.plant`` and ``config.plant_camera``: its IMU's
+            per-unit errors, its camera's mount and late clock; :class:`Lockstep` adds the
+            navdata losses). ``False`` (the default) is the ideal drone: exactly the filter's
+            model, ``config.imu`` and ``config.camera``.
     """
 
-    def __init__(self, config: Config, scenario: str | None = None, seed: int | None = None) -> None:
+    def __init__(self, config: Config, scenario: str | None = None, seed: int | None = None,
+                 plant: bool = False) -> None:
         self.config = config
         self.scenario = scenario or config.sim.scenario
         self.seed = config.sim.seed if seed is None else seed
+        self.plant = config.plant if plant else None
+        self.camera_config = config.plant_camera if plant else config.camera
         self.world = make_world(self.scenario, self.seed)
-        self.renderer = Renderer(self.world, config.camera, config.laser, self.seed)
+        self.renderer = Renderer(self.world, self.camera_config, config.laser, self.seed)
         self.dynamics = DroneDynamics(
             config.drone,
             config.dynamics,
             distance_fn=self.world.distance_to_surfaces,
             battery_drain_percent_per_min=config.sim.battery_drain_percent_per_min,
         )
-        self.imu = ImuModel(config.imu, self.seed)
+        self.imu = ImuModel(self.plant or config.imu, self.seed)
+        offset_s = 0.0 if self.plant is None else self.plant.camera_time_offset_s
+        self._camera_offset_s = offset_s
+        self._poses = PoseHistory(offset_s, TICK_S) if offset_s > 0.0 else None
         self.counters = FirmwareCounters()
         self.t_s = 0.0
         self.ticks = 0
@@ -302,6 +313,8 @@ class SimDrone:
         f_B, omega_B = self.dynamics.step(TICK_S)
         self.ticks += 1
         self.t_s = self.ticks * TICK_S
+        if self._poses is not None:
+            self._poses.add(self.t_s, self.dynamics.p_B_in_W_m, self.dynamics.q_WB)
         self.last_imu = self.imu.measure(self.t_s, f_B, omega_B, TICK_S)
         if self._link_t is not None and self.t_s - self._link_t > self.config.sim.watchdog_s:
             log.info("no AT command for %.1f s: link lost, hovering", self.t_s - self._link_t)
@@ -325,13 +338,16 @@ class SimDrone:
         return True
 
     def render(self) -> tuple[float, int, Render]:
-        """Render the camera at the current pose: ``(t_s, frame_number, render)``."""
-        q_WB = self.dynamics.q_WB
+        """Render the camera at the current pose: ``(t_s, frame_number, render)``; a plant's camera
+        with a time offset shows the pose of that long ago (its stamp is late)."""
+        p_B_in_W_m, q_WB = self.dynamics.p_B_in_W_m, self.dynamics.q_WB
+        if self._poses is not None:
+            p_B_in_W_m, q_WB = self._poses.at(self.t_s - self._camera_offset_s)
         if self.camera == "bottom":
             q_WB = quat_multiply(q_WB, Q_FRONT_TO_BOTTOM)
         frame_number = self._frame_number
         self._frame_number += 1
-        render = self.renderer.render(self.dynamics.p_B_in_W_m, q_WB, frame_number)
+        render = self.renderer.render(p_B_in_W_m, q_WB, frame_number)
         self.counters.frames_rendered += 1
         if self.camera == "front":
             self._laser_range_m = render.laser_range_m
@@ -668,6 +684,7 @@ class Lockstep:
         self.decoder = ArDroneDecoder(full_navdata=True)
         self._commander = ArDroneCommander(session_configs(full_navdata=True, sim_truth=True))
         self._ticks_per_keepalive = max(1, round(drone.config.ardrone.keepalive_s / TICK_S))
+        self.navdata_loss = None if drone.plant is None else NavdataLoss(drone.plant, drone.seed)
         drone.wake()
         self._transmit(urgent=False)
         if tap is not None and video:
@@ -687,6 +704,8 @@ class Lockstep:
         if self.drone.ticks % self._ticks_per_keepalive == 0:
             self._transmit(urgent=False)
         datagram = self.drone.tick()
+        if datagram is not None and self.navdata_loss is not None and self.navdata_loss.loses(self.drone.t_s, TICK_S):
+            datagram = None  # lost on the WiFi: neither the tap nor the decoder sees it
         imu = state = None
         if datagram is not None:
             if self._tap is not None:

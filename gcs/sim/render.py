@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from gcs.config import CameraConfig, LaserConfig
-from gcs.geometry import R_BC, project, quat_to_rotation, undistort_normalized
+from gcs.geometry import camera_mount, project, quat_to_rotation, undistort_normalized
 from gcs.sim.world import World
 
 NEAR_M = 0.02  # near clipping plane
@@ -136,15 +136,18 @@ class Renderer:
         """Render the camera's view from a body pose.
 
         Args:
-            p_B_in_W_m: (3,) body (= camera centre) position in W [m].
+            p_B_in_W_m: (3,) body position in W [m]; the camera centre is ``p_B + R_WB p_C_in_B_m``
+                (the camera config's mount).
             q_WB: (4,) wxyz body-to-world rotation; the camera axes are ``R_WB @ R_BC``.
             frame_index: selects the sensor noise; the same seed and index give the same image.
 
         Returns:
             The image, per-pixel depth truth and the laser dot.
         """
-        p_C_in_W_m = np.asarray(p_B_in_W_m, dtype=float)
-        R_WC = quat_to_rotation(np.asarray(q_WB, dtype=float)) @ R_BC
+        R_BC, p_C_in_B_m = camera_mount(self.camera)
+        R_WB = quat_to_rotation(np.asarray(q_WB, dtype=float))
+        p_C_in_W_m = np.asarray(p_B_in_W_m, dtype=float) + R_WB @ p_C_in_B_m
+        R_WC = R_WB @ R_BC
         canvas, inv_z = self._rasterize(p_C_in_W_m, R_WC.T)
         image = cv2.remap(canvas, self._map1, self._map2, cv2.INTER_LINEAR)
         inv_z_img = cv2.remap(inv_z, self._map_x, self._map_y, cv2.INTER_LINEAR)

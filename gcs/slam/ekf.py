@@ -39,7 +39,10 @@ import numpy as np
 
 from gcs.config import Config
 from gcs.errors import SlamError
-from gcs.geometry import camera_mount, euler_zyx_to_quat, level_attitude, project, quat_to_rotation
+from gcs.geometry import (
+    camera_mount, euler_zyx_to_quat, level_attitude, project, quat_from_rotvec, quat_multiply, quat_normalize,
+    quat_to_rotation,
+)
 from gcs.inertial import GRAVITY_MPS2
 from gcs.messages import EkfSnapshot, Frame, ImuSample
 from gcs.slam import features as feat
@@ -101,7 +104,7 @@ class Ekf:
             np.full(3, e.init_position_sigma_m),
             [e.init_tilt_sigma_rad, e.init_tilt_sigma_rad, e.init_yaw_sigma_rad],
             np.full(3, e.init_velocity_sigma_mps),
-            np.full(3, max(imu.accel_turn_on_bias, 1e-6)),
+            np.asarray(e.accel_bias_prior_mps2) if any(e.accel_bias_prior_mps2) else np.full(3, max(imu.accel_turn_on_bias, 1e-6)),
             np.full(3, max(imu.gyro_turn_on_bias, 1e-9)),
         ])
         self._state: State | None = None
@@ -116,6 +119,7 @@ class Ekf:
         self._imu_since_frame = 0
         self._imu_dropped = 0
         self._last: EkfSnapshot | None = None
+        self._rewound_s = 0.0  # the pose is at a frame's exposure, this long before the state's time
 
     def init_target(self, target_corners_W: np.ndarray, corners_px: np.ndarray | None = None) -> None:
         """Give the known target (paper §4.2): its inner corners' positions in W, row by row.
@@ -306,6 +310,7 @@ class Ekf:
         grey = self._grey(frame.image)
         if grey is None:
             return self._snapshot(start, "bad_frame", stats=(0, 0, 0, 0), matched_ids=set())
+        self._rewind_to_exposure()
         if self._waiting_for_target and not self._target_acquired:
             self._frames_waiting += 1
             # The chessboard search costs tens of ms on a frame without the board: not every frame.
@@ -363,7 +368,7 @@ class Ekf:
             feature = Feature(self._new_id(), XYZ, corner_W.copy(), patch, e.confidence_init, is_target=True)
             augment(state, feature, np.zeros((3, IMU_DIM)), np.eye(3) * e.target_sigma_m**2)
         indices = np.arange(first, len(state.features))
-        R = np.full(2 * len(indices), e.pixel_sigma_px**2)
+        R = np.full(2 * len(indices), self._pixel_var())
         if not ekf_update(state, measurement_fn(indices, cam), px.reshape(-1), R, e.target_iterations):
             remove_features(state, {state.features[i].id for i in indices})
             return False
@@ -434,7 +439,7 @@ class Ekf:
         """Search, RANSAC and update with the features' ``prediction`` at the current state; the
         ids of the features whose match updated the state."""
         e, cam, state = self._ekf, self._config.camera, self._state
-        pixel_var = e.pixel_sigma_px**2
+        pixel_var = self._pixel_var()
         PHt = covariance_times(state, prediction.H)
         S = innovation_covariances(prediction.H, PHt, pixel_var)
         warps = feat.warp_templates(feat.feature_points_W(state.features, RHO_MIN_PER_M),
@@ -497,7 +502,7 @@ class Ekf:
         """
         state, cam = self._state, self._config.camera
         return ekf_update(state, measurement_fn(indices, cam), z.reshape(-1),
-                          np.full(2 * len(indices), self._ekf.pixel_sigma_px**2), linearization=linearization)
+                          np.full(2 * len(indices), self._pixel_var()), linearization=linearization)
 
     def _mature_features(self) -> None:
         """Inverse depths that measurements now know (σ_ρ ≤ ``mature_depth_ratio``·ρ and
@@ -546,7 +551,7 @@ class Ekf:
                 mask[lo[1]:hi[1], lo[0]:hi[0]] = 0
         corners = feat.detect_new_corners(grey, mask, count, e)
         R_WB = quat_to_rotation(state.q_WB)
-        pixel_cov = np.eye(2) * e.pixel_sigma_px**2
+        pixel_cov = np.eye(2) * self._pixel_var()
         view_p, view_R = camera_centre(state, cam), camera_rotation(state, cam)
         added = 0
         for uv in corners:
@@ -561,6 +566,20 @@ class Ekf:
             augment(state, feature, J_imu, cov, prior_component=5)
             added += 1
         return added
+
+    def _pixel_var(self) -> float:
+        """The variance of one pixel coordinate of a match [px²]: the matching noise
+        (``pixel_sigma_px``), the calibration's error as white noise (``calibration_pixel_sigma_px``)
+        and the camera–IMU time offset's: an error δt shifts a point by its image velocity × δt,
+        bounded here by ``f (|ω| + |v| / 1 m)`` (rotation, and translation past a point 1 m away),
+        ``camera_time_offset_sigma_s`` being δt's σ."""
+        e, cam = self._ekf, self._config.camera
+        var = e.pixel_sigma_px**2 + e.calibration_pixel_sigma_px**2
+        if e.camera_time_offset_sigma_s > 0.0 and self._state is not None and self._last_u is not None:
+            speed_px_s = max(cam.fx_px, cam.fy_px) * (float(np.linalg.norm(self._last_u[1]))
+                                                       + float(np.linalg.norm(self._state.v_B_in_W_mps)))
+            var += (e.camera_time_offset_sigma_s * speed_px_s) ** 2
+        return var
 
     def _new_id(self) -> int:
         self._next_id += 1
@@ -579,7 +598,43 @@ class Ekf:
         dims = np.array([f.dim for f in state.features])
         return points, feat.position_sigmas(state.P, offsets, dims, J, SIGMA_CAP_M)
 
+    def _rewind_to_exposure(self) -> None:
+        """Move the pose back to the frame's exposure, ``camera_time_offset_s`` before its stamp:
+        ``p ← p − v δt``, ``q ← q ⊗ Exp(−ω δt)`` (constant velocity and rate over a few ms), so
+        that vision measures the pose the camera had. :meth:`_snapshot` moves it forward again
+        with the updated velocity. The covariance is left as it is: over ≤ 30 ms the transform's
+        Jacobian differs from the identity by ``δt`` times velocity and rate terms, a millimetre
+        and a few hundredths of a degree against the pose's σ."""
+        dt = self._ekf.camera_time_offset_s
+        if dt == 0.0 or self._state is None:
+            return
+        state = self._state
+        state.p_B_in_W_m = state.p_B_in_W_m - state.v_B_in_W_mps * dt
+        state.q_WB = quat_normalize(quat_multiply(state.q_WB, quat_from_rotvec(-state.omega_B * dt)))
+        self._rewound_s = dt
+
+    def _advance_from_exposure(self) -> None:
+        """Undo :meth:`_rewind_to_exposure` with the state's (updated) velocity and rate."""
+        dt, self._rewound_s = self._rewound_s, 0.0
+        if dt == 0.0 or self._state is None:
+            return
+        state = self._state
+        state.p_B_in_W_m = state.p_B_in_W_m + state.v_B_in_W_mps * dt
+        state.q_WB = quat_normalize(quat_multiply(state.q_WB, quat_from_rotvec(state.omega_B * dt)))
+
+    def _pose_covariance(self, P: np.ndarray) -> np.ndarray:
+        """The body pose's covariance ``[δp, δθ]`` (6, 6): the filter's, plus the camera mount's
+        error (``mount_attitude_sigma_rad``, per axis) on the attitude: vision measures the
+        camera's attitude, and the body's is that through an ``R_BC`` known only that well, an
+        error nothing in flight observes."""
+        cov = P[POSE_SLICE, POSE_SLICE].copy()
+        sigma = self._ekf.mount_attitude_sigma_rad
+        if sigma > 0.0:
+            cov[3:6, 3:6] += np.eye(3) * sigma**2
+        return cov
+
     def _snapshot(self, start: float, status: str, stats: tuple[int, int, int, int], matched_ids: set[int]) -> EkfSnapshot:
+        self._advance_from_exposure()
         state = self._state
         P = state.P
         points, sigma = self._feature_points(state)
@@ -593,7 +648,7 @@ class Ekf:
             omega_B_rad_s=state.omega_B.copy(),
             accel_bias_mps2=state.b_a.copy(),
             gyro_bias_rad_s=state.b_g.copy(),
-            pose_covariance=P[POSE_SLICE, POSE_SLICE].copy(),
+            pose_covariance=self._pose_covariance(P),
             velocity_covariance=P[V_SLICE, V_SLICE].copy(),
             bias_sigma=np.sqrt(np.clip(np.diag(P)[np.r_[BA_SLICE, BG_SLICE]], 0.0, None)),
             feature_ids=np.array([f.id for f in features], dtype=np.int64),

@@ -1,0 +1,114 @@
+"""The real-drone world of ``gcs eval``: a plant the filter does not know exactly.
+
+OpenVINS evaluates its filter in simulation against perturbed calibration
+(``sim_do_perturbation``); so does this. Per seed, :func:`real_world` draws how far the filter's
+calibration is from the plant's (:class:`gcs.config.CalibrationSpreadConfig`): its camera
+intrinsics, its camera mount's rotation and the camera–IMU time offset. The plant itself draws
+its IMU's per-unit errors (:mod:`gcs.sim.imu`). The filter is told the spreads (what a
+calibration's datasheet states), never the draws, and covers them in its noise model
+(``EkfConfig.calibration_pixel_sigma_px``, ``camera_time_offset_sigma_s``,
+``accel_bias_prior_mps2``).
+
+:func:`ideal_world` is the other table's: the plant is exactly the filter's model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from gcs.config import CameraConfig, Config
+from gcs.geometry import camera_mount, quat_from_rotvec, quat_to_rotation
+
+# A feature's typical distance from the principal point [px]: the calibration's intrinsics
+# error is taken as white noise at this radius (the AR.Drone image is 640 × 360).
+TYPICAL_RADIUS_PX = 160.0
+
+
+@dataclasses.dataclass(frozen=True)
+class World:
+    """One run's world.
+
+    Attributes:
+        filter_config: what the station (vision and the EKF) runs with.
+        sim_config: what the simulated drone is built from (its ``plant`` and ``plant_camera``
+            when ``real``).
+        real: the plant is ``sim_config.plant`` (else the ideal drone: the filter's model).
+        draws: the run's calibration errors and the plant's, for its report (JSON-ready).
+    """
+
+    filter_config: Config
+    sim_config: Config
+    real: bool
+    draws: dict
+
+
+def ideal_world(config: Config) -> World:
+    """Today's world: the simulated drone is the filter's model (``config.imu``, ``config.camera``),
+    with no clock offset and no lost navdata."""
+    return World(config, config, False, {"world": "ideal"})
+
+
+def perturbed_camera(camera: CameraConfig, intrinsic_factors: np.ndarray, rotation_rad: np.ndarray) -> CameraConfig:
+    """``camera`` with fx, fy, cx, cy multiplied by ``intrinsic_factors`` (4,) and its mount turned by
+    the rotation vector ``rotation_rad`` (3,), in the camera's own frame: ``R_BC' = R_BC Exp(δ)``."""
+    R_BC, _ = camera_mount(camera)
+    R = R_BC @ quat_to_rotation(quat_from_rotvec(np.asarray(rotation_rad, dtype=float)))
+    fx, fy, cx, cy = np.array([camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px]) * intrinsic_factors
+    return dataclasses.replace(camera, fx_px=float(fx), fy_px=float(fy), cx_px=float(cx), cy_px=float(cy),
+                               R_BC=tuple(tuple(float(x) for x in row) for row in R))
+
+
+def calibration_pixel_sigma_px(config: Config) -> float:
+    """The pixel σ that covers the focal lengths' error as white noise: U(−r, r) (σ r/√3) at
+    :data:`TYPICAL_RADIUS_PX`. (A principal point or a mount that is off turns every ray alike:
+    that is an attitude error, :func:`mount_attitude_sigma_rad`.)"""
+    return config.calibration_spread.intrinsics_ratio / math.sqrt(3.0) * TYPICAL_RADIUS_PX
+
+
+def mount_attitude_sigma_rad(config: Config) -> float:
+    """The body attitude's σ from what turns every ray alike: the mount's U(−a, a) per axis and the
+    principal point's U(−r, r) × (cx, cy), over the focal length, in quadrature (σ s/√3 each)."""
+    spread, cam = config.calibration_spread, config.plant_camera
+    centre_rad = spread.intrinsics_ratio * math.hypot(cam.cx_px / cam.fx_px, cam.cy_px / cam.fy_px)
+    return math.hypot(spread.rotation_rad, centre_rad) / math.sqrt(3.0)
+
+
+def real_world(config: Config, seed: int) -> World:
+    """The real-drone world of one seed: the plant as ``config.plant`` and ``config.plant_camera``
+    say, its camera clock late by a drawn offset, and the filter's camera drawn round the plant's
+    (module doc). Deterministic for a seed; the draws have their own random stream.
+    """
+    spread = config.calibration_spread
+    rng = np.random.default_rng((seed, 0xCA11B))
+    factors = 1.0 + rng.uniform(-spread.intrinsics_ratio, spread.intrinsics_ratio, 4)
+    rotation = rng.uniform(-spread.rotation_rad, spread.rotation_rad, 3)
+    offset_error_s = float(rng.uniform(0.0, spread.time_offset_max_s))
+    camera = perturbed_camera(config.plant_camera, factors, rotation)
+    # The filter assumes the plant's nominal offset; the drone's clock is later by the draw.
+    plant = dataclasses.replace(config.plant, camera_time_offset_s=config.plant.camera_time_offset_s + offset_error_s)
+    p = config.plant
+    bias_prior = tuple(float(math.hypot(m, s)) for m, s in zip(p.accel_bias_mean_mps2, p.accel_bias_sigma_mps2))
+    ekf = dataclasses.replace(
+        config.ekf,
+        calibration_pixel_sigma_px=calibration_pixel_sigma_px(config),
+        mount_attitude_sigma_rad=mount_attitude_sigma_rad(config),
+        # The offset is known to be late by 0–t: the filter takes the middle, with U(−t/2, t/2)'s σ.
+        camera_time_offset_s=config.plant.camera_time_offset_s + spread.time_offset_max_s / 2.0,
+        camera_time_offset_sigma_s=spread.time_offset_max_s / math.sqrt(12.0),
+        accel_bias_prior_mps2=bias_prior,
+    )
+    filter_config = dataclasses.replace(config, camera=camera, ekf=ekf)
+    sim_config = dataclasses.replace(config, plant=plant)
+    draws = {
+        "world": "real",
+        "intrinsics_factors": [round(float(x), 5) for x in factors],  # fx, fy, cx, cy: filter / plant
+        "camera_rotation_deg": [round(math.degrees(float(x)), 4) for x in rotation],
+        "time_offset_error_s": round(offset_error_s, 5),
+    }
+    return World(filter_config, sim_config, True, draws)
+
+
+__all__ = ["World", "calibration_pixel_sigma_px", "ideal_world", "mount_attitude_sigma_rad", "perturbed_camera", "real_world"]

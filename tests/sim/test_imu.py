@@ -110,3 +110,27 @@ def test_at_hover_the_mean_specific_force_is_g_up():
     np.testing.assert_allclose((accel - bias).mean(axis=0), F_HOVER, atol=4 * white_std / math.sqrt(n) + 1e-3)
     # ...and within the bias's spread of it as read.
     np.testing.assert_allclose(accel.mean(axis=0), F_HOVER, atol=4 * ImuConfig().accel_turn_on_bias)
+
+
+def test_a_plant_unit_reads_through_its_scale_factors_misalignment_and_biases():
+    """A plant's IMU reads ``M x + b``: M = diag(1 + s) R(δ)ᵀ from its drawn scale factors and
+    misalignment, b its turn-on bias drawn round the real drone's mean (0.92–0.946 g at rest)."""
+    from gcs.config import PlantConfig
+    from gcs.geometry import quat_from_rotvec, quat_to_rotation
+
+    quiet = PlantConfig(accel_noise_density=0.0, gyro_noise_density=0.0, accel_bias_walk=0.0, gyro_bias_walk=0.0)
+    imu = ImuModel(quiet, seed=4)
+    u = imu.unit
+    f, w = np.array([0.3, -0.2, 9.81]), np.array([0.1, 0.2, -0.5])
+    sample = imu.measure(0.005, f, w, 0.005)
+    M_a = np.diag(u.accel_scale) @ quat_to_rotation(quat_from_rotvec(u.accel_misalignment_rad)).T
+    M_g = np.diag(u.gyro_scale) @ quat_to_rotation(quat_from_rotvec(u.gyro_misalignment_rad)).T
+    np.testing.assert_allclose(sample.accel_mps2, M_a @ f + u.accel_bias_mps2, atol=1e-12)
+    np.testing.assert_allclose(sample.gyro_rad_s, M_g @ w + u.gyro_bias_rad_s, atol=1e-12)
+    units = [ImuModel(PlantConfig(), seed=s).unit for s in range(300)]
+    z_bias = np.array([x.accel_bias_mps2[2] for x in units])
+    assert z_bias.mean() == pytest.approx(-0.65, abs=0.03) and z_bias.std() == pytest.approx(0.15, rel=0.2)
+    scale = np.array([x.accel_scale for x in units])
+    assert scale.std() == pytest.approx(0.02, rel=0.2) and abs(scale.mean() - 1.0) < 0.005
+    at_rest_g = np.array([np.linalg.norm(np.diag(x.accel_scale) @ [0, 0, 9.81] + x.accel_bias_mps2) for x in units]) / 9.81
+    assert 0.90 < np.median(at_rest_g) < 0.96  # the real drones' 0.920 and 0.946 g are typical

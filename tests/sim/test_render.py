@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from gcs.config import CameraConfig, LaserConfig
-from gcs.geometry import R_BC, euler_zyx_to_quat, project, quat_to_rotation, undistort_normalized
+from gcs.geometry import R_BC, euler_zyx_to_quat, project, quat_to_rotation, rotation_to_quat, undistort_normalized
 from gcs.sim.render import Renderer
 from gcs.sim.world import SCENARIOS, make_world
 
@@ -167,3 +167,21 @@ def test_lk_flow_matches_the_motion_projected_from_truth(corridor):
     error = np.linalg.norm((tracked - start) - moved_truth, axis=1)
     assert np.median(np.linalg.norm(moved_truth, axis=1)) > 2.0  # a real motion
     assert np.median(error) < 0.5
+
+
+def test_the_camera_sits_where_its_mount_puts_it(corridor):
+    """A camera mounted 9 cm ahead of B, and turned, sees from B + R_WB p_C_in_B_m along R_WB R_BC: the
+    image is the one a camera at the body origin takes from there."""
+    turn = quat_to_rotation(euler_zyx_to_quat(0.0, 0.02, 0.03))  # a mount a little off, too
+    R_BC_mounted = R_BC @ turn
+    mounted = CameraConfig(p_C_in_B_m=(0.09, 0.0, 0.0), R_BC=tuple(map(tuple, R_BC_mounted)))
+    p, q = np.array([0.5, -2.0, 1.0]), euler_zyx_to_quat(0.05, -0.03, -np.pi / 2 + 0.1)
+    seen = Renderer(corridor.world, mounted, LASER, seed=0).render(p, q, 3)
+    R_WB = quat_to_rotation(q)
+    # the same camera at the origin of a body posed as the camera is
+    q_camera = rotation_to_quat(R_WB @ R_BC_mounted @ R_BC.T)
+    same = corridor.render(p + R_WB @ np.array([0.09, 0.0, 0.0]), q_camera, 3)
+    assert np.abs(seen.image.astype(int) - same.image.astype(int)).mean() < 0.5
+    naive = corridor.render(p, q, 3)  # mount ignored: another view
+    assert np.abs(seen.image.astype(int) - naive.image.astype(int)).mean() > 5.0
+    np.testing.assert_allclose(seen.laser_range_m, same.laser_range_m, atol=1e-9)  # NaN alike: no dot

@@ -1,0 +1,92 @@
+"""The real-drone world: the plant's and the filter's configs apart, calibration drawn per seed."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from gcs.config import CameraConfig, Config, ImuConfig, PlantConfig, from_dict
+from gcs.eval.perturb import ideal_world, perturbed_camera, real_world
+from gcs.geometry import camera_mount, quat_to_rotvec, rotation_to_quat
+from gcs.sim.firmware import Lockstep, SimDrone
+
+
+def test_the_plant_and_the_filters_model_are_separate_objects():
+    config = Config()
+    assert config.plant_camera is not config.camera and config.plant is not config.imu
+    changed = dataclasses.replace(config, camera=dataclasses.replace(config.camera, fx_px=400.0),
+                                  imu=dataclasses.replace(config.imu, accel_turn_on_bias=1.0))
+    assert changed.plant_camera == config.plant_camera and changed.plant == config.plant
+    other = dataclasses.replace(config, plant_camera=dataclasses.replace(config.plant_camera, cx_px=300.0),
+                                plant=dataclasses.replace(config.plant, accel_scale_sigma=0.1))
+    assert other.camera == config.camera and other.imu == config.imu and other.ekf == config.ekf
+    # and from a TOML file alike: one section leaves the other
+    loaded = from_dict({"plant_camera": {"fx_px": 350.0}, "imu": {"gyro_turn_on_bias": 0.01}})
+    assert loaded.camera.fx_px == config.camera.fx_px and loaded.plant_camera.fx_px == 350.0
+    assert loaded.plant == config.plant and loaded.imu.gyro_turn_on_bias == 0.01
+
+
+def test_the_simulated_drone_is_built_from_the_plant_and_the_ideal_one_from_the_filters_model():
+    config = dataclasses.replace(Config(), camera=CameraConfig(fx_px=300.0), imu=ImuConfig(accel_turn_on_bias=0.0))
+    real = SimDrone(config, "corridor", 0, plant=True)
+    assert real.renderer.camera == config.plant_camera and real.renderer.camera.fx_px != 300.0
+    assert real.imu.unit.accel_bias_mps2[2] < -0.2  # the real drone's low z reading
+    ideal = SimDrone(config, "corridor", 0)
+    assert ideal.renderer.camera.fx_px == 300.0 and not np.any(ideal.imu.unit.accel_bias_mps2)
+    # only the real drone's navdata crosses a lossy link
+    assert Lockstep(real, video=False).navdata_loss is not None
+    assert Lockstep(ideal, video=False).navdata_loss is None
+
+
+def test_real_world_draws_stay_in_their_spread_and_repeat_for_a_seed():
+    config = Config()
+    spread = config.calibration_spread
+    offsets, angles = [], []
+    for seed in range(50):
+        world = real_world(config, seed)
+        assert world.real and world == real_world(config, seed)
+        d = world.draws
+        assert all(abs(f - 1.0) <= spread.intrinsics_ratio for f in d["intrinsics_factors"])
+        assert all(abs(math.radians(a)) <= spread.rotation_rad for a in d["camera_rotation_deg"])
+        assert 0.0 <= d["time_offset_error_s"] <= spread.time_offset_max_s
+        f, p = world.filter_config, world.sim_config
+        assert f.camera.fx_px == pytest.approx(config.plant_camera.fx_px * d["intrinsics_factors"][0], rel=1e-4)
+        assert f.camera.p_C_in_B_m == config.plant_camera.p_C_in_B_m  # the lever is not drawn
+        assert p.plant.camera_time_offset_s == pytest.approx(d["time_offset_error_s"], abs=1e-5)  # reported rounded
+        assert p.camera == config.camera and p.plant_camera == config.plant_camera  # the plant's camera is the plant's
+        # the filter is told the spreads, never the draws
+        assert f.ekf.camera_time_offset_s == pytest.approx(spread.time_offset_max_s / 2)
+        assert f.ekf.calibration_pixel_sigma_px > 0 and f.ekf.mount_attitude_sigma_rad > 0
+        assert f.ekf.accel_bias_prior_mps2[2] > abs(config.plant.accel_bias_mean_mps2[2])
+        offsets.append(d["time_offset_error_s"])
+        angles.append(d["camera_rotation_deg"])
+    assert np.std(offsets) > 0.005 and np.ptp(np.array(angles)) > 0.5  # they are draws
+    assert real_world(config, 1).draws != real_world(config, 2).draws
+
+
+def test_perturbed_camera_turns_the_mount_in_the_cameras_frame():
+    camera = CameraConfig()
+    turned = perturbed_camera(camera, np.ones(4), np.array([0.0, 0.0, 0.01]))
+    R_BC, _ = camera_mount(camera)
+    R_new, _ = camera_mount(turned)
+    np.testing.assert_allclose(quat_to_rotvec(rotation_to_quat(R_BC.T @ R_new)), [0.0, 0.0, 0.01], atol=1e-12)
+    assert turned.fx_px == camera.fx_px
+
+
+def test_the_ideal_world_is_the_filters_model():
+    config = Config()
+    world = ideal_world(config)
+    assert not world.real and world.filter_config is config and world.sim_config is config
+    assert world.draws == {"world": "ideal"}
+
+
+def test_a_plant_config_is_checked_like_any_section():
+    from gcs.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="plant"):
+        from_dict({"plant": {"accel_bias_mean_mps2": [0.0, 0.0]}})
+    with pytest.raises(ConfigError, match="unknown key"):
+        from_dict({"plant": {"accel_bias": 1.0}})
+    assert from_dict({"plant": {"navdata_loss_fraction": 0}}).plant.navdata_loss_fraction == 0.0
+    assert PlantConfig().accel_bias_mean_mps2[2] < 0

@@ -1,0 +1,66 @@
+"""What the EKF believes of its calibration: the camera's late clock and the spread it is told."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gcs.config import Config
+from gcs.geometry import quat_to_rotvec
+from gcs.messages import Frame, ImuSample
+from gcs.slam import Ekf
+
+from .test_ekf import AT_REST, IMU_DT
+
+BLANK = np.full((360, 640, 3), 128, np.uint8)  # nothing to track: vision leaves the state as it is
+
+
+def _turning(ekf: Ekf, seconds: float, rate_rad_s: float):
+    """IMU samples of a level body turning about z; a blank frame at the end: its snapshot."""
+    gyro = np.array([0.0, 0.0, rate_rad_s])
+    steps = int(round(seconds / IMU_DT))
+    for k in range(1, steps + 1):
+        ekf.feed_imu(ImuSample(k * IMU_DT, AT_REST.copy(), gyro.copy()))
+    return ekf.feed_frame(Frame(steps * IMU_DT, BLANK, 1))
+
+
+def test_the_exposure_rewind_is_undone_for_the_estimate():
+    """A late clock moves the pose vision sees, never the estimate the filter reports at the frame's time."""
+    config = Config()
+    late = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, camera_time_offset_s=0.03))
+    plain, rewound = _turning(Ekf(config), 0.5, 0.8), _turning(Ekf(late), 0.5, 0.8)
+    np.testing.assert_allclose(rewound.q_WB, plain.q_WB, atol=1e-12)
+    np.testing.assert_allclose(rewound.p_B_in_W_m, plain.p_B_in_W_m, atol=1e-12)
+    assert quat_to_rotvec(plain.q_WB)[2] == pytest.approx(0.8 * 99 * IMU_DT, abs=1e-9)  # from the first sample on
+
+
+def test_the_time_offsets_sigma_grows_the_pixel_noise_with_the_image_speed():
+    config = Config()
+    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, camera_time_offset_sigma_s=0.01,
+                                                               calibration_pixel_sigma_px=1.0))
+    still, turning = Ekf(told), Ekf(told)
+    _turning(still, 0.2, 0.0)
+    _turning(turning, 0.2, 1.0)
+    base = config.ekf.pixel_sigma_px**2 + 1.0
+    assert still._pixel_var() == pytest.approx(base)
+    speed_px_s = max(config.camera.fx_px, config.camera.fy_px) * 1.0  # |ω| = 1 rad/s, at rest otherwise
+    assert turning._pixel_var() == pytest.approx(base + (0.01 * speed_px_s) ** 2, rel=1e-3)
+    assert Ekf(config)._pixel_var() == pytest.approx(config.ekf.pixel_sigma_px**2)  # told nothing: as before
+
+
+def test_the_mount_spread_is_on_the_reported_attitude_only():
+    config = Config()
+    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, mount_attitude_sigma_rad=0.01))
+    a, b = _turning(Ekf(config), 0.2, 0.0), _turning(Ekf(told), 0.2, 0.0)
+    np.testing.assert_allclose(b.pose_covariance[3:, 3:] - a.pose_covariance[3:, 3:], np.eye(3) * 1e-4, atol=1e-12)
+    np.testing.assert_allclose(b.pose_covariance[:3, :3], a.pose_covariance[:3, :3], atol=1e-15)
+
+
+def test_the_accelerometer_bias_prior_is_per_axis_when_given():
+    config = Config()
+    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, accel_bias_prior_mps2=(0.25, 0.25, 0.67)))
+    P0 = Ekf(told)._P0
+    np.testing.assert_allclose(np.sqrt(np.diag(P0)[9:12]), [0.25, 0.25, 0.67])
+    assert np.sqrt(np.diag(Ekf(config)._P0)[9:12]) == pytest.approx([config.imu.accel_turn_on_bias] * 3)

@@ -90,3 +90,12 @@ def test_a_plant_config_is_checked_like_any_section():
         from_dict({"plant": {"accel_bias": 1.0}})
     assert from_dict({"plant": {"navdata_loss_fraction": 0}}).plant.navdata_loss_fraction == 0.0
     assert PlantConfig().accel_bias_mean_mps2[2] < 0
+
+
+def test_ideal_is_refused_where_there_is_no_plant_to_choose(capsys):
+    from gcs.cli import main
+
+    assert main(["eval", "--ideal", "--live"]) == 2
+    assert "--ideal is for lock-step runs" in capsys.readouterr().err
+    assert main(["eval", "corridor", "--ideal"]) == 2
+    assert "--ideal" in capsys.readouterr().err

@@ -208,6 +208,38 @@ def test_a_wall_beside_the_landed_drone_is_no_crash():
     assert drone.collided
 
 
+def test_the_surfaces_are_asked_only_when_the_drone_may_have_come_near_one():
+    """Far from the wall the distance is asked again only once the drone has moved as far as it
+    was from it, less its radius; the flight into the wall is the one of a drone that asks at
+    every step, to the last bit."""
+    asked = []
+
+    def counted(point_W_m):
+        asked.append(point_W_m)
+        return wall_at_x3(point_W_m)
+
+    def into_the_wall(drone, forget: bool) -> tuple[list[float], int, int]:
+        """x at each step flying into the wall, the step it crashed at, the asks until then."""
+        asked.clear()
+        run(drone, 2.0)  # hovering 3 m from the wall
+        drone.set_sticks(0.0, 1.0, 0.0, 0.0)
+        xs, crash_step, asks = [], -1, -1
+        for k in range(int(4.0 / DT)):
+            if forget:
+                drone._clear_m = -math.inf  # what it knew of the distance: forgotten
+            drone.step(DT)
+            xs.append(drone.p_B_in_W_m[0])
+            if drone.collided and crash_step < 0:
+                crash_step, asks = k, len(asked)
+        return xs, crash_step, asks
+
+    xs, crash_step, asks = into_the_wall(hovering_drone(distance_fn=counted), forget=False)
+    reference, reference_step, reference_asks = into_the_wall(hovering_drone(distance_fn=counted), forget=True)
+    assert crash_step > 0 and (xs, crash_step) == (reference, reference_step)
+    assert reference_asks >= crash_step  # asked at every step of the approach
+    assert asks < 0.1 * reference_asks  # 10 of 438 on this flight
+
+
 def test_hard_floor_contact_is_a_crash_a_soft_one_a_landing():
     soft = hovering_drone()
     soft.set_sticks(0.0, 0.0, -1.0, 0.0)  # 0.7 m/s into the floor
@@ -220,6 +252,40 @@ def test_hard_floor_contact_is_a_crash_a_soft_one_a_landing():
     run(hard, 2.0)
     assert hard.flight_state == FlightState.EMERGENCY and hard.collided
     assert abs(hard.p_B_in_W_m[2]) < 1e-9
+
+
+def test_the_altitude_hold_flies_on_the_altimeter_and_carries_it_on_between_readings():
+    """A reading 0.2 m short (a box top below, as the ultrasound sees it) makes the hold climb
+    0.2 m; with no reading after it the estimate follows the climb, so the hold stops there."""
+    drone = hovering_drone()
+    run(drone, 2.0)
+    z0_m = drone.p_B_in_W_m[2]
+    assert drone.altitude_estimate_m == z0_m  # no altimeter yet: the true height
+    drone.sense_altitude(z0_m - 0.2)
+    assert drone.altitude_estimate_m == pytest.approx(z0_m - 0.2)
+    run(drone, 6.0)
+    assert drone.p_B_in_W_m[2] == pytest.approx(z0_m + 0.2, abs=0.005)
+    assert drone.altitude_estimate_m == pytest.approx(drone.p_B_in_W_m[2] - 0.2, abs=1e-9)
+    assert drone.flight_state == FlightState.HOVERING
+
+
+@pytest.mark.parametrize("reading_m", [math.nan, math.inf, -math.inf])
+def test_a_reading_that_is_no_number_is_ignored(reading_m: float):
+    drone = hovering_drone()
+    drone.sense_altitude(0.5)
+    drone.sense_altitude(reading_m)
+    assert drone.altitude_estimate_m == pytest.approx(0.5)
+
+
+def test_no_altimeter_reading_counts_with_the_motors_off():
+    drone = DroneDynamics(LIMITS, CONFIG)
+    drone.sense_altitude(3.0)  # landed: ignored
+    assert drone.altitude_estimate_m == 0.0
+    drone = hovering_drone()
+    drone.sense_altitude(0.4)
+    drone.emergency()  # a stale reading must not outlive the motors
+    run(drone, 2.0)
+    assert drone.altitude_estimate_m == drone.p_B_in_W_m[2] == pytest.approx(0.0, abs=1e-9)
 
 
 @pytest.mark.parametrize(

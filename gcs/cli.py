@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from gcs import __version__
@@ -30,6 +31,7 @@ HANDLERS = {
     "bench slam": "gcs.bench.slam:main",
     "bench serve": "gcs.bench.serve:main",
     "bench replay": "gcs.bench.replay:main",
+    "bench faults": "gcs.bench.faults:main",
     "eval": "gcs.eval.command:main",
     "export": "gcs.eval.euroc:export_main",
     "laser calibrate": "gcs.vision.calibrate:main",
@@ -105,7 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--record", metavar="DIR",
                        help="keep the recordings in DIR (default: the config's, else ~/.local/share/gcs/recordings)")
     serve.add_argument("--no-record", action="store_true", help="do not record this session")
-    replay.set_defaults(sim_port_base=None, record=None, no_record=True)
+    serve.add_argument("--link-faults", metavar="SPEC",
+                       help="fly through a fault-injecting relay: comma-separated loss=P, burst=D/E (D s of no "
+                       "navdata every E s), reorder=P, dup=P, delay=S, at_loss=P, video_cut=T[/D], video_stall=T/D, "
+                       "reboot=T[/D] (sim only), seed=N; times in s from the start, e.g. "
+                       "loss=0.1,burst=0.1/3,video_cut=20,reboot=40")
+    replay.set_defaults(sim_port_base=None, record=None, no_record=True, link_faults=None)
 
     # gcs record repair FILE
     record = commands.add_parser("record", help="flight recordings")
@@ -136,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the standard 5554, 5555, 5556, 5559)",
     )
     sim.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    sim.add_argument("--exit-with", type=int, metavar="PID",
+                     help="end when process PID, the parent, ends (however it ends): on its parent-death signal, "
+                     "and at the end of stdin, the parent's pipe (how gcs serve runs its simulated drone)")
     _add_config(sim)
 
     # gcs bench link|sim|vision
@@ -168,6 +178,27 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "replay":
             target.add_argument("--seconds", type=float, default=60.0, metavar="S",
                                 help="the recorded flight's length (default 60)")
+    faults = targets.add_parser(
+        "faults", help="the station when things go wrong: EMERGENCY under load, a viewer storm, a long flight",
+        description="Three parts, each on a gcs serve of its own: EMERGENCY's latency with video viewers, REST "
+        "commands and CPU load; WebSocket clients connecting and leaving in a loop (what is left behind, the "
+        "frame rate of a viewer that stays, a viewer that stops reading); a long flight's memory and queues.")
+    for flag, kind, default, text in (
+        ("--tries", int, 20, "EMERGENCY: take-offs, each ended by an EMERGENCY"),
+        ("--viewers", int, 20, "EMERGENCY: video viewers connected"),
+        ("--rest-hz", float, 100.0, "EMERGENCY: REST commands a second from other clients"),
+        ("--cpu-load", int, os.cpu_count() or 2, "EMERGENCY: processes spinning on the CPU beside the station"),
+        ("--storm-clients", int, 100, "storm: clients connecting and leaving at once"),
+        ("--storm-seconds", float, 60.0, "storm: how long"),
+        ("--flight-seconds", float, 1800.0, "long flight: how long (0 leaves it out)"),
+        ("--memory-at", float, 300.0, "long flight: the time of the memory compared with the end's"),
+        ("--sample", float, 10.0, "long flight: seconds between samples of the station's status"),
+    ):
+        faults.add_argument(flag, type=kind, default=default, metavar="N" if kind is int else "X",
+                            help=f"{text} (default {default})")
+    faults.add_argument("--parts", default="emergency,storm,flight", metavar="LIST",
+                        help="the parts to run, comma-separated (default emergency,storm,flight)")
+    _add_json(faults, "the figures")
 
     # gcs eval
     evaluate = commands.add_parser(
@@ -205,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "station's figures: frames per stage, latency, CPU per process")
     evaluate.add_argument("--viewers", type=int, default=1, metavar="N",
                           help="--live: video viewers connected during the flight (default 1)")
+    evaluate.add_argument("--link-faults", metavar="SPEC",
+                          help="--live: fly through a fault-injecting relay (gcs serve --link-faults SPEC)")
     evaluate.add_argument("--plot", metavar="DIR", help="write the paper's Figs 6-11 as PNG files into DIR")
     evaluate.add_argument("--record", metavar="FILE", help="record the lock-step flight to FILE (.mcap) as the "
                           "station records its flights")

@@ -307,8 +307,11 @@ class EkfConfig:
     camera_time_offset_sigma_s: float = 0.0  # the offset's error (σ)
     accel_bias_prior_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)  # σ per axis of B; 0: ImuConfig's turn-on
     imu_noise_scale: float = 1.0  # × ImuConfig densities (> 1: an IMU noisier in flight than its ImuConfig says)
-    max_imu_gap_s: float = 0.5  # longer gaps are integrated only up to this (held last sample)
-    gap_noise_scale: float = 10.0  # process noise std × this across an IMU gap
+    max_imu_gap_s: float = 0.5  # an IMU gap is bridged with the last sample held up to this, then coasted blind
+    gap_noise_scale: float = 10.0  # process noise std × this while the last sample is held
+    blind_accel_density: float = 0.5  # m/s²/√Hz: how unknown the motion is when coasting without IMU
+    blind_gyro_density: float = 0.05  # rad/s/√Hz: how unknown the turn is when coasting without IMU
+    blind_step_s: float = 0.05  # coasting is propagated in steps this long
     max_accel_mps2: float = 160.0  # samples beyond these (16 g, 2000 °/s) are dropped as corrupt
     max_gyro_rad_s: float = 35.0
 
@@ -320,6 +323,8 @@ class LifecycleConfig:
     acquire_timeout_s: float = 5.0  # flying this long without the known target: VIO without its scale
     lost_after_s: float = 1.0  # no vision update this long: lost, restart at the current estimate
     max_position_sigma_m: float = 1.0  # position σ beyond this (what a room allows): lost too
+    ok_error_bound_m: float = 1.0  # status "ok" only while the filter's own bound on its position error...
+    ok_error_sigmas: float = 3.0  # ...(this many σ on the worst axis) is within this; else "uncertain"
     recovered_after_frames: int = 15  # vision updates in a row after a restart: tracking again
     restart_velocity_sigma_mps: float = 0.3  # a restart takes the drone's own velocity, this well known
     min_restart_position_sigma_m: float = 0.05  # a restart's position and attitude σ are at least these
@@ -382,7 +387,8 @@ class ArDroneLinkConfig:
     control_port: int = 5559
     keepalive_s: float = 0.03  # REF/PCMD/COMWDG cadence: well under the 50 ms com watchdog
     navdata_timeout_s: float = 0.5  # silence after which navdata is woken again
-    video_reconnect_s: float = 1.0
+    hover_when_silent_s: float = 0.5  # no navdata this long during a move: hover (nobody sees where it goes)
+    video_reconnect_s: float = 0.25  # between video connection attempts: frames again within ~0.3 s of the drone taking one
     full_navdata: bool = True  # navdata_demo FALSE: all options at ~200 Hz
 
 

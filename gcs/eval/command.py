@@ -27,6 +27,8 @@ def main(args: argparse.Namespace) -> int:
 
         # The recording's own config unless another is named: it is what was in force in flight.
         return offline_main(args, gcs_config.load(args.config) if args.config else None)
+    if getattr(args, "link_faults", None) is not None and not args.live:
+        raise EvalError("--link-faults is for --live flights: lock-step runs have no sockets to fault")
     config = gcs_config.load(getattr(args, "config", None))
     if args.ideal and (args.euroc is not None or args.live):
         raise EvalError("--ideal is for lock-step runs: a dataset is what it is, and --live flies gcs serve's "

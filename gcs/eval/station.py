@@ -79,9 +79,14 @@ class ServeProcess:
         record: record the session (into :attr:`record_dir`), as ``gcs serve`` does by default.
         process_group: start the station in a process group of its own, which its children join,
             so that a test can signal the group as a terminal's Ctrl-C does.
-        port, viser_port, sim_port_base: chosen free by :meth:`start`.
+        start_timeout_s: how long :meth:`start` waits for the station to be ready (a machine
+            oversubscribed many times over takes minutes to start one).
+        port, viser_port, sim_port_base: chosen free by :meth:`start`; a ``port`` given before
+            it keeps the station on ``port``, the 3D view on ``port + 1``, the drone on ``port + 2``
+            on (a station started again where a crashed one was).
         home: the station's home: a new temporary folder unless given before :meth:`start` (a
             test's, prepared with a drone profile); removed by :meth:`stop` either way.
+        link_faults: ``--link-faults`` (:mod:`gcs.link.faults`), or ``None``.
     """
 
     host: str = "127.0.0.1"
@@ -91,12 +96,14 @@ class ServeProcess:
     program: tuple[str, ...] = ()
     record: bool = True
     process_group: bool = False
+    start_timeout_s: float = START_TIMEOUT_S
     port: int = 0
     viser_port: int = 0
     sim_port_base: int = 0
     process: subprocess.Popen | None = None
     sim_pid: int | None = None
     home: Path | None = None
+    link_faults: str | None = None
 
     @property
     def base_url(self) -> str:
@@ -121,7 +128,7 @@ class ServeProcess:
         Raises:
             GcsError: the station exited or was not ready within ``START_TIMEOUT_S``.
         """
-        base = free_ports(SIM_PORT_SPAN + 2)
+        base = self.port or free_ports(SIM_PORT_SPAN + 2)
         self.port, self.viser_port, self.sim_port_base = base, base + 1, base + 2
         if self.home is None:
             self.home = Path(tempfile.mkdtemp(prefix="gcs-serve-"))
@@ -136,6 +143,8 @@ class ServeProcess:
         args += ["--record", str(self.record_dir)] if self.record else ["--no-record"]
         if self.token is not None:
             args += ["--token", self.token]
+        if self.link_faults is not None:
+            args += ["--link-faults", self.link_faults]
         env = {**os.environ, "HOME": str(self.home), "XDG_CONFIG_HOME": str(self.home / ".config"),
                "XDG_DATA_HOME": str(self.home / ".local" / "share")}
         env.pop("GCS_CONFIG", None)
@@ -148,7 +157,7 @@ class ServeProcess:
                                             process_group=0 if self.process_group else None)
         if not wait:
             return
-        deadline = time.monotonic() + START_TIMEOUT_S
+        deadline = time.monotonic() + self.start_timeout_s
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
                 code, output = self.process.returncode, self.output()
@@ -163,7 +172,7 @@ class ServeProcess:
             time.sleep(0.2)
         output = self.output()
         self.stop()
-        raise GcsError(f"gcs serve was not ready in {START_TIMEOUT_S:.0f} s: {output}")
+        raise GcsError(f"gcs serve was not ready in {self.start_timeout_s:.0f} s: {output}")
 
     def stop(self) -> None:
         """Stop the station as Ctrl-C does (its lifespan stops the simulated drone), kill if stuck;

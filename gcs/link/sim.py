@@ -13,6 +13,8 @@ import asyncio
 import dataclasses
 import json
 import logging
+import os
+import signal
 import subprocess
 import sys
 from collections.abc import AsyncIterator
@@ -22,6 +24,7 @@ import numpy as np
 from gcs.config import Config
 from gcs.errors import LinkError
 from gcs.link.ardrone.client import ArDroneLink
+from gcs.link.faults import FaultSpec
 from gcs.link.tap import RawTap
 from gcs.messages import Camera, Command, DroneState, Frame, ImuSample, LinkHealth
 
@@ -39,12 +42,15 @@ class SimulatedArDrone:
         port_base: move the drone's ports (navdata B, video B+1, AT B+2, control B+5); ``None``:
             the configured ones.
         config_path: the config file in force, handed to the child (the same camera, laser, IMU).
+        faults: talk to the child through a fault-injecting relay (:mod:`gcs.link.faults`); its
+            ``reboot=`` reboots the child (SIGUSR1).
     """
 
     simulated = True
     replay = None
 
-    def __init__(self, config: Config, *, port_base: int | None = None, config_path: str | None = None) -> None:
+    def __init__(self, config: Config, *, port_base: int | None = None, config_path: str | None = None,
+                 faults: FaultSpec | None = None) -> None:
         sim = config.sim
         ports = (sim.navdata_port, sim.video_port, sim.at_port, sim.control_port) if port_base is None else (
             port_base, port_base + 1, port_base + 2, port_base + 5)
@@ -57,7 +63,7 @@ class SimulatedArDrone:
         if config_path is not None:
             self._args += ["--config", str(config_path)]
         self._process: subprocess.Popen | None = None
-        self._link = ArDroneLink(self._link_config, sim_truth=True)
+        self._link = ArDroneLink(self._link_config, sim_truth=True, faults=faults, reboot=self._reboot_child)
         self.target_corners_W: np.ndarray | None = None
         self.child_pid: int | None = None
 
@@ -67,34 +73,48 @@ class SimulatedArDrone:
         Raises:
             LinkError: the child exited or said nothing within ``START_TIMEOUT_S``.
         """
-        self._process = subprocess.Popen(self._args, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+        # The child ends with the station however the station ends (gcs.lifeline): --exit-with
+        # names its parent, and stdin is a pipe the station never writes to, only holds.
+        self._process = subprocess.Popen([*self._args, "--exit-with", str(os.getpid())], stdout=subprocess.PIPE,
+                                         stdin=subprocess.PIPE, text=True)
         self.child_pid = self._process.pid
         try:
             line = await asyncio.wait_for(asyncio.to_thread(self._process.stdout.readline), START_TIMEOUT_S)
             ready = json.loads(line)
         except (asyncio.TimeoutError, json.JSONDecodeError) as exc:
             await self._end_child()
-            raise LinkError(f"the simulated drone did not start (ports in use? try --sim-port-base): {exc}") from exc
+            raise LinkError(f"the simulated drone did not start (exit code {self._process.returncode}): "
+                            f"{type(exc).__name__}") from None
+        if "error" in ready:  # a port held: the child says which
+            await self._end_child()
+            raise LinkError(f"the simulated drone could not start: {ready['error']} (or --sim-port-base B)")
         self.target_corners_W = np.asarray(ready["target_corners_W"], dtype=float)
         log.info("simulated drone (pid %d) ready: %s seed %s on ports %s", self.child_pid, ready["scenario"],
                  ready["seed"], ready["ports"])
         await self._link.start()
+
+    def _reboot_child(self) -> None:
+        """Reboot the simulated drone (``gcs sim`` reboots on SIGUSR1)."""
+        if self._process is not None and self._process.poll() is None:
+            os.kill(self._process.pid, signal.SIGUSR1)
 
     async def stop(self) -> None:
         await self._link.stop()
         await self._end_child()
 
     async def _end_child(self) -> None:
-        if self._process is None or self._process.poll() is not None:
+        if self._process is None:
             return
-        self._process.terminate()
-        try:
-            await asyncio.to_thread(self._process.wait, STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            log.warning("the simulated drone (pid %d) did not end on SIGTERM within %.1f s: killing it",
-                        self._process.pid, STOP_TIMEOUT_S)
-            self._process.kill()
-            await asyncio.to_thread(self._process.wait)
+        if self._process.poll() is None:
+            self._process.terminate()
+            try:
+                await asyncio.to_thread(self._process.wait, STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                log.warning("the simulated drone (pid %d) did not end on SIGTERM within %.1f s: killing it",
+                            self._process.pid, STOP_TIMEOUT_S)
+                self._process.kill()
+                await asyncio.to_thread(self._process.wait)
+        self._process.stdin.close()
 
     @property
     def tap(self) -> RawTap | None:

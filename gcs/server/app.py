@@ -13,6 +13,8 @@ import dataclasses
 import json
 import logging
 import math
+import socket
+import struct
 import sys
 from pathlib import Path
 from typing import Annotated, Literal
@@ -26,12 +28,13 @@ from pydantic import BaseModel, Field
 
 from gcs import config as gcs_config
 from gcs.config import LaserConfig, ardrone_host
-from gcs.errors import LinkError, RecordingError
+from gcs.errors import GcsError, LinkError, RecordingError
 from gcs.link import EUROC, open_link
+from gcs.link.faults import parse_fault_spec
 from gcs.record.library import RecordingLibrary, default_directory
 from gcs.resources import web_dir
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, TakeOff
-from gcs.server.hub import Client
+from gcs.server.hub import STALL_S, Client
 from gcs.server.security import StationGuard, is_loopback, new_token
 from gcs.server.commands import CommandRefused
 from gcs.server.station import Station, StationSettings
@@ -45,6 +48,14 @@ MAX_WS_MESSAGE = 4096  # a layer toggle is a few dozen bytes
 # the station stops anyway. Unbounded (uvicorn's default), one viewer that stopped reading kept
 # the station up for good: the close of a socket with unsent data waits for the peer to read it.
 GRACEFUL_SHUTDOWN_S = 1
+# Once a WebSocket's handler has ended, its peer gets this long to take the last bytes and close;
+# then the connection is cut. A plain close waits for the peer to read what is buffered, so a
+# viewer that stopped reading kept its socket open for as long as it lived.
+WS_CLOSE_GRACE_S = 2.0
+# A WebSocket's kernel send buffer [bytes; Linux doubles it]. Autotuned, loopback's grew to 4 MB:
+# a hundred JPEGs queued behind a slow viewer (seconds of stale video, defeating latest wins) and
+# some 20 s before a viewer that stopped reading filled it and was noticed.
+WS_SEND_BUFFER_BYTES = 256 * 1024
 
 Stick = Annotated[float, Field(ge=-1.0, le=1.0)]
 
@@ -94,13 +105,31 @@ class ChannelModel(BaseModel):
     drops: int
 
 
+class InjectedFaultsModel(BaseModel):
+    navdata_relayed: int
+    navdata_dropped: int
+    navdata_duplicated: int
+    navdata_reordered: int
+    at_dropped: int
+    video_cuts: int
+    video_stalls: int
+    drone_reboots: int
+    video_accepting_s: float | None
+
+
 class LinkModel(BaseModel):
     connected: bool
     navdata: ChannelModel
     video: ChannelModel
     commands: ChannelModel
     checksum_failures: int
-    reconnects: int
+    navdata_lost: int
+    navdata_gaps: int
+    navdata_longest_gap_s: float
+    navdata_wakes: int
+    video_reconnects: int
+    failsafe_hovers: int
+    injected: InjectedFaultsModel | None
 
 
 class RecordingModel(BaseModel):
@@ -144,11 +173,31 @@ class RecordingsModel(BaseModel):
     files: list[RecordingFileModel]
 
 
+class ViewersModel(BaseModel):
+    video: int
+    telemetry: int
+    pending: int
+
+
+class ResourcesModel(BaseModel):
+    """What the station holds now, counted on the objects themselves: a leak shows as growth."""
+
+    tasks: int
+    fds: int | None
+    threads: int
+    rss_bytes: int | None
+    pipeline_backlog: int
+    scene_pending: int
+    scene_points: int
+    recording_queued: int | None
+
+
 class StatusModel(BaseModel):
     source: str
     simulated: bool
     mode: Literal["manual", "autonomous"]
     flight_state: str
+    flight_state_received_s: float | None
     battery_percent: float | None
     camera: str
     fps: float
@@ -156,7 +205,8 @@ class StatusModel(BaseModel):
     uptime_s: float
     link: LinkModel
     counters: dict[str, float | int | None]
-    viewers: dict[str, int]
+    viewers: ViewersModel
+    resources: ResourcesModel
     viser_port: int
     processes: dict[str, int | None]
     recording: RecordingModel | None
@@ -383,7 +433,12 @@ async def _serve_client(ws: WebSocket, clients: set[Client], client: Client, sen
 
     async def sender() -> None:
         while True:
-            await send(await client.get())
+            item = await client.get()
+            try:
+                await asyncio.wait_for(send(item), STALL_S)
+            except TimeoutError:
+                log.info("WebSocket client %d stopped reading (a send waited %.0f s): dropped", client.id, STALL_S)
+                return
 
     async def reader() -> None:
         while True:
@@ -476,7 +531,10 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         try:
-            await station.start()
+            try:
+                await station.start()
+            except GcsError as exc:  # e.g. a port held: said by main in one line, not as a traceback
+                station.start_error = exc
             yield
         finally:
             await station.stop()  # also after a failed start: the simulated drone's process must end
@@ -500,20 +558,51 @@ def create_app(station: Station, *, token: str | None, loopback_only: bool) -> F
 def _server(app: FastAPI, station: Station, **options):
     """The uvicorn server of ``gcs serve``, whose shutdown (SIGTERM, Ctrl-C) is bounded, cuts a start
     in progress short and starts stopping the station at once (landing a flying drone first),
-    while the connections close, not after them."""
+    while the connections close, not after them; its WebSockets are cut ``WS_CLOSE_GRACE_S`` after
+    their handler ends if the peer has not closed by then."""
     import uvicorn
+    from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+
+    class StationWebSocket(WebSocketsSansIOProtocol):
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            sock = transport.get_extra_info("socket")
+            if sock is not None:
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, WS_SEND_BUFFER_BYTES)
+
+        async def run_asgi(self) -> None:
+            await super().run_asgi()
+            self.loop.call_later(WS_CLOSE_GRACE_S, self._cut)
+
+        def _cut(self) -> None:
+            if self.disconnected:
+                return
+            # A reset, not a close: a closed socket with unsent data lingers in the kernel, its
+            # buffer held and its peer never told, for as long as the peer keeps its window shut.
+            sock = self.transport.get_extra_info("socket")
+            if sock is not None:
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            self.transport.abort()
 
     class StationServer(uvicorn.Server):
         def handle_exit(self, sig, frame) -> None:
             super().handle_exit(sig, frame)
             station.request_stop()  # a station still starting gives up, it does not finish first
 
+        async def startup(self, sockets=None) -> None:
+            await super().startup(sockets)
+            if station.start_error is not None:
+                self.should_exit = True
+
         async def shutdown(self, sockets=None) -> None:
             if not self.force_exit:  # a second Ctrl-C: out now
                 station.begin_stopping()
             await super().shutdown(sockets)
 
-    return StationServer(uvicorn.Config(app, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, **options))
+    return StationServer(uvicorn.Config(app, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, ws=StationWebSocket,
+                                        **options))
 
 
 def main(args) -> int:
@@ -535,8 +624,9 @@ def main(args) -> int:
         print(f"gcs: bound to {args.host}: every /api and /ws request needs the token {token}\n"
               f"     open http://{args.host}:{args.port}/?token={token}", file=sys.stderr, flush=True)
     # viser has no authentication of its own: the 3D view stays on loopback whatever --host says.
+    faults = None if args.link_faults is None else parse_fault_spec(args.link_faults)
     link = open_link(args.source, config, sim_port_base=args.sim_port_base, config_path=args.config,
-                     replay_speed=args.speed, replay_start_s=args.start)
+                     replay_speed=args.speed, replay_start_s=args.start, faults=faults)
     if link.replay is not None:
         config = link.replay.config(config)  # a dataset brings its own camera
     library = None
@@ -557,4 +647,6 @@ def main(args) -> int:
         server.run()
     except KeyboardInterrupt:  # uvicorn raises the Ctrl-C it handled again once the station is down
         pass
+    if station.start_error is not None:
+        raise station.start_error
     return 0 if server.started else 3  # 3: uvicorn's start-up failure

@@ -31,6 +31,8 @@ What the firmware does, as the real one does:
   wake-up restarts navdata, with bit 13 (com lost) set until the next command.
 - REF bit 9 takes off / lands; bit 8 toggles emergency on its rising edge (clients repeat REF, the
   drone must not flip on every copy); emergency cuts the motors.
+- reboot (:meth:`SimDrone.reboot`; SIGUSR1 to ``gcs sim``): the configuration is forgotten and
+  navdata is silent until a client wakes it, in bootstrap with its count from 1.
 - video: each TCP client starts on an IDR, PaVE with 64-byte headers, H.264 640×368 coded with a
   640×360 display crop, an IDR every 15 frames.
 """
@@ -44,6 +46,7 @@ import dataclasses
 import json
 import logging
 import math
+import signal
 import sys
 import time
 from collections.abc import Iterator
@@ -71,7 +74,10 @@ from gcs.link.ardrone.navdata import (
     TimeOption,
     encode_navdata,
 )
+from gcs.errors import LinkError
+from gcs.lifeline import die_with_parent, watch_pipe
 from gcs.link.ardrone.pave import PaveFrameType, encode_pave, h264_pave_header
+from gcs.link.ports import port_in_use
 from gcs.link.tap import RawTap
 from gcs.link.video import H264Encoder
 from gcs.messages import DroneState, FlightState, Frame, ImuSample, SimTruth
@@ -146,6 +152,7 @@ class FirmwareCounters:
     config_refused: int = 0  # CONFIGs not stored: a key or value too long, a new key past the cap
     navdata_sent: int = 0
     frames_rendered: int = 0
+    reboots: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,6 +220,7 @@ class SimDrone:
         self._com_lost = False  # state bit 13: the link was lost, no command since
         self._emergency_bit = False
         self._laser_range_m = math.nan
+        self._boot_t_s = 0.0  # the clock it reports (navdata time, PaVE) starts at its last boot
 
     # ---------------------------------------------------------------------------------------
     # AT commands
@@ -299,6 +307,32 @@ class SimDrone:
             limits = dataclasses.replace(self.config.drone, altitude_max_m=int(value) / 1000.0)
             self.dynamics.set_limits(limits)
 
+    def reboot(self) -> None:
+        """The firmware restarts: everything a client set up is forgotten (navdata back to
+        bootstrap and silent until woken, its count from 1, the configuration and the truth option
+        reset, the AT count and the watchdog afresh), as a real reboot does.
+
+        The vehicle is kept hovering where it is, which a real drone rebooting in the air would not
+        do (it falls): the simulation is of what the link sees, so that the station's reconnection
+        and reconfiguration can be tested in flight. The clock it reports (navdata time option,
+        PaVE timestamps) starts again from 0, as a rebooted drone's does; the truth keeps the
+        simulation's time."""
+        self._boot_t_s = self.t_s
+        self.counters.reboots += 1
+        self._sequence = 0
+        self._mode = "bootstrap"
+        self._truth_on = False
+        self._ack = False
+        self._configs = {"general:navdata_demo": "TRUE", "video:video_channel": "0"}
+        self._other_configs = 0
+        self._last_seq = 0
+        self._last_command_t = self._link_t = None
+        self._navdata_on = False
+        self._com_lost = False
+        self.camera = "front"
+        self.dynamics.hover()
+        log.info("rebooted: configuration forgotten, navdata silent until woken")
+
     def config_file(self) -> str:
         """The configuration as ``CTRL 4`` returns it on the control port: ``key = value`` lines."""
         return "".join(f"{key} = {value}\n" for key, value in sorted(self._configs.items()))
@@ -360,8 +394,9 @@ class SimDrone:
         return True
 
     def render(self) -> tuple[float, int, Render]:
-        """Render the camera at the current pose: ``(t_s, frame_number, render)``; a plant's camera
-        with a time offset shows the pose of that long ago (its stamp is late)."""
+        """Render the camera at the current pose: ``(t_s, frame_number, render)``, ``t_s`` on the
+        clock the drone reports (since its last boot); a plant's camera with a time offset shows the
+        pose of that long ago (its stamp is late)."""
         p_B_in_W_m, q_WB = self.dynamics.p_B_in_W_m, self.dynamics.q_WB
         if self._poses is not None:
             p_B_in_W_m, q_WB = self._poses.at(self.t_s - self._camera_offset_s)
@@ -373,7 +408,7 @@ class SimDrone:
         self.counters.frames_rendered += 1
         if self.camera == "front":
             self._laser_range_m = render.laser_range_m
-        return self.t_s, frame_number, render
+        return self.t_s - self._boot_t_s, frame_number, render
 
     def truth(self) -> SimTruth:
         """Ground truth now; the laser range is the last front frame's."""
@@ -449,7 +484,7 @@ class SimDrone:
         accs_lsb = tuple(int(min(max(2048 - a / GRAVITY_MPS2 * 512, 0), 4095)) for a in accs_frd)
         gyros_lsb = tuple(int(min(max(math.degrees(g) * 16.4, -32768), 32767)) for g in gyros_frd)
         return [
-            TimeOption(self.t_s % 2048.0),
+            TimeOption((self.t_s - self._boot_t_s) % 2048.0),
             RawMeasuresOption(accs_lsb, gyros_lsb, (0, 0), 12.0 * d.battery_percent / 100 + 0.6,
                               nb_echo=int(self._echo), alt_temp_m=raw_m),
             PhysMeasuresOption(35.0, 0, accs_frd, gyros_frd),
@@ -545,16 +580,24 @@ class SimServer:
         self._tasks: list[asyncio.Task] = []
 
     async def start(self) -> None:
+        """Bind the ports and start the clock.
+
+        Raises:
+            LinkError: a port is in use (the error names it and, where it can, its holder).
+        """
         loop = asyncio.get_running_loop()
-        self._navdata, _ = await loop.create_datagram_endpoint(
-            lambda: _Navdata(self), local_addr=(self.host, self._wanted["navdata"])
-        )
-        at_transport, _ = await loop.create_datagram_endpoint(
-            lambda: _At(self), local_addr=(self.host, self._wanted["at"])
-        )
-        video = await asyncio.start_server(self._on_video_client, self.host, self._wanted["video"])
-        control = await asyncio.start_server(self._on_control_client, self.host, self._wanted["control"])
-        self._closers = [self._navdata, at_transport, video, control]
+        self._navdata, _ = await self._bind("navdata", "udp", loop.create_datagram_endpoint(
+            lambda: _Navdata(self), local_addr=(self.host, self._wanted["navdata"])))
+        self._closers = [self._navdata]
+        at_transport, _ = await self._bind("at", "udp", loop.create_datagram_endpoint(
+            lambda: _At(self), local_addr=(self.host, self._wanted["at"])))
+        self._closers.append(at_transport)
+        video = await self._bind("video", "tcp", asyncio.start_server(
+            self._on_video_client, self.host, self._wanted["video"]))
+        self._closers.append(video)
+        control = await self._bind("control", "tcp", asyncio.start_server(
+            self._on_control_client, self.host, self._wanted["control"]))
+        self._closers.append(control)
         self.ports = {
             "navdata": self._navdata.get_extra_info("sockname")[1],
             "at": at_transport.get_extra_info("sockname")[1],
@@ -564,6 +607,15 @@ class SimServer:
         self._tasks = [asyncio.create_task(self._run(), name="sim-clock")]
         log.info("simulated AR.Drone 2.0 (%s, seed %d) on %s ports %s",
                  self.drone.scenario, self.drone.seed, self.host, self.ports)
+
+    async def _bind(self, name: str, kind: str, binding):
+        try:
+            return await binding
+        except OSError as exc:
+            for closer in self._closers:  # what was bound before
+                closer.close()
+            self._closers = []
+            raise port_in_use(exc, name, self.host, self._wanted[name], kind) from None
 
     async def stop(self) -> None:
         for task in self._tasks:
@@ -583,7 +635,13 @@ class SimServer:
         self._render_thread.shutdown(wait=True, cancel_futures=True)
 
     async def _run(self) -> None:
-        """The drone's clock: tick every 5 ms of wall time, catching up after a stall."""
+        """The drone's clock: tick every 5 ms of wall time, catching up after a stall.
+
+        The loop is given back after every tick, so that an AT command (an EMERGENCY) is obeyed
+        within one tick's work even while the clock catches up: a starved simulator once ran
+        seconds of ticks in one go and took the emergency only after them. (Skipping the frames
+        that fell due behind the wall clock, tried too, starved the station of video for seconds
+        on a loaded machine: the render thread's own busy-skip is the throttle.)"""
         start = time.monotonic()
         while True:
             due = int((time.monotonic() - start) / TICK_S)
@@ -593,6 +651,7 @@ class SimServer:
                     self._navdata.sendto(datagram, self.navdata_client)
                 if self.drone.frame_due():
                     self._start_frame()
+                await asyncio.sleep(0)
             await asyncio.sleep(max(0.0, start + (self.drone.ticks + 1) * TICK_S - time.monotonic()))
 
     def _start_frame(self) -> None:
@@ -625,6 +684,16 @@ class SimServer:
                     client.started = False
                     continue
                 client.writer.write(data)
+
+    def reboot(self) -> None:
+        """Reboot the drone (:meth:`SimDrone.reboot`): its clients' video and control connections
+        close and navdata goes silent until a client wakes it."""
+        self.drone.reboot()
+        self.navdata_client = None
+        for client in self._video_clients:
+            client.writer.close()
+        for writer in self._control_writers:
+            writer.close()
 
     async def _on_video_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         client = _VideoClient(writer)
@@ -786,7 +855,11 @@ async def serve(server: SimServer, duration_s: float | None = None, ready=None) 
 
 
 def main(args) -> int:
-    """``gcs sim``: serve the simulated drone until interrupted."""
+    """``gcs sim``: serve the simulated drone until interrupted (or until the process
+    ``--exit-with`` names ends: it is the parent, and stdin is its pipe)."""
+    if args.exit_with is not None:
+        die_with_parent(args.exit_with)
+        watch_pipe(sys.stdin.buffer)
     config = gcs_config.load(args.config)
     server = server_from_config(config, scenario=args.scenario, seed=args.seed, host=args.host,
                                 port_base=args.port_base)
@@ -799,6 +872,14 @@ def main(args) -> int:
         print(f"simulated AR.Drone 2.0 ready on {srv.host}: navdata {srv.ports['navdata']}, "
               f"video {srv.ports['video']}, AT {srv.ports['at']}, control {srv.ports['control']}",
               file=sys.stderr, flush=True)
+        # SIGUSR1 reboots the drone (gcs.link.faults' reboot=; or kill -USR1 by hand).
+        asyncio.get_running_loop().add_signal_handler(signal.SIGUSR1, srv.reboot)
 
-    asyncio.run(serve(server, args.duration, ready))
+    try:
+        asyncio.run(serve(server, args.duration, ready))
+    except LinkError as exc:  # a port in use: said on stdout, where a parent waits for the ready line
+        print(json.dumps({"error": str(exc)}), flush=True)
+        if args.exit_with is not None:
+            return 2  # the parent says it
+        raise
     return 0

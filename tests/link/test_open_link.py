@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import socket
 
 import numpy as np
@@ -69,5 +70,6 @@ def test_a_simulated_drone_that_cannot_bind_its_ports_is_a_clear_error():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
         taken.bind(("127.0.0.1", base))  # its navdata port
         link = SimulatedArDrone(Config(), port_base=base)
-        with pytest.raises(LinkError, match="did not start"):
+        with pytest.raises(LinkError, match=rf"could not start: the navdata port 127.0.0.1:{base}/udp is held by "
+                                            rf"pid {os.getpid()} "):
             asyncio.run(asyncio.wait_for(link.start(), 60))

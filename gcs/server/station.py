@@ -314,17 +314,8 @@ class Station:
         return len(recent) / FPS_WINDOW_S
 
     async def _telemetry(self) -> None:
-        """Telemetry at a steady rate: ticks on a fixed grid, so that the time a tick takes and
-        the loop's lag do not slow it; a tick missed entirely is skipped, not sent in a burst."""
-        loop = asyncio.get_running_loop()
-        period = 1.0 / TELEMETRY_HZ
-        due = loop.time()
-        while True:
-            due += period
-            now = loop.time()
-            if due < now - period:
-                due = now
-            await asyncio.sleep(max(0.0, due - now))
+        """Telemetry at a steady rate (:func:`_ticks`)."""
+        async for _ in _ticks(1.0 / TELEMETRY_HZ):
             if self.hub.telemetry_clients:
                 self.hub.publish_telemetry(self.telemetry().model_dump_json())
 
@@ -333,18 +324,10 @@ class Station:
         whether frames arrive or not (the navdata failsafes must fire when nothing does); its
         commands go through the command path with their source. Manual, it still steps (its status
         is shown) but sends nothing."""
-        loop = asyncio.get_running_loop()
         autopilot = self.commands.autopilot
-        period = autopilot.config.control_period_s
-        due = loop.time()
         last_recorded = -math.inf
         refused_logged = ""
-        while True:
-            due += period
-            now = loop.time()
-            if due < now - period:
-                due = now
-            await asyncio.sleep(max(0.0, due - now))
+        async for _ in _ticks(autopilot.config.control_period_s):
             t_s = time.monotonic()
             inputs = NavInput.of(t_s, self.state, self.link.health(), self.pipeline.latest_vision,
                                  self.pipeline.latest)
@@ -444,6 +427,20 @@ class Station:
                          self.link.health(), mode=self.commands.mode, camera=self.link.camera, fps=self.fps,
                          latency_ms=self.hub.latency_ms_median(), counters=dataclasses.asdict(self.pipeline.counters()),
                          nav=self.commands.autopilot.status)
+
+
+async def _ticks(period_s: float):
+    """Yield on a fixed grid of ``period_s``, so that the time a tick's work takes and the loop's lag
+    do not slow the rate; a tick missed entirely is skipped, not made up in a burst."""
+    loop = asyncio.get_running_loop()
+    due = loop.time()
+    while True:
+        due += period_s
+        now = loop.time()
+        if due < now - period_s:
+            due = now
+        await asyncio.sleep(max(0.0, due - now))
+        yield
 
 
 async def _each_logged(parts: list[tuple[str, object]]) -> None:

@@ -1,12 +1,16 @@
-"""One short ``gcs eval`` run through the CLI, shared by the evaluation tests (it costs seconds)."""
+"""Shared by the evaluation tests: one short ``gcs eval`` run through the CLI (it costs seconds), and
+a live station's telemetry kept as it arrives."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import io
 import json
+import time
 
 import pytest
+import websockets
 
 from gcs.cli import main
 
@@ -24,3 +28,35 @@ def eval_cli_run(tmp_path_factory):
                      "--json", "--plot", str(plots), "--tum", str(tum)])
     assert code == 0
     return json.loads(stdout.getvalue()), tum, plots
+
+
+class TelemetryLog:
+    """A station's telemetry WebSocket read in a task of its own, every message kept in :attr:`seen`.
+
+    Use as ``async with TelemetryLog(station.ws_url) as telemetry:``, inside a running event loop.
+    """
+
+    def __init__(self, ws_url: str) -> None:
+        self.seen: list[dict] = []
+        self._url = f"{ws_url}/ws/telemetry"
+        self._task: asyncio.Task | None = None
+
+    async def __aenter__(self) -> TelemetryLog:
+        self._task = asyncio.create_task(self._read())
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        self._task.cancel()
+        await asyncio.gather(self._task, return_exceptions=True)
+
+    async def _read(self) -> None:
+        async with websockets.connect(self._url) as ws:
+            async for text in ws:
+                self.seen.append(json.loads(text))
+
+    async def until(self, predicate, timeout_s: float, what: str) -> None:
+        """Wait for the newest message to satisfy ``predicate``; fail naming ``what`` after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while not (self.seen and predicate(self.seen[-1])):
+            assert time.monotonic() < deadline, f"no {what} within {timeout_s} s"
+            await asyncio.sleep(0.05)

@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import math
-import time
 
 import httpx
 import numpy as np
 import pytest
-import websockets
 
 from gcs.cli import main
 from gcs.config import Config
@@ -18,6 +15,7 @@ from gcs.eval.live import LiveOptions, beyond_walls, fly_live, live_report
 from gcs.eval.station import ServeProcess
 from gcs.geometry import R_BC, project, quat_to_rotation
 from gcs.sim.world import make_world
+from tests.eval.conftest import TelemetryLog
 
 
 @pytest.mark.slow
@@ -54,32 +52,19 @@ def test_a_reset_with_the_target_out_of_view_says_so_and_the_target_brings_it_ba
     world = make_world("corridor", 0)
 
     async def scenario(station: ServeProcess) -> tuple[list[dict], float]:
-        seen: list[dict] = []
-
-        async def telemetry() -> None:
-            async with websockets.connect(f"{station.ws_url}/ws/telemetry") as ws:
-                async for text in ws:
-                    seen.append(json.loads(text))
-
-        async def until(predicate, timeout_s: float, what: str) -> None:
-            deadline = time.monotonic() + timeout_s
-            while not (seen and predicate(seen[-1])):
-                assert time.monotonic() < deadline, f"no {what} within {timeout_s} s"
-                await asyncio.sleep(0.05)
-
-        task = asyncio.create_task(telemetry())
-        async with httpx.AsyncClient(base_url=station.base_url, timeout=5.0) as api:
+        async with TelemetryLog(station.ws_url) as telemetry, \
+                httpx.AsyncClient(base_url=station.base_url, timeout=5.0) as api:
             await api.post("/api/commands/takeoff")
-            await until(lambda m: m["flight_state"] == "hovering" and m["ekf_phase"]["phase"] == "tracking",
-                        20.0, "hovering and tracking")
+            await telemetry.until(lambda m: m["flight_state"] == "hovering" and m["ekf_phase"]["phase"] == "tracking",
+                                  20.0, "hovering and tracking")
             for _ in range(18):  # turn right, away from the target, as keys held would
                 await api.post("/api/commands/move", json={"yaw": -0.5, "duration_s": 0.3})
                 await asyncio.sleep(0.1)
             await api.post("/api/commands/hover")
-            await until(lambda m: not _target_in_view(m["pose"]["truth"], world.target_corners_W), 5.0,
-                        "target out of view")
+            await telemetry.until(lambda m: not _target_in_view(m["pose"]["truth"], world.target_corners_W), 5.0,
+                                  "target out of view")
             await asyncio.sleep(0.5)
-            reset_at = len(seen)
+            reset_at = len(telemetry.seen)
             assert (await api.post("/api/ekf/reset")).json()["command"] == "ekf reset"
             await asyncio.sleep(1.5)
             for _ in range(18):  # and back
@@ -88,8 +73,7 @@ def test_a_reset_with_the_target_out_of_view_says_so_and_the_target_brings_it_ba
             await api.post("/api/commands/hover")
             await asyncio.sleep(3.0)
             await api.post("/api/commands/land")
-        task.cancel()
-        return seen[reset_at:]
+        return telemetry.seen[reset_at:]
 
     with ServeProcess() as station:
         after = asyncio.run(scenario(station))

@@ -5,56 +5,38 @@ with the keys, hover), watched on the telemetry WebSocket and the status API."""
 from __future__ import annotations
 
 import asyncio
-import json
 import time
 
 import httpx
 import numpy as np
 import pytest
-import websockets
 
 from gcs.config import Config
 from gcs.eval.station import ServeProcess
+from tests.eval.conftest import TelemetryLog
 
 LOSSY = "loss=0.1,burst=0.1/3,seed=1"
 FLIGHT_S = 12.0
 
 
 async def _fly(station: ServeProcess) -> tuple[list[dict], dict, dict]:
-    seen: list[dict] = []
-
-    async def telemetry() -> None:
-        async with websockets.connect(f"{station.ws_url}/ws/telemetry") as ws:
-            async for text in ws:
-                seen.append(json.loads(text))
-
-    async def until(predicate, timeout_s: float, what: str) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not (seen and predicate(seen[-1])):
-            assert time.monotonic() < deadline, f"no {what} within {timeout_s} s"
-            await asyncio.sleep(0.05)
-
-    task = asyncio.create_task(telemetry())
-    try:
-        async with httpx.AsyncClient(base_url=station.base_url, timeout=10.0) as api:
-            before = (await api.get("/api/status")).json()
-            (await api.post("/api/commands/takeoff")).raise_for_status()
-            await until(lambda m: m["flight_state"] == "hovering", 30.0, "hovering")
-            started = time.monotonic()
-            while time.monotonic() - started < FLIGHT_S:
-                phase = int((time.monotonic() - started) / 2.0) % 3
-                if phase == 1:  # turn a little each way, as keys held would, then hover
-                    await api.post("/api/commands/move", json={"yaw": 0.3 if int(started) % 2 else -0.3,
-                                                                "duration_s": 0.3})
-                await asyncio.sleep(0.1)
-            (await api.post("/api/commands/hover")).raise_for_status()
-            await asyncio.sleep(1.0)
-            after = (await api.get("/api/status")).json()
-            assert station.process.poll() is None, "the station died"
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-    return seen, before, after
+    async with TelemetryLog(station.ws_url) as telemetry, \
+            httpx.AsyncClient(base_url=station.base_url, timeout=10.0) as api:
+        before = (await api.get("/api/status")).json()
+        (await api.post("/api/commands/takeoff")).raise_for_status()
+        await telemetry.until(lambda m: m["flight_state"] == "hovering", 30.0, "hovering")
+        started = time.monotonic()
+        while time.monotonic() - started < FLIGHT_S:
+            phase = int((time.monotonic() - started) / 2.0) % 3
+            if phase == 1:  # turn a little each way, as keys held would, then hover
+                await api.post("/api/commands/move", json={"yaw": 0.3 if int(started) % 2 else -0.3,
+                                                            "duration_s": 0.3})
+            await asyncio.sleep(0.1)
+        (await api.post("/api/commands/hover")).raise_for_status()
+        await asyncio.sleep(1.0)
+        after = (await api.get("/api/status")).json()
+        assert station.process.poll() is None, "the station died"
+    return telemetry.seen, before, after
 
 
 @pytest.mark.slow
@@ -104,29 +86,18 @@ def _fly_through_a_cut_and_a_reboot() -> tuple[list[dict], list[dict]]:
     spec = f"video_cut={CUT_AT_S:g}/1,reboot={REBOOT_AT_S:g}/1"
 
     async def fly(station: ServeProcess) -> tuple[list[dict], list[dict]]:
-        seen: list[dict] = []
         polls: list[dict] = []
-
-        async def telemetry() -> None:
-            async with websockets.connect(f"{station.ws_url}/ws/telemetry") as ws:
-                async for text in ws:
-                    seen.append(json.loads(text))
-
-        task = asyncio.create_task(telemetry())
-        try:
-            async with httpx.AsyncClient(base_url=station.base_url, timeout=10.0) as api:
-                (await api.post("/api/commands/takeoff")).raise_for_status()
-                while True:
-                    status = (await api.get("/api/status")).json()
-                    polls.append(status)
-                    if status["uptime_s"] > REBOOT_AT_S + 12.0:
-                        break
-                    await asyncio.sleep(0.2)
-                assert station.process.poll() is None, "the station died"
-        finally:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
-        return seen, polls
+        async with TelemetryLog(station.ws_url) as telemetry, \
+                httpx.AsyncClient(base_url=station.base_url, timeout=10.0) as api:
+            (await api.post("/api/commands/takeoff")).raise_for_status()
+            while True:
+                status = (await api.get("/api/status")).json()
+                polls.append(status)
+                if status["uptime_s"] > REBOOT_AT_S + 12.0:
+                    break
+                await asyncio.sleep(0.2)
+            assert station.process.poll() is None, "the station died"
+        return telemetry.seen, polls
 
     with ServeProcess(record=False, link_faults=spec) as station:
         return asyncio.run(fly(station))

@@ -118,7 +118,7 @@ class NavMemory:
     mode: str = "manual"
     state: NavState = NavState.MANUAL
     reason: str = "manual: the operator flies"
-    entered_s: float = 0.0
+    entered_s: float = math.nan  # when the state began; nan: not yet stepped (the first step's time)
     entry_sent: bool = False  # the state's one-shot command (TakeOff, Land, Hover) has gone
     yaw_command: float = 0.0  # the balance law's output after the newest frame
     frame_t_s: float = -math.inf  # the newest frame the law has seen
@@ -303,6 +303,8 @@ def nav_step(memory: NavMemory, inputs: NavInput, config: NavConfig) -> tuple[Na
     """
     before = memory.state
     t_s, state = inputs.t_s, inputs.state
+    if math.isnan(memory.entered_s):  # the first step: the initial state began now
+        memory = dataclasses.replace(memory, entered_s=t_s)
     flow = inputs.flow
     if flow is not None and flow.t_s > memory.frame_t_s:  # the law and the laser's counts move once per frame
         laser = trusted(inputs.laser, config)

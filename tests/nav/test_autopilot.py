@@ -54,6 +54,13 @@ def test_manual_sends_nothing_and_engaging_on_the_ground_takes_off():
     assert "airborne" in status.reason and isinstance(command, Move)
 
 
+def test_the_time_in_the_first_state_counts_from_the_first_step_not_from_the_clock_origin():
+    memory, _, status = tick(NavMemory(), 7400.0, drone(FlightState.LANDED))  # a machine up for 2 h
+    assert status.state_s == 0.0
+    _, _, status = tick(memory, 7403.0, drone(FlightState.LANDED))
+    assert status.state_s == pytest.approx(3.0)
+
+
 def test_engaged_in_the_air_hovers_then_searches_clockwise_until_the_path_is_clear():
     memory = engage(NavMemory(), 0.0, drone())
     t, status = 0.0, None

@@ -9,6 +9,7 @@ measured.
 from __future__ import annotations
 
 import dataclasses
+import http.client
 import json
 import os
 import random
@@ -45,15 +46,30 @@ def _is_free(port: int) -> bool:
     return True
 
 
+LOWEST_PORT = 10000
+
+
+def _ephemeral_low() -> int:
+    """The first port the kernel hands out to outgoing connections (Linux: 32768 unless set)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_ports(count: int, rng: random.Random | None = None) -> int:
-    """The first of ``count`` consecutive ports free on loopback (TCP and UDP).
+    """The first of ``count`` consecutive ports free on loopback (TCP and UDP), below the ephemeral
+    range: a port in it can be taken by any outgoing connection before the station binds it, and a
+    connection to it while nothing listens can connect to itself (the client then reads its own
+    request back as the answer).
 
     Raises:
         GcsError: no such block was found after many tries.
     """
     rng = rng or random.Random()
+    top = max(LOWEST_PORT + 1000, _ephemeral_low()) - count
     for _ in range(200):
-        base = rng.randrange(20000, 60000 - count)
+        base = rng.randrange(LOWEST_PORT, top)
         if all(_is_free(base + k) for k in range(count)):
             return base
     raise GcsError(f"no {count} consecutive free ports on loopback")
@@ -209,8 +225,8 @@ class ServeProcess:
     def _try_status(self) -> dict | None:
         try:
             return self.status()
-        except (urllib.error.URLError, ConnectionError, TimeoutError, json.JSONDecodeError):
-            return None
+        except (urllib.error.URLError, http.client.HTTPException, ConnectionError, TimeoutError, json.JSONDecodeError):
+            return None  # not listening yet (HTTPException: a socket connected to itself, as above)
 
     def _printed_token(self) -> str | None:
         marker = "needs the token "

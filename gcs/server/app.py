@@ -10,12 +10,15 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import faulthandler
 import json
 import logging
 import math
+import os
 import socket
 import struct
 import sys
+import threading
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -48,6 +51,12 @@ MAX_WS_MESSAGE = 4096  # a layer toggle is a few dozen bytes
 # the station stops anyway. Unbounded (uvicorn's default), one viewer that stopped reading kept
 # the station up for good: the close of a socket with unsent data waits for the peer to read it.
 GRACEFUL_SHUTDOWN_S = 1
+# From the first SIGTERM or Ctrl-C, the stop (landing included) has this long; past it, every
+# thread's stack goes to stderr, for the next engineer, and the process exits at once (its
+# children end with it: gcs.lifeline). A station that hangs in its stop is worse than one that
+# exits without finishing it: the recording loses under a second, the ports are freed.
+EXIT_DEADLINE_S = 4.6
+EXIT_OVERRAN = 3
 # Once a WebSocket's handler has ended, its peer gets this long to take the last bytes and close;
 # then the connection is cut. A plain close waits for the peer to read what is buffered, so a
 # viewer that stopped reading kept its socket open for as long as it lived.
@@ -590,6 +599,8 @@ def _server(app: FastAPI, station: Station, **options):
 
     class StationServer(uvicorn.Server):
         def handle_exit(self, sig, frame) -> None:
+            if not self.should_exit:
+                _exit_watchdog(EXIT_DEADLINE_S)
             super().handle_exit(sig, frame)
             station.request_stop()  # a station still starting gives up, it does not finish first
 
@@ -605,6 +616,19 @@ def _server(app: FastAPI, station: Station, **options):
 
     return StationServer(uvicorn.Config(app, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, ws=StationWebSocket,
                                         **options))
+
+
+def _exit_watchdog(deadline_s: float) -> None:
+    """Exit the process ``deadline_s`` from now unless it has exited by then (module constants)."""
+    def overran() -> None:
+        log.error("the station did not stop within %.1f s of the signal: the threads' stacks, then exit", deadline_s)
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        sys.stderr.flush()
+        os._exit(EXIT_OVERRAN)
+
+    timer = threading.Timer(deadline_s, overran)
+    timer.daemon = True
+    timer.start()
 
 
 def main(args) -> int:

@@ -8,7 +8,6 @@ import contextlib
 import dataclasses
 import json
 import os
-import random
 import select
 import socket
 import subprocess
@@ -22,6 +21,7 @@ import pytest
 
 from gcs.cli import build_parser
 from gcs.config import Config
+from gcs.eval.station import free_ports
 from gcs.link.ardrone import at
 from gcs.link.ardrone.navdata import DroneFlags, decode_navdata
 from gcs.sim.firmware import CONFIG_VALUE_MAX_BYTES, MODELLED_CONFIG_KEYS, OTHER_CONFIG_KEYS_MAX, server_from_config
@@ -29,29 +29,6 @@ from gcs.sim.world import make_world
 
 STANDARD_PORTS = {"navdata": 5554, "video": 5555, "at": 5556, "control": 5559}
 PORT_OFFSETS = {"navdata": 0, "video": 1, "at": 2, "control": 5}  # from --port-base
-
-
-def ports_free(ports: list[int]) -> bool:
-    """Whether every port is free for both UDP and TCP on 127.0.0.1 (racy, as any such check)."""
-    for port in ports:
-        for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
-            with socket.socket(socket.AF_INET, kind) as probe:
-                if kind == socket.SOCK_STREAM:  # as asyncio's servers do: TIME_WAIT is no obstacle
-                    probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                try:
-                    probe.bind(("127.0.0.1", port))
-                except OSError:
-                    return False
-    return True
-
-
-def _free_port_base() -> int:
-    rng = random.Random()
-    for _ in range(50):
-        base = rng.randrange(20000, 60000)
-        if ports_free([base + offset for offset in PORT_OFFSETS.values()]):
-            return base
-    raise AssertionError("no free block of ports found")
 
 
 @pytest.fixture
@@ -102,7 +79,7 @@ def test_defaults_are_the_standard_ports_on_loopback():
 
 
 def test_server_from_config_binds_the_config_ports_or_the_port_base():
-    base = _free_port_base()
+    base = free_ports(6)
     moved = {name: base + offset for name, offset in PORT_OFFSETS.items()}
     # without a port base: the config's ports (moved here, so the test does not need 5554–5559)
     config = Config()
@@ -119,13 +96,13 @@ def test_server_from_config_binds_the_config_ports_or_the_port_base():
             await server.stop()
 
     assert asyncio.run(bound()) == moved
-    other = _free_port_base()
+    other = free_ports(6)
     assert asyncio.run(bound(port_base=other)) == {name: other + k for name, k in PORT_OFFSETS.items()}
 
 
 @pytest.mark.slow
 def test_gcs_sim_prints_its_ports_serves_them_and_stops_after_the_duration(empty_config: Path):
-    base = _free_port_base()
+    base = free_ports(6)
     started_s = time.monotonic()
     args = ("--port-base", str(base), "--duration", "2", "--config", str(empty_config))
     with gcs_sim(*args) as (process, ready):
@@ -149,7 +126,7 @@ def test_gcs_sim_prints_its_ports_serves_them_and_stops_after_the_duration(empty
 
 @pytest.mark.slow
 def test_gcs_sim_flies_the_scenario_it_is_given_and_names_the_known_ones_for_another(empty_config: Path):
-    base = _free_port_base()
+    base = free_ports(6)
     args = ("--scenario", "door", "--seed", "3", "--port-base", str(base), "--duration", "1",
             "--config", str(empty_config))
     with gcs_sim(*args) as (process, ready):
@@ -178,7 +155,7 @@ def _control_file(port: int) -> str:
 
 @pytest.mark.slow
 def test_gcs_sim_keeps_its_configuration_bounded_against_a_flood_of_config_keys(empty_config: Path):
-    base = _free_port_base()
+    base = free_ports(6)
     with gcs_sim("--port-base", str(base), "--config", str(empty_config)) as (process, ready):
         at_address = ("127.0.0.1", ready["ports"]["at"])
         sequencer = at.AtSequencer()

@@ -31,6 +31,20 @@ STANDARD_PORTS = {"navdata": 5554, "video": 5555, "at": 5556, "control": 5559}
 PORT_OFFSETS = {"navdata": 0, "video": 1, "at": 2, "control": 5}  # from --port-base
 
 
+def ports_free(ports: list[int]) -> bool:
+    """Whether every port is free for both UDP and TCP on 127.0.0.1 (racy, as any such check)."""
+    for port in ports:
+        for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
+            with socket.socket(socket.AF_INET, kind) as probe:
+                if kind == socket.SOCK_STREAM:  # as asyncio's servers do: TIME_WAIT is no obstacle
+                    probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                try:
+                    probe.bind(("127.0.0.1", port))
+                except OSError:
+                    return False
+    return True
+
+
 @pytest.fixture
 def empty_config(tmp_path: Path) -> Path:
     """A config file with nothing in it: the built-in defaults, whatever the user's file says."""

@@ -6,6 +6,7 @@ configured again."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import time
 
@@ -145,6 +146,22 @@ def _run(scenario) -> None:
     asyncio.run(asyncio.wait_for(scenario(), timeout=90))
 
 
+@contextlib.asynccontextmanager
+async def _flying(server: SimServer, spec: str):
+    """``(server, link, frames)``: the simulated drone, the station's link to it through a relay doing
+    ``spec``, and the frames and IMU samples read off the link; all stopped at the end."""
+    await server.start()
+    link = _link(server, spec)
+    await link.start()
+    frames = _Frames(link)
+    try:
+        yield server, link, frames
+    finally:
+        await frames.close()
+        await link.stop()
+        await server.stop()
+
+
 def _server() -> SimServer:
     return SimServer(SimDrone(Config()), "127.0.0.1", 0, 0, 0, 0)
 
@@ -152,12 +169,7 @@ def _server() -> SimServer:
 @pytest.mark.slow
 def test_navdata_loss_and_bursts_are_counted_as_the_relay_did_them():
     async def scenario():
-        server = _server()
-        await server.start()
-        link = _link(server, "loss=0.1,burst=0.15/1.2,dup=0.02,reorder=0.02,delay=0.01,at_loss=0.05,seed=3")
-        await link.start()
-        frames = _Frames(link)
-        try:
+        async with _flying(_server(), "loss=0.1,burst=0.15/1.2,dup=0.02,reorder=0.02,delay=0.01,at_loss=0.05,seed=3") as (server, link, frames):
             await _wait_for(lambda: link.state is not None and link.state.truth is not None, 10, "full navdata")
             await asyncio.sleep(4.0)  # three bursts at least
             health = link.health()
@@ -176,10 +188,6 @@ def test_navdata_loss_and_bursts_are_counted_as_the_relay_did_them():
             assert len(frames.times) > 30
             print(f"relayed {injected.navdata_relayed}, dropped {injected.navdata_dropped}; link lost "
                   f"{health.navdata_lost} in {health.navdata_gaps} gaps, longest {health.navdata_longest_gap_s:.3f} s")
-        finally:
-            await frames.close()
-            await link.stop()
-            await server.stop()
 
     _run(scenario)
 
@@ -187,12 +195,7 @@ def test_navdata_loss_and_bursts_are_counted_as_the_relay_did_them():
 @pytest.mark.slow
 def test_a_video_cut_in_flight_gives_frames_again_within_a_second_of_the_drone_accepting():
     async def scenario():
-        server = _server()
-        await server.start()
-        link = _link(server, "video_cut=1000/1.5")  # cut by hand below, once flying
-        await link.start()
-        frames = _Frames(link)
-        try:
+        async with _flying(_server(), "video_cut=1000/1.5") as (server, link, frames):  # cut by hand below, once flying
             await _wait_for(lambda: len(frames.times) > 10, 15, "video")
             link.send(TakeOff())
             await _wait_for(lambda: link.state.flight_state is FlightState.HOVERING, 15, "hovering")
@@ -207,10 +210,6 @@ def test_a_video_cut_in_flight_gives_frames_again_within_a_second_of_the_drone_a
             assert again_s < 1.0
             assert not any(cut_s + 0.05 < t < accepting_s for t in frames.times)  # it was cut
             assert link.health().video_reconnects == 1
-        finally:
-            await frames.close()
-            await link.stop()
-            await server.stop()
 
     _run(scenario)
 
@@ -218,12 +217,7 @@ def test_a_video_cut_in_flight_gives_frames_again_within_a_second_of_the_drone_a
 @pytest.mark.slow
 def test_a_drone_rebooted_in_flight_is_found_again_and_configured_again():
     async def scenario():
-        server = _server()
-        await server.start()
-        link = _link(server, "reboot=1000/1")
-        await link.start()
-        frames = _Frames(link)
-        try:
+        async with _flying(_server(), "reboot=1000/1") as (server, link, frames):
             await _wait_for(lambda: link.state is not None and link.state.truth is not None, 10, "full navdata")
             link.send(TakeOff())
             await _wait_for(lambda: link.state.flight_state is FlightState.HOVERING, 15, "hovering")
@@ -248,10 +242,6 @@ def test_a_drone_rebooted_in_flight_is_found_again_and_configured_again():
             assert 1.0 < max(steps) < 4.0  # the reboot's silence, as long as it was
             assert abs(frames.frame_t_s[-1] - frames.imu_t_s[-1]) < 0.5
             print(f"after a reboot of 1 s: IMU and video again {time.monotonic() - rebooted_s:.2f} s after it")
-        finally:
-            await frames.close()
-            await link.stop()
-            await server.stop()
 
     _run(scenario)
 
@@ -259,12 +249,7 @@ def test_a_drone_rebooted_in_flight_is_found_again_and_configured_again():
 @pytest.mark.slow
 def test_a_move_without_navdata_for_longer_than_configured_becomes_a_hover_and_a_short_burst_does_not():
     async def scenario():
-        server = _server()
-        await server.start()
-        link = _link(server, "burst=0.2/1000")  # 0.2 s bursts: under hover_when_silent_s (0.5)
-        await link.start()
-        frames = _Frames(link)
-        try:
+        async with _flying(_server(), "burst=0.2/1000") as (server, link, frames):  # 0.2 s bursts: under hover_when_silent_s (0.5)
             await _wait_for(lambda: link.state is not None and link.state.truth is not None, 10, "full navdata")
             link.send(TakeOff())
             await _wait_for(lambda: link.state.flight_state is FlightState.HOVERING, 15, "hovering")
@@ -280,10 +265,6 @@ def test_a_move_without_navdata_for_longer_than_configured_becomes_a_hover_and_a
             assert not link._commander.moving
             await _wait_for(lambda: link.health().connected, 3, "navdata again")
             await _wait_for(lambda: link.state.flight_state is FlightState.HOVERING, 3, "hovering again")
-        finally:
-            await frames.close()
-            await link.stop()
-            await server.stop()
 
     _run(scenario)
 
@@ -291,12 +272,7 @@ def test_a_move_without_navdata_for_longer_than_configured_becomes_a_hover_and_a
 @pytest.mark.slow
 def test_a_stalled_video_stream_comes_back_on_its_connection_and_a_long_stall_is_reconnected():
     async def scenario():
-        server = _server()
-        await server.start()
-        link = _link(server, "video_stall=1000/1")
-        await link.start()
-        frames = _Frames(link)
-        try:
+        async with _flying(_server(), "video_stall=1000/1") as (server, link, frames):
             await _wait_for(lambda: len(frames.times) > 10, 15, "video")
             link._relay.stall_video(1.0)  # under VIDEO_SILENCE_S: the connection is kept
             await asyncio.sleep(1.0)
@@ -308,10 +284,6 @@ def test_a_stalled_video_stream_comes_back_on_its_connection_and_a_long_stall_is
             count = len(frames.times)
             await _wait_for(lambda: len(frames.times) > count + 3, 10, "frames after a long stall")
             assert link.health().injected.video_stalls == 2
-        finally:
-            await frames.close()
-            await link.stop()
-            await server.stop()
 
     _run(scenario)
 

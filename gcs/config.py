@@ -347,7 +347,9 @@ class EkfConfig:
     calibration_pixel_sigma_px: float = 0.0  # intrinsics and mount errors, as white pixel noise
     mount_attitude_sigma_rad: float = 0.0  # R_BC's (and the principal point's) error, in the reported body attitude
     camera_time_offset_s: float = 0.0  # a frame stamped t was exposed at t − this: vision measures that pose
-    camera_time_offset_sigma_s: float = 0.0  # the offset's error (σ)
+    camera_time_offset_sigma_s: float = 0.0  # the offset's prior σ: > 0 estimates it (a state)
+    camera_rotation_sigma_rad: float = 0.0  # R_BC's prior σ per axis: > 0 estimates the mount's rotation
+    intrinsics_sigma_px: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # fx, fy, cx, cy: > 0 estimates each
     accel_bias_prior_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)  # σ per axis of B; 0: ImuConfig's turn-on
     imu_noise_scale: float = 1.0  # × ImuConfig densities (> 1: an IMU noisier in flight than its ImuConfig says)
     max_imu_gap_s: float = 0.5  # an IMU gap is bridged with the last sample held up to this, then coasted blind

@@ -452,6 +452,8 @@ class EkfSnapshot:
         processing_ms: the filter's time for this frame (propagation not included) [ms].
         phase: where the filter is in its lifecycle (:class:`EkfPhase`).
         phase_reason: why it is there, for the operator (``"lost: no match for 1.0 s; ..."``).
+        camera_time_offset_s: the estimated camera–IMU time offset (a frame stamped t was exposed
+            at t − this) [s]; ``camera_time_offset_sigma_s`` its standard deviation (0: taken as known).
     """
 
     t_s: float
@@ -483,3 +485,5 @@ class EkfSnapshot:
     processing_ms: float = 0.0
     phase: EkfPhase = EkfPhase.TRACKING
     phase_reason: str = ""
+    camera_time_offset_s: float = 0.0
+    camera_time_offset_sigma_s: float = 0.0

@@ -157,13 +157,22 @@ def real_world(config: Config, seed: int) -> World:
     plant = dataclasses.replace(config.plant, camera_time_offset_s=config.plant.camera_time_offset_s + offset_error_s)
     p = config.plant
     bias_prior = tuple(float(math.hypot(m, s)) for m, s in zip(p.accel_bias_mean_mps2, p.accel_bias_sigma_mps2))
+    cam = config.plant_camera
     ekf = dataclasses.replace(
         config.ekf,
-        calibration_pixel_sigma_px=calibration_pixel_sigma_px(config),
-        mount_attitude_sigma_rad=mount_attitude_sigma_rad(config),
-        # The offset is known to be late by 0–t: the filter takes the middle, with U(−t/2, t/2)'s σ.
+        # The calibration is estimated (states of the filter) from priors with the spreads' σ:
+        # U(−a, a) has σ a/√3. The offset is known to be late by 0–t: the filter takes the middle,
+        # with U(−t/2, t/2)'s σ.
         camera_time_offset_s=config.plant.camera_time_offset_s + spread.time_offset_max_s / 2.0,
         camera_time_offset_sigma_s=spread.time_offset_max_s / math.sqrt(12.0),
+        camera_rotation_sigma_rad=spread.rotation_rad / math.sqrt(3.0),
+        intrinsics_sigma_px=tuple(float(spread.intrinsics_ratio / math.sqrt(3.0) * x)
+                                  for x in (cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px)),
+        # What the states do not take: the focal lengths' error as white pixel noise while their
+        # estimates converge, and the camera's pan against the body, which only the camera itself
+        # would observe (its state's σ shrinks faster than its error), on the reported attitude.
+        calibration_pixel_sigma_px=calibration_pixel_sigma_px(config),
+        mount_attitude_sigma_rad=mount_attitude_sigma_rad(config),
         accel_bias_prior_mps2=bias_prior,
     )
     filter_config = dataclasses.replace(config, camera=camera, ekf=ekf)

@@ -114,8 +114,11 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         feed(step)
     send(TakeOff())
     hover_since: float | None = None
+    last_ekf = None
     for step in lockstep.run(duration_s):
         snapshot = feed(step)
+        if snapshot is not None and snapshot.ekf is not None:
+            last_ekf = snapshot.ekf
         if snapshot is None or snapshot.state is None or snapshot.state.truth is None:
             continue
         state, truth = snapshot.state, snapshot.state.truth
@@ -139,6 +142,10 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         draws["imu_unit"] = drone.imu.unit.as_dict()
         draws["navdata_lost"] = lockstep.navdata_loss.lost
         draws["navdata_gaps"] = lockstep.navdata_loss.gaps
+        if last_ekf is not None:  # what the filter made of the drawn clock offset, at the end
+            # as time_offset_error_s: beyond the plant's nominal offset (filter_config.plant is the nominal plant)
+            draws["time_offset_estimate_s"] = round(last_ekf.camera_time_offset_s - config.plant.camera_time_offset_s, 5)
+            draws["time_offset_estimate_sigma_s"] = round(last_ekf.camera_time_offset_sigma_s, 5)
     return dataclasses.replace(recorder.run(drone.scenario, drone.seed, duration_s, time.perf_counter() - started, start,
                         legs=navigator.legs, cruise_mps=navigator.cruise_mps, frames_in=counters.frames_in,
                         frames_processed=counters.frames_processed, frames_estimated=counters.estimator_frames,

@@ -51,12 +51,12 @@ from gcs.slam.blas import single_threaded_blas
 from gcs.slam.propagate import propagate
 from gcs.slam.target import find_target
 from gcs.slam.state import (
-    BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, V_SLICE, XYZ,
+    BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, TD_SLICE, V_SLICE, XYZ,
     Feature, State, augment, covariance_times, ekf_update, remove_features, remove_prior, reparametrize,
 )
 from gcs.slam.update import (
-    Prediction, camera_centre, camera_rotation, in_image, innovation_covariances, measurement_fn, one_point_ransac,
-    predict, search_patches,
+    Prediction, add_time_offset_columns, camera_centre, camera_rotation, in_image, innovation_covariances,
+    measurement_fn, one_point_ransac, predict, search_patches,
 )
 
 log = logging.getLogger(__name__)
@@ -107,6 +107,9 @@ class Ekf:
             np.full(3, e.init_velocity_sigma_mps),
             np.asarray(e.accel_bias_prior_mps2) if any(e.accel_bias_prior_mps2) else np.full(3, max(imu.accel_turn_on_bias, 1e-6)),
             np.full(3, max(imu.gyro_turn_on_bias, 1e-9)),
+            [e.camera_time_offset_sigma_s],  # 0: the offset is taken as known, and so on
+            np.full(3, e.camera_rotation_sigma_rad),
+            np.asarray(e.intrinsics_sigma_px, dtype=float),
         ])
         self._state: State | None = None
         self._start_samples: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, f_B, ω_B) of a tilted start
@@ -122,7 +125,14 @@ class Ekf:
         self._imu_since_frame = 0
         self._imu_dropped = 0
         self._last: EkfSnapshot | None = None
-        self._rewound_s = 0.0  # the pose is at a frame's exposure, this long before the state's time
+
+    def _new_state(self, t_s: float, P: np.ndarray) -> State:
+        """A state at ``t_s`` with covariance ``P``, its camera's calibration at the prior's mean
+        (the configured camera and time offset)."""
+        state = State(t_s, P)
+        state.t_d_s = self._ekf.camera_time_offset_s
+        state.camera = self._config.camera
+        return state
 
     def init_target(self, target_corners_W: np.ndarray, corners_px: np.ndarray | None = None) -> None:
         """Give the known target (paper §4.2): its inner corners' positions in W, row by row.
@@ -161,7 +171,8 @@ class Ekf:
         estimate, the target's PnP pose, the drone's own velocity) with the standard deviations
         ``sigmas`` (9,) of ``[δp (m), δθ (rad, world frame), δv (m/s)]``; the bias estimates and
         their covariance are kept (what the view does not change). Not waiting for the target
-        afterwards: :meth:`init_target` again to acquire it.
+        afterwards: :meth:`init_target` again to acquire it. The camera's calibration is kept
+        with the biases.
         """
         sigmas = np.asarray(sigmas, dtype=float)
         if sigmas.shape != (9,) or not np.all(np.isfinite(sigmas)) or np.any(sigmas <= 0.0):
@@ -170,13 +181,13 @@ class Ekf:
         P = self._P0.copy()
         P[:9, :9] = np.diag(sigmas**2)
         if old is not None:
-            P[BA_SLICE.start:BG_SLICE.stop, BA_SLICE.start:BG_SLICE.stop] = old.P[
-                BA_SLICE.start:BG_SLICE.stop, BA_SLICE.start:BG_SLICE.stop]
-        state = State(float(t_s), P)
+            P[BA_SLICE.start:IMU_DIM, BA_SLICE.start:IMU_DIM] = old.P[BA_SLICE.start:IMU_DIM, BA_SLICE.start:IMU_DIM]
+        state = self._new_state(float(t_s), P)
         state.p_B_in_W_m, state.q_WB, state.v_B_in_W_mps = (np.array(p_B_in_W_m, dtype=float), np.array(q_WB, dtype=float),
                                             np.array(v_B_in_W_mps, dtype=float))
         if old is not None:
             state.b_a, state.b_g, state.omega_B = old.b_a.copy(), old.b_g.copy(), old.omega_B.copy()
+            state.t_d_s, state.camera = old.t_d_s, old.camera
         self._state = state
         self._start_samples = []  # a start still waiting for gravity is overruled
         self._target_acquired = False
@@ -248,7 +259,7 @@ class Ekf:
             if len(self._start_samples) >= START_SAMPLES:
                 self._start_from_gravity()
             return
-        state = State(t, self._P0.copy())
+        state = self._new_state(t, self._P0.copy())
         yaw = self._camera_azimuth_rad()
         if yaw != 0.0:  # W's x along the camera's axis; the AR.Drone's looks along the body's x
             state.q_WB = euler_zyx_to_quat(0.0, 0.0, -yaw)
@@ -274,7 +285,7 @@ class Ekf:
         waiting (at rest: gravity's reaction), then propagate through the others."""
         samples, self._start_samples = self._start_samples, []
         f_B = np.mean([a for _, a, _ in samples], axis=0)
-        state = State(samples[0][0], self._P0.copy())
+        state = self._new_state(samples[0][0], self._P0.copy())
         state.q_WB = level_attitude(f_B, camera_mount(self._config.camera)[0][:, 2])
         self._state, self._last_u, self._last_u_t = state, samples[0][1:], samples[0][0]
         for t, a, w in samples[1:]:
@@ -324,7 +335,7 @@ class Ekf:
         if self._start_samples:  # a tilted start waits for gravity, but not past a frame
             self._start_from_gravity()
         if self._state is None:
-            self._state = State(float(frame.t_s), self._P0.copy())
+            self._state = self._new_state(float(frame.t_s), self._P0.copy())
         state = self._state
         t = float(frame.t_s) if math.isfinite(frame.t_s) else state.t_s
         if self._last_u is not None and t - state.t_s > self._ekf.max_imu_gap_s:
@@ -336,7 +347,7 @@ class Ekf:
         grey = self._grey(frame.image)
         if grey is None:
             return self._snapshot(start, "bad_frame", stats=(0, 0, 0, 0), matched_ids=set())
-        self._rewind_to_exposure()
+        state.to_exposure()
         if self._waiting_for_target and not self._target_acquired:
             self._frames_waiting += 1
             # The chessboard search costs tens of ms on a frame without the board: not every frame.
@@ -378,7 +389,8 @@ class Ekf:
     # Known target (paper §4.2)
 
     def _acquire_target(self, grey: np.ndarray) -> bool:
-        e, cam, state = self._ekf, self._config.camera, self._state
+        e, state = self._ekf, self._state
+        cam = state.camera
         px = self._target_px
         self._target_px = None
         if px is None:
@@ -420,7 +432,8 @@ class Ekf:
 
     def _target_in_camera(self) -> np.ndarray:
         """(N, 3) the known target's corners in the camera frame of the current pose."""
-        state, cam = self._state, self._config.camera
+        state = self._state
+        cam = state.camera
         return (self._target_W - camera_centre(state, cam)) @ camera_rotation(state, cam)  # rows: R_CW (x − c)
 
     # -------------------------------------------------------------------------------------------
@@ -428,7 +441,8 @@ class Ekf:
 
     @single_threaded_blas()  # the filter's products are too small to gain from a second thread (gcs.slam.blas)
     def _track(self, grey: np.ndarray, start: float) -> EkfSnapshot:
-        e, cam, state = self._ekf, self._config.camera, self._state
+        e, state = self._ekf, self._state
+        cam = state.camera
         n_deleted = 0
         if state.features:
             prediction = predict(state, state.features, cam)
@@ -464,7 +478,8 @@ class Ekf:
     def _measure(self, grey: np.ndarray, prediction: Prediction) -> set[int]:
         """Search, RANSAC and update with the features' ``prediction`` at the current state; the
         ids of the features whose match updated the state."""
-        e, cam, state = self._ekf, self._config.camera, self._state
+        e, state = self._ekf, self._state
+        cam = state.camera
         pixel_var = self._pixel_var()
         PHt = covariance_times(state, prediction.H)
         S = innovation_covariances(prediction.H, PHt, pixel_var)
@@ -526,7 +541,8 @@ class Ekf:
         ``linearization``. Every match corrects the whole state, a new feature's too: its depth
         prior's share is tracked and taken out again when it matures (:meth:`_mature_features`).
         """
-        state, cam = self._state, self._config.camera
+        state = self._state
+        cam = state.camera
         return ekf_update(state, measurement_fn(indices, cam), z.reshape(-1),
                           np.full(2 * len(indices), self._pixel_var()), linearization=linearization)
 
@@ -552,14 +568,15 @@ class Ekf:
         rho_index = [f.offset + 5 for f in idp]
         sigma_rho = np.sqrt(np.clip(state.P[rho_index, rho_index], 0.0, None))
         index = feat.linearity_index(np.array([f.value for f in idp]), sigma_rho,
-                                     camera_centre(state, self._config.camera))
+                                     camera_centre(state, state.camera))
         for f in (f for f, linear in zip(idp, index < self._ekf.linearity_threshold, strict=True) if linear):
             xyz, J = feat.inverse_depth_to_xyz(f.value)
             reparametrize(state, f, XYZ, xyz, J)
 
     def _seed(self, grey: np.ndarray, count: int) -> int:
         """New inverse-depth features at corners in empty cells (paper §5); how many were added."""
-        e, cam, state = self._ekf, self._config.camera, self._state
+        e, state = self._ekf, self._state
+        cam = state.camera
         occupied = np.zeros((0, 2))
         if state.features:
             prediction = predict(state, state.features, cam, jacobian=False)
@@ -585,6 +602,7 @@ class Ekf:
             if patch is None or not feat.patch_is_textured(patch, e):
                 continue
             y, J_imu, J_uv = feat.inverse_depth_from_pixel(state.p_B_in_W_m, R_WB, uv, cam, e.rho_init_per_m)
+            add_time_offset_columns(J_imu, state)  # seen from the pose at the frame's exposure
             cov = J_uv @ pixel_cov @ J_uv.T
             cov[5, 5] += e.rho_sigma_per_m**2
             feature = Feature(self._new_id(), INVERSE_DEPTH, y, patch, e.confidence_init,
@@ -595,17 +613,10 @@ class Ekf:
 
     def _pixel_var(self) -> float:
         """The variance of one pixel coordinate of a match [px²]: the matching noise
-        (``pixel_sigma_px``), the calibration's error as white noise (``calibration_pixel_sigma_px``)
-        and the camera–IMU time offset's: an error δt shifts a point by its image velocity × δt,
-        bounded here by ``f (|ω| + |v| / 1 m)`` (rotation, and translation past a point 1 m away),
-        ``camera_time_offset_sigma_s`` being δt's σ."""
-        e, cam = self._ekf, self._config.camera
-        var = e.pixel_sigma_px**2 + e.calibration_pixel_sigma_px**2
-        if e.camera_time_offset_sigma_s > 0.0 and self._state is not None and self._last_u is not None:
-            speed_px_s = max(cam.fx_px, cam.fy_px) * (float(np.linalg.norm(self._last_u[1]))
-                                                       + float(np.linalg.norm(self._state.v_B_in_W_mps)))
-            var += (e.camera_time_offset_sigma_s * speed_px_s) ** 2
-        return var
+        (``pixel_sigma_px``) and the calibration's error as white noise
+        (``calibration_pixel_sigma_px``). (The camera–IMU time offset is a state, not noise.)"""
+        e = self._ekf
+        return e.pixel_sigma_px**2 + e.calibration_pixel_sigma_px**2
 
     def _new_id(self) -> int:
         self._next_id += 1
@@ -624,30 +635,6 @@ class Ekf:
         dims = np.array([f.dim for f in state.features])
         return points, feat.position_sigmas(state.P, offsets, dims, J, SIGMA_CAP_M)
 
-    def _rewind_to_exposure(self) -> None:
-        """Move the pose back to the frame's exposure, ``camera_time_offset_s`` before its stamp:
-        ``p ← p − v δt``, ``q ← q ⊗ Exp(−ω δt)`` (constant velocity and rate over a few ms), so
-        that vision measures the pose the camera had. :meth:`_snapshot` moves it forward again
-        with the updated velocity. The covariance is left as it is: over ≤ 30 ms the transform's
-        Jacobian differs from the identity by ``δt`` times velocity and rate terms, a millimetre
-        and a few hundredths of a degree against the pose's σ."""
-        dt = self._ekf.camera_time_offset_s
-        if dt == 0.0 or self._state is None:
-            return
-        state = self._state
-        state.p_B_in_W_m = state.p_B_in_W_m - state.v_B_in_W_mps * dt
-        state.q_WB = quat_normalize(quat_multiply(state.q_WB, quat_from_rotvec(-state.omega_B * dt)))
-        self._rewound_s = dt
-
-    def _advance_from_exposure(self) -> None:
-        """Undo :meth:`_rewind_to_exposure` with the state's (updated) velocity and rate."""
-        dt, self._rewound_s = self._rewound_s, 0.0
-        if dt == 0.0 or self._state is None:
-            return
-        state = self._state
-        state.p_B_in_W_m = state.p_B_in_W_m + state.v_B_in_W_mps * dt
-        state.q_WB = quat_normalize(quat_multiply(state.q_WB, quat_from_rotvec(state.omega_B * dt)))
-
     def _pose_covariance(self, P: np.ndarray) -> np.ndarray:
         """The body pose's covariance ``[δp, δθ]`` (6, 6): the filter's, plus the camera mount's
         error (``mount_attitude_sigma_rad``, per axis) on the attitude: vision measures the
@@ -660,8 +647,8 @@ class Ekf:
         return cov
 
     def _snapshot(self, start: float, status: str, stats: tuple[int, int, int, int], matched_ids: set[int]) -> EkfSnapshot:
-        self._advance_from_exposure()
         state = self._state
+        state.from_exposure()
         P = state.P
         points, sigma = self._feature_points(state)
         features = state.features
@@ -694,6 +681,8 @@ class Ekf:
             imu_samples=self._imu_since_frame,
             imu_dropped=self._imu_dropped,
             processing_ms=(time.perf_counter() - start) * 1000.0,
+            camera_time_offset_s=float(state.t_d_s),
+            camera_time_offset_sigma_s=float(np.sqrt(max(P[TD_SLICE.start, TD_SLICE.start], 0.0))),
         )
         self._imu_since_frame = 0
         self._last = snapshot

@@ -30,7 +30,7 @@ from numba import njit
 
 from gcs.config import CameraConfig, EkfConfig
 from gcs.geometry import camera_mount, project, skew, undistort_normalized
-from gcs.slam.state import IMU_DIM, INVERSE_DEPTH, P_SLICE, THETA_SLICE, PatchView
+from gcs.slam.state import IMU_DIM, INTRINSICS_SLICE, INVERSE_DEPTH, MOUNT_SLICE, P_SLICE, THETA_SLICE, PatchView
 
 PATCH_HALF_PX = 7  # 15 × 15 templates (paper §4.6)...
 REFERENCE_HALF_PX = 15  # ...warped from a 31 × 31 reference patch (room for a 2× smaller view)
@@ -132,7 +132,9 @@ def inverse_depth_from_pixel(
     Jacobians for :func:`gcs.slam.state.augment`: ``∂anchor/∂δp = I``,
     ``∂anchor/∂δθ = −[R_WB p_C_in_B_m]×``; ``∂d_W/∂δθ = −[d_W]×``;
     ``∂d_W/∂uv = R_WB R_BC [∂(x_n, y_n)/∂uv; 0]`` with ``∂(x_n, y_n)/∂uv`` the inverse of the
-    projection's Jacobian.
+    projection's Jacobian. The camera's calibration (:mod:`gcs.slam.state`): ``∂d_W/∂δφ =
+    −R_WB R_BC [r_C]×`` (``r_C = [x_n, y_n, 1]``), and the intrinsics move ``(x_n, y_n)`` as the pixel
+    does, backwards: ``∂(x_n, y_n)/∂(fx, fy, cx, cy) = −∂(x_n, y_n)/∂uv [[x_d, 0, 1, 0], [0, y_d, 0, 1]]``.
 
     Args:
         p_B_in_W_m: (3,) body position in W [m].
@@ -141,7 +143,7 @@ def inverse_depth_from_pixel(
         rho_per_m: initial inverse depth [1/m].
 
     Returns:
-        ``(y (6,), J_imu (6, 15), J_uv (6, 2))``.
+        ``(y (6,), J_imu (6, 23), J_uv (6, 2))`` (J_imu without the time offset: :func:`gcs.slam.update.add_time_offset_columns`).
     """
     R_BC, p_C_in_B_m = camera_mount(camera)
     lever_W = R_WB @ p_C_in_B_m
@@ -154,7 +156,11 @@ def inverse_depth_from_pixel(
     if np.any(p_C_in_B_m):  # a camera off the body origin swings round it with the attitude
         J_imu[0:3, THETA_SLICE] = -skew(lever_W)
     J_imu[3:5, THETA_SLICE] = J_ang @ -skew(d_W)
+    R_WC = R_WB @ R_BC
+    J_imu[3:5, MOUNT_SLICE] = J_ang @ -(R_WC @ skew(np.array([xy[0, 0], xy[0, 1], 1.0])))
     J_xy_uv = np.linalg.inv(projection_jacobian_normalized(xy, camera)[0])
+    x_d, y_d = (uv[0] - camera.cx_px) / camera.fx_px, (uv[1] - camera.cy_px) / camera.fy_px
+    J_imu[3:5, INTRINSICS_SLICE] = J_ang @ R_WC[:, :2] @ -(J_xy_uv @ np.array([[x_d, 0.0, 1.0, 0.0], [0.0, y_d, 0.0, 1.0]]))
     J_uv = np.zeros((6, 2))
     J_uv[3:5, :] = J_ang @ (R_WB @ R_BC[:, :2]) @ J_xy_uv
     return y, J_imu, J_uv

@@ -47,7 +47,8 @@ def left_jacobian_so3(phi: np.ndarray) -> np.ndarray:
 
 
 def imu_transition(q_WB: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: float) -> np.ndarray:
-    """Error-state transition Φ (15 × 15) of one :func:`strapdown_step` with bias-corrected inputs.
+    """Error-state transition Φ (23 × 23) of one :func:`strapdown_step` with bias-corrected inputs
+    (the camera's calibration is constant: its rows are the identity's).
 
     With ``f = f_m − b_a``, ``ω = ω_m − b_g``, ``R = R(q̂_WB)`` and the world-frame attitude error
     (``R_true = (I + [δθ]×) R``), the step ``a = R f + g``, ``p' = p + v dt + ½ a dt²``,
@@ -68,7 +69,7 @@ def imu_transition(q_WB: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: f
 
 @njit(cache=True)
 def _transition(R: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: float) -> np.ndarray:
-    """:func:`imu_transition` from ``R = R(q̂_WB)``, compiled (numba): 15 × 15 is small enough that
+    """:func:`imu_transition` from ``R = R(q̂_WB)``, compiled (numba): 23 × 23 is small enough that
     numpy's per-call cost would dominate at every IMU sample."""
     a = R @ f_B
     ax, ay, az = a[0], a[1], a[2]
@@ -90,7 +91,8 @@ def _transition(R: np.ndarray, f_B: np.ndarray, omega_B: np.ndarray, dt: float) 
 
 
 def imu_process_noise(imu: ImuConfig, dt: float, scale: float = 1.0) -> np.ndarray:
-    """Discrete process noise Q (15 × 15) of one step from the continuous noise densities.
+    """Discrete process noise Q (23 × 23) of one step from the continuous noise densities (none on
+    the camera's calibration, a constant).
 
     A sample's white noise has σ = density/√dt (see :mod:`gcs.sim.imu`); it enters like a bias
     held for ``dt``: ``δv += −R n_a dt``, ``δp += −½ R n_a dt²``, ``δθ += −R n_g dt``; the biases

@@ -3,16 +3,27 @@
 Error-state EKF. The nominal state holds the paper's body state (eq. 6) plus the IMU biases and
 the map (eq. 5)::
 
-    x = [p_B_in_W_m (3), q_WB (4), v_B_in_W_mps (3), b_a (3), b_g (3), y_1, y_2, ...]
+    x = [p_B_in_W_m (3), q_WB (4), v_B_in_W_mps (3), b_a (3), b_g (3), t_d_s (1), R_BC (3×3),
+         (fx, fy, cx, cy) (4), y_1, y_2, ...]
 
 with each feature ``y_i`` either inverse depth ``[x y z θ φ ρ]`` (eq. 11–13, 6 values) or a
 Euclidean point ``[X Y Z]`` in W (3 values). ``P`` is the covariance of the *error* state::
 
-    δx = [δp (3), δθ (3), δv (3), δb_a (3), δb_g (3), δy_1, δy_2, ...]
+    δx = [δp (3), δθ (3), δv (3), δb_a (3), δb_g (3), δt_d (1), δφ (3), δk (4), δy_1, δy_2, ...]
 
 where the attitude error is a world-frame rotation vector: ``q_WB = exp(δθ) ⊗ q̂_WB``, i.e.
 ``R = (I + [δθ]×) R̂``; every other error is additive. The quaternion stays unit because it is
 only ever changed by multiplying unit quaternions (and re-normalised after each).
+
+The camera's calibration is in the state too, as OpenVINS calibrates it online
+(``calib_cam_timeoffset``, ``calib_cam_extrinsics``, ``calib_cam_intrinsics``): ``t_d_s`` is the
+camera's clock against the IMU's (a frame stamped ``t`` was exposed at ``t − t_d_s``), ``R_BC`` the
+camera's mount with its error a rotation in the camera's frame (``R_BC = R̂_BC Exp(δφ)``), and the
+pinhole intrinsics additive. All are constants: the IMU steps leave them as they are, and vision
+observes them (:func:`gcs.slam.update.predict`, :func:`gcs.slam.update.add_time_offset_columns`).
+The nominal mount and intrinsics live in ``State.camera`` (a :class:`gcs.config.CameraConfig`; the
+lever and the distortion are taken as known). The first 23 error-state entries are "the IMU
+block" below: the body, its biases and the calibration.
 
 The paper's ``ω_B`` is not a separate filter variable: with the IMU as the control input (eq. 7)
 the body rate is the gyro reading minus the gyro bias, so ``State.omega_B`` is that value and its
@@ -43,14 +54,19 @@ import numpy as np
 from numba import njit
 from scipy.linalg.lapack import dpotrf, dpotrs
 
-from gcs.geometry import quat_from_rotvec, quat_multiply, quat_normalize
+from gcs.config import CameraConfig
+from gcs.geometry import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_rotation
 
-IMU_DIM = 15
+IMU_DIM = 23
 P_SLICE = slice(0, 3)  # δp, position of B in W [m]
 THETA_SLICE = slice(3, 6)  # δθ, world-frame attitude error [rad]
 V_SLICE = slice(6, 9)  # δv, velocity of B in W [m/s]
 BA_SLICE = slice(9, 12)  # δb_a, accelerometer bias in B [m/s²]
 BG_SLICE = slice(12, 15)  # δb_g, gyro bias in B [rad/s]
+TD_SLICE = slice(15, 16)  # δt_d, the camera's time offset against the IMU [s]
+MOUNT_SLICE = slice(16, 19)  # δφ, the camera mount's rotation error in C [rad]
+INTRINSICS_SLICE = slice(19, 23)  # δfx, δfy, δcx, δcy [px]
+CALIBRATION_SLICE = slice(15, 23)
 POSE_SLICE = slice(0, 6)
 
 INVERSE_DEPTH = "inverse_depth"
@@ -126,7 +142,11 @@ class State:
         v_B_in_W_mps: (3,) velocity of B in W [m/s].
         b_a: (3,) accelerometer bias in B [m/s²].
         b_g: (3,) gyro bias in B [rad/s].
+        t_d_s: the camera–IMU time offset [s]: a frame stamped t was exposed at t − t_d_s.
         omega_B: (3,) last bias-corrected body rate [rad/s] (not a filter variable, see module).
+        at_exposure: the pose is that of a frame's exposure (:meth:`to_exposure`), not of ``t_s``.
+        camera: the camera as the state has calibrated it (its ``R_BC`` and intrinsics; ``None``:
+            a state without a camera, whose calibration errors are not applied).
         features: the map, in the order of their blocks in ``P``.
         S_ids: the features whose depth prior is still in, one per column of ``S``.
     """
@@ -138,7 +158,10 @@ class State:
         self.v_B_in_W_mps = np.zeros(3)
         self.b_a = np.zeros(3)
         self.b_g = np.zeros(3)
+        self.t_d_s = 0.0
         self.omega_B = np.zeros(3)
+        self.at_exposure = False
+        self.camera: CameraConfig | None = None
         self.features: list[Feature] = []
         self._Phi_pending: np.ndarray | None = None
         self._P = np.array(P_imu, dtype=float)
@@ -178,7 +201,7 @@ class State:
 
         The features are static, so each step maps ``P_IF ← Φ_j P_IF`` and ``S_I ← Φ_j S_I`` and
         nothing else reads them between two frames: ``Φ_k (⋯ (Φ_1 P_IF))`` is ``(Φ_k ⋯ Φ_1) P_IF``
-        (associativity; only the rounding differs), one (15, 15) × (15, dim − 15) product per
+        (associativity; only the rounding differs), one (23, 23) × (23, dim − 23) product per
         frame instead of one per sample.
         """
         Phi = self._Phi_pending
@@ -198,18 +221,58 @@ class State:
         other.t_s = self.t_s
         other.p_B_in_W_m, other.q_WB, other.v_B_in_W_mps = self.p_B_in_W_m.copy(), self.q_WB.copy(), self.v_B_in_W_mps.copy()
         other.b_a, other.b_g, other.omega_B = self.b_a.copy(), self.b_g.copy(), self.omega_B.copy()
+        other.t_d_s, other.at_exposure, other.camera = self.t_d_s, self.at_exposure, self.camera
         other.features = [replace(f, value=f.value.copy(), residual_px=f.residual_px.copy()) for f in self.features]
         other._Phi_pending = None
         other._P = self.P
         return other
 
+    def to_exposure(self) -> None:
+        """Move the pose back to a frame's exposure, ``t_d_s`` before the state's time:
+        ``p ← p − v t_d``, ``q ← q ⊗ Exp(−ω t_d)`` (constant velocity and rate over a few ms), so
+        that vision measures the pose the camera had; :meth:`from_exposure` moves it forward again.
+
+        The error state stays the one of the state's time: the pose at exposure moves by
+        ``δp − v δt_d − t_d δv`` and ``δθ − R ω δt_d`` with it, which the measurement Jacobians
+        carry (:func:`gcs.slam.update.add_time_offset_columns`) and :meth:`inject` applies. (The
+        gyro bias's error moves the rewound attitude by ``t_d δb_g``, a few 1e-4 rad: left out.)
+        """
+        if self.at_exposure:
+            return
+        self.at_exposure = True
+        if self.t_d_s != 0.0:  # nothing to move: not even the quaternion's last bit
+            self._shift_pose(-self.t_d_s)
+
+    def from_exposure(self) -> None:
+        """Undo :meth:`to_exposure` with the (updated) offset, velocity and rate."""
+        if not self.at_exposure:
+            return
+        self.at_exposure = False
+        if self.t_d_s != 0.0:
+            self._shift_pose(self.t_d_s)
+
+    def _shift_pose(self, dt: float) -> None:
+        """The pose ``dt`` later at constant velocity and body rate."""
+        self.p_B_in_W_m = self.p_B_in_W_m + self.v_B_in_W_mps * dt
+        self.q_WB = quat_normalize(quat_multiply(self.q_WB, quat_from_rotvec(self.omega_B * dt)))
+
     def inject(self, dx: np.ndarray) -> None:
-        """Apply an error-state correction: ``x ← x ⊞ δx`` (module docstring)."""
+        """Apply an error-state correction: ``x ← x ⊞ δx`` (module docstring); at exposure
+        (:meth:`to_exposure`), the rewound pose moves with the offset's and velocity's corrections too."""
+        dt_d, dv = float(dx[TD_SLICE.start]), dx[V_SLICE]
+        if self.at_exposure and (dt_d != 0.0 or self.t_d_s != 0.0):
+            shift = self.v_B_in_W_mps * dt_d + self.t_d_s * dv
+            self.q_WB = quat_normalize(quat_multiply(self.q_WB, quat_from_rotvec(-self.omega_B * dt_d)))
+            self.p_B_in_W_m = self.p_B_in_W_m - shift
         self.p_B_in_W_m = self.p_B_in_W_m + dx[P_SLICE]
         self.q_WB = quat_normalize(quat_multiply(quat_from_rotvec(dx[THETA_SLICE]), self.q_WB))
-        self.v_B_in_W_mps = self.v_B_in_W_mps + dx[V_SLICE]
+        self.v_B_in_W_mps = self.v_B_in_W_mps + dv
         self.b_a = self.b_a + dx[BA_SLICE]
         self.b_g = self.b_g + dx[BG_SLICE]
+        self.t_d_s = self.t_d_s + dt_d
+        d_calibration = dx[MOUNT_SLICE.start:INTRINSICS_SLICE.stop]
+        if self.camera is not None and np.any(d_calibration):  # exactly as it was when not corrected
+            self.camera = corrected_camera(self.camera, d_calibration[:3], d_calibration[3:])
         if self.features:
             # One addition for the whole map (the features' blocks follow each other from IMU_DIM);
             # each value becomes a view of the sum, which nothing writes in place.
@@ -222,6 +285,15 @@ class State:
         for f in self.features:
             f.offset = offset
             offset += f.dim
+
+
+def corrected_camera(camera: CameraConfig, dphi_rad: np.ndarray, dk_px: np.ndarray) -> CameraConfig:
+    """``camera`` with its mount turned by ``dphi_rad`` (3,) in its own frame (``R_BC Exp(δφ)``) and
+    ``dk_px`` (4,) added to ``(fx, fy, cx, cy)``."""
+    R = np.array(camera.R_BC, dtype=float) @ quat_to_rotation(quat_from_rotvec(np.asarray(dphi_rad, dtype=float)))
+    fx, fy, cx, cy = np.array([camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px]) + np.asarray(dk_px, dtype=float)
+    return replace(camera, fx_px=float(fx), fy_px=float(fy), cx_px=float(cx), cy_px=float(cy),
+                   R_BC=tuple(tuple(float(x) for x in row) for row in R))
 
 
 def _symmetrise(P: np.ndarray) -> np.ndarray:
@@ -287,8 +359,8 @@ def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
     (:meth:`State._apply_pending_transition`), ``P_FF`` unchanged.
 
     Args:
-        Phi: (15, 15) error-state transition of the IMU block.
-        Q: (15, 15) discrete process noise of the IMU block.
+        Phi: (23, 23) error-state transition of the IMU block.
+        Q: (23, 23) discrete process noise of the IMU block.
     """
     P = state._P
     _propagate_imu_block(P, Phi, Q)
@@ -300,7 +372,7 @@ def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
 @njit(cache=True)
 def _propagate_imu_block(P: np.ndarray, Phi: np.ndarray, Q: np.ndarray) -> None:
     """``P_II ← ½ (M + Mᵀ)``, ``M = Φ P_II Φᵀ + Q``, in place; compiled (numba): at every IMU
-    sample, where numpy's five calls on 15 × 15 cost more than their arithmetic."""
+    sample, where numpy's five calls on 23 × 23 cost more than their arithmetic."""
     M = Phi @ np.ascontiguousarray(P[:IMU_DIM, :IMU_DIM]) @ Phi.T + Q
     for i in range(IMU_DIM):
         for j in range(IMU_DIM):
@@ -380,7 +452,7 @@ def augment(state: State, feature: Feature, J_imu: np.ndarray, cov_new: np.ndarr
 
     Args:
         feature: the new feature (its offset is set here).
-        J_imu: (d, 15) Jacobian of ``y`` w.r.t. the IMU error state (zeros: independent).
+        J_imu: (d, 23) Jacobian of ``y`` w.r.t. the IMU error state (zeros: independent).
         cov_new: (d, d) covariance of ``y`` from the measurement and the depth prior.
         prior_component: the parameter that is the prior's mean (its variance is in ``cov_new``),
             to be taken out later by :func:`remove_prior`; ``None``: no such prior.

@@ -15,6 +15,15 @@ are ``∂h_C/∂δθ = R_CW [h_W + ρ R̂_WB p_C_in_B_m]×`` (ρ = 1 for XYZ),
 ``∂h_C/∂δp = −R_CW`` (XYZ) or ``−ρ R_CW`` (inverse depth), ``∂h_C/∂p = R_CW``,
 ``∂h_C/∂a = ρ R_CW``, ``∂h_C/∂(θ, φ) = R_CW ∂m/∂(θ, φ)``, ``∂h_C/∂ρ = R_CW (a − p_C_in_W_m)``; chained with
 ``∂uv/∂h_C = ∂uv/∂(x, y) · ∂(x, y)/∂h_C``.
+
+The camera's calibration in the state (:mod:`gcs.slam.state`): with ``R_BC = R̂_BC Exp(δφ)``,
+``h_C = Exp(−δφ) ĥ_C``, so ``∂h_C/∂δφ = [h_C]×``; ``u = fx x_d + cx``, ``v = fy y_d + cy`` with
+``(x_d, y_d)`` the distorted normalised point, so ``∂(u, v)/∂(fx, fy, cx, cy) = [[x_d, 0, 1, 0],
+[0, y_d, 0, 1]]``.
+
+A frame is measured from the pose at its exposure, the camera–IMU time offset ``t_d`` before the
+state's time (:meth:`gcs.slam.state.State.to_exposure`): the offset's and the velocity's columns
+follow from the pose's (:func:`add_time_offset_columns`).
 """
 
 from __future__ import annotations
@@ -29,10 +38,13 @@ from numba import njit
 from gcs.config import CameraConfig, EkfConfig
 from gcs.geometry import camera_mount, project, quat_to_rotation
 from gcs.slam.features import PATCH_HALF_PX, projection_jacobian_at, ray_direction_and_jacobian, stacked_features
-from gcs.slam.state import P_SLICE, THETA_SLICE, Feature, State, sparse_rows_dot
+from gcs.slam.state import (
+    INTRINSICS_SLICE, MOUNT_SLICE, P_SLICE, TD_SLICE, THETA_SLICE, V_SLICE, Feature, State, sparse_rows_dot,
+)
 
 MIN_DEPTH_COSINE = 0.1  # rays more than ~84° off the optical axis are not in view
-_P0, _TH0 = P_SLICE.start, THETA_SLICE.start  # as ints: numba freezes int globals, not slices
+# As ints: numba freezes int globals, not slices.
+_P0, _TH0, _MO0, _K0 = P_SLICE.start, THETA_SLICE.start, MOUNT_SLICE.start, INTRINSICS_SLICE.start
 
 
 @dataclass(frozen=True)
@@ -67,6 +79,24 @@ def camera_centre(state: State, camera: CameraConfig) -> np.ndarray:
     return state.p_B_in_W_m + quat_to_rotation(state.q_WB) @ camera_mount(camera)[1]
 
 
+def add_time_offset_columns(J: np.ndarray, state: State) -> None:
+    """Complete, in place, a Jacobian ``J`` (m, dim) w.r.t. the pose at a frame's exposure with the
+    columns of the camera–IMU time offset and the velocity.
+
+    The exposure pose is ``p_e = p − v t_d`` and ``R_e = R Exp(−ω t_d)``, so ``δp_e = δp − t_d δv − v δt_d``
+    and ``δθ_e = δθ − R ω δt_d`` (world-frame attitude error; ``R Exp(−ω δ) = Exp(−R ω δ) R``):
+    ``∂/∂δt_d = −J_p v − J_θ R ω`` and ``∂/∂δv = −t_d J_p``. OpenVINS's time-offset Jacobian is
+    the same chain through the image velocity. Nothing to add when the pose is not at exposure.
+    """
+    if not state.at_exposure:
+        return
+    J_p, J_theta = J[:, P_SLICE], J[:, THETA_SLICE]
+    omega_W = quat_to_rotation(state.q_WB) @ state.omega_B
+    J[:, TD_SLICE.start] += -(J_p @ state.v_B_in_W_mps) - J_theta @ omega_W
+    if state.t_d_s != 0.0:
+        J[:, V_SLICE] += -state.t_d_s * J_p
+
+
 def predict(state: State, features: list[Feature], camera: CameraConfig, jacobian: bool = True) -> Prediction:
     """Project ``features`` (a subset of ``state.features``) with the state's pose (module docstring).
 
@@ -94,6 +124,7 @@ def predict(state: State, features: list[Feature], camera: CameraConfig, jacobia
         offsets = np.array([f.offset for f in features], dtype=np.int64)
         _fill_jacobian(H, k, h_C, h_W, dm, idp, values, starts, offsets, p_C_in_W_m, R_WC, lever_W,
                        camera.fx_px, camera.fy_px, camera.k1, camera.k2, camera.p1, camera.p2)
+        add_time_offset_columns(H, state)
     return Prediction(uv, H, in_front)
 
 
@@ -132,8 +163,8 @@ def _fill_jacobian(H: np.ndarray, front: np.ndarray, h_C: np.ndarray, h_W: np.nd
 
     ``∂uv/∂h_W = ∂uv/∂(x, y) · ∂(x, y)/∂h_C · R_CW`` with ``∂(x, y)/∂h_C = [[1/z, 0, −x/z],
     [0, 1/z, −y/z]]``, then the module docstring's ``∂h_C`` terms: ``δp`` (−ρ, ρ = 1 for XYZ),
-    ``δθ`` (``[h_W + ρ lever_W]×``), and the feature's own block (``[ρ I, ∂m/∂θ, ∂m/∂φ, a − p_C_in_W_m]``
-    for inverse depth, ``I`` for XYZ).
+    ``δθ`` (``[h_W + ρ lever_W]×``), the camera's mount and intrinsics (module docstring) and the
+    feature's own block (``[ρ I, ∂m/∂θ, ∂m/∂φ, a − p_C_in_W_m]`` for inverse depth, ``I`` for XYZ).
 
     Args:
         H: (2N, dim) zeros, written here.
@@ -151,7 +182,13 @@ def _fill_jacobian(H: np.ndarray, front: np.ndarray, h_C: np.ndarray, h_W: np.nd
         x, y = h_C[i, 0] / z, h_C[i, 1] / z
         J_xy_h[0, 0] = J_xy_h[1, 1] = 1.0 / z
         J_xy_h[0, 2], J_xy_h[1, 2] = -x / z, -y / z
-        J = projection_jacobian_at(x, y, fx, fy, k1, k2, p1, p2) @ J_xy_h @ R_WC.T  # ∂uv/∂h_W (2, 3)
+        Jc = projection_jacobian_at(x, y, fx, fy, k1, k2, p1, p2) @ J_xy_h  # ∂uv/∂h_C (2, 3)
+        J = Jc @ R_WC.T  # ∂uv/∂h_W (2, 3)
+        r2 = x * x + y * y
+        d = 1.0 + k1 * r2 + k2 * r2 * r2
+        x_d = d * x + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        y_d = d * y + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        c0, c1, c2 = h_C[i, 0], h_C[i, 1], h_C[i, 2]
         v = values[starts[i] : starts[i] + (6 if idp[i] else 3)]
         rho = v[5] if idp[i] else 1.0
         # h_W + ρ lever_W: the ray from the body origin (the attitude turns the camera round it)
@@ -166,6 +203,14 @@ def _fill_jacobian(H: np.ndarray, front: np.ndarray, h_C: np.ndarray, h_W: np.nd
             H[row, _TH0 + 0] = Jr[1] * g2 - Jr[2] * g1
             H[row, _TH0 + 1] = -Jr[0] * g2 + Jr[2] * g0
             H[row, _TH0 + 2] = Jr[0] * g1 - Jr[1] * g0
+            # δφ: Jc [h_C]×
+            Jcr = Jc[r]
+            H[row, _MO0 + 0] = Jcr[1] * c2 - Jcr[2] * c1
+            H[row, _MO0 + 1] = -Jcr[0] * c2 + Jcr[2] * c0
+            H[row, _MO0 + 2] = Jcr[0] * c1 - Jcr[1] * c0
+            # δfx, δfy, δcx, δcy
+            H[row, _K0 + r] = x_d if r == 0 else y_d
+            H[row, _K0 + 2 + r] = 1.0
             if idp[i]:
                 for a in range(3):
                     H[row, o + a] = rho * Jr[a]
@@ -356,11 +401,12 @@ def one_point_ransac(innovation: np.ndarray, H: np.ndarray, PHt: np.ndarray, S: 
     return inliers[:, best]
 
 
-def measurement_fn(indices: np.ndarray, camera: CameraConfig):
-    """``state → (h, H)`` for the features at ``indices`` of ``state.features``, for :func:`ekf_update`."""
+def measurement_fn(indices: np.ndarray, camera: CameraConfig | None = None):
+    """``state → (h, H)`` for the features at ``indices`` of ``state.features``, for :func:`ekf_update`,
+    through the state's own calibrated camera (``state.camera``; ``camera`` for a state without one)."""
 
     def measure(state: State) -> tuple[np.ndarray, np.ndarray]:
-        prediction = predict(state, [state.features[i] for i in indices], camera)
+        prediction = predict(state, [state.features[i] for i in indices], state.camera or camera)
         return prediction.uv.reshape(-1), prediction.H
 
     return measure

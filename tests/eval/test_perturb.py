@@ -58,6 +58,11 @@ def test_real_world_draws_stay_in_their_spread_and_repeat_for_a_seed():
         assert p.camera == config.camera and p.plant_camera == config.plant_camera  # the plant's camera is the plant's
         # the filter is told the spreads, never the draws
         assert f.ekf.camera_time_offset_s == pytest.approx(spread.time_offset_max_s / 2)
+        # and estimates the calibration from priors of theirs (uniform spreads: σ = half width / √3)
+        assert f.ekf.camera_time_offset_sigma_s == pytest.approx(spread.time_offset_max_s / math.sqrt(12))
+        assert f.ekf.camera_rotation_sigma_rad == pytest.approx(spread.rotation_rad / math.sqrt(3))
+        assert f.ekf.intrinsics_sigma_px[0] == pytest.approx(spread.intrinsics_ratio / math.sqrt(3) * config.plant_camera.fx_px)
+        # and covers what the states do not take
         assert f.ekf.calibration_pixel_sigma_px > 0 and f.ekf.mount_attitude_sigma_rad > 0
         assert f.ekf.accel_bias_prior_mps2[2] > abs(config.plant.accel_bias_mean_mps2[2])
         offsets.append(d["time_offset_error_s"])

@@ -11,6 +11,7 @@ from gcs.config import Config
 from gcs.geometry import quat_to_rotvec
 from gcs.messages import Frame, ImuSample
 from gcs.slam import Ekf
+from gcs.slam.state import TD_SLICE
 
 from .test_ekf import AT_REST, IMU_DT
 
@@ -36,18 +37,19 @@ def test_the_exposure_rewind_is_undone_for_the_estimate():
     assert quat_to_rotvec(plain.q_WB)[2] == pytest.approx(0.8 * 99 * IMU_DT, abs=1e-9)  # from the first sample on
 
 
-def test_the_time_offsets_sigma_grows_the_pixel_noise_with_the_image_speed():
+def test_the_time_offset_is_a_state_with_the_prior_it_is_told_and_no_pixel_noise():
     config = Config()
-    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, camera_time_offset_sigma_s=0.01,
+    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, camera_time_offset_s=0.015,
+                                                               camera_time_offset_sigma_s=0.01,
                                                                calibration_pixel_sigma_px=1.0))
     still, turning = Ekf(told), Ekf(told)
     _turning(still, 0.2, 0.0)
     _turning(turning, 0.2, 1.0)
+    assert still.state.t_d_s == 0.015 and np.sqrt(still.state.P[TD_SLICE, TD_SLICE]) == pytest.approx(0.01)
     base = config.ekf.pixel_sigma_px**2 + 1.0
-    assert still._pixel_var() == pytest.approx(base)
-    speed_px_s = max(config.camera.fx_px, config.camera.fy_px) * 1.0  # |ω| = 1 rad/s, at rest otherwise
-    assert turning._pixel_var() == pytest.approx(base + (0.01 * speed_px_s) ** 2, rel=1e-3)
+    assert still._pixel_var() == pytest.approx(base) and turning._pixel_var() == pytest.approx(base)
     assert Ekf(config)._pixel_var() == pytest.approx(config.ekf.pixel_sigma_px**2)  # told nothing: as before
+    assert _turning(Ekf(config), 0.2, 1.0) is not None and Ekf(config)._P0[TD_SLICE, TD_SLICE] == 0.0  # known: not estimated
 
 
 def test_the_mount_spread_is_on_the_reported_attitude_only():

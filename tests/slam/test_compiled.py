@@ -116,6 +116,10 @@ def _predict_reference(state, features, camera):
         skew = np.array([[0, -hw[2], hw[1]], [hw[2], 0, -hw[0]], [-hw[1], hw[0], 0]])
         rows, o = slice(2 * i, 2 * i + 2), features[i].offset
         H[rows, 0:3], H[rows, 3:6] = -J * rho[i], J @ skew
+        # the camera's calibration: its mount ∂uv/∂h_C [h_C]×, its intrinsics [[x_d, 0, 1, 0], [0, y_d, 0, 1]]
+        hc = h_C[i]
+        H[rows, 16:19] = J_uv_xy @ J_xy_h @ np.array([[0, -hc[2], hc[1]], [hc[2], 0, -hc[0]], [-hc[1], hc[0], 0]])
+        H[rows, 19:23] = [[d * x, 0, 1, 0], [0, d * yy, 0, 1]]
         if idp[i]:
             H[rows, o : o + 6] = np.column_stack([rho[i] * J, J @ dm_t[i], J @ dm_p[i], J @ (y[i, :3] - state.p_B_in_W_m)])
         else:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gcs.config import CameraConfig
+from gcs.config import PLANT_CAMERA, CameraConfig
 from gcs.geometry import (
     R_BC, euler_zyx_to_quat, project, quat_conjugate, quat_from_rotvec, quat_multiply, quat_to_rotation,
     quat_to_rotvec,
@@ -17,8 +17,8 @@ from gcs.slam.features import (
 from gcs.config import ImuConfig
 from gcs.slam.propagate import imu_process_noise, imu_transition, left_jacobian_so3
 from gcs.slam.state import (
-    BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, P_SLICE, THETA_SLICE, V_SLICE, XYZ, Feature, State, augment,
-    remove_features,
+    BA_SLICE, BG_SLICE, IMU_DIM, INTRINSICS_SLICE, INVERSE_DEPTH, MOUNT_SLICE, P_SLICE, TD_SLICE, THETA_SLICE, V_SLICE,
+    XYZ, Feature, State, augment, corrected_camera, remove_features,
 )
 from gcs.slam.update import predict
 
@@ -63,7 +63,7 @@ def test_imu_transition_is_the_jacobian_of_the_strapdown_step(seed):
     def step(dx):
         q_true = quat_multiply(quat_from_rotvec(dx[3:6]), q)
         p1, v1, q1 = strapdown_step(p + dx[0:3], v + dx[6:9], q_true, f_m - b_a - dx[9:12], w_m - b_g - dx[12:15], dt)
-        return np.concatenate([p1, rotation_error(q1, q_nominal), v1, dx[9:15]])
+        return np.concatenate([p1, rotation_error(q1, q_nominal), v1, dx[9:IMU_DIM]])  # biases and the camera time offset: constants
 
     p_nominal, v_nominal, q_nominal = strapdown_step(p, v, q, f_m - b_a, w_m - b_g, dt)
     numeric = numeric_jacobian(step, np.zeros(IMU_DIM))
@@ -93,6 +93,7 @@ def test_imu_process_noise_is_the_discretised_densities(dt, scale):
 def random_state(rng: np.random.Generator) -> State:
     """A pose looking roughly along +x at features 1–4 m ahead, XYZ and inverse depth mixed."""
     state = State(0.0, np.eye(IMU_DIM))
+    state.camera = CAMERA  # its calibration is in the state: the Jacobian has its columns
     state.p_B_in_W_m = rng.normal(scale=0.3, size=3) + np.array([0.0, 0.0, 1.0])
     state.q_WB = euler_zyx_to_quat(*rng.uniform(-0.2, 0.2, 3))
     R_WC = quat_to_rotation(state.q_WB) @ R_BC
@@ -118,7 +119,7 @@ def test_measurement_jacobian(seed):
     def measure(dx):
         trial = state.copy_nominal()
         trial.inject(dx)
-        return predict(trial, trial.features, CAMERA).uv.reshape(-1)
+        return predict(trial, trial.features, trial.camera).uv.reshape(-1)
 
     prediction = predict(state, state.features, CAMERA)
     assert prediction.in_front.all()
@@ -183,12 +184,51 @@ def test_inverse_depth_from_pixel_jacobians_and_ray():
     point = inverse_depth_to_xyz(y)[0]
     np.testing.assert_allclose(project(R_CW @ (point - p_B_in_W_m), CAMERA)[0], uv, atol=1e-6)
 
-    def from_error(dx):
+    def from_error(dx):  # the body's error and the camera's calibration's
         q_true = quat_multiply(quat_from_rotvec(dx[3:6]), q)
-        return inverse_depth_from_pixel(p_B_in_W_m + dx[0:3], quat_to_rotation(q_true), uv, CAMERA, 0.5)[0]
+        camera = corrected_camera(CAMERA, dx[MOUNT_SLICE], dx[INTRINSICS_SLICE])
+        return inverse_depth_from_pixel(p_B_in_W_m + dx[0:3], quat_to_rotation(q_true), uv, camera, 0.5)[0]
 
     np.testing.assert_allclose(J_imu, numeric_jacobian(from_error, np.zeros(IMU_DIM)), rtol=1e-5, atol=1e-6)
     numeric_uv = numeric_jacobian(
         lambda z: inverse_depth_from_pixel(p_B_in_W_m, quat_to_rotation(q), z, CAMERA, 0.5)[0], uv, eps=1e-3
     )
     np.testing.assert_allclose(J_uv, numeric_uv, rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("camera", [CAMERA, PLANT_CAMERA], ids=["default", "lever"])
+def test_measurement_jacobian_at_the_exposure_carries_the_time_offset(seed, camera):
+    """A frame is measured from the pose ``t_d`` before the state's time: its Jacobian w.r.t. the
+    state's error (the time offset's and the velocity's columns too) is the derivative of the
+    pixels of the rewound pose, and a correction injected at exposure moves that pose alike."""
+    rng = np.random.default_rng(seed)
+    state = random_state(rng)
+    state.camera = camera
+    state.v_B_in_W_mps = rng.normal(scale=1.0, size=3)
+    state.omega_B = rng.normal(scale=0.5, size=3)
+    state.t_d_s = 0.03
+
+    def rewound_after(dx):  # the error is the state's, at its own time; then rewound
+        trial = state.copy_nominal()
+        trial.inject(dx)
+        trial.to_exposure()
+        return predict(trial, trial.features, trial.camera).uv.reshape(-1)
+
+    at_exposure = state.copy_nominal()
+    at_exposure.to_exposure()
+
+    def injected_at_exposure(dx):
+        trial = at_exposure.copy_nominal()
+        trial.inject(dx)
+        return predict(trial, trial.features, trial.camera).uv.reshape(-1)
+
+    prediction = predict(at_exposure, at_exposure.features, camera)
+    assert prediction.in_front.all() and np.any(prediction.H[:, TD_SLICE])
+    zero = np.zeros(state.dim)
+    np.testing.assert_allclose(prediction.H, numeric_jacobian(rewound_after, zero), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(prediction.H, numeric_jacobian(injected_at_exposure, zero), rtol=1e-5, atol=1e-4)
+    # and back at the state's time, the pose is where it was
+    at_exposure.from_exposure()
+    np.testing.assert_allclose(at_exposure.p_B_in_W_m, state.p_B_in_W_m, atol=1e-15)
+    np.testing.assert_allclose(at_exposure.q_WB, state.q_WB, atol=1e-15)

@@ -82,7 +82,7 @@ def test_augment_then_remove_restores_the_covariance():
     np.testing.assert_array_equal(state.P, P0)
     remove_features(state, {0})  # the first XYZ: the others move down
     assert [f.offset for f in state.features] == [IMU_DIM, IMU_DIM + 6]
-    np.testing.assert_array_equal(state.P[IMU_DIM:IMU_DIM + 6, IMU_DIM:IMU_DIM + 6], P0[18:24, 18:24])
+    np.testing.assert_array_equal(state.P[IMU_DIM:IMU_DIM + 6, IMU_DIM:IMU_DIM + 6], P0[IMU_DIM + 3:IMU_DIM + 9, IMU_DIM + 3:IMU_DIM + 9])
 
 
 def test_reparametrize_is_the_dense_transform():
@@ -155,7 +155,7 @@ def test_remove_prior_refuses_when_the_measurements_know_less_than_the_prior():
 def _flight_with_a_depth_prior(rho0: float, var0: float, z: np.ndarray) -> State:
     """Body + one inverse-depth feature with a prior on ρ; IMU steps, then linear measurements that
     see the body's position and the depth together, then a second feature seeded from the body."""
-    state = State(0.0, np.diag(np.r_[np.full(9, 1e-2), np.full(6, 1e-4)]))
+    state = State(0.0, np.diag(np.r_[np.full(9, 1e-2), np.full(IMU_DIM - 9, 1e-4)]))
     J = np.zeros((6, IMU_DIM))
     J[0:3, 0:3] = np.eye(3)  # anchored at the body: correlated with it
     feature = Feature(1, INVERSE_DEPTH, np.array([0.0, 0.0, 0.0, 0.1, 0.0, rho0]), np.zeros((15, 15), np.uint8), 0.5)

@@ -5,9 +5,11 @@ OpenVINS evaluates its filter in simulation against perturbed calibration
 calibration is from the plant's (:class:`gcs.config.CalibrationSpreadConfig`): its camera
 intrinsics, its camera mount's rotation and the camera–IMU time offset. The plant itself draws
 its IMU's per-unit errors (:mod:`gcs.sim.imu`). The filter is told the spreads (what a
-calibration's datasheet states), never the draws, and covers them in its noise model
-(``EkfConfig.calibration_pixel_sigma_px``, ``camera_time_offset_sigma_s``,
-``accel_bias_prior_mps2``).
+calibration's datasheet states), never the draws: it estimates the time offset, the mount's
+rotation and the intrinsics as states from priors of those spreads (``EkfConfig.camera_time_offset_sigma_s``,
+``camera_rotation_sigma_rad``, ``intrinsics_sigma_px``), the biases from the real spread
+(``accel_bias_prior_mps2``), and covers the rest in its noise model (``calibration_pixel_sigma_px``,
+``mount_attitude_sigma_rad``).
 
 :func:`ideal_world` is the other table's: the plant is exactly the filter's model.
 :func:`with_departures` keeps only some of the plant's departures from that model (``gcs eval

@@ -43,6 +43,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -164,6 +165,17 @@ class VideoFrame:
     payload: bytes
     keyframe: bool
     render: Render
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameShot:
+    """A frame due: its stamp on the drone's clock [s], number, camera and the pose it shows."""
+
+    t_s: float
+    frame_number: int
+    camera: str
+    p_B_in_W_m: np.ndarray
+    q_WB: np.ndarray
 
 
 class SimDrone:
@@ -397,18 +409,28 @@ class SimDrone:
         """Render the camera at the current pose: ``(t_s, frame_number, render)``, ``t_s`` on the
         clock the drone reports (since its last boot); a plant's camera with a time offset shows the
         pose of that long ago (its stamp is late)."""
+        shot = self.frame_shot()
+        render = self.renderer.render(shot.p_B_in_W_m, shot.q_WB, shot.frame_number)
+        self.frame_rendered(shot, render)
+        return shot.t_s, shot.frame_number, render
+
+    def frame_shot(self) -> FrameShot:
+        """The next frame's stamp, number and camera pose (:meth:`render`'s first half: what a
+        renderer elsewhere needs, taken at the tick the frame is due)."""
         p_B_in_W_m, q_WB = self.dynamics.p_B_in_W_m, self.dynamics.q_WB
         if self._poses is not None:
             p_B_in_W_m, q_WB = self._poses.at(self.t_s - self._camera_offset_s)
         if self.camera == "bottom":
             q_WB = quat_multiply(q_WB, Q_FRONT_TO_BOTTOM)
-        frame_number = self._frame_number
+        shot = FrameShot(self.t_s - self._boot_t_s, self._frame_number, self.camera, p_B_in_W_m, q_WB)
         self._frame_number += 1
-        render = self.renderer.render(p_B_in_W_m, q_WB, frame_number)
+        return shot
+
+    def frame_rendered(self, shot: FrameShot, render: Render) -> None:
+        """Count a frame of :meth:`frame_shot` rendered; a front frame's laser range is the truth's."""
         self.counters.frames_rendered += 1
-        if self.camera == "front":
+        if shot.camera == "front":
             self._laser_range_m = render.laser_range_m
-        return self.t_s - self._boot_t_s, frame_number, render
 
     def truth(self) -> SimTruth:
         """Ground truth now; the laser range is the last front frame's."""
@@ -655,26 +677,34 @@ class SimServer:
             await asyncio.sleep(max(0.0, start + (self.drone.ticks + 1) * TICK_S - time.monotonic()))
 
     def _start_frame(self) -> None:
+        """Take the frame's pose now; render and encode it on the render thread, so that the
+        clock's loop goes on ticking and obeying AT commands meanwhile (a render on the loop held
+        an EMERGENCY up to half a second on a loaded machine, where a real drone's firmware takes
+        it at once)."""
         if self._render_busy:
             self.frames_skipped += 1  # the renderer is behind: drop this frame, like a busy camera
             return
         if not self._video_clients:
             return
         self._render_busy = True
-        t_s, frame_number, render = self.drone.render()
-        future = asyncio.get_running_loop().run_in_executor(
-            self._render_thread, self._encoder.encode, t_s, frame_number, render.image
-        )
-        future.add_done_callback(self._frame_done)
+        shot = self.drone.frame_shot()
+        future = asyncio.get_running_loop().run_in_executor(self._render_thread, self._render, shot)
+        future.add_done_callback(functools.partial(self._frame_done, shot))
 
-    def _frame_done(self, future: asyncio.Future) -> None:
+    def _render(self, shot: FrameShot) -> tuple[Render, list[tuple[bytes, bool]]]:
+        render = self.drone.renderer.render(shot.p_B_in_W_m, shot.q_WB, shot.frame_number)
+        return render, self._encoder.encode(shot.t_s, shot.frame_number, render.image)
+
+    def _frame_done(self, shot: FrameShot, future: asyncio.Future) -> None:
         self._render_busy = False
         if future.cancelled():
             return
         if future.exception() is not None:
-            log.warning("video encode failed: %s", future.exception())
+            log.warning("video render or encode failed: %s", future.exception())
             return
-        for data, keyframe in future.result():
+        render, packets = future.result()
+        self.drone.frame_rendered(shot, render)
+        for data, keyframe in packets:
             for client in list(self._video_clients):
                 if not client.started and not keyframe:
                     continue

@@ -40,6 +40,7 @@ import time
 from collections.abc import Callable
 
 from gcs.errors import ConfigError
+from gcs.link.udp import UdpEndpoint
 from gcs.messages import InjectedFaults
 
 log = logging.getLogger(__name__)
@@ -176,15 +177,14 @@ def parse_fault_spec(text: str) -> FaultSpec:
 # The relay
 
 
-class _Datagrams(asyncio.DatagramProtocol):
-    def __init__(self, on_datagram: Callable[[bytes, tuple], None]) -> None:
-        self._on_datagram = on_datagram
-
-    def datagram_received(self, data: bytes, addr: tuple) -> None:
-        self._on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:  # ICMP unreachable: the other side is not there yet
+def _send(endpoint: UdpEndpoint, data: bytes, addr: tuple | None = None) -> bool:
+    """Send a relayed datagram; whether it went (the other side not there yet refuses it)."""
+    try:
+        endpoint.sendto(data, addr)
+    except OSError as exc:
         log.debug("relay socket: %s", exc)
+        return False
+    return True
 
 
 class FaultRelay:
@@ -218,10 +218,10 @@ class FaultRelay:
         self._start_s = 0.0
         self._counts = {f.name: 0 for f in dataclasses.fields(InjectedFaults) if f.name != "video_accepting_s"}
         self._video_accepting_s: float | None = None
-        self._station_nav: asyncio.DatagramTransport | None = None
-        self._drone_nav: asyncio.DatagramTransport | None = None
-        self._station_at: asyncio.DatagramTransport | None = None
-        self._drone_at: asyncio.DatagramTransport | None = None
+        self._station_nav: UdpEndpoint | None = None
+        self._drone_nav: UdpEndpoint | None = None
+        self._station_at: UdpEndpoint | None = None
+        self._drone_at: UdpEndpoint | None = None
         self._station_addr: tuple | None = None
         self._held: bytes | None = None  # a navdata datagram held back (reorder)
         self._held_timer: asyncio.TimerHandle | None = None
@@ -240,16 +240,11 @@ class FaultRelay:
 
     async def start(self) -> None:
         """Bind the station-side ports and the drone-side sockets; schedule the timed faults."""
-        loop = asyncio.get_running_loop()
         host, navdata_port, _, at_port = self._drone
-        self._station_nav, _ = await loop.create_datagram_endpoint(
-            lambda: _Datagrams(self._from_station_navdata), local_addr=("127.0.0.1", 0))
-        self._drone_nav, _ = await loop.create_datagram_endpoint(
-            lambda: _Datagrams(self._from_drone_navdata), remote_addr=(host, navdata_port))
-        self._station_at, _ = await loop.create_datagram_endpoint(
-            lambda: _Datagrams(self._from_station_at), local_addr=("127.0.0.1", 0))
-        self._drone_at, _ = await loop.create_datagram_endpoint(
-            asyncio.DatagramProtocol, remote_addr=(host, at_port))
+        self._station_nav = UdpEndpoint.open(self._from_station_navdata, local_addr=("127.0.0.1", 0))
+        self._drone_nav = UdpEndpoint.open(self._from_drone_navdata, remote_addr=(host, navdata_port))
+        self._station_at = UdpEndpoint.open(self._from_station_at, local_addr=("127.0.0.1", 0))
+        self._drone_at = UdpEndpoint.open(remote_addr=(host, at_port))
         self._video_server = await asyncio.start_server(self._on_video_client, "127.0.0.1", 0)
         self._video_port = self._video_server.sockets[0].getsockname()[1]
         self._start_s = self._clock()
@@ -281,8 +276,8 @@ class FaultRelay:
     @property
     def ports(self) -> dict[str, int]:
         """The station-side ports: ``navdata``, ``video`` and ``at`` on 127.0.0.1."""
-        return {"navdata": self._station_nav.get_extra_info("sockname")[1], "video": self._video_port,
-                "at": self._station_at.get_extra_info("sockname")[1]}
+        return {"navdata": self._station_nav.sockname[1], "video": self._video_port,
+                "at": self._station_at.sockname[1]}
 
     def injected(self) -> InjectedFaults:
         """What the relay did so far."""
@@ -306,7 +301,7 @@ class FaultRelay:
     def _from_station_navdata(self, data: bytes, addr: tuple) -> None:
         self._station_addr = addr  # wake-ups: navdata goes back to whoever sent the last one
         if not self._down() and self._drone_nav is not None:
-            self._drone_nav.sendto(data)
+            _send(self._drone_nav, data)
 
     def _from_drone_navdata(self, data: bytes, addr: tuple) -> None:
         spec, rng = self.spec, self._rng
@@ -345,15 +340,15 @@ class FaultRelay:
     def _send_navdata(self, data: bytes) -> None:
         if self._closing or self._station_nav is None or self._station_addr is None:
             return
-        self._station_nav.sendto(data, self._station_addr)
-        self._counts["navdata_relayed"] += 1
+        if _send(self._station_nav, data, self._station_addr):
+            self._counts["navdata_relayed"] += 1
 
     def _from_station_at(self, data: bytes, addr: tuple) -> None:
         if self._down() or (self.spec.at_loss > 0.0 and self._rng.random() < self.spec.at_loss):
             self._counts["at_dropped"] += 1
             return
         if self._drone_at is not None:
-            self._drone_at.sendto(data)
+            _send(self._drone_at, data)
 
     # --------------------------------------------------------------------------------------------
     # Video

@@ -7,7 +7,8 @@ shares: :class:`~gcs.link.ardrone.decoder.ArDroneDecoder` (received bytes → me
 - navdata (UDP): wakes the drone by a datagram from the navdata socket; only datagrams from the
   drone's navdata address:port are decoded (others are dropped and counted). Silence for
   ``navdata_timeout_s`` wakes it again, and the next packet may come from a rebooted drone, which
-  is configured again.
+  is configured again. Each turn of the loop takes in every datagram waiting
+  (:class:`gcs.link.udp.UdpEndpoint`), so a busy loop cannot fall behind the drone's 200 Hz.
 - commands (UDP): one datagram every ``keepalive_s`` (the commander's tick), at once for
   emergency and land. A move held while no navdata came for ``hover_when_silent_s`` becomes a
   hover (a failsafe, counted): nobody can see where the drone goes; the operator moves it again.
@@ -36,6 +37,7 @@ from gcs.link.ardrone.decoder import ArDroneDecoder
 from gcs.link.faults import FaultRelay, FaultSpec
 from gcs.link.stream import Broadcast
 from gcs.link.tap import RawTap
+from gcs.link.udp import UdpEndpoint
 from gcs.messages import Camera, ChannelHealth, Command, DroneState, Frame, Hover, ImuSample, LinkHealth
 
 log = logging.getLogger(__name__)
@@ -46,17 +48,6 @@ VIDEO_CONNECT_TIMEOUT_S = 2.0  # a connection not made by then is tried again
 CONNECTED_WITHIN_S = 1.0  # navdata this recent means the link is up
 IMU_BUFFER = 4000  # 20 s of 200 Hz samples per consumer before the oldest are dropped
 STATE_BUFFER = 400
-
-
-class _NavdataProtocol(asyncio.DatagramProtocol):
-    def __init__(self, on_datagram: Callable[[bytes, tuple], None]) -> None:
-        self._on_datagram = on_datagram
-
-    def datagram_received(self, data: bytes, addr: tuple) -> None:
-        self._on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable
-        log.debug("navdata socket: %s", exc)
 
 
 class ArDroneLink:
@@ -104,8 +95,8 @@ class ArDroneLink:
         self._navdata_wakes = self._video_reconnects = self._failsafe_hovers = 0
         self._tasks: list[asyncio.Task] = []
         self._decoder_thread: concurrent.futures.ThreadPoolExecutor | None = None
-        self._nav_transport: asyncio.DatagramTransport | None = None
-        self._at_transport: asyncio.DatagramTransport | None = None
+        self._nav_socket: UdpEndpoint | None = None
+        self._at_socket: UdpEndpoint | None = None
         self.tap: RawTap | None = None  # sees every byte from the drone, as it arrives (a recorder)
 
     # ---------------------------------------------------------------------------------------
@@ -113,7 +104,6 @@ class ArDroneLink:
 
     async def start(self) -> None:
         """Open the sockets and start talking; returns at once (the drone may not answer yet)."""
-        loop = asyncio.get_running_loop()
         if self._relay is not None:  # the relay is the drone now, as far as the sockets go
             await self._relay.start()
             ports = self._relay.ports
@@ -121,12 +111,8 @@ class ArDroneLink:
             self._config = dataclasses.replace(self._config, navdata_port=ports["navdata"], video_port=ports["video"],
                                                at_port=ports["at"])
         self._decoder_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="h264")
-        self._nav_transport, _ = await loop.create_datagram_endpoint(
-            lambda: _NavdataProtocol(self._on_navdata), local_addr=("0.0.0.0", 0)
-        )
-        self._at_transport, _ = await loop.create_datagram_endpoint(
-            asyncio.DatagramProtocol, remote_addr=(self._host_ip, self._config.at_port)
-        )
+        self._nav_socket = UdpEndpoint.open(self._on_navdata)  # every datagram waiting, at each turn of the loop
+        self._at_socket = UdpEndpoint.open(remote_addr=(self._host_ip, self._config.at_port))
         self._wake()
         self._tasks = [
             asyncio.create_task(self._navdata_watchdog(), name="ardrone-navdata"),
@@ -142,9 +128,9 @@ class ArDroneLink:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         self._tasks = []
-        for transport in (self._nav_transport, self._at_transport):
-            if transport is not None:
-                transport.close()
+        for endpoint in (self._nav_socket, self._at_socket):
+            if endpoint is not None:
+                endpoint.close()
         if self._decoder_thread is not None:
             self._decoder_thread.shutdown(wait=True, cancel_futures=True)
         if self._relay is not None:
@@ -182,9 +168,9 @@ class ArDroneLink:
     @property
     def navdata_address(self) -> tuple[str, int] | None:
         """The local address navdata arrives on (``None`` before :meth:`start`)."""
-        if self._nav_transport is None:
+        if self._nav_socket is None:
             return None
-        return self._nav_transport.get_extra_info("sockname")[:2]
+        return self._nav_socket.sockname
 
     @property
     def camera(self) -> Camera:
@@ -219,7 +205,7 @@ class ArDroneLink:
 
     def _tick(self, urgent: bool = False) -> None:
         """Send one tick's datagrams."""
-        if self._at_transport is None:
+        if self._at_socket is None:
             return
         now = self._clock()
         silence_s = self._decoder.navdata_health(now).age_s
@@ -230,7 +216,7 @@ class ArDroneLink:
             log.warning("no navdata for %.2f s during a move: hovering", silence_s)
         for datagram in self._commander.tick(now, self._decoder.flags, listening, urgent):
             try:
-                self._at_transport.sendto(datagram)
+                self._at_socket.sendto(datagram)
             except OSError as exc:
                 self._sent_drops += 1
                 log.debug("AT send failed: %s", exc)
@@ -248,8 +234,11 @@ class ArDroneLink:
     # Navdata
 
     def _wake(self) -> None:
-        if self._nav_transport is not None:
-            self._nav_transport.sendto(WAKE_UP, (self._host_ip, self._config.navdata_port))
+        if self._nav_socket is not None:
+            try:
+                self._nav_socket.sendto(WAKE_UP, (self._host_ip, self._config.navdata_port))
+            except OSError as exc:  # the next watchdog turn wakes it again
+                log.debug("navdata wake-up not sent: %s", exc)
 
     async def _navdata_watchdog(self) -> None:
         heard = False  # navdata since the last wake-up

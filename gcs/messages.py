@@ -254,7 +254,7 @@ class InjectedFaults:
     Attributes:
         navdata_relayed: navdata datagrams passed on to the station (duplicates included).
         navdata_dropped: navdata datagrams from the drone it did not pass on (loss, bursts, reboots).
-        navdata_duplicated, navdata_reordered: datagrams sent twice, and held back behind the next one.
+        navdata_duplicated, navdata_reordered: datagrams sent twice, and sent after a newer one.
         at_dropped: AT datagrams from the station it did not pass on.
         video_cuts: times it cut the video connection.
         video_stalls: times it held the video bytes back.

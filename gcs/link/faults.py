@@ -309,25 +309,27 @@ class FaultRelay:
                 spec.loss > 0.0 and rng.random() < spec.loss):
             self._counts["navdata_dropped"] += 1
             return
-        copies = 1
-        if spec.dup > 0.0 and rng.random() < spec.dup:
-            copies = 2
-            self._counts["navdata_duplicated"] += 1
         if self._held is None and spec.reorder > 0.0 and rng.random() < spec.reorder:
-            self._held = data  # out after the next datagram (or after REORDER_HOLD_S)
-            self._counts["navdata_reordered"] += 1
+            self._held = data  # out after the next datagram (or after REORDER_HOLD_S: late, in order)
             self._held_timer = asyncio.get_running_loop().call_later(REORDER_HOLD_S, self._release_held)
             return
+        copies = 1
+        if spec.dup > 0.0 and rng.random() < spec.dup:  # (a held datagram goes out once: not counted)
+            copies = 2
+            self._counts["navdata_duplicated"] += 1
         for _ in range(copies):
             self._emit(data)
-        self._release_held()
+        self._release_held(reordered=True)
 
-    def _release_held(self) -> None:
+    def _release_held(self, reordered: bool = False) -> None:
+        """Send the datagram held back: after a newer one (``reordered``, counted), or late on its
+        own when no newer one came in time."""
         if self._held_timer is not None:
             self._held_timer.cancel()
             self._held_timer = None
         if self._held is not None:
             held, self._held = self._held, None
+            self._counts["navdata_reordered"] += reordered
             self._emit(held)
 
     def _emit(self, data: bytes) -> None:

@@ -152,8 +152,6 @@ def _wrong_oks(seen: list[dict]) -> list[tuple]:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="after the reboot the filter, re-initialised from the target, has drifted "
-                   "to ~1.0 m off with a σ of 3-5 cm within 2-3 s and says ok (2 runs of 4): not understood yet")
 def test_after_a_drone_reboot_the_ekf_never_says_ok_more_than_a_metre_off(cut_and_reboot):
     seen, _ = cut_and_reboot
     wrong = _wrong_oks(seen)

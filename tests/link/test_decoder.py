@@ -130,6 +130,25 @@ def test_a_drone_whose_clock_started_again_after_a_silence_goes_on_in_time():
     assert decoder.clock_restarts == 1 and again.imu.t_s == pytest.approx(505.0)
 
 
+def test_frames_of_a_rebooted_drone_wait_for_its_navdata_time():
+    """A reboot: the drone's video is back before its navdata is woken. Its PaVE clock restarted
+    near 0 and no navdata has said so yet: stamped through the old clock maps these frames fell
+    500 s in the past, and the EKF, fed them beside the IMU, lost its way and re-initialised on
+    them. They are dropped and counted until the navdata's time arrives."""
+    decoder = ArDroneDecoder()
+    decoder.navdata(_navdata(100, t_s=500.0), received_s=1000.0)
+    decoder.navdata_silent()
+    decoder.new_video_stream()
+    packets = _video(4, t0_s=0.4)
+    early = [f for p in packets[:2] for f in decoder.video(p, 1001.2)]
+    assert early == [] and decoder.video_health(1001.2).drops == 2
+    decoder.navdata(_navdata(1, t_s=None), received_s=1001.3)  # bootstrap: no time option yet
+    assert [f for f in decoder.video(packets[2], 1001.35)] == []
+    decoder.navdata(_navdata(2, t_s=0.5), received_s=1001.4)
+    frames = decoder.video(packets[3], 1001.45)
+    assert len(frames) == 1 and frames[0].t_s == pytest.approx(500.0 + 1.4 - 0.5 + 0.4 + 3 / 30, abs=1e-3)
+
+
 def test_foreign_datagrams_add_to_the_drops():
     decoder = ArDroneDecoder()
     assert decoder.navdata_health(0.0, foreign_drops=3).drops == 3

@@ -213,13 +213,15 @@ class ArDroneDecoder:
         """A PaVE timestamp on the clock of the navdata, and so of the IMU samples.
 
         ``None`` until navdata says which clock that is (with full navdata: until its time
-        option arrives, not in the bootstrap packets before it): a frame on the wrong clock would
-        poison whatever fuses frames with IMU samples.
+        option arrives, not in the bootstrap packets before it; and again after a silence, until
+        the next time option says whether the drone's clocks restarted: a rebooted drone's video
+        is often back before its navdata): a frame on the wrong clock would poison whatever fuses
+        frames with IMU samples.
         """
-        self._video_clock.observe(pave_t_s, received_s)
         nav_t = self._latest_nav_t
-        if nav_t is None or (self._full_navdata and not self._nav_has_time):
+        if nav_t is None or (self._full_navdata and not (self._nav_has_time and self._timed_since_silence)):
             return None
+        self._video_clock.observe(pave_t_s, received_s)
         if not self._nav_has_time:
             return self._video_clock.to_local(pave_t_s)  # demo navdata: all on the receive clock
         if abs(pave_t_s + self._epoch_s - nav_t) < SAME_CLOCK_S:

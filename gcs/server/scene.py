@@ -20,6 +20,10 @@ Scene tree::
     /ekf/map/{precise,rough,vague} the EKF's map features, binned by σ, coloured by confidence
                                    (a bin without features has no node)
     /ekf/covariance                ±3σ principal axes of the EKF's position covariance
+    /drone/nav                     the autopilot's state, over the drone
+
+The GUI has the layers' checkboxes and an "Autopilot" panel: the mode, the state, how long it has
+been in it and why (:func:`nav_texts`), as the dashboard's status bar says it.
 
 Each of ``/grid``, ``/target``, ``/drone/camera`` and ``/<name>`` is one layer with a checkbox;
 the map and covariance sit under ``/ekf``, so the EKF toggle hides them with its trajectory.
@@ -45,6 +49,7 @@ from scipy.spatial import ConvexHull
 from gcs.config import CameraConfig
 from gcs.geometry import R_BC, euler_zyx_to_quat, rotation_to_quat
 from gcs.messages import EkfSnapshot, Snapshot
+from gcs.nav.autopilot import NavStatus
 from gcs.server.security import is_loopback
 
 log = logging.getLogger(__name__)
@@ -265,6 +270,20 @@ def segment_chunks(points_W_m: np.ndarray, changed_from: int,
     return first, [segments[s : s + chunk_segments] for s in range(0, len(segments), chunk_segments)]
 
 
+def nav_texts(status: NavStatus) -> tuple[str, str]:
+    """The autopilot's status as the 3D view shows it: ``(label over the drone, panel markdown)``.
+
+    Manual, the label says so and the panel gives the reason it is (the operator took over, the
+    drone in emergency); autonomous, the state, its time and its reason, and what it commands."""
+    if status.mode != "autonomous":
+        return "manual", f"**manual**  \n{status.reason}"
+    label = f"{status.state.value} ({status.state_s:.0f} s)"
+    lines = [f"**autonomous** · {status.state.value} ({status.state_s:.0f} s)", status.reason]
+    if math.isfinite(status.speed_set_mps):
+        lines.append(f"speed set-point {status.speed_set_mps:.2f} m/s, yaw stick {status.yaw_command:+.2f}")
+    return label, "  \n".join(lines)
+
+
 # --------------------------------------------------------------------------------------------
 # The viser side
 
@@ -359,6 +378,8 @@ class Scene:
         self._layers: dict[str, viser.GuiCheckboxHandle] = {}
         self._trajectories: dict[str, _TrajectoryLayer] = {}
         self._map_clouds: dict[str, viser.PointCloudHandle] = {}  # the map's bins that hold features
+        self._nav: NavStatus | None = None  # the newest autopilot status (show_nav)
+        self._nav_shown: tuple[str, str] | None = None  # the texts last pushed
         self.updates = 0
         self.publishes = 0
         self.last_publish_ms = math.nan
@@ -407,6 +428,11 @@ class Scene:
     def reset(self) -> None:
         """Clear every trajectory (EKF reset, new flight), in order with the updates around it."""
         self._pending.append(None)
+
+    def show_nav(self, status: NavStatus) -> None:
+        """Take the autopilot's newest status (from the station's control timer; cheap, never
+        blocking): the publisher shows it when its text changes, frames or not."""
+        self._nav = status
 
     # ---------------------------------------------------------------------------------------
     # For the app, the tests and the layers added later
@@ -464,6 +490,14 @@ class Scene:
                 checkbox = server.gui.add_checkbox(label, initial_value=True)
                 checkbox.on_update(lambda event, node=node: setattr(node, "visible", event.target.value))
                 self._layers[key] = checkbox
+        self._nav_shown = None
+        self._add_nav_label(api, "manual")
+        with server.gui.add_folder("Autopilot"):
+            self._nav_panel = server.gui.add_markdown("**manual**")
+
+    def _add_nav_label(self, api: viser.SceneApi, text: str) -> None:
+        # A label's text is fixed once added: the same name added again replaces it.
+        self._nav_label = api.add_label("/drone/nav", text, position=(0.0, 0.0, 0.3), anchor="bottom-center")
 
     @staticmethod
     def _add_target(api: viser.SceneApi, corners_W: np.ndarray) -> viser.SceneNodeHandle:
@@ -488,7 +522,9 @@ class Scene:
         drained = self._drain()
         snapshot = self._latest
         fresh = snapshot is not None and snapshot is not self._published
-        if not drained and not fresh:
+        nav = None if self._nav is None else nav_texts(self._nav)
+        nav_changed = nav is not None and nav != self._nav_shown
+        if not drained and not fresh and not nav_changed:
             return
         assert self._server is not None
         with self._server.atomic():
@@ -498,6 +534,10 @@ class Scene:
                 self._publish_drone(snapshot)
                 if snapshot.ekf is not None:
                     self._publish_ekf(snapshot.ekf)
+            if nav_changed:
+                label, self._nav_panel.content = nav
+                self._add_nav_label(self._server.scene, label)
+                self._nav_shown = nav
         self._published = snapshot
         self.publishes += 1
         self.last_publish_ms = (time.perf_counter() - started_s) * 1e3

@@ -333,6 +333,7 @@ class Station:
                                  self.pipeline.latest)
             command = autopilot.step(inputs)
             status = autopilot.status
+            self.scene.show_nav(status)
             if status.previous is not None:
                 log.info("autopilot: %s → %s: %s", status.previous.value, status.state.value, status.reason)
             recorder = self.recorder

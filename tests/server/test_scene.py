@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 import urllib.request
@@ -13,6 +14,7 @@ import pytest
 from gcs.config import CameraConfig
 from gcs.geometry import euler_zyx_to_quat, quat_to_rotation
 from gcs.messages import Snapshot
+from gcs.nav.autopilot import NavState, NavStatus
 from gcs.server.scene import (
     PENDING_MAX,
     Scene,
@@ -20,6 +22,7 @@ from gcs.server.scene import (
     camera_thumbnail_rgb,
     camera_vertical_fov_rad,
     drone_pose_W,
+    nav_texts,
     segment_chunks,
     target_outline_W,
 )
@@ -442,3 +445,35 @@ def test_an_empty_map_bin_is_not_sent(scene: Scene) -> None:
             return bins() == expected
 
         wait_for(published)
+
+
+def _nav_status(mode: str, state: NavState, reason: str, state_s: float = 3.2, speed: float = math.nan) -> NavStatus:
+    return NavStatus(t_s=10.0, mode=mode, state=state, reason=reason, state_s=state_s, yaw_command=-0.12,
+                     speed_set_mps=speed, previous=None, transitions=4)
+
+
+def test_the_autopilot_state_is_shown_over_the_drone_and_in_its_panel(scene: Scene) -> None:
+    def label_text() -> str:
+        # viser has no public getter of a label's text; its node registry holds the props sent.
+        return scene.server.scene._handle_from_node_name["/drone/nav"]._impl.props.text
+
+    assert label_text() == "manual"
+    scene.show_nav(_nav_status("autonomous", NavState.FOLLOW_CORRIDOR, "path clear for 6 frames", speed=0.9))
+    wait_for(lambda: label_text() == "follow_corridor (3 s)")  # no frame needed
+    assert "path clear for 6 frames" in scene._nav_panel.content
+    assert "speed set-point 0.90 m/s, yaw stick -0.12" in scene._nav_panel.content
+    scene.show_nav(_nav_status("manual", NavState.MANUAL, "the operator took over: move"))
+    wait_for(lambda: label_text() == "manual")
+    assert "the operator took over: move" in scene._nav_panel.content
+    count = node_count(scene)
+    for k in range(5):  # a new text replaces the label: no node per change
+        scene.show_nav(_nav_status("autonomous", NavState.AVOID, "laser range 1.10 m", state_s=float(k)))
+        wait_for(lambda k=k: label_text() == f"avoid ({k} s)")
+    assert node_count(scene) == count
+
+
+def test_nav_texts_say_mode_state_time_reason_and_command() -> None:
+    label, panel = nav_texts(_nav_status("autonomous", NavState.SEARCH, "hovered: turning clockwise for a path"))
+    assert label == "search (3 s)" and "hovered: turning clockwise" in panel and "speed" not in panel
+    label, panel = nav_texts(_nav_status("manual", NavState.MANUAL, "the drone is in emergency"))
+    assert label == "manual" and panel.endswith("the drone is in emergency")

@@ -253,7 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--autopilot", action="store_true",
                           help="fly the autopilot (the paper's navigation strategy) in lock-step instead, and report "
                           "collision, distance, mean speed, minimum clearance, time per state and the EKF's drift; "
-                          "several scenarios, seeds or sensor sets: the table of flights and its summary")
+                          "several scenarios, seeds or sensor sets: the table of flights and its summary; with "
+                          "--live, engage it on a real gcs serve and score the flight the same way")
     evaluate.add_argument("--sensors", default="flow+laser", metavar="SET",
                           help="--autopilot: flow+laser (default), flow (the laser disabled) or both")
     evaluate.add_argument("--no-estimators", action="store_true",

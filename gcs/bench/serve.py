@@ -45,8 +45,7 @@ def bench_serve(runs: int, seconds: float, config) -> dict:
     options = LiveOptions("corridor", 0, seconds, WAIT_S, viewers=VIEWERS, poll_hz=POLL_HZ)
     reports = []
     for _ in range(runs):
-        run, figures = fly_live(options, config)
-        reports.append(live_report(run, figures, options, make_world(options.scenario, options.seed)))
+        reports.append(live_report(fly_live(options, config), options, make_world(options.scenario, options.seed)))
     result = {key: finite_median(r["station"][key] for r in reports) for key in FIGURES}
     result["cpu_percent"] = {name: finite_median(r["station"]["cpu_percent"][name] for r in reports)
                              for name in reports[0]["station"]["cpu_percent"]}

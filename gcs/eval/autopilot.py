@@ -318,9 +318,8 @@ def main(args: argparse.Namespace, config: Config) -> int:
     JSON object)."""
     from gcs.eval.run import parse_scenarios, parse_seeds  # noqa: PLC0415
 
-    if args.plot or args.tum or args.record or args.no_target or args.live:
-        raise EvalError("--autopilot flies in lock-step and reports its own figures: no --live, --plot, --tum, "
-                        "--record or --no-target")
+    if args.plot or args.tum or args.record or args.no_target:
+        raise EvalError("--autopilot reports its own figures: no --plot, --tum, --record or --no-target")
     duration = DEFAULT_DURATION_S if args.duration is None else args.duration
     if not (math.isfinite(duration) and duration > 0):
         raise EvalError(f"--duration: expected a positive number of seconds, got {duration!r}")

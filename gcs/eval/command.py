@@ -37,7 +37,7 @@ def main(args: argparse.Namespace) -> int:
         from gcs.eval.euroc import main as euroc_main  # a dataset replayed: no simulator, no known target
 
         return euroc_main(args, config)
-    if getattr(args, "autopilot", False):
+    if getattr(args, "autopilot", False) and not args.live:
         from gcs.eval.autopilot import main as autopilot_main
 
         return autopilot_main(args, config)

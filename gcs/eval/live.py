@@ -10,6 +10,14 @@ pilot (:class:`gcs.eval.run.PathPilot`) on the simulator's truth as the telemetr
 the next (a harness that dies leaves a hovering drone). After ``duration_s`` from the take-off
 command it lands.
 
+With ``autopilot`` the harness flies nothing itself: it switches the station to autonomous
+(``POST /api/mode``, which takes off) and watches, as an operator who engaged the autopilot does,
+until ``duration_s`` has passed or the drone touched something; then it takes the drone back
+(manual) and lands. The flight is scored as ``gcs eval --autopilot`` scores a lock-step one
+(:func:`autopilot_live_report`: collision, distance, mean speed, clearance, time per state, the
+state changes and their reasons, from the telemetry's truth and ``nav``), beside the same EKF and
+station figures.
+
 Every telemetry message gives one row (truth, IMU-only and EKF at one frame's time, the EKF's
 status and phase), scored by :func:`gcs.eval.run.report` like a lock-step run, plus what only the
 live station shows: frames that arrived and went through each stage (from the status counters over
@@ -63,6 +71,8 @@ class LiveOptions:
         pilot: the pilot's gains and hover times.
         link_faults: the station flies through a fault-injecting relay with this SPEC
             (:mod:`gcs.link.faults`), or ``None``.
+        autopilot: the station's autopilot flies (module docstring), not the harness's pilot.
+        laser: with ``autopilot``, False flies on the flow alone (``[nav] use_laser``).
     """
 
     scenario: str = "corridor"
@@ -74,6 +84,8 @@ class LiveOptions:
     command_hz: float = 10.0
     pilot: PilotConfig = dataclasses.field(default_factory=PilotConfig)
     link_faults: str | None = None
+    autopilot: bool = False
+    laser: bool = True
 
 
 # ------------------------------------------------------------------------------------------------
@@ -207,6 +219,14 @@ async def _fly(station: ServeProcess, options: LiveOptions, config: Config, worl
             cpu0 = {name: _cpu_s(pid) for name, pid in pids.items()}
             frames0 = list(flight.frames)
             t_command = time.monotonic()
+            if options.autopilot:
+                t_end = await _watch_autopilot(flight, tasks, post, options.duration_s, t_command)
+                cpu1 = {name: _cpu_s(pid) for name, pid in pids.items()}
+                viewer_frames = [b - a for a, b in zip(frames0, flight.frames, strict=True)]
+                await post("/api/mode", {"mode": "manual"})
+                await post("/api/commands/land")
+                return {"flight": flight, "t_command": t_command, "t_end": t_end, "cpu0": cpu0, "cpu1": cpu1,
+                        "viewer_frames": viewer_frames, "legs": 0, "cruise_mps": config.nav.cruise_mps}
             await post("/api/commands/takeoff")
             pilot = options.pilot
             navigator = PathPilot(world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
@@ -242,6 +262,23 @@ async def _fly(station: ServeProcess, options: LiveOptions, config: Config, worl
             await asyncio.gather(*tasks, return_exceptions=True)
     return {"flight": flight, "t_command": t_command, "t_end": t_end, "cpu0": cpu0, "cpu1": cpu1,
             "viewer_frames": viewer_frames, "legs": navigator.legs, "cruise_mps": navigator.cruise_mps}
+
+
+async def _watch_autopilot(flight: _Flight, tasks: list[asyncio.Task], post, duration_s: float,
+                           t_command: float) -> float:
+    """Engage the autopilot and watch until ``duration_s`` from ``t_command`` or a collision; the
+    end's time."""
+    if not await post("/api/mode", {"mode": "autonomous"}):
+        raise EvalError("the station refused the autopilot (POST /api/mode answered 409)")
+    while time.monotonic() - t_command < duration_s:
+        for task in tasks:
+            if task.done():
+                task.result()  # a connection failed: say why
+        truth = flight.latest()["pose"]["truth"]
+        if truth is not None and truth["collided"]:
+            break  # the drone is on the floor: the flight is over
+        await asyncio.sleep(0.1)
+    return time.monotonic()
 
 
 def finite_median(values) -> float | None:
@@ -287,8 +324,18 @@ def _station_figures(raw: dict, camera_fps: float) -> dict:
     }
 
 
-def fly_live(options: LiveOptions, config: Config | None = None) -> tuple[EvalRun, dict]:
-    """One live flight (module docstring): the scored run and the station's figures.
+@dataclasses.dataclass(frozen=True)
+class LiveFlight:
+    """One live flight: the scored run, the station's figures (:func:`_station_figures`) and, when
+    the autopilot flew, its figures (:func:`autopilot_live_report`)."""
+
+    run: EvalRun
+    station: dict
+    autopilot: dict | None = None
+
+
+def fly_live(options: LiveOptions, config: Config | None = None) -> LiveFlight:
+    """One live flight (module docstring).
 
     Raises:
         EvalError: the station did not start, did not answer, or gave no frame to score.
@@ -296,6 +343,8 @@ def fly_live(options: LiveOptions, config: Config | None = None) -> tuple[EvalRu
     config = config or Config()
     world = make_world(options.scenario, options.seed)
     sections = {"sim": {"scenario": options.scenario, "seed": options.seed}}
+    if options.autopilot:
+        sections["nav"] = {"use_laser": options.laser}
     started = time.perf_counter()
     if options.link_faults is not None:
         parse_fault_spec(options.link_faults)  # refused here, in one line, rather than by the station
@@ -315,14 +364,74 @@ def fly_live(options: LiveOptions, config: Config | None = None) -> tuple[EvalRu
     run = recorder.run(options.scenario, options.seed, options.duration_s, time.perf_counter() - started,
                        legs=raw["legs"], cruise_mps=raw["cruise_mps"], frames_in=figures["frames_in"],
                        frames_processed=figures["frames_processed"], frames_estimated=figures["estimator_frames"])
-    return run, figures
+    autopilot = None
+    if options.autopilot:
+        autopilot = autopilot_live_report(raw["flight"].messages, raw["t_command"], raw["t_end"], world)
+    return LiveFlight(run, figures, autopilot)
 
 
-def live_report(run: EvalRun, figures: dict, options: LiveOptions, world: World) -> dict:
+def autopilot_live_report(messages: list[tuple[float, dict]], t_command: float, t_end: float,
+                          world: World) -> dict:
+    """The lock-step autopilot's figures (:func:`gcs.eval.autopilot.fly_autopilot`) from a live
+    flight's telemetry between the engagement and the end: ``collision`` (and when, from the
+    engagement), ``distance_m`` (the truth's horizontal path), ``mean_speed_mps`` over the mission
+    (take-off and manual left out), ``min_clearance_m`` to the walls in the air,
+    ``time_in_state_s`` and ``transitions`` (from the telemetry's ``nav``, 25 a second: a state
+    shorter than a telemetry period can fall between two messages, and its change with it; the
+    autopilot's own count of changes is ``transitions_count``)."""
+    from gcs.eval.autopilot import walls_of  # noqa: PLC0415  (the lock-step runs' own clearance)
+
+    walls = walls_of(world)
+    time_in_state: dict[str, float] = {}
+    transitions: list[dict] = []
+    distance, min_clearance, collision_s = 0.0, math.inf, None
+    previous_p = previous_state = previous_t = None
+    counts = []
+    for received, message in messages:
+        if received < t_command or received > t_end:
+            continue
+        t = received - t_command
+        nav, truth = message.get("nav"), message["pose"]["truth"]
+        state = None if nav is None else nav["state"]
+        if nav is not None:
+            counts.append(nav["transitions"])
+        if previous_t is not None and previous_state is not None:
+            time_in_state[previous_state] = time_in_state.get(previous_state, 0.0) + (t - previous_t)
+        if state is not None and previous_state is not None and state != previous_state:
+            transitions.append({"t_s": round(t, 2), "from": previous_state, "to": state, "reason": nav["reason"]})
+        previous_state, previous_t = state, t
+        if truth is None:
+            continue
+        p = np.asarray(truth["p_B_in_W_m"], dtype=float)
+        if p[2] > 0.3:
+            min_clearance = min(min_clearance, walls.distance_to_surfaces(p))
+        if previous_p is not None:
+            distance += float(np.linalg.norm(p[:2] - previous_p[:2]))
+        previous_p = p
+        if truth["collided"] and collision_s is None:
+            collision_s = round(t, 2)
+    flown_s = max(sum(v for k, v in time_in_state.items() if k not in ("take_off", "manual")), 1e-9)
+    return {
+        "collision": collision_s is not None,
+        "collision_s": collision_s,
+        "distance_m": round(distance, 3),
+        "mean_speed_mps": round(distance / flown_s, 4),
+        "min_clearance_m": round(min_clearance, 3) if math.isfinite(min_clearance) else None,
+        "time_in_state_s": {k: round(v, 2) for k, v in time_in_state.items()},
+        "transitions": transitions,
+        "transitions_count": counts[-1] - counts[0] if counts else 0,
+    }
+
+
+def live_report(flight: LiveFlight, options: LiveOptions, world: World) -> dict:
     """:func:`gcs.eval.run.report` of a live run, with the station's figures, the EKF rows beyond
-    a wall and the issue's goal for the final error (0.1 m + 2 % of the distance)."""
+    a wall, the goal for the final error (0.1 m + 2 % of the distance), and the autopilot's figures
+    when it flew (``autopilot``)."""
+    run = flight.run
     result = report(run)
-    result.update(mode="live", wait_s=options.wait_s, station=figures)
+    result.update(mode="live", wait_s=options.wait_s, station=flight.station)
+    if flight.autopilot is not None:
+        result.update(autopilot=flight.autopilot, laser=options.laser)
     ekf = result["ekf"]
     ekf["beyond_walls"] = int(beyond_walls(world, run.truth.p_B_in_W_m, run.ekf.p_B_in_W_m).sum())
     ekf["final_error_goal_m"] = round(0.1 + 0.02 * result["distance_m"], 4)
@@ -360,31 +469,53 @@ def summarize_live(reports: list[dict]) -> dict:
 
 
 def main(args, config: Config) -> int:
-    """``gcs eval --live``: one flight per scenario × seed × wait, one after the other (each with a
-    station of its own); one report, or with several ``{"runs": [...], "summary": {...}}``."""
+    """``gcs eval --live``: one flight per scenario × seed × wait (× sensor set, with
+    ``--autopilot``), one after the other (each with a station of its own); one report, or with
+    several ``{"runs": [...], "summary": {...}}`` (and the autopilot's ``autopilot_summary``)."""
+    from gcs.eval.autopilot import parse_sensors, print_flights, summarize_flights  # noqa: PLC0415
     from gcs.eval.run import parse_scenarios, parse_seeds, parse_waits  # the CLI's parsers
 
+    autopilot = bool(getattr(args, "autopilot", False))
+    if autopilot and (getattr(args, "ray", None) is not None or getattr(args, "no_estimators", False)):
+        raise EvalError("--ray and --no-estimators are for lock-step autopilot runs, not --live")
     scenarios = parse_scenarios(args.scenario) if args.scenario else [config.sim.scenario]
     seeds = parse_seeds(args.seed) if args.seed is not None else [config.sim.seed]
     waits = parse_waits(args.wait)
+    sensors = parse_sensors(args.sensors) if autopilot else [True]
     duration = args.duration if args.duration is not None else LiveOptions.duration_s
-    work = [LiveOptions(scenario, seed, duration, wait, viewers=args.viewers, link_faults=args.link_faults)
-            for scenario in scenarios for seed in seeds for wait in waits]
+    work = [LiveOptions(scenario, seed, duration, wait, viewers=args.viewers, link_faults=args.link_faults,
+                        autopilot=autopilot, laser=laser)
+            for laser in sensors for scenario in scenarios for seed in seeds for wait in waits]
     reports = []
     for k, options in enumerate(work, start=1):
-        run, figures = fly_live(options, config)
-        result = live_report(run, figures, options, make_world(options.scenario, options.seed))
+        result = live_report(fly_live(options, config), options, make_world(options.scenario, options.seed))
         reports.append(result)
         e, st = result["ekf"], result["station"]
+        flown = ""
+        if autopilot:
+            a = result["autopilot"]
+            flown = (f"autopilot ({'flow+laser' if options.laser else 'flow'}): "
+                     f"{'COLLISION' if a['collision'] else 'no collision'}, {a['distance_m']:.1f} m at "
+                     f"{a['mean_speed_mps']:.2f} m/s; ")
         print(f"[{k}/{len(work)}] live {options.scenario} seed {options.seed}, {options.wait_s:g} s on the ground: "
-              f"EKF final error {_text(e['final_error_m'], 3)} m (goal {e['final_error_goal_m']:.3f}), "
+              f"{flown}EKF final error {_text(e['final_error_m'], 3)} m (goal {e['final_error_goal_m']:.3f}), "
               f"ok {_text(e['ok_fraction_after_acquisition'], 3)} after acquisition; frames {st['vision_fraction']:.3f} "
               f"through vision, {st['estimator_fraction']:.3f} through the estimators", file=sys.stderr, flush=True)
+    flights = [{**r["autopilot"], "scenario": r["scenario"], "seed": r["seed"], "laser": r["laser"]}
+               for r in reports if "autopilot" in r]
     result = reports[0] if len(reports) == 1 else {"runs": reports, "summary": summarize_live(reports)}
+    if flights and len(reports) > 1:
+        result["autopilot_summary"] = summarize_flights(flights)
     if args.json:
         print(json.dumps(result))
-    else:
-        _print(result)
+        return 0
+    _print(result)
+    if flights:
+        print()
+        print_flights({"runs": flights, "summary": summarize_flights(flights)})
+        for r in reports:
+            for t in r["autopilot"]["transitions"]:
+                print(f"{r['scenario']} seed {r['seed']} {t['t_s']:8.2f} s  {t['from']} → {t['to']}: {t['reason']}")
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 
 import httpx
@@ -23,8 +24,7 @@ def test_waiting_on_the_ground_then_flying_the_corridor_keeps_the_ekf():
     """Today's operator: 20 s landed, take off, hover at the target, fly down the corridor. The EKF
     must not have drifted on the ground, must track, and must stay inside the walls."""
     options = LiveOptions("corridor", 0, duration_s=14.0, wait_s=20.0)
-    run, figures = fly_live(options)
-    result = live_report(run, figures, options, make_world("corridor", 0))
+    result = live_report(fly_live(options), options, make_world("corridor", 0))
     ekf = result["ekf"]
     assert result["distance_m"] > 2.0 and not result["collided"]
     assert ekf["target_acquired_s"] is not None
@@ -108,3 +108,29 @@ def test_live_arguments_are_checked(capsys):
     assert "--wait" in capsys.readouterr().err
     assert main(["eval", "--wait", "-3", "--duration", "1"]) == 2
     assert "≥ 0" in capsys.readouterr().err
+    assert main(["eval", "--autopilot", "--live", "--ray"]) == 2
+    assert "--live" in capsys.readouterr().err
+    assert main(["eval", "--autopilot", "--live", "--sensors", "radar"]) == 2
+    assert "--sensors" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_live_harness_flies_the_autopilot_and_scores_it_as_lock_step_does(capsys):
+    """``gcs eval --autopilot --live``: engaged on a real gcs serve, it takes off, finds the target,
+    searches and follows the corridor on its own; the harness scores it from the telemetry (whether
+    it collides is the lock-step table's to measure, over many flights)."""
+    assert main(["eval", "--autopilot", "--live", "--scenario", "corridor", "--seed", "0", "--duration", "25",
+                 "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    flight = result["autopilot"]
+    states = flight["time_in_state_s"]
+    assert {"take_off", "hover", "search"} <= set(states), flight["transitions"]  # (acquiring can be < 40 ms)
+    flown_s = flight["collision_s"] if flight["collision"] else 25.0  # a collision ends the watch
+    assert abs(sum(states.values()) - flown_s) < 1.0, (states, flight["collision_s"])  # every moment in a state
+    changes = [(t["from"], t["to"]) for t in flight["transitions"]]
+    assert changes[0][0] in ("manual", "take_off") and ("hover", "search") in changes, changes
+    assert flight["transitions_count"] >= len(changes)
+    assert flight["min_clearance_m"] is not None and (flight["collision"] or flight["min_clearance_m"] > 0.1)
+    assert flight["distance_m"] > 0.5 and flight["mean_speed_mps"] > 0.0  # it went somewhere
+    assert result["laser"] is True and result["ekf"]["target_acquired_s"] is not None
+    assert result["station"]["estimator_errors"] == 0

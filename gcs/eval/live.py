@@ -44,6 +44,7 @@ import websockets
 from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval import metrics
+from gcs.eval.autopilot import parse_sensors, print_flights, summarize_flights, walls_of
 from gcs.eval.pilot import PathPilot, PilotConfig, cruise_speed_mps
 from gcs.eval.scoring import EkfRow, EvalRun, Recorder, report
 from gcs.eval.station import ServeProcess
@@ -379,8 +380,6 @@ def autopilot_live_report(messages: list[tuple[float, dict]], t_command: float, 
     ``time_in_state_s`` and ``transitions`` (from the telemetry's ``nav``, 25 a second: a state
     shorter than a telemetry period can fall between two messages, and its change with it; the
     autopilot's own count of changes is ``transitions_count``)."""
-    from gcs.eval.autopilot import walls_of  # noqa: PLC0415  (the lock-step runs' own clearance)
-
     walls = walls_of(world)
     time_in_state: dict[str, float] = {}
     transitions: list[dict] = []
@@ -472,7 +471,6 @@ def main(args, config: Config) -> int:
     """``gcs eval --live``: one flight per scenario × seed × wait (× sensor set, with
     ``--autopilot``), one after the other (each with a station of its own); one report, or with
     several ``{"runs": [...], "summary": {...}}`` (and the autopilot's ``autopilot_summary``)."""
-    from gcs.eval.autopilot import parse_sensors, print_flights, summarize_flights  # noqa: PLC0415
     from gcs.eval.run import parse_scenarios, parse_seeds, parse_waits  # the CLI's parsers
 
     autopilot = bool(getattr(args, "autopilot", False))

@@ -68,10 +68,15 @@ def print_table(result: dict) -> None:
 
 
 def draws_text(draws: dict) -> str:
-    """A real-drone run's draws (:func:`gcs.eval.perturb.real_world`) on one line."""
+    """A real-drone run's draws (:func:`gcs.eval.perturb.real_world`) on one line, with what the
+    filter made of the clock offset when the run says."""
     u = draws["imu_unit"]
+    estimate = ""
+    if "time_offset_estimate_s" in draws:
+        estimate = (f" (estimated {1000 * draws['time_offset_estimate_s']:.1f} ± "
+                    f"{1000 * draws['time_offset_estimate_sigma_s']:.1f} ms)")
     return (f"intrinsics × {_vector(draws['intrinsics_factors'], 4)}, camera rotation "
-            f"{_vector(draws['camera_rotation_deg'], 2)}°, time offset {1000 * draws['time_offset_error_s']:.1f} ms, "
+            f"{_vector(draws['camera_rotation_deg'], 2)}°, time offset {1000 * draws['time_offset_error_s']:.1f} ms{estimate}, "
             f"accel bias {_vector(u['accel_bias_mps2'], 2)} m/s², accel scale {_vector(u['accel_scale'], 3)}, "
             f"navdata lost {draws['navdata_lost']} in {draws['navdata_gaps']} gaps and singles")
 

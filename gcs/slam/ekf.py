@@ -40,10 +40,7 @@ import numpy as np
 
 from gcs.config import Config
 from gcs.errors import SlamError
-from gcs.geometry import (
-    camera_mount, euler_zyx_to_quat, level_attitude, project, quat_from_rotvec, quat_multiply, quat_normalize,
-    quat_to_rotation,
-)
+from gcs.geometry import camera_mount, euler_zyx_to_quat, level_attitude, project, quat_to_rotation
 from gcs.inertial import GRAVITY_MPS2
 from gcs.messages import EkfSnapshot, Frame, ImuSample
 from gcs.slam import features as feat
@@ -638,8 +635,10 @@ class Ekf:
     def _pose_covariance(self, P: np.ndarray) -> np.ndarray:
         """The body pose's covariance ``[δp, δθ]`` (6, 6): the filter's, plus the camera mount's
         error (``mount_attitude_sigma_rad``, per axis) on the attitude: vision measures the
-        camera's attitude, and the body's is that through an ``R_BC`` known only that well, an
-        error nothing in flight observes."""
+        camera's attitude, and the body's is that through an ``R_BC`` known only that well: taken
+        as known, nothing else carries its error; estimated (``camera_rotation_sigma_rad``), its
+        state's σ shrinks faster than its error where the flight barely observes it (a pan on a
+        straight corridor)."""
         cov = P[POSE_SLICE, POSE_SLICE].copy()
         sigma = self._ekf.mount_attitude_sigma_rad
         if sigma > 0.0:

@@ -66,7 +66,6 @@ BG_SLICE = slice(12, 15)  # δb_g, gyro bias in B [rad/s]
 TD_SLICE = slice(15, 16)  # δt_d, the camera's time offset against the IMU [s]
 MOUNT_SLICE = slice(16, 19)  # δφ, the camera mount's rotation error in C [rad]
 INTRINSICS_SLICE = slice(19, 23)  # δfx, δfy, δcx, δcy [px]
-CALIBRATION_SLICE = slice(15, 23)
 POSE_SLICE = slice(0, 6)
 
 INVERSE_DEPTH = "inverse_depth"

@@ -123,3 +123,18 @@ def test_each_departure_can_fly_alone_and_the_others_are_the_filters_model():
     with pytest.raises(EvalError, match="imu_bias"):
         parse_departures("time_offset,bias")
     assert parse_departures(" mount, lever ") == {"mount", "lever"}
+
+
+@pytest.mark.slow
+def test_the_filter_finds_the_cameras_late_clock_in_flight():
+    """The camera–IMU time offset is a state: flown with only that departure (corridor seed 0, its
+    clock 27.5 ms late; the filter's prior 15 ± 8.7 ms), the estimate ends near the truth and far
+    more certain than its prior."""
+    from gcs.eval.run import fly
+
+    run = fly(with_departures(Config(), parse_departures("time_offset")), "corridor", 0, 15.0, ideal=False)
+    d = run.draws
+    truth, estimate, sigma = d["time_offset_error_s"], d["time_offset_estimate_s"], d["time_offset_estimate_sigma_s"]
+    assert truth > 0.02
+    assert sigma < 0.03 / math.sqrt(12.0) / 3.0
+    assert abs(estimate - truth) < max(3.0 * sigma, 0.002)

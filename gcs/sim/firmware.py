@@ -95,6 +95,7 @@ TICK_S = 0.005  # navdata and physics at 200 Hz
 DEMO_EVERY_TICKS = 13  # demo navdata at ~15 Hz
 COM_WATCHDOG_S = 0.05
 GOP = 15
+MAX_ENCODES_PENDING = 2  # rendered frames waiting for the encoder, at most (past it a frame is dropped)
 FIRMWARE_VERSION = "2.4.8"
 ALTITUDE_MAX_MM = (500, 100_000)  # control:altitude_max values the firmware takes [mm]
 _BOOLEAN_KEYS = frozenset({"general:navdata_demo", SIM_TRUTH_CONFIG_KEY})
@@ -597,7 +598,9 @@ class SimServer:
         self._handlers: set[asyncio.Task] = set()  # one per connected TCP client
         self._encoder = VideoEncoder(drone.config)
         self._render_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-render")
+        self._encode_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-encode")
         self._render_busy = False
+        self._encodes_pending = 0
         self.frames_skipped = 0
         self._tasks: list[asyncio.Task] = []
 
@@ -655,6 +658,7 @@ class SimServer:
             # cancel them, and Python 3.11's asyncio logs a CancelledError traceback for each.
             await asyncio.wait(self._handlers, timeout=1.0)
         self._render_thread.shutdown(wait=True, cancel_futures=True)
+        self._encode_thread.shutdown(wait=True, cancel_futures=True)
 
     async def _run(self) -> None:
         """The drone's clock: tick every 5 ms of wall time, catching up after a stall.
@@ -677,10 +681,11 @@ class SimServer:
             await asyncio.sleep(max(0.0, start + (self.drone.ticks + 1) * TICK_S - time.monotonic()))
 
     def _start_frame(self) -> None:
-        """Take the frame's pose now; render and encode it on the render thread, so that the
-        clock's loop goes on ticking and obeying AT commands meanwhile (a render on the loop held
-        an EMERGENCY up to half a second on a loaded machine, where a real drone's firmware takes
-        it at once)."""
+        """Take the frame's pose now; render it on the render thread, then encode it on the encode
+        thread (one after the other, as the frames come), so that the clock's loop goes on ticking
+        and obeying AT commands meanwhile (a render on the loop held an EMERGENCY up to half a second
+        on a loaded machine, where a real drone's firmware takes it at once), and a frame renders
+        while the one before encodes."""
         if self._render_busy:
             self.frames_skipped += 1  # the renderer is behind: drop this frame, like a busy camera
             return
@@ -688,23 +693,35 @@ class SimServer:
             return
         self._render_busy = True
         shot = self.drone.frame_shot()
-        future = asyncio.get_running_loop().run_in_executor(self._render_thread, self._render, shot)
-        future.add_done_callback(functools.partial(self._frame_done, shot))
+        future = asyncio.get_running_loop().run_in_executor(
+            self._render_thread, self.drone.renderer.render, shot.p_B_in_W_m, shot.q_WB, shot.frame_number)
+        future.add_done_callback(functools.partial(self._rendered, shot))
 
-    def _render(self, shot: FrameShot) -> tuple[Render, list[tuple[bytes, bool]]]:
-        render = self.drone.renderer.render(shot.p_B_in_W_m, shot.q_WB, shot.frame_number)
-        return render, self._encoder.encode(shot.t_s, shot.frame_number, render.image)
-
-    def _frame_done(self, shot: FrameShot, future: asyncio.Future) -> None:
+    def _rendered(self, shot: FrameShot, future: asyncio.Future) -> None:
         self._render_busy = False
         if future.cancelled():
             return
         if future.exception() is not None:
-            log.warning("video render or encode failed: %s", future.exception())
+            log.warning("video render failed: %s", future.exception())
             return
-        render, packets = future.result()
+        render = future.result()
         self.drone.frame_rendered(shot, render)
-        for data, keyframe in packets:
+        if self._encodes_pending >= MAX_ENCODES_PENDING:
+            self.frames_skipped += 1  # the encoder is behind: this frame is never encoded (the stream stays whole)
+            return
+        self._encodes_pending += 1
+        encoded = asyncio.get_running_loop().run_in_executor(
+            self._encode_thread, self._encoder.encode, shot.t_s, shot.frame_number, render.image)
+        encoded.add_done_callback(self._frame_done)
+
+    def _frame_done(self, future: asyncio.Future) -> None:
+        self._encodes_pending -= 1
+        if future.cancelled():
+            return
+        if future.exception() is not None:
+            log.warning("video encode failed: %s", future.exception())
+            return
+        for data, keyframe in future.result():
             for client in list(self._video_clients):
                 if not client.started and not keyframe:
                     continue

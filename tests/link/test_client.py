@@ -100,11 +100,13 @@ def test_full_navdata_imu_and_video_arrive():
         assert state.flight_state == FlightState.LANDED
         assert state.battery_percent > 90
         assert state.truth is not None and state.truth.p_B_in_W_m == pytest.approx([0, 0, 0], abs=0.01)
-        # Video: 640×360 frames at ~30 fps, stamped on the navdata clock.
+        # Video: 640×360 frames on the camera's 30 fps grid, stamped on the navdata clock (a
+        # simulator starved of CPU drops frames, as a busy camera does, but never mistimes one).
         assert got.frames[-1].image.shape == (360, 640, 3)
         ft = np.array([fr.t_s for fr in got.frames])
-        assert np.all(np.diff(ft) > 0)
-        assert 1 / np.median(np.diff(ft)) == pytest.approx(30, rel=0.2)
+        periods = np.diff(ft) * 30.0
+        assert np.all(periods > 0.5)
+        np.testing.assert_allclose(periods, np.round(periods), atol=0.2)
         assert abs(got.frames[-1].t_s - got.imu[-1].t_s) < 0.2
         assert health.connected and health.navdata.drops == 0 and health.checksum_failures == 0
         assert health.video.packets >= 30 and health.commands.packets > 10

@@ -180,7 +180,10 @@ def test_navdata_loss_and_bursts_are_counted_as_the_relay_did_them():
             # so is one it held back behind a newer one (then dropped as late, as duplicates are).
             assert 0.8 * injected.navdata_dropped <= health.navdata_lost
             assert health.navdata_lost <= injected.navdata_dropped + injected.navdata_reordered
-            assert health.navdata.drops >= injected.navdata_duplicated + injected.navdata_reordered
+            # Each copy and each datagram sent after a newer one is dropped as late; within 10 %: one
+            # held back and then lost for real on the way (a loaded machine's socket buffers) is
+            # neither late nor a drop (a CI run at load 20 saw 30 drops of 31).
+            assert health.navdata.drops >= 0.9 * (injected.navdata_duplicated + injected.navdata_reordered)
             # A burst is a gap unless a loaded drone sent its datagrams of that time late, in a clump.
             assert health.navdata_gaps >= 1 and 0.15 <= health.navdata_longest_gap_s < 1.0
             assert injected.at_dropped > 0

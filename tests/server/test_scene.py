@@ -247,8 +247,8 @@ def test_layer_toggles_hide_their_nodes_and_stop_the_images(scene: Scene) -> Non
     scene.update(snapshots[0])
     wait_drawn(scene, snapshots[0])
     frustum = handle(scene, "/drone/camera")
+    wait_for(lambda: frustum.image is not None)  # set just after the pose, in the same publish
     shown = frustum.image
-    assert shown is not None
     scene.layers["camera"].value = False
     assert frustum.visible is False
     scene.update(snapshots[1])

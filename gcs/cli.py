@@ -231,6 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "camera, no clock offset, no lost navdata), instead of the real-drone plant with the "
                           "filter's calibration drawn round it per seed ([plant], [plant_camera], "
                           "[calibration_spread] of the config)")
+    evaluate.add_argument("--departures", metavar="LIST",
+                          help="lock-step, real-drone plant: which of its departures from the filter's model to fly "
+                          "(default all; none, or a comma list of imu_bias, imu_scale, imu_misalignment, intrinsics, "
+                          "mount, lever, time_offset, navdata): the others are taken back to the filter's model")
     evaluate.add_argument("--live", action="store_true",
                           help="fly a real gcs serve in real time over REST instead of lock-step, and add the "
                           "station's figures: frames per stage, latency, CPU per process")

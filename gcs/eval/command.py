@@ -11,6 +11,7 @@ import sys
 
 from gcs import config as gcs_config
 from gcs.errors import EvalError
+from gcs.eval.perturb import parse_departures, with_departures
 from gcs.eval.run import DEFAULT_DURATION_S, fly, fly_table, parse_scenarios, parse_seeds, parse_waits, write_tum_files
 from gcs.eval.scoring import report
 from gcs.eval.text import print_report, print_table, text
@@ -20,9 +21,10 @@ def main(args: argparse.Namespace) -> int:
     """``gcs eval``: fly, score, and print (one JSON object with ``--json``); several scenarios or
     seeds: the table of runs and its summary (:func:`fly_table`)."""
     if args.file is not None:
-        if args.live or args.scenario or args.seed is not None or args.plot or args.tum or args.record or args.ideal:
+        if (args.live or args.scenario or args.seed is not None or args.plot or args.tum or args.record or args.ideal
+                or getattr(args, "departures", None) is not None):
             raise EvalError("a recording is evaluated alone: FILE takes no --live, --scenario, --seed, --plot, "
-                            "--tum, --record or --ideal")
+                            "--tum, --record, --ideal or --departures")
         from gcs.eval.offline import main as offline_main
 
         # The recording's own config unless another is named: it is what was in force in flight.
@@ -33,6 +35,10 @@ def main(args: argparse.Namespace) -> int:
     if args.ideal and (args.euroc is not None or args.live):
         raise EvalError("--ideal is for lock-step runs: a dataset is what it is, and --live flies gcs serve's "
                         "simulated drone, which is the ideal one")
+    if getattr(args, "departures", None) is not None:
+        if args.ideal or args.euroc is not None or args.live:
+            raise EvalError("--departures is for lock-step runs of the real-drone plant, not --ideal, --euroc or --live")
+        config = with_departures(config, parse_departures(args.departures))
     if args.euroc is not None:
         from gcs.eval.euroc import main as euroc_main  # a dataset replayed: no simulator, no known target
 

@@ -10,6 +10,8 @@ calibration's datasheet states), never the draws, and covers them in its noise m
 ``accel_bias_prior_mps2``).
 
 :func:`ideal_world` is the other table's: the plant is exactly the filter's model.
+:func:`with_departures` keeps only some of the plant's departures from that model (``gcs eval
+--departures``), to see what each one costs.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import math
 import numpy as np
 
 from gcs.config import CameraConfig, Config
+from gcs.errors import EvalError
 from gcs.geometry import camera_mount, quat_from_rotvec, quat_to_rotation
 
 # A feature's typical distance from the principal point [px]: the calibration's intrinsics
@@ -43,6 +46,69 @@ class World:
     sim_config: Config
     real: bool
     draws: dict
+
+
+# The plant's departures from the filter's model, each of which ``gcs eval --departures`` can fly
+# alone: what each one is, in the plant or in the calibration the filter is drawn with.
+DEPARTURES: dict[str, str] = {
+    "imu_bias": "accelerometer and gyro turn-on biases of a real unit (the z reading at rest is low)",
+    "imu_scale": "accelerometer and gyro scale factors",
+    "imu_misalignment": "the sensor axes' misalignment against the body",
+    "intrinsics": "the filter's fx, fy, cx, cy drawn round the plant's",
+    "mount": "the filter's camera rotation R_BC drawn round the plant's",
+    "lever": "the camera ahead of the IMU (the filter knows the lever)",
+    "time_offset": "the camera's clock late against the IMU's by a drawn offset",
+    "navdata": "navdata datagrams lost on the WiFi, singly and in bursts",
+}
+
+
+def parse_departures(text: str) -> frozenset[str]:
+    """Departure names from a comma list (``"imu_bias,time_offset"``); ``"all"`` is every one and
+    ``"none"`` none of them.
+
+    Raises:
+        EvalError: an unknown name.
+    """
+    names = [name.strip() for name in str(text).split(",") if name.strip()]
+    if names == ["all"]:
+        return frozenset(DEPARTURES)
+    if names == ["none"]:
+        return frozenset()
+    unknown = [name for name in names if name not in DEPARTURES]
+    if unknown or not names:
+        raise EvalError(f"--departures: unknown {', '.join(map(repr, unknown)) or repr(text)}; expected all, none or "
+                        f"a comma list of {', '.join(DEPARTURES)}")
+    return frozenset(names)
+
+
+def with_departures(config: Config, kept: frozenset[str] | set[str]) -> Config:
+    """``config`` with the plant's departures (:data:`DEPARTURES`) not in ``kept`` taken back to the
+    filter's model: the plant's IMU biases to the filter's turn-on spread, its scale factors and
+    misalignment to none, the camera's lever to the filter's camera's, the calibration spreads to
+    zero, no navdata lost. The random streams stay the seed's, so a departure draws the same
+    values whichever others fly with it."""
+    plant, spread, imu = config.plant, config.calibration_spread, config.imu
+    changes: dict = {}
+    if "imu_bias" not in kept:
+        changes.update(accel_bias_mean_mps2=(0.0, 0.0, 0.0), accel_bias_sigma_mps2=(imu.accel_turn_on_bias,) * 3,
+                       gyro_bias_sigma_rad_s=imu.gyro_turn_on_bias)
+    if "imu_scale" not in kept:
+        changes.update(accel_scale_sigma=0.0, gyro_scale_sigma=0.0)
+    if "imu_misalignment" not in kept:
+        changes.update(misalignment_sigma_rad=0.0)
+    if "navdata" not in kept:
+        changes.update(navdata_loss_fraction=0.0, navdata_gap_rate_per_s=0.0)
+    spread = dataclasses.replace(
+        spread,
+        intrinsics_ratio=spread.intrinsics_ratio if "intrinsics" in kept else 0.0,
+        rotation_rad=spread.rotation_rad if "mount" in kept else 0.0,
+        time_offset_max_s=spread.time_offset_max_s if "time_offset" in kept else 0.0,
+    )
+    plant_camera = config.plant_camera
+    if "lever" not in kept:
+        plant_camera = dataclasses.replace(plant_camera, p_C_in_B_m=config.camera.p_C_in_B_m)
+    return dataclasses.replace(config, plant=dataclasses.replace(plant, **changes), plant_camera=plant_camera,
+                               calibration_spread=spread)
 
 
 def ideal_world(config: Config) -> World:
@@ -111,4 +177,5 @@ def real_world(config: Config, seed: int) -> World:
     return World(filter_config, sim_config, True, draws)
 
 
-__all__ = ["World", "calibration_pixel_sigma_px", "ideal_world", "mount_attitude_sigma_rad", "perturbed_camera", "real_world"]
+__all__ = ["DEPARTURES", "World", "calibration_pixel_sigma_px", "ideal_world", "mount_attitude_sigma_rad", "parse_departures",
+           "perturbed_camera", "real_world", "with_departures"]

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from gcs.config import CameraConfig, Config, ImuConfig, PlantConfig, from_dict
-from gcs.eval.perturb import ideal_world, perturbed_camera, real_world
+from gcs.errors import EvalError
+from gcs.eval.perturb import ideal_world, parse_departures, perturbed_camera, real_world, with_departures
 from gcs.geometry import camera_mount, quat_to_rotvec, rotation_to_quat
 from gcs.sim.firmware import Lockstep, SimDrone
 
@@ -99,3 +100,21 @@ def test_ideal_is_refused_where_there_is_no_plant_to_choose(capsys):
     assert "--ideal is for lock-step runs" in capsys.readouterr().err
     assert main(["eval", "corridor", "--ideal"]) == 2
     assert "--ideal" in capsys.readouterr().err
+
+
+def test_each_departure_can_fly_alone_and_the_others_are_the_filters_model():
+    config = Config()
+    none = with_departures(config, parse_departures("none"))
+    assert none.plant.accel_bias_mean_mps2 == (0.0, 0.0, 0.0) and none.plant.accel_scale_sigma == 0.0
+    assert none.plant.navdata_loss_fraction == 0.0 and none.plant.navdata_gap_rate_per_s == 0.0
+    assert none.plant_camera.p_C_in_B_m == config.camera.p_C_in_B_m
+    world = real_world(none, 0)
+    assert world.draws["intrinsics_factors"] == [1.0] * 4 and world.draws["time_offset_error_s"] == 0.0
+    assert with_departures(config, parse_departures("all")) == config  # every departure: the real drone as it is
+    # one departure alone draws what it draws with all the others (the seed's own random streams)
+    alone = real_world(with_departures(config, parse_departures("time_offset")), 3).draws
+    assert alone["time_offset_error_s"] == real_world(config, 3).draws["time_offset_error_s"] > 0
+    assert alone["camera_rotation_deg"] == [0.0, 0.0, 0.0]
+    with pytest.raises(EvalError, match="imu_bias"):
+        parse_departures("time_offset,bias")
+    assert parse_departures(" mount, lever ") == {"mount", "lever"}

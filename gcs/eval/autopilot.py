@@ -52,6 +52,54 @@ def walls_of(world: World) -> World:
     return dataclasses.replace(world, surfaces=tuple(s for s in world.surfaces if s.name not in _NOT_WALLS))
 
 
+class FlightScore:
+    """A flight's figures as it goes, the same for a lock-step flight and a live one: the truth's
+    horizontal path, its clearance to the walls in the air (``walls``: :func:`walls_of`), the first
+    touch, the time in each state and the changes of state (:meth:`figures`)."""
+
+    def __init__(self, walls: World) -> None:
+        self._walls = walls
+        self._time_in_state: dict[str, float] = {}
+        self.transitions: list[dict] = []
+        self._distance_m = 0.0
+        self._min_clearance_m = math.inf
+        self._previous_p: np.ndarray | None = None
+        self._collision_s: float | None = None
+
+    def truth(self, t_s: float, p_B_in_W_m, collided: bool) -> None:
+        """The true position [m] at ``t_s`` and whether the body has touched anything."""
+        p = np.asarray(p_B_in_W_m, dtype=float)
+        if p[2] > 0.3:  # in the air: the walls' clearance
+            self._min_clearance_m = min(self._min_clearance_m, self._walls.distance_to_surfaces(p))
+        if self._previous_p is not None:
+            self._distance_m += float(np.linalg.norm(p[:2] - self._previous_p[:2]))
+        self._previous_p = p
+        if collided and self._collision_s is None:
+            self._collision_s = t_s
+
+    def in_state(self, state: str, seconds: float) -> None:
+        self._time_in_state[state] = self._time_in_state.get(state, 0.0) + seconds
+
+    def change(self, t_s: float, previous: str, state: str, reason: str) -> None:
+        self.transitions.append({"t_s": round(t_s, 3), "from": previous, "to": state, "reason": reason})
+
+    def figures(self) -> dict:
+        """``collision``, ``collision_s``, ``distance_m``, ``mean_speed_mps`` (over the mission: from
+        the take-off's end until the autopilot lets go, a crash or EMERGENCY), ``min_clearance_m``,
+        ``time_in_state_s``, ``transitions``."""
+        flown_s = max(sum(v for k, v in self._time_in_state.items() if k not in (NavState.TAKE_OFF, NavState.MANUAL)),
+                      1e-9)
+        return {
+            "collision": self._collision_s is not None,
+            "collision_s": None if self._collision_s is None else round(self._collision_s, 3),
+            "distance_m": round(self._distance_m, 3),
+            "mean_speed_mps": round(self._distance_m / flown_s, 4),
+            "min_clearance_m": round(self._min_clearance_m, 3) if math.isfinite(self._min_clearance_m) else None,
+            "time_in_state_s": {k: round(v, 2) for k, v in self._time_in_state.items()},
+            "transitions": self.transitions,
+        }
+
+
 def fly_autopilot(config: Config, scenario: str, seed: int, duration_s: float, *, laser: bool = True,
                   estimate: bool = True, cut_navdata_s: float | None = None) -> dict:
     """Fly one autonomous run in lock-step (module doc) and report it.
@@ -102,7 +150,7 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
     nav = dataclasses.replace(config.nav, use_laser=laser)
     config = dataclasses.replace(config, nav=nav)
     drone = SimDrone(config, scenario, seed)
-    walls = walls_of(drone.world)
+    score = FlightScore(walls_of(drone.world))
     start = start_placement(config, drone.seed)
     target_W = metrics.apply_alignment(drone.world.target_corners_W, *start[:2])
     lockstep = Lockstep(drone, video=True)
@@ -110,16 +158,10 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
     autopilot = Autopilot(nav)
     recorder = Recorder()
     ticks_per_control = max(1, round(nav.control_period_s / 0.005))
-    time_in_state: dict[str, float] = {}
-    transitions: list[dict] = []
     ticks: list[tuple] = []
     latest: Snapshot | None = None
     state = truth = None
     last_navdata_s = -math.inf
-    min_clearance = math.inf
-    distance = 0.0
-    previous_p = None
-    collision_s = None
     autopilot.engage(0.0, None)
     from_operator = sorted(operator, key=lambda event: event[0])
     for k, step in enumerate(lockstep.run(duration_s)):
@@ -144,30 +186,20 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
                                  None if snapshot.ekf is None else EkfRow.of(snapshot.ekf), snapshot.estimator_ms,
                                  snapshot.estimator_cpu_ms)
         if truth is not None:
-            p = np.asarray(truth.p_B_in_W_m, dtype=float)
-            if truth.p_B_in_W_m[2] > 0.3:  # in the air: the walls' clearance
-                min_clearance = min(min_clearance, walls.distance_to_surfaces(p))
-            if previous_p is not None:
-                distance += float(np.linalg.norm(p[:2] - previous_p[:2]))
-            previous_p = p
-            if truth.collided and collision_s is None:
-                collision_s = step.t_s
+            score.truth(step.t_s, truth.p_B_in_W_m, truth.collided)
         if k % ticks_per_control:
             continue
         health = LinkHealth(connected=step.t_s - last_navdata_s < config.ardrone.navdata_timeout_s,
                             navdata=ChannelHealth(age_s=step.t_s - last_navdata_s))
         command = autopilot.step(NavInput.of(step.t_s, state, health, latest, latest))
         status = autopilot.status
-        time_in_state[status.state.value] = time_in_state.get(status.state.value, 0.0) + nav.control_period_s
+        score.in_state(status.state.value, nav.control_period_s)
         if status.previous is not None:
-            transitions.append({"t_s": round(step.t_s, 3), "from": status.previous.value, "to": status.state.value,
-                                "reason": status.reason})
+            score.change(step.t_s, status.previous.value, status.state.value, status.reason)
         if command is not None:
             lockstep.send(command)
         if keep_ticks:
             ticks.append((step.t_s, command, status, truth, None if latest is None else latest.laser, state))
-    # the mission's time: from the take-off's end until the autopilot lets go (a crash, EMERGENCY)
-    flown_s = max(sum(v for k, v in time_in_state.items() if k not in (NavState.TAKE_OFF, NavState.MANUAL)), 1e-9)
     ekf = None
     if estimate and recorder.rows["t"]:
         run = recorder.run(drone.scenario, drone.seed, duration_s, time.perf_counter() - started, start, legs=0,
@@ -179,13 +211,7 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
         "duration_s": duration_s,
         "laser": laser,
         "estimators": estimate,
-        "collision": collision_s is not None,
-        "collision_s": collision_s,
-        "distance_m": round(distance, 3),
-        "mean_speed_mps": round(distance / flown_s, 4),
-        "min_clearance_m": round(min_clearance, 3) if math.isfinite(min_clearance) else None,
-        "time_in_state_s": {k: round(v, 2) for k, v in time_in_state.items()},
-        "transitions": transitions,
+        **score.figures(),
         "ekf": ekf,
         "wall_s": round(time.perf_counter() - started, 2),
     }
@@ -356,5 +382,5 @@ def main(args: argparse.Namespace, config: Config) -> int:
     return 0
 
 
-__all__ = ["DEFAULT_DURATION_S", "SENSORS", "autopilot_table", "fly_autopilot", "fly_track", "main", "parse_sensors",
+__all__ = ["DEFAULT_DURATION_S", "SENSORS", "FlightScore", "autopilot_table", "fly_autopilot", "fly_track", "main", "parse_sensors",
            "summarize_flights", "walls_of"]

@@ -44,7 +44,7 @@ import websockets
 from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval import metrics
-from gcs.eval.autopilot import parse_sensors, print_flights, summarize_flights, walls_of
+from gcs.eval.autopilot import FlightScore, parse_sensors, print_flights, summarize_flights, walls_of
 from gcs.eval.pilot import PathPilot, PilotConfig, cruise_speed_mps
 from gcs.eval.scoring import EkfRow, EvalRun, Recorder, report
 from gcs.eval.station import ServeProcess
@@ -380,12 +380,9 @@ def autopilot_live_report(messages: list[tuple[float, dict]], t_command: float, 
     ``time_in_state_s`` and ``transitions`` (from the telemetry's ``nav``, 25 a second: a state
     shorter than a telemetry period can fall between two messages, and its change with it; the
     autopilot's own count of changes is ``transitions_count``)."""
-    walls = walls_of(world)
-    time_in_state: dict[str, float] = {}
-    transitions: list[dict] = []
-    distance, min_clearance, collision_s = 0.0, math.inf, None
-    previous_p = previous_state = previous_t = None
-    counts = []
+    score = FlightScore(walls_of(world))
+    counts: list[int] = []
+    previous_state = previous_t = None
     for received, message in messages:
         if received < t_command or received > t_end:
             continue
@@ -395,31 +392,13 @@ def autopilot_live_report(messages: list[tuple[float, dict]], t_command: float, 
         if nav is not None:
             counts.append(nav["transitions"])
         if previous_t is not None and previous_state is not None:
-            time_in_state[previous_state] = time_in_state.get(previous_state, 0.0) + (t - previous_t)
+            score.in_state(previous_state, t - previous_t)
         if state is not None and previous_state is not None and state != previous_state:
-            transitions.append({"t_s": round(t, 2), "from": previous_state, "to": state, "reason": nav["reason"]})
+            score.change(t, previous_state, state, nav["reason"])
         previous_state, previous_t = state, t
-        if truth is None:
-            continue
-        p = np.asarray(truth["p_B_in_W_m"], dtype=float)
-        if p[2] > 0.3:
-            min_clearance = min(min_clearance, walls.distance_to_surfaces(p))
-        if previous_p is not None:
-            distance += float(np.linalg.norm(p[:2] - previous_p[:2]))
-        previous_p = p
-        if truth["collided"] and collision_s is None:
-            collision_s = round(t, 2)
-    flown_s = max(sum(v for k, v in time_in_state.items() if k not in ("take_off", "manual")), 1e-9)
-    return {
-        "collision": collision_s is not None,
-        "collision_s": collision_s,
-        "distance_m": round(distance, 3),
-        "mean_speed_mps": round(distance / flown_s, 4),
-        "min_clearance_m": round(min_clearance, 3) if math.isfinite(min_clearance) else None,
-        "time_in_state_s": {k: round(v, 2) for k, v in time_in_state.items()},
-        "transitions": transitions,
-        "transitions_count": counts[-1] - counts[0] if counts else 0,
-    }
+        if truth is not None:
+            score.truth(t, truth["p_B_in_W_m"], truth["collided"])
+    return {**score.figures(), "transitions_count": counts[-1] - counts[0] if counts else 0}
 
 
 def live_report(flight: LiveFlight, options: LiveOptions, world: World) -> dict:

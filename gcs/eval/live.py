@@ -222,47 +222,52 @@ async def _fly(station: ServeProcess, options: LiveOptions, config: Config, worl
             t_command = time.monotonic()
             if options.autopilot:
                 t_end = await _watch_autopilot(flight, tasks, post, options.duration_s, t_command)
-                cpu1 = {name: _cpu_s(pid) for name, pid in pids.items()}
-                viewer_frames = [b - a for a, b in zip(frames0, flight.frames, strict=True)]
-                await post("/api/mode", {"mode": "manual"})
-                await post("/api/commands/land")
-                return {"flight": flight, "t_command": t_command, "t_end": t_end, "cpu0": cpu0, "cpu1": cpu1,
-                        "viewer_frames": viewer_frames, "legs": 0, "cruise_mps": config.nav.cruise_mps}
-            await post("/api/commands/takeoff")
-            pilot = options.pilot
-            navigator = PathPilot(world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
-                                  cruise_speed_mps(metrics.path_length_m(world.path_W), options.duration_s, pilot))
-            hover_since: float | None = None
-            acquired = False
-            period = 1.0 / options.command_hz
-            while time.monotonic() - t_command < options.duration_s:
-                for task in tasks:
-                    if task.done():
-                        task.result()  # a connection failed: say why
-                message = flight.latest()
-                truth = _truth(message)
-                acquired = acquired or bool(message["pose"]["ekf"] and message["pose"]["ekf"]["target_acquired"])
-                if hover_since is None and message["flight_state"] == "hovering":
-                    hover_since = time.monotonic()
-                hovered = -1.0 if hover_since is None else time.monotonic() - hover_since
-                if truth is not None and truth.collided:
-                    await post("/api/commands/hover")
-                elif truth is not None and (hovered >= pilot.hover_max_s or (hovered >= pilot.hover_s and acquired)):
-                    move = navigator.command(truth)
-                    flight.commands += 1
-                    await post("/api/commands/move", {"roll": move.roll, "pitch": move.pitch, "gaz": move.gaz,
-                                                      "yaw": move.yaw, "duration_s": 3.0 * period})
-                await asyncio.sleep(period)
-            t_end = time.monotonic()
+                legs, cruise_mps = 0, config.nav.cruise_mps
+            else:
+                t_end, legs, cruise_mps = await _fly_path(flight, tasks, post, options, config, world, t_command)
             cpu1 = {name: _cpu_s(pid) for name, pid in pids.items()}
             viewer_frames = [b - a for a, b in zip(frames0, flight.frames, strict=True)]
+            if options.autopilot:
+                await post("/api/mode", {"mode": "manual"})
             await post("/api/commands/land")
         finally:
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
     return {"flight": flight, "t_command": t_command, "t_end": t_end, "cpu0": cpu0, "cpu1": cpu1,
-            "viewer_frames": viewer_frames, "legs": navigator.legs, "cruise_mps": navigator.cruise_mps}
+            "viewer_frames": viewer_frames, "legs": legs, "cruise_mps": cruise_mps}
+
+
+async def _fly_path(flight: _Flight, tasks: list[asyncio.Task], post, options: LiveOptions, config: Config,
+                    world: World, t_command: float) -> tuple[float, int, float]:
+    """Take off and fly the scenario's free path with the lock-step pilot until ``duration_s`` from
+    ``t_command``; the end's time, the legs flown and the cruise speed."""
+    await post("/api/commands/takeoff")
+    pilot = options.pilot
+    navigator = PathPilot(world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
+                          cruise_speed_mps(metrics.path_length_m(world.path_W), options.duration_s, pilot))
+    hover_since: float | None = None
+    acquired = False
+    period = 1.0 / options.command_hz
+    while time.monotonic() - t_command < options.duration_s:
+        for task in tasks:
+            if task.done():
+                task.result()  # a connection failed: say why
+        message = flight.latest()
+        truth = _truth(message)
+        acquired = acquired or bool(message["pose"]["ekf"] and message["pose"]["ekf"]["target_acquired"])
+        if hover_since is None and message["flight_state"] == "hovering":
+            hover_since = time.monotonic()
+        hovered = -1.0 if hover_since is None else time.monotonic() - hover_since
+        if truth is not None and truth.collided:
+            await post("/api/commands/hover")
+        elif truth is not None and (hovered >= pilot.hover_max_s or (hovered >= pilot.hover_s and acquired)):
+            move = navigator.command(truth)
+            flight.commands += 1
+            await post("/api/commands/move", {"roll": move.roll, "pitch": move.pitch, "gaz": move.gaz,
+                                              "yaw": move.yaw, "duration_s": 3.0 * period})
+        await asyncio.sleep(period)
+    return time.monotonic(), navigator.legs, navigator.cruise_mps
 
 
 async def _watch_autopilot(flight: _Flight, tasks: list[asyncio.Task], post, duration_s: float,

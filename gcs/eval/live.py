@@ -44,7 +44,7 @@ import websockets
 from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval import metrics
-from gcs.eval.autopilot import parse_sensors, print_flights, summarize_flights, walls_of
+from gcs.eval.autopilot import FlightScore, parse_sensors, print_flights, summarize_flights, walls_of
 from gcs.eval.pilot import PathPilot, PilotConfig, cruise_speed_mps
 from gcs.eval.scoring import EkfRow, EvalRun, Recorder, report
 from gcs.eval.station import ServeProcess
@@ -222,47 +222,52 @@ async def _fly(station: ServeProcess, options: LiveOptions, config: Config, worl
             t_command = time.monotonic()
             if options.autopilot:
                 t_end = await _watch_autopilot(flight, tasks, post, options.duration_s, t_command)
-                cpu1 = {name: _cpu_s(pid) for name, pid in pids.items()}
-                viewer_frames = [b - a for a, b in zip(frames0, flight.frames, strict=True)]
-                await post("/api/mode", {"mode": "manual"})
-                await post("/api/commands/land")
-                return {"flight": flight, "t_command": t_command, "t_end": t_end, "cpu0": cpu0, "cpu1": cpu1,
-                        "viewer_frames": viewer_frames, "legs": 0, "cruise_mps": config.nav.cruise_mps}
-            await post("/api/commands/takeoff")
-            pilot = options.pilot
-            navigator = PathPilot(world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
-                                  cruise_speed_mps(metrics.path_length_m(world.path_W), options.duration_s, pilot))
-            hover_since: float | None = None
-            acquired = False
-            period = 1.0 / options.command_hz
-            while time.monotonic() - t_command < options.duration_s:
-                for task in tasks:
-                    if task.done():
-                        task.result()  # a connection failed: say why
-                message = flight.latest()
-                truth = _truth(message)
-                acquired = acquired or bool(message["pose"]["ekf"] and message["pose"]["ekf"]["target_acquired"])
-                if hover_since is None and message["flight_state"] == "hovering":
-                    hover_since = time.monotonic()
-                hovered = -1.0 if hover_since is None else time.monotonic() - hover_since
-                if truth is not None and truth.collided:
-                    await post("/api/commands/hover")
-                elif truth is not None and (hovered >= pilot.hover_max_s or (hovered >= pilot.hover_s and acquired)):
-                    move = navigator.command(truth)
-                    flight.commands += 1
-                    await post("/api/commands/move", {"roll": move.roll, "pitch": move.pitch, "gaz": move.gaz,
-                                                      "yaw": move.yaw, "duration_s": 3.0 * period})
-                await asyncio.sleep(period)
-            t_end = time.monotonic()
+                legs, cruise_mps = 0, config.nav.cruise_mps
+            else:
+                t_end, legs, cruise_mps = await _fly_path(flight, tasks, post, options, config, world, t_command)
             cpu1 = {name: _cpu_s(pid) for name, pid in pids.items()}
             viewer_frames = [b - a for a, b in zip(frames0, flight.frames, strict=True)]
+            if options.autopilot:
+                await post("/api/mode", {"mode": "manual"})
             await post("/api/commands/land")
         finally:
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
     return {"flight": flight, "t_command": t_command, "t_end": t_end, "cpu0": cpu0, "cpu1": cpu1,
-            "viewer_frames": viewer_frames, "legs": navigator.legs, "cruise_mps": navigator.cruise_mps}
+            "viewer_frames": viewer_frames, "legs": legs, "cruise_mps": cruise_mps}
+
+
+async def _fly_path(flight: _Flight, tasks: list[asyncio.Task], post, options: LiveOptions, config: Config,
+                    world: World, t_command: float) -> tuple[float, int, float]:
+    """Take off and fly the scenario's free path with the lock-step pilot until ``duration_s`` from
+    ``t_command``; the end's time, the legs flown and the cruise speed."""
+    await post("/api/commands/takeoff")
+    pilot = options.pilot
+    navigator = PathPilot(world.path_W, pilot, config.drone.euler_angle_max_rad, config.dynamics.drag_per_s,
+                          cruise_speed_mps(metrics.path_length_m(world.path_W), options.duration_s, pilot))
+    hover_since: float | None = None
+    acquired = False
+    period = 1.0 / options.command_hz
+    while time.monotonic() - t_command < options.duration_s:
+        for task in tasks:
+            if task.done():
+                task.result()  # a connection failed: say why
+        message = flight.latest()
+        truth = _truth(message)
+        acquired = acquired or bool(message["pose"]["ekf"] and message["pose"]["ekf"]["target_acquired"])
+        if hover_since is None and message["flight_state"] == "hovering":
+            hover_since = time.monotonic()
+        hovered = -1.0 if hover_since is None else time.monotonic() - hover_since
+        if truth is not None and truth.collided:
+            await post("/api/commands/hover")
+        elif truth is not None and (hovered >= pilot.hover_max_s or (hovered >= pilot.hover_s and acquired)):
+            move = navigator.command(truth)
+            flight.commands += 1
+            await post("/api/commands/move", {"roll": move.roll, "pitch": move.pitch, "gaz": move.gaz,
+                                              "yaw": move.yaw, "duration_s": 3.0 * period})
+        await asyncio.sleep(period)
+    return time.monotonic(), navigator.legs, navigator.cruise_mps
 
 
 async def _watch_autopilot(flight: _Flight, tasks: list[asyncio.Task], post, duration_s: float,
@@ -380,12 +385,9 @@ def autopilot_live_report(messages: list[tuple[float, dict]], t_command: float, 
     ``time_in_state_s`` and ``transitions`` (from the telemetry's ``nav``, 25 a second: a state
     shorter than a telemetry period can fall between two messages, and its change with it; the
     autopilot's own count of changes is ``transitions_count``)."""
-    walls = walls_of(world)
-    time_in_state: dict[str, float] = {}
-    transitions: list[dict] = []
-    distance, min_clearance, collision_s = 0.0, math.inf, None
-    previous_p = previous_state = previous_t = None
-    counts = []
+    score = FlightScore(walls_of(world))
+    counts: list[int] = []
+    previous_state = previous_t = None
     for received, message in messages:
         if received < t_command or received > t_end:
             continue
@@ -395,31 +397,13 @@ def autopilot_live_report(messages: list[tuple[float, dict]], t_command: float, 
         if nav is not None:
             counts.append(nav["transitions"])
         if previous_t is not None and previous_state is not None:
-            time_in_state[previous_state] = time_in_state.get(previous_state, 0.0) + (t - previous_t)
+            score.in_state(previous_state, t - previous_t)
         if state is not None and previous_state is not None and state != previous_state:
-            transitions.append({"t_s": round(t, 2), "from": previous_state, "to": state, "reason": nav["reason"]})
+            score.change(t, previous_state, state, nav["reason"])
         previous_state, previous_t = state, t
-        if truth is None:
-            continue
-        p = np.asarray(truth["p_B_in_W_m"], dtype=float)
-        if p[2] > 0.3:
-            min_clearance = min(min_clearance, walls.distance_to_surfaces(p))
-        if previous_p is not None:
-            distance += float(np.linalg.norm(p[:2] - previous_p[:2]))
-        previous_p = p
-        if truth["collided"] and collision_s is None:
-            collision_s = round(t, 2)
-    flown_s = max(sum(v for k, v in time_in_state.items() if k not in ("take_off", "manual")), 1e-9)
-    return {
-        "collision": collision_s is not None,
-        "collision_s": collision_s,
-        "distance_m": round(distance, 3),
-        "mean_speed_mps": round(distance / flown_s, 4),
-        "min_clearance_m": round(min_clearance, 3) if math.isfinite(min_clearance) else None,
-        "time_in_state_s": {k: round(v, 2) for k, v in time_in_state.items()},
-        "transitions": transitions,
-        "transitions_count": counts[-1] - counts[0] if counts else 0,
-    }
+        if truth is not None:
+            score.truth(t, truth["p_B_in_W_m"], truth["collided"])
+    return {**score.figures(), "transitions_count": counts[-1] - counts[0] if counts else 0}
 
 
 def live_report(flight: LiveFlight, options: LiveOptions, world: World) -> dict:

@@ -535,6 +535,13 @@ def _drop_priors(state: State, ids: set[int], rows: np.ndarray | None = None) ->
     state.S_ids = [state.S_ids[k] for k in columns]
 
 
+def _variances_stay_positive(before: np.ndarray, after: np.ndarray) -> bool:
+    """Whether every variance ``after`` is positive, except those of states taken as known: a
+    calibration state with σ 0 (``EkfConfig.camera_time_offset_sigma_s`` and the like) has variance
+    exactly 0 before and, its rows of ``P`` and ``S`` being zeros, after."""
+    return bool(np.all((after > 0.0) | ((before == 0.0) & (after == 0.0))))
+
+
 def remove_prior(state: State, feature: Feature, component: int, prior_mean: float, prior_var: float) -> bool:
     """Take a feature's depth prior ``N(prior_mean, prior_var)`` back out of every estimate.
 
@@ -551,7 +558,8 @@ def remove_prior(state: State, feature: Feature, component: int, prior_mean: flo
 
     Returns:
         False (nothing changed) when the feature has no prior in, the measurements do not outweigh
-        it (``α ≥ ½``: ``g`` would amplify the noise) or the result is not finite or not positive.
+        it (``α ≥ ½``: ``g`` would amplify the noise) or the result is not finite or a variance not
+        positive (a known state's exact zero aside).
     """
     if feature.id not in state.S_ids:
         return False
@@ -567,7 +575,7 @@ def remove_prior(state: State, feature: Feature, component: int, prior_mean: flo
     # P + g P_iᵀ + P_i gᵀ − c g gᵀ (P_i = P[:, i] = P[i, :]) is P + Y + Yᵀ with Y = g (P_i − ½ c g)ᵀ:
     # one outer product, and exactly symmetric without a symmetrisation pass.
     P_new, finite = _plus_symmetric_part(P, np.outer(g, P[i] - 0.5 * (prior_var - P[i, i]) * g))
-    if not (finite and np.all(np.isfinite(dx)) and np.all(np.diag(P_new) > 0.0)):
+    if not (finite and np.all(np.isfinite(dx)) and _variances_stay_positive(np.diag(P), np.diag(P_new))):
         return False
     _drop_priors(state, {feature.id})
     state.S = state.S + np.outer(g, state.S[i, :])

@@ -165,6 +165,11 @@ def test_natural_features_are_seeded_while_the_target_is_in_view():
     n_target = int(snapshot.feature_is_target.sum())
     assert n_target == len(drone.world.target_corners_W)
     assert len(snapshot.feature_is_target) - n_target >= config.ekf.min_matched_features
+    # Matured: inverse depths whose depth prior is taken out (converting to XYZ drops it too), with
+    # the camera's calibration taken as known: its states' zero variances must not stop that.
+    assert config.ekf.camera_time_offset_sigma_s == 0.0 and not any(config.ekf.intrinsics_sigma_px)
+    inverse_depth = {int(i) for i, idp in zip(snapshot.feature_ids, snapshot.feature_inverse_depth) if idp}
+    assert len(inverse_depth - set(ekf._state.S_ids)) >= 3  # 6 of 6 here; 0 if the zeros stopped it
 
 
 @pytest.mark.slow

@@ -10,7 +10,8 @@ from gcs.config import ImuConfig
 from gcs.slam.features import inverse_depth_to_xyz
 from gcs.slam.propagate import propagate
 from gcs.slam.state import (
-    IMU_DIM, INVERSE_DEPTH, XYZ, Feature, State, augment, ekf_update, remove_features, remove_prior, reparametrize,
+    IMU_DIM, INTRINSICS_SLICE, INVERSE_DEPTH, TD_SLICE, XYZ, Feature, State, augment, ekf_update, remove_features,
+    remove_prior, reparametrize,
 )
 
 
@@ -152,10 +153,13 @@ def test_remove_prior_refuses_when_the_measurements_know_less_than_the_prior():
     assert state.features[0].value[5] == 1.0
 
 
-def _flight_with_a_depth_prior(rho0: float, var0: float, z: np.ndarray) -> State:
+def _flight_with_a_depth_prior(rho0: float, var0: float, z: np.ndarray, calibration_var: float = 1e-4) -> State:
     """Body + one inverse-depth feature with a prior on ρ; IMU steps, then linear measurements that
-    see the body's position and the depth together, then a second feature seeded from the body."""
-    state = State(0.0, np.diag(np.r_[np.full(9, 1e-2), np.full(IMU_DIM - 9, 1e-4)]))
+    see the body's position and the depth together, then a second feature seeded from the body.
+    The camera's calibration states start with ``calibration_var`` (0: taken as known)."""
+    variances = np.r_[np.full(9, 1e-2), np.full(IMU_DIM - 9, 1e-4)]
+    variances[TD_SLICE.start:INTRINSICS_SLICE.stop] = calibration_var
+    state = State(0.0, np.diag(variances))
     J = np.zeros((6, IMU_DIM))
     J[0:3, 0:3] = np.eye(3)  # anchored at the body: correlated with it
     feature = Feature(1, INVERSE_DEPTH, np.array([0.0, 0.0, 0.0, 0.1, 0.0, rho0]), np.zeros((15, 15), np.uint8), 0.5)
@@ -199,6 +203,20 @@ def test_remove_prior_is_the_filter_that_never_had_the_prior():
     np.testing.assert_allclose(state.features[0].value, flat.features[0].value, atol=1e-6)
     np.testing.assert_allclose(state.P, flat.P, atol=1e-6, rtol=1e-5)
     assert state.S.shape == (state.dim, 0) and state.S_ids == []
+
+
+def test_remove_prior_works_beside_calibration_states_taken_as_known():
+    """The camera's calibration with σ 0 (the ideal drone's filter) has exact zeros on ``P``'s
+    diagonal: they stay zero, and the prior is still taken out, as in the filter without them."""
+    z = np.random.default_rng(6).normal(size=(6, 2)) * 0.1
+    known = _flight_with_a_depth_prior(1.0, 0.25, z, calibration_var=0.0)
+    calibration = slice(TD_SLICE.start, INTRINSICS_SLICE.stop)
+    assert np.all(np.diag(known.P)[calibration] == 0.0)
+    assert remove_prior(known, known.features[0], 5, 1.0, 0.25)
+    assert known.S_ids == [] and np.all(known.P[calibration] == 0.0)
+    flat = _flight_with_a_depth_prior(1.0, 1e8, z, calibration_var=0.0)
+    np.testing.assert_allclose(known.p_B_in_W_m, flat.p_B_in_W_m, atol=1e-6)
+    np.testing.assert_allclose(known.features[0].value, flat.features[0].value, atol=1e-6)
 
 
 def _propagate_per_sample(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:

@@ -9,8 +9,7 @@ calibration's datasheet states), never the draws: it estimates the time offset, 
 rotation and the intrinsics as states from priors of those spreads (``EkfConfig.camera_time_offset_sigma_s``,
 ``camera_rotation_sigma_rad``, ``intrinsics_sigma_px``), the biases from the real spread
 (``accel_bias_prior_mps2``), and covers the rest in its noise model (``calibration_pixel_sigma_px``,
-``mount_attitude_sigma_rad``, and the gyro's scale and misalignment spreads as noise in proportion
-to the rate: ``gyro_scale_sigma``, ``gyro_misalignment_sigma_rad``).
+``mount_attitude_sigma_rad``).
 
 :func:`ideal_world` is the other table's: the plant is exactly the filter's model.
 :func:`with_departures` keeps only some of the plant's departures from that model (``gcs eval
@@ -177,9 +176,9 @@ def real_world(config: Config, seed: int) -> World:
         calibration_pixel_sigma_px=calibration_pixel_sigma_px(config),
         mount_attitude_sigma_rad=mount_attitude_sigma_rad(config),
         accel_bias_prior_mps2=bias_prior,
-        # The gyro's scale factors and misalignment are not estimated: rate-proportional noise.
-        gyro_scale_sigma=p.gyro_scale_sigma,
-        gyro_misalignment_sigma_rad=p.misalignment_sigma_rad,
+        # The gyro's scale factors and misalignment are not covered (EkfConfig.gyro_scale_sigma
+        # stays as configured, 0 by default): as rate-proportional attitude noise they look like
+        # a time offset's error, and its estimate, and the flight, got worse.
     )
     filter_config = dataclasses.replace(config, camera=camera, ekf=ekf)
     sim_config = dataclasses.replace(config, plant=plant)

@@ -85,11 +85,14 @@ def test_a_turn_grows_the_attitude_sigma_by_the_gyro_scale_and_misalignment_it_i
     np.testing.assert_array_equal(still_covered.pose_covariance, still_plain.pose_covariance)
 
 
-def test_the_real_drone_filter_is_told_the_gyro_spreads_and_the_ideal_one_is_not():
+def test_the_gyro_cover_is_the_configured_one_in_both_worlds():
+    """Off by default (docs/evaluation.md: as rate-proportional noise it competes with the time
+    offset's state); a configured one reaches the real-drone filter unchanged."""
     from gcs.eval.perturb import ideal_world, real_world
 
     config = Config()
-    real, ideal = real_world(config, 0).filter_config.ekf, ideal_world(config).filter_config.ekf
-    assert real.gyro_scale_sigma == config.plant.gyro_scale_sigma > 0.0
-    assert real.gyro_misalignment_sigma_rad == config.plant.misalignment_sigma_rad > 0.0
-    assert ideal.gyro_scale_sigma == ideal.gyro_misalignment_sigma_rad == 0.0
+    assert real_world(config, 0).filter_config.ekf.gyro_scale_sigma == 0.0
+    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, gyro_scale_sigma=0.01,
+                                                               gyro_misalignment_sigma_rad=0.005))
+    for world in (real_world(told, 0), ideal_world(told)):
+        assert (world.filter_config.ekf.gyro_scale_sigma, world.filter_config.ekf.gyro_misalignment_sigma_rad) == (0.01, 0.005)

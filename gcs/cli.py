@@ -235,6 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="lock-step, real-drone plant: which of its departures from the filter's model to fly "
                           "(default all; none, or a comma list of imu_bias, imu_scale, imu_misalignment, intrinsics, "
                           "mount, lever, time_offset, navdata): the others are taken back to the filter's model")
+    evaluate.add_argument("--frame-rate", type=float, metavar="HZ",
+                          help="lock-step: the station takes frames at this rate at most and drops the others, as "
+                          "a station short of CPU does (default: all of the camera's 30 fps)")
     evaluate.add_argument("--live", action="store_true",
                           help="fly a real gcs serve in real time over REST instead of lock-step, and add the "
                           "station's figures: frames per stage, latency, CPU per process")

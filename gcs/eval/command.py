@@ -22,9 +22,9 @@ def main(args: argparse.Namespace) -> int:
     seeds: the table of runs and its summary (:func:`fly_table`)."""
     if args.file is not None:
         if (args.live or args.scenario or args.seed is not None or args.plot or args.tum or args.record or args.ideal
-                or getattr(args, "departures", None) is not None):
+                or getattr(args, "departures", None) is not None or getattr(args, "frame_rate", None) is not None):
             raise EvalError("a recording is evaluated alone: FILE takes no --live, --scenario, --seed, --plot, "
-                            "--tum, --record, --ideal or --departures")
+                            "--tum, --record, --ideal, --departures or --frame-rate")
         from gcs.eval.offline import main as offline_main
 
         # The recording's own config unless another is named: it is what was in force in flight.
@@ -32,6 +32,10 @@ def main(args: argparse.Namespace) -> int:
     if getattr(args, "link_faults", None) is not None and not args.live:
         raise EvalError("--link-faults is for --live flights: lock-step runs have no sockets to fault")
     config = gcs_config.load(getattr(args, "config", None))
+    frame_rate = getattr(args, "frame_rate", None)
+    if frame_rate is not None and (args.euroc is not None or args.live or getattr(args, "autopilot", False)):
+        raise EvalError("--frame-rate is for lock-step runs of the estimators, not --euroc, --live or --autopilot "
+                        "(a live station keeps what its CPU allows)")
     if args.ideal and (args.euroc is not None or args.live):
         raise EvalError("--ideal is for lock-step runs: a dataset is what it is, and --live flies gcs serve's "
                         "simulated drone, which is the ideal one")
@@ -74,7 +78,7 @@ def main(args: argparse.Namespace) -> int:
                   f"NEES {text(e['nees_mean'], 1)} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
 
         result = fly_table(config, scenarios, seeds, duration, jobs, progress, wait, not args.exact_start,
-                           not args.no_target, ideal=args.ideal)
+                           not args.no_target, ideal=args.ideal, frame_rate_hz=frame_rate)
         if args.json:
             print(json.dumps(result))
         else:
@@ -82,7 +86,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
     scenario, seed = scenarios[0], seeds[0]
     run = fly(config, scenario, seed, duration, wait_s=wait, place_start=not args.exact_start,
-              target=not args.no_target, record=args.record, ideal=args.ideal)
+              target=not args.no_target, record=args.record, ideal=args.ideal, frame_rate_hz=frame_rate)
     result = report(run)
     if args.plot:
         from gcs.eval.plots import write_figures  # matplotlib only when plotting

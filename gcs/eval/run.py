@@ -42,7 +42,7 @@ DEFAULT_DURATION_S = 60.0
 
 def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: PilotConfig | None = None,
         wait_s: float = 0.0, place_start: bool = True, target: bool = True,
-        record: str | Path | None = None, ideal: bool = True) -> EvalRun:
+        record: str | Path | None = None, ideal: bool = True, frame_rate_hz: float | None = None) -> EvalRun:
     """Fly one evaluation run in lock-step through the station's pipeline (module doc).
 
     Args:
@@ -65,9 +65,13 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
             ``config.camera``); False flies the real-drone plant (``config.plant``,
             ``config.plant_camera``, navdata losses) with the filter's calibration drawn round it
             per seed (:func:`gcs.eval.perturb.real_world`). The run's ``draws`` say which.
+        frame_rate_hz: the station takes frames at this rate at most, dropping the others before
+            the pipeline, as a station short of CPU keeps the latest frame (``None``: every frame
+            of the camera's ``fps``).
 
     Raises:
-        EvalError: a non-positive duration or a negative wait, or a run without a single frame.
+        EvalError: a non-positive duration or frame rate, a negative wait, or a run without a
+            single frame.
         SimError: an unknown scenario.
         RecordingError: the recording cannot be written.
     """
@@ -75,6 +79,8 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         raise EvalError(f"duration must be a positive number of seconds, got {duration_s!r}")
     if not (math.isfinite(wait_s) and wait_s >= 0):
         raise EvalError(f"the wait on the ground must be ≥ 0 s, got {wait_s!r}")
+    if frame_rate_hz is not None and not (math.isfinite(frame_rate_hz) and frame_rate_hz > 0):
+        raise EvalError(f"the frame rate must be a positive number of frames per second, got {frame_rate_hz!r}")
     pilot = pilot or PilotConfig()
     started = time.perf_counter()
     world = ideal_world(config) if ideal else real_world(config, seed)
@@ -97,6 +103,9 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
     pipeline = Pipeline(config, target_corners_W=target_W if target else None,
                         sinks=[] if flight is None else [flight.snapshot])
     recorder = Recorder()
+    # A frame is kept once 1/rate has passed since the last kept, give or take half a camera period.
+    min_frame_gap_s = 0.0 if frame_rate_hz is None else 1.0 / frame_rate_hz - 0.5 / config.camera.fps
+    last_frame_s = -math.inf
 
     def send(command) -> None:
         lockstep.send(command)
@@ -104,11 +113,15 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
             flight.command_message(command, "autopilot")
 
     def feed(step) -> Snapshot | None:
+        nonlocal last_frame_s
         if step.state is not None:
             pipeline.feed_state(step.state)
         if step.imu is not None:
             pipeline.feed_imu(step.imu)
-        return None if step.frame is None else pipeline.feed_frame(step.frame)
+        if step.frame is None or step.frame.t_s - last_frame_s < min_frame_gap_s:
+            return None
+        last_frame_s = step.frame.t_s
+        return pipeline.feed_frame(step.frame)
 
     for step in lockstep.run(wait_s):
         feed(step)
@@ -228,10 +241,12 @@ def parse_scenarios(text: str) -> list[str]:
 
 
 def _fly_and_report(config: Config, scenario: str, seed: int, duration_s: float, wait_s: float = 0.0,
-                    place_start: bool = True, target: bool = True, ideal: bool = True) -> tuple[dict, np.ndarray]:
+                    place_start: bool = True, target: bool = True, ideal: bool = True,
+                    frame_rate_hz: float | None = None) -> tuple[dict, np.ndarray]:
     """One run of a table (module level, so that a worker process can run it): its report and
     the EKF's per-frame pose NEES."""
-    run = fly(config, scenario, seed, duration_s, wait_s=wait_s, place_start=place_start, target=target, ideal=ideal)
+    run = fly(config, scenario, seed, duration_s, wait_s=wait_s, place_start=place_start, target=target, ideal=ideal,
+              frame_rate_hz=frame_rate_hz)
     return report(run), frame_nees(run, run.ekf)["nees_mean"]
 
 
@@ -246,7 +261,7 @@ def single_threaded_worker() -> None:
 
 def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s: float, jobs: int = 1,
               progress=None, wait_s: float = 0.0, place_start: bool = True, target: bool = True,
-              ideal: bool = True) -> dict:
+              ideal: bool = True, frame_rate_hz: float | None = None) -> dict:
     """Every scenario × seed (:func:`fly` and :func:`report` each), ``jobs`` at a time in worker
     processes, and their summary (:func:`summarize`): ``{"runs": [...], "summary": {...}}``.
 
@@ -257,7 +272,8 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
     results: list[tuple[dict, np.ndarray] | None] = [None] * len(work)
     if jobs <= 1:
         for i, (scenario, seed) in enumerate(work):
-            results[i] = _fly_and_report(config, scenario, seed, duration_s, wait_s, place_start, target, ideal)
+            results[i] = _fly_and_report(config, scenario, seed, duration_s, wait_s, place_start, target, ideal,
+                                         frame_rate_hz)
             if progress:
                 progress(i + 1, len(work), results[i][0])
     else:
@@ -267,7 +283,8 @@ def fly_table(config: Config, scenarios: list[str], seeds: list[int], duration_s
         # spawn, not fork: a forked child of a process with threads (OpenCV's, a server's) can hang
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
                                  initializer=single_threaded_worker) as pool:
-            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s, wait_s, place_start, target, ideal): i
+            futures = {pool.submit(_fly_and_report, config, scenario, seed, duration_s, wait_s, place_start, target, ideal,
+                                   frame_rate_hz): i
                        for i, (scenario, seed) in enumerate(work)}
             for done, future in enumerate(as_completed(futures), start=1):
                 results[futures[future]] = future.result()

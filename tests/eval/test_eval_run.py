@@ -130,6 +130,10 @@ def test_bad_arguments_are_specific():
         fly(Config(), "moon", 0, 1.0)
     with pytest.raises(EvalError, match="wait"):
         fly(Config(), "corridor", 0, 1.0, wait_s=-1.0)
+    for rate in (0.0, -5.0, math.nan):
+        with pytest.raises(EvalError, match="frame rate"):
+            fly(Config(), "corridor", 0, 1.0, frame_rate_hz=rate)
+
 
 
 @pytest.mark.slow
@@ -173,3 +177,5 @@ def test_seed_lists_and_bad_table_arguments(capsys):
     assert "one scenario and one seed" in capsys.readouterr().err
     assert main(["eval", "--seed", "0-1", "--duration", "1", "--jobs", "0"]) == 2
     assert "--jobs" in capsys.readouterr().err
+    assert main(["eval", "--live", "--frame-rate", "6"]) == 2
+    assert "--frame-rate is for lock-step" in capsys.readouterr().err

@@ -331,6 +331,11 @@ class EkfConfig:
     ransac_hypotheses: int = 30  # 1-point RANSAC hypotheses per frame (at most one per match)
     ransac_threshold_px: float = 2.0
     ransac_seed: int = 0
+    # Gauss–Newton iterations of a frame's update (iterated EKF): one linearisation is biased when
+    # the frame lands far from its prediction, as when frames come seldom (a station short of CPU
+    # keeping one in five: drift 67 % with one, 2 % with three, on the same flight)...
+    vision_iterations: int = 3
+    vision_linearity_px: float = 0.1  # ...stopped once the last linearisation predicted every pixel within this
     target_cols: int = 7  # the known target's inner corners (checkerboard)
     target_rows: int = 5
     target_sigma_m: float = 0.0005  # each corner on the board (a flat print); the board's place in W: init_*

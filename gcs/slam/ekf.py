@@ -526,9 +526,9 @@ class Ekf:
         ``linearization``. Every match corrects the whole state, a new feature's too: its depth
         prior's share is tracked and taken out again when it matures (:meth:`_mature_features`).
         """
-        state, cam = self._state, self._config.camera
-        return ekf_update(state, measurement_fn(indices, cam), z.reshape(-1),
-                          np.full(2 * len(indices), self._pixel_var()), linearization=linearization)
+        e, state, cam = self._ekf, self._state, self._config.camera
+        return ekf_update(state, measurement_fn(indices, cam), z.reshape(-1), np.full(2 * len(indices), self._pixel_var()),
+                          e.vision_iterations, linearization, e.vision_linearity_px)
 
     def _mature_features(self) -> None:
         """Inverse depths that measurements now know (σ_ρ ≤ ``mature_depth_ratio``·ρ and

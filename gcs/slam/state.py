@@ -307,11 +307,12 @@ def _propagate_imu_block(P: np.ndarray, Phi: np.ndarray, Q: np.ndarray) -> None:
             P[i, j] = 0.5 * (M[i, j] + M[j, i])
 
 
-MeasureFn = Callable[[State], tuple[np.ndarray, np.ndarray]]
+MeasureFn = Callable[..., tuple[np.ndarray, np.ndarray]]  # measure(state[, jacobian]) → (h, H)
 
 
 def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarray, iterations: int = 1,
-               linearization: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> bool:
+               linearization: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+               tolerance: float = 0.0) -> bool:
     """(Iterated) EKF update with a Joseph-form covariance; ``iterations=1`` is the plain EKF.
 
     Each iterate ``x_i = x₀ ⊞ δx_i`` relinearises ``h``:
@@ -324,10 +325,14 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
 
     Args:
         measure: ``state → (h (m,), H (m, dim))``, the predicted measurements and their Jacobian
-            w.r.t. the error state.
+            w.r.t. the error state; with a ``tolerance``, also called as ``measure(state, False)``
+            for ``h`` alone (``H`` then unused).
         z: (m,) measurements.
         R_diag: (m,) measurement noise variances.
         iterations: Gauss–Newton iterations (≥ 1).
+        tolerance: stop iterating early once the last linearisation held: ``h`` at the new iterate
+            is within this of its linear prediction ``h_i + H_i (δx_{i+1} − δx_i)`` on every
+            component (in the measurements' unit); 0 iterates ``iterations`` times.
         linearization: ``(h, H, P Hᵀ)`` when the caller already has them: the first iterate's
             ``measure(state)`` at the current state and ``P`` times its ``Hᵀ``, which are then not
             evaluated again.
@@ -340,14 +345,19 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
     dx = np.zeros(state.dim)
     for iteration in range(max(1, iterations)):
         if iteration == 0 and linearization is not None:
-            h, H, PHt = linearization
+            h_i, H_i, PHt_i = linearization
         else:
             trial = state.copy_nominal()
             trial.inject(dx)
-            h, H = measure(trial)
-            PHt = None
-        if not (np.all(np.isfinite(h)) and np.all(np.isfinite(H)) and np.all(np.isfinite(z))):
+            if iteration > 0 and tolerance > 0.0:
+                # Did the last linearisation hold? (h alone: the Jacobian costs more, and mostly it did.)
+                h_i = measure(trial, False)[0]
+                if np.all(np.isfinite(h_i)) and np.max(np.abs(h_i - h - H @ (dx - dx_before))) <= tolerance:
+                    break  # its δx, K and H stand
+            (h_i, H_i), PHt_i = measure(trial), None
+        if not (np.all(np.isfinite(h_i)) and np.all(np.isfinite(H_i)) and np.all(np.isfinite(z))):
             return False
+        h, H, PHt = h_i, H_i, PHt_i
         if PHt is None:
             PHt = covariance_times(state, H)
         S = sparse_rows_dot(H, PHt)
@@ -359,7 +369,7 @@ def ekf_update(state: State, measure: MeasureFn, z: np.ndarray, R_diag: np.ndarr
             return False
         K_t, info = dpotrs(factor, PHt.T, lower=False)
         K = K_t.T
-        dx = K @ (z - h + H @ dx)
+        dx_before, dx = dx, K @ (z - h + H @ dx)
         if info != 0 or not np.all(np.isfinite(dx)):
             return False
     P_new, finite = _plus_symmetric_part(P, K @ (0.5 * (K @ S) - PHt).T)

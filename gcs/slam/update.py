@@ -357,10 +357,11 @@ def one_point_ransac(innovation: np.ndarray, H: np.ndarray, PHt: np.ndarray, S: 
 
 
 def measurement_fn(indices: np.ndarray, camera: CameraConfig):
-    """``state → (h, H)`` for the features at ``indices`` of ``state.features``, for :func:`ekf_update`."""
+    """``(state, jacobian) → (h, H)`` for the features at ``indices`` of ``state.features``, for
+    :func:`~gcs.slam.state.ekf_update` (``H`` empty without ``jacobian``)."""
 
-    def measure(state: State) -> tuple[np.ndarray, np.ndarray]:
-        prediction = predict(state, [state.features[i] for i in indices], camera)
+    def measure(state: State, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        prediction = predict(state, [state.features[i] for i in indices], camera, jacobian)
         return prediction.uv.reshape(-1), prediction.H
 
     return measure

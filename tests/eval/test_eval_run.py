@@ -135,6 +135,18 @@ def test_bad_arguments_are_specific():
             fly(Config(), "corridor", 0, 1.0, frame_rate_hz=rate)
 
 
+@pytest.mark.slow
+def test_a_station_that_keeps_one_frame_in_five_still_knows_where_it_is():
+    """6 fps of the camera's 30 (a station short of CPU keeps the latest frame): every frame lands
+    five times as far from its prediction. One linearisation per update let this flight's estimate
+    run away at twice the drone's speed while it said ok (drift 67 %, 12 m off); the iterated
+    update keeps it."""
+    run = fly(Config(), "l_turn", 0, 18.0, frame_rate_hz=6.0)
+    r = report(run)
+    assert abs(r["frames_in"] - 18.0 * 6.0) <= 2
+    assert r["ekf"]["drift_percent"] < 5.0
+    assert r["ekf"]["ok_over_1m"] == 0 and r["ekf"]["ok_fraction_after_acquisition"] > 0.9
+
 
 @pytest.mark.slow
 def test_a_table_of_runs_is_the_single_runs_and_their_summary(eval_cli_run, capsys):

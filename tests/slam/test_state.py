@@ -58,6 +58,66 @@ def test_a_given_linearization_updates_as_the_measurement_function_would():
     np.testing.assert_allclose(b.p_B_in_W_m, a.p_B_in_W_m, atol=1e-12)
 
 
+def ranges_from(landmarks: np.ndarray):
+    """A measurement function of ranges from the position to ``landmarks`` (N, 3), nonlinear
+    enough that a far prior's single linearisation lands off the answer; it counts its calls."""
+    calls = {"with_jacobian": 0, "h_only": 0}
+
+    def measure(state: State, jacobian: bool = True):
+        d = state.p_B_in_W_m - landmarks
+        h = np.linalg.norm(d, axis=1)
+        calls["with_jacobian" if jacobian else "h_only"] += 1
+        H = np.zeros((len(landmarks), state.dim))
+        H[:, 0:3] = d / h[:, None]
+        return h, H
+
+    return measure, calls
+
+
+def test_the_iterated_update_finds_what_one_linearisation_misses():
+    landmarks = np.array([[2.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 2.0]])
+    p_true = np.array([0.8, -0.6, 0.5])
+    z = np.linalg.norm(p_true - landmarks, axis=1)
+    R = np.full(3, 1e-6)
+
+    def far_prior() -> State:  # the prior 1.1 m off and nothing known of where: the ranges decide
+        state = State(0.0, np.eye(IMU_DIM) * 100.0)
+        state.p_B_in_W_m = np.zeros(3)
+        return state
+
+    once, iterated = far_prior(), far_prior()
+    assert ekf_update(once, ranges_from(landmarks)[0], z, R)
+    assert ekf_update(iterated, ranges_from(landmarks)[0], z, R, iterations=8)
+    assert np.linalg.norm(once.p_B_in_W_m - p_true) > 0.1
+    np.testing.assert_allclose(iterated.p_B_in_W_m, p_true, atol=1e-3)
+
+    stopped = far_prior()
+    measure, calls = ranges_from(landmarks)
+    assert ekf_update(stopped, measure, z, R, iterations=8, tolerance=1e-4)
+    np.testing.assert_allclose(stopped.p_B_in_W_m, p_true, atol=1e-3)
+    assert 2 <= calls["with_jacobian"] < 8 and calls["h_only"] == calls["with_jacobian"]  # stopped once it held
+
+
+def test_a_linearisation_that_holds_is_not_iterated():
+    rng = np.random.default_rng(4)
+    a, b = state_with_features(rng), state_with_features(np.random.default_rng(4))
+    H = np.zeros((4, a.dim))
+    H[:, 0:3] = rng.normal(size=(4, 3))  # linear in the position: h = H (p − p₀)
+    z, R = rng.normal(size=4), np.array([0.5, 1.0, 2.0, 0.3])
+    calls = []
+
+    def linear(state: State, jacobian: bool = True):
+        calls.append(jacobian)
+        return H[:, 0:3] @ (state.p_B_in_W_m - b_p0), H
+
+    b_p0 = b.p_B_in_W_m.copy()
+    assert ekf_update(a, lambda s: (np.zeros(4), H), z, R)
+    assert ekf_update(b, linear, z, R, iterations=3, tolerance=1e-9)
+    assert calls == [True, False]  # one linearisation, one check of it
+    np.testing.assert_allclose(b.P, a.P, atol=1e-12)
+    np.testing.assert_allclose(b.p_B_in_W_m, a.p_B_in_W_m, atol=1e-12)
+
+
 def test_update_refuses_non_finite_measurements_and_changes_nothing():
     rng = np.random.default_rng(1)
     state = state_with_features(rng)

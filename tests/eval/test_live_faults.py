@@ -152,11 +152,9 @@ def _wrong_oks(seen: list[dict]) -> list[tuple]:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="on a loaded machine (a CI run at load 15-20) the filter, re-initialised "
-                   "from the target after the reboot, still said ok 1.08 m off (σ 0.28 m) 3 s later; on a quiet one "
-                   "it does not. Frames of the rebooted drone stamped through stale clock maps were one cause "
-                   "(fixed: they wait for its navdata time); the rest is not found yet")
 def test_after_a_drone_reboot_the_ekf_never_says_ok_more_than_a_metre_off(cut_and_reboot):
+    """Also on a loaded machine, whose station keeps fewer frames: a frame far from its prediction
+    once made the filter confidently wrong (the iterated vision update is what holds it)."""
     seen, _ = cut_and_reboot
     wrong = _wrong_oks(seen)
     assert not wrong, wrong[:3]

@@ -402,11 +402,12 @@ def one_point_ransac(innovation: np.ndarray, H: np.ndarray, PHt: np.ndarray, S: 
 
 
 def measurement_fn(indices: np.ndarray, camera: CameraConfig | None = None):
-    """``state → (h, H)`` for the features at ``indices`` of ``state.features``, for :func:`ekf_update`,
-    through the state's own calibrated camera (``state.camera``; ``camera`` for a state without one)."""
+    """``(state, jacobian) → (h, H)`` for the features at ``indices`` of ``state.features``, for
+    :func:`~gcs.slam.state.ekf_update` (``H`` empty without ``jacobian``), through the state's own
+    calibrated camera (``state.camera``; ``camera`` for a state without one)."""
 
-    def measure(state: State) -> tuple[np.ndarray, np.ndarray]:
-        prediction = predict(state, [state.features[i] for i in indices], state.camera or camera)
+    def measure(state: State, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        prediction = predict(state, [state.features[i] for i in indices], state.camera or camera, jacobian)
         return prediction.uv.reshape(-1), prediction.H
 
     return measure

@@ -130,6 +130,22 @@ def test_bad_arguments_are_specific():
         fly(Config(), "moon", 0, 1.0)
     with pytest.raises(EvalError, match="wait"):
         fly(Config(), "corridor", 0, 1.0, wait_s=-1.0)
+    for rate in (0.0, -5.0, math.nan):
+        with pytest.raises(EvalError, match="frame rate"):
+            fly(Config(), "corridor", 0, 1.0, frame_rate_hz=rate)
+
+
+@pytest.mark.slow
+def test_a_station_that_keeps_one_frame_in_five_still_knows_where_it_is():
+    """6 fps of the camera's 30 (a station short of CPU keeps the latest frame): every frame lands
+    five times as far from its prediction. One linearisation per update let this flight's estimate
+    run away at twice the drone's speed while it said ok (drift 67 %, 12 m off); the iterated
+    update keeps it."""
+    run = fly(Config(), "l_turn", 0, 18.0, frame_rate_hz=6.0)
+    r = report(run)
+    assert abs(r["frames_in"] - 18.0 * 6.0) <= 2
+    assert r["ekf"]["drift_percent"] < 5.0
+    assert r["ekf"]["ok_over_1m"] == 0 and r["ekf"]["ok_fraction_after_acquisition"] > 0.9
 
 
 @pytest.mark.slow
@@ -173,3 +189,5 @@ def test_seed_lists_and_bad_table_arguments(capsys):
     assert "one scenario and one seed" in capsys.readouterr().err
     assert main(["eval", "--seed", "0-1", "--duration", "1", "--jobs", "0"]) == 2
     assert "--jobs" in capsys.readouterr().err
+    assert main(["eval", "--live", "--frame-rate", "6"]) == 2
+    assert "--frame-rate is for lock-step" in capsys.readouterr().err

@@ -259,13 +259,17 @@ def build_parser() -> argparse.ArgumentParser:
                           "collision, distance, mean speed, minimum clearance, time per state and the EKF's drift; "
                           "several scenarios, seeds or sensor sets: the table of flights and its summary; with "
                           "--live, engage it on a real gcs serve and score the flight the same way")
+    evaluate.add_argument("--laser", action="store_true",
+                          help="score the laser range finder against the simulator's true dot on every decoded frame "
+                          "of the autopilot's lock-step flights (flown on that true dot, so that any finder sees the "
+                          "same frames): false dots on frames without one, dots detected, range error; per scenario")
     evaluate.add_argument("--sensors", default="flow+laser", metavar="SET",
                           help="--autopilot: flow+laser (default), flow (the laser disabled) or both")
     evaluate.add_argument("--no-estimators", action="store_true",
-                          help="--autopilot: fly without the EKF and dead reckoning (quick tuning runs; no target "
+                          help="--autopilot, --laser: fly without the EKF and dead reckoning (quick tuning runs; no target "
                           "acquisition, no drift figures)")
     evaluate.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
-                          help="--autopilot: run the flights as Ray tasks, on a local Ray or the cluster at ADDRESS "
+                          help="--autopilot, --laser: run the flights as Ray tasks, on a local Ray or the cluster at ADDRESS "
                           "(needs pip install 'gcs[ray]'); without it they run in worker processes")
     _add_json(evaluate, "the metrics")
     _add_config(evaluate)

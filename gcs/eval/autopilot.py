@@ -35,6 +35,8 @@ import numpy as np
 from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval import metrics
+from gcs.eval.laser import LaserScore, print_laser
+from gcs.eval.laser import summarize as summarize_laser
 from gcs.eval.pilot import start_placement
 from gcs.eval.scoring import EkfRow, Recorder, report
 from gcs.messages import ChannelHealth, Command, LinkHealth, Snapshot
@@ -42,6 +44,7 @@ from gcs.nav.autopilot import Autopilot, NavInput, NavState
 from gcs.pipeline import Pipeline
 from gcs.sim.firmware import Lockstep, SimDrone
 from gcs.sim.world import World
+from gcs.vision.laser import RangeFinder
 
 DEFAULT_DURATION_S = 120.0
 _NOT_WALLS = ("floor", "ceiling")
@@ -101,7 +104,7 @@ class FlightScore:
 
 
 def fly_autopilot(config: Config, scenario: str, seed: int, duration_s: float, *, laser: bool = True,
-                  estimate: bool = True, cut_navdata_s: float | None = None) -> dict:
+                  estimate: bool = True, cut_navdata_s: float | None = None, laser_truth: bool = False) -> dict:
     """Fly one autonomous run in lock-step (module doc) and report it.
 
     Args:
@@ -112,18 +115,23 @@ def fly_autopilot(config: Config, scenario: str, seed: int, duration_s: float, *
         estimate: False skips the estimators (quick tuning runs only: no EKF, so no target
             acquisition and no drift figures).
         cut_navdata_s: from this simulated time on, no navdata reaches the station.
+        laser_truth: the autopilot flies on the simulator's true dot (a perfect finder, with the
+            station's calibration and range filter) instead of the station's finder, which still
+            reads every frame and is scored: the frames are then the same whatever the finder.
 
     Returns:
         The report (module doc): ``collision``, ``distance_m``, ``mean_speed_mps``,
         ``min_clearance_m``, ``time_in_state_s``, ``transitions``, ``ekf`` (drift and the rest of
-        ``gcs eval``'s figures, ``None`` without the estimators), and the flight's ``track``
-        (time, truth position, state) only when asked by the caller through :func:`fly_track`.
+        ``gcs eval``'s figures, ``None`` without the estimators), ``laser_counts`` (the station's
+        finder against the truth's dot on every frame: :class:`gcs.eval.laser.LaserScore`), and
+        the flight's ``track`` (time, truth position, state) only when asked by the caller
+        through :func:`fly_track`.
 
     Raises:
         EvalError: a non-positive duration.
         SimError: an unknown scenario.
     """
-    return _fly(config, scenario, seed, duration_s, laser, estimate, cut_navdata_s)[0]
+    return _fly(config, scenario, seed, duration_s, laser, estimate, cut_navdata_s, laser_truth=laser_truth)[0]
 
 
 def fly_track(config: Config, scenario: str, seed: int, duration_s: float, *, laser: bool = True,
@@ -143,7 +151,7 @@ def fly_track(config: Config, scenario: str, seed: int, duration_s: float, *, la
 
 def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: bool, estimate: bool,
          cut_navdata_s: float | None, keep_ticks: bool = False,
-         operator: Sequence[tuple[float, Command]] = ()) -> tuple[dict, list[tuple]]:
+         operator: Sequence[tuple[float, Command]] = (), laser_truth: bool = False) -> tuple[dict, list[tuple]]:
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise EvalError(f"duration must be a positive number of seconds, got {duration_s!r}")
     started = time.perf_counter()
@@ -157,6 +165,8 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
     pipeline = Pipeline(config, target_corners_W=target_W, estimate=estimate)
     autopilot = Autopilot(nav)
     recorder = Recorder()
+    laser_score = LaserScore()
+    perfect_finder = RangeFinder(config.camera, config.laser, config.laser_finder) if laser_truth else None
     ticks_per_control = max(1, round(nav.control_period_s / 0.005))
     ticks: list[tuple] = []
     latest: Snapshot | None = None
@@ -179,6 +189,12 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
             pipeline.feed_imu(step.imu)
         if step.frame is not None:
             snapshot = pipeline.feed_frame(step.frame)
+            if snapshot is not None and step.render is not None:
+                laser_score.add(step.render.laser_pixel, step.render.laser_range_m, snapshot.laser)
+                if perfect_finder is not None:
+                    pixel = step.render.laser_pixel
+                    snapshot = dataclasses.replace(snapshot, laser=perfect_finder.read(
+                        pixel, "" if pixel is not None else "no dot", snapshot.t_s))
             if snapshot is not None:
                 latest = snapshot
                 if estimate and snapshot.state is not None and snapshot.state.truth is not None:
@@ -213,6 +229,8 @@ def _fly(config: Config, scenario: str, seed: int, duration_s: float, laser: boo
         "estimators": estimate,
         **score.figures(),
         "ekf": ekf,
+        "laser_truth": laser_truth,
+        "laser_counts": laser_score.counts(),
         "wall_s": round(time.perf_counter() - started, 2),
     }
     return result, ticks
@@ -259,9 +277,10 @@ def summarize_flights(runs: list[dict]) -> dict:
     return summary
 
 
-def _fly_one(config: Config, scenario: str, seed: int, duration_s: float, laser: bool, estimate: bool) -> dict:
+def _fly_one(config: Config, scenario: str, seed: int, duration_s: float, laser: bool, estimate: bool,
+             laser_truth: bool = False) -> dict:
     """One run of a table (module level, so that a worker process or a Ray task can run it)."""
-    result = fly_autopilot(config, scenario, seed, duration_s, laser=laser, estimate=estimate)
+    result = fly_autopilot(config, scenario, seed, duration_s, laser=laser, estimate=estimate, laser_truth=laser_truth)
     result.pop("transitions")  # the table keeps the figures; one run's story is in its own report
     return result
 
@@ -280,17 +299,20 @@ def _ray_runner(address: str | None) -> Callable:
 
 def autopilot_table(config: Config, scenarios: list[str], seeds: list[int], duration_s: float,
                     sensors: list[bool], *, jobs: int = 1, estimate: bool = True, ray_address: str | None = None,
-                    use_ray: bool = False, progress: Callable[[int, int, dict], None] | None = None) -> dict:
+                    use_ray: bool = False, progress: Callable[[int, int, dict], None] | None = None,
+                    laser_truth: bool = False) -> dict:
     """Every scenario × seed × sensor set flown (:func:`fly_autopilot`), ``jobs`` at a time in
-    worker processes, or as Ray tasks with ``use_ray``; ``{"runs": [...], "summary": ...}``
-    (:func:`summarize_flights`), the runs in the order asked for."""
+    worker processes, or as Ray tasks with ``use_ray``; ``{"runs": [...], "summary": ...,
+    "laser": ...}`` (:func:`summarize_flights`, and the range finder's figures against the truth,
+    :func:`gcs.eval.laser.summarize`, each run's counts replaced by its figures), the runs in the
+    order asked for."""
     work = [(scenario, seed, laser) for laser in sensors for scenario in scenarios for seed in seeds]
     results: list[dict | None] = [None] * len(work)
     if use_ray:
         task = _ray_runner(ray_address)
         import ray  # noqa: PLC0415  (there: _ray_runner checked it)
 
-        pending = {task.remote(config, scenario, seed, duration_s, laser, estimate): i
+        pending = {task.remote(config, scenario, seed, duration_s, laser, estimate, laser_truth): i
                    for i, (scenario, seed, laser) in enumerate(work)}
         done = 0
         while pending:
@@ -302,7 +324,7 @@ def autopilot_table(config: Config, scenarios: list[str], seeds: list[int], dura
                 progress(done, len(work), results[i])
     elif jobs <= 1:
         for i, (scenario, seed, laser) in enumerate(work):
-            results[i] = _fly_one(config, scenario, seed, duration_s, laser, estimate)
+            results[i] = _fly_one(config, scenario, seed, duration_s, laser, estimate, laser_truth)
             if progress:
                 progress(i + 1, len(work), results[i])
     else:
@@ -311,14 +333,26 @@ def autopilot_table(config: Config, scenarios: list[str], seeds: list[int], dura
 
         # spawn, not fork: a forked child of a process with threads (OpenCV's) can hang
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_fly_one, config, scenario, seed, duration_s, laser, estimate): i
+            futures = {pool.submit(_fly_one, config, scenario, seed, duration_s, laser, estimate, laser_truth): i
                        for i, (scenario, seed, laser) in enumerate(work)}
             for done, future in enumerate(as_completed(futures), start=1):
                 results[futures[future]] = future.result()
                 if progress:
                     progress(done, len(work), results[futures[future]])
     runs = [r for r in results if r is not None]
-    return {"duration_s": duration_s, "runs": runs, "summary": summarize_flights(runs)}
+    return {"duration_s": duration_s, "runs": runs, "summary": summarize_flights(runs),
+            "laser": laser_figures(runs)}
+
+
+def laser_figures(runs: list[dict]) -> dict:
+    """The finder's figures over ``runs`` (:func:`gcs.eval.laser.summarize`), each run's
+    ``laser_counts`` replaced by its own figures (``laser``), in place."""
+    summary = summarize_laser(runs)
+    for run in runs:
+        counts = run.pop("laser_counts", None)
+        if counts is not None:
+            run["laser"] = summarize_laser([{"scenario": run["scenario"], "laser_counts": counts}])["all"]
+    return summary
 
 
 def print_flights(result: dict) -> None:
@@ -341,25 +375,33 @@ def print_flights(result: dict) -> None:
 
 def main(args: argparse.Namespace, config: Config) -> int:
     """``gcs eval --autopilot``: one flight's report, or the table of several (``--json``: one
-    JSON object)."""
+    JSON object). ``gcs eval --laser``: the same flights flown on the truth's dot, and the range
+    finder's table against the truth (:mod:`gcs.eval.laser`)."""
     from gcs.eval.run import parse_scenarios, parse_seeds  # noqa: PLC0415
 
     if args.plot or args.tum or args.record or args.no_target:
-        raise EvalError("--autopilot reports its own figures: no --plot, --tum, --record or --no-target")
+        raise EvalError("--autopilot and --laser report their own figures: no --plot, --tum, --record or --no-target")
+    laser_truth = bool(getattr(args, "laser", False))
     duration = DEFAULT_DURATION_S if args.duration is None else args.duration
     if not (math.isfinite(duration) and duration > 0):
         raise EvalError(f"--duration: expected a positive number of seconds, got {duration!r}")
     scenarios = parse_scenarios(args.scenario) if args.scenario else [config.sim.scenario]
     seeds = parse_seeds(args.seed) if args.seed is not None else [config.sim.seed]
     sensors = parse_sensors(args.sensors)
+    if laser_truth and sensors != [True]:
+        raise EvalError("--laser flies on the laser: --sensors flow+laser only")
     use_ray = args.ray is not None
     if len(scenarios) * len(seeds) * len(sensors) == 1 and not use_ray:
         result = fly_autopilot(config, scenarios[0], seeds[0], duration, laser=sensors[0],
-                               estimate=not args.no_estimators)
+                               estimate=not args.no_estimators, laser_truth=laser_truth)
+        table = {"runs": [result], "summary": summarize_flights([result])}
+        table["laser"] = laser_figures(table["runs"])
         if args.json:
             print(json.dumps(result))
+        elif laser_truth:
+            print_laser(table["laser"])
         else:
-            print_flights({"runs": [result], "summary": summarize_flights([result])})
+            print_flights(table)
             for t in result["transitions"]:
                 print(f"{t['t_s']:8.2f} s  {t['from']} → {t['to']}: {t['reason']}")
         return 0
@@ -374,13 +416,15 @@ def main(args: argparse.Namespace, config: Config) -> int:
 
     address = None if args.ray in (None, "local") else args.ray
     result = autopilot_table(config, scenarios, seeds, duration, sensors, jobs=jobs, estimate=not args.no_estimators,
-                             ray_address=address, use_ray=use_ray, progress=progress)
+                             ray_address=address, use_ray=use_ray, progress=progress, laser_truth=laser_truth)
     if args.json:
         print(json.dumps(result))
+    elif laser_truth:
+        print_laser(result["laser"])
     else:
         print_flights(result)
     return 0
 
 
-__all__ = ["DEFAULT_DURATION_S", "SENSORS", "FlightScore", "autopilot_table", "fly_autopilot", "fly_track", "main", "parse_sensors",
-           "summarize_flights", "walls_of"]
+__all__ = ["DEFAULT_DURATION_S", "SENSORS", "FlightScore", "autopilot_table", "fly_autopilot", "fly_track",
+           "laser_figures", "main", "parse_sensors", "summarize_flights", "walls_of"]

@@ -43,7 +43,9 @@ def main(args: argparse.Namespace) -> int:
         from gcs.eval.euroc import main as euroc_main  # a dataset replayed: no simulator, no known target
 
         return euroc_main(args, config)
-    if getattr(args, "autopilot", False) and not args.live:
+    if getattr(args, "laser", False) and (args.live or args.euroc is not None):
+        raise EvalError("--laser is scored in lock-step flights: no --live or --euroc")
+    if (getattr(args, "autopilot", False) or getattr(args, "laser", False)) and not args.live:
         from gcs.eval.autopilot import main as autopilot_main
 
         return autopilot_main(args, config)

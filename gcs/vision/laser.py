@@ -312,6 +312,15 @@ class RangeFinder:
                 self._window_size = size
             window = self._window
         pixel, reason = find_dot(image, self.config, window)
+        return self.read(pixel, reason, t_s)
+
+    def read(self, pixel: tuple[float, float] | None, reason: str, t_s: float) -> LaserReading:
+        """The reading of a dot found at ``pixel`` (or of none, for ``reason``) at ``t_s``: its range
+        by the calibration, and the range filter updated.
+
+        :meth:`step` calls it on what :func:`find_dot` found; an evaluation can hand it the
+        simulator's true dot, to fly on a perfect finder with the same calibration and filter.
+        """
         dy = float("nan")
         range_m = float("nan")
         if pixel is not None:

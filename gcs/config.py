@@ -178,14 +178,15 @@ class NavConfig:
 class LaserFinderConfig:
     """Finding the green dot and filtering its range (paper §3.1)."""
 
-    min_dominance: int = 40  # G − max(R, B) a pixel needs to be part of the dot
-    dominance_fraction: float = 0.5  # the dot is where dominance ≥ this × the peak
-    min_dot_area_px: int = 2
-    max_dot_area_px: int = 400
-    max_candidates: int = 1  # more separate green blobs than this: "ambiguous"
-    candidate_peak_fraction: float = 0.8  # weaker blobs than this × the strongest are scene colour
-    min_green_level: int = 200  # a laser dot saturates the green channel; dimmer blobs are scene
-    search_half_width_px: int = 24  # search the band this wide round the centre column (0: all)
+    min_dominance: int = 40  # G − max(R, B) (3 × 3 averaged) the dot's peak needs: green, not white
+    min_contrast: float = 40.0  # 2G − max(R, B) above its maximum on the ring round the peak
+    noise_contrast_factor: float = 4.0  # ...and this × the response's median roughness (noisy images)
+    ring_inner_px: int = 4  # the ring the dot is compared with: a spot of σ ≈ 1.6 px has faded there
+    ring_outer_px: int = 5
+    max_dot_size_px: int = 8  # the dot's pixels above half its contrast fit in this, each way...
+    max_dot_aspect: float = 2.0  # ...and are no longer one way than this times the other (+1 px)
+    candidate_peak_fraction: float = 0.7  # a second spot with this × the dot's contrast: "ambiguous"
+    search_half_width_px: int = 4  # search this many px either side of the dot's column (0: all)
     min_range_m: float = 0.2  # the nearest the dot is looked for (with max_range_m: the band's rows)
     range_alpha: float = 0.4  # α-β filter on range: position gain
     range_beta: float = 0.1  # α-β filter on range: rate gain (settles in ~15 frames)

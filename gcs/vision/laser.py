@@ -3,8 +3,9 @@
 A green laser beside the camera, parallel to the optical axis and ``h`` below it, puts a dot ``δy``
 pixels below the focal centre; the ray to the dot makes the angle ``θ = m·δy + b`` with the optical
 axis and the range is ``D = h / tan θ``. The dot is the peak of *green dominance*
-``G − max(R, B)``, not of raw green, so that white or grey surfaces (high G, but as high R and B)
-do not look like the dot. Time to collision comes from an α-β filter on the range.
+``2G − max(R, B)`` standing out of its surroundings (a ring round it), small and round: not of
+raw green, so that white or grey surfaces (high G, but as high R and B) do not look like the dot,
+and not above an absolute level, which the video's compression takes a small dot under. Time to collision comes from an α-β filter on the range.
 
 The pure functions do the math; :class:`RangeFinder` holds the range filter. No I/O here.
 """
@@ -58,8 +59,10 @@ def search_window(camera: CameraConfig, laser: LaserConfig, config: LaserFinderC
     The laser ray is parallel to the optical axis and offset along the image's vertical, so its
     dot runs down the column through the focal centre, from ``δy(max_range_m)`` (far) to
     ``δy(min_range_m)`` (near) below the centre, by the calibration inverted:
-    ``δy = (atan(h / D) − b) / m``. The band is ``search_half_width_px`` either side (and that
-    margin above and below); 0 searches the whole frame. Frames of another size than the camera's,
+    ``δy = (atan(h / D) − b) / m``. The band is ``search_half_width_px`` either side (the dot
+    moves only up and down that column, whatever the drone does; a few pixels allow for the
+    principal point's and the laser's alignment errors) and 3 px above and below; 0 searches the
+    whole frame. Frames of another size than the camera's,
     and calibrations that cannot be inverted (m ≤ 0), are searched whole.
     """
     if (config.search_half_width_px <= 0 or (width, height) != (camera.width_px, camera.height_px)
@@ -73,21 +76,64 @@ def search_window(camera: CameraConfig, laser: LaserConfig, config: LaserFinderC
     lo, hi = sorted((far, near))
     x0 = int(np.clip(round(camera.cx_px) - half, 0, width))
     x1 = int(np.clip(round(camera.cx_px) + half + 1, 0, width))
-    y0 = int(np.clip(math.floor(camera.cy_px + lo) - half, 0, height))
-    y1 = int(np.clip(math.ceil(camera.cy_px + hi) + half + 1, 0, height))
+    y0 = int(np.clip(math.floor(camera.cy_px + lo) - 3, 0, height))
+    y1 = int(np.clip(math.ceil(camera.cy_px + hi) + 3 + 1, 0, height))
     return x0, x1, y0, y1
+
+
+def dot_response(image: np.ndarray) -> np.ndarray:
+    """``2G − max(R, B)`` per pixel, 3 × 3 box-averaged: green light added to a surface.
+
+    A laser dot raises the green channel (brightness, which H.264 keeps at full resolution in
+    luma) and the green dominance ``G − max(R, B)`` (colour, which H.264 halves in resolution and
+    quantises coarsely); the sum weighs both, so that a dot the video has dimmed or desaturated
+    still stands out, on a white wall (dominance) as on a dark or green one (brightness). The box
+    average takes out single-pixel noise and compression ringing.
+
+    Args:
+        image: (H, W, 3) uint8 BGR.
+
+    Returns:
+        (H, W) float32, in [−255, 510].
+    """
+    _check_bgr(image)
+    blue, green, red = cv2.split(np.ascontiguousarray(image))
+    response = 2.0 * green.astype(np.float32) - cv2.max(blue, red).astype(np.float32)
+    return cv2.blur(response, (3, 3))
+
+
+def ring_kernel(inner_px: int, outer_px: int) -> np.ndarray:
+    """A (2·outer + 1)² uint8 kernel of the pixels whose distance from its centre is in
+    [``inner_px``, ``outer_px`` + ½]: the surroundings a dot is compared with."""
+    yy, xx = np.mgrid[-outer_px : outer_px + 1, -outer_px : outer_px + 1]
+    r = np.hypot(xx, yy)
+    return ((r >= inner_px) & (r <= outer_px + 0.5)).astype(np.uint8)
 
 
 def find_dot(image: np.ndarray, config: LaserFinderConfig,
              window: tuple[int, int, int, int] | None = None) -> tuple[tuple[float, float] | None, str]:
     """The sub-pixel centroid of the laser dot, or why there is none.
 
-    In the searched area (``window`` from :func:`search_window`, else the whole image), the pixels
-    whose dominance is at least ``max(min_dominance, dominance_fraction × peak)`` form blobs.
-    Blobs larger than ``max_dot_area_px`` are green surfaces, not a dot; blobs whose green channel
-    stays below ``min_green_level`` (a laser dot saturates it) or whose dominance peak is below
-    ``candidate_peak_fraction`` of the strongest are scene colour; of the rest there must be
-    exactly one (more: "ambiguous"). Its centroid is weighted by the dominance above the threshold.
+    A laser dot is a small round spot of added green light, brighter than *all* of its
+    surroundings; a green surface (a floor patch, a poster, a green wall) is green over an area
+    larger than the spot, or long and thin (the far floor's patches are flattened by perspective).
+    So, on :func:`dot_response`:
+
+    1. *contrast*: the response minus its maximum over a ring ``ring_inner_px``–``ring_outer_px``
+       round each pixel (a spot of σ ≈ 1.6 px has faded by then); a pixel is a candidate where this
+       is at least ``min_contrast``, it is a local maximum, and its (3 × 3 averaged) green dominance
+       is at least ``min_dominance`` (a white speck is bright, not green). Relative, not absolute:
+       the video's compression lowers a small dot's green from 255 to 170–195. On a noisy image
+       the contrast must also be ``noise_contrast_factor`` times the median roughness of the
+       response (its mean absolute difference between neighbouring pixels).
+    2. *shape*: the candidate's pixels above half its contrast (connected to it) fit in
+       ``max_dot_size_px`` each way and are no more than ``max_dot_aspect`` times longer one way
+       than the other (plus a pixel).
+    3. the strongest candidate is the dot, unless another (more than 3 px away) has at least
+       ``candidate_peak_fraction`` of its contrast: "ambiguous".
+
+    Its centroid is weighted by the response above the half level. Only peaks inside ``window``
+    count, and no nearer the image's edge than the ring's radius; the ring looks beyond the window.
 
     Args:
         image: (H, W, 3) uint8 BGR frame.
@@ -95,47 +141,69 @@ def find_dot(image: np.ndarray, config: LaserFinderConfig,
         window: ``(x0, x1, y0, y1)`` to search, or ``None`` for the whole image.
 
     Returns:
-        ``((x, y), "")`` in pixels, or ``(None, reason)``.
+        ``((x, y), "")`` in pixels, or ``(None, reason)``: ``"no dot"`` or ``"ambiguous"``.
+
+    Raises:
+        VisionError: when ``image`` is not an (H, W, 3) uint8 array.
     """
     _check_bgr(image)
-    x0 = y0 = 0
-    if window is not None:
-        x0, x1, y0, y1 = window
-        image = image[y0:y1, x0:x1]
-        if image.size == 0:
-            return None, "no dot"
-    dominance = green_dominance(image)
-    green = image[..., 1]
-    _, peak, _, _ = cv2.minMaxLoc(dominance)
-    if peak < config.min_dominance:
+    height, width = image.shape[:2]
+    x0, x1, y0, y1 = (0, width, 0, height) if window is None else window
+    edge = config.ring_outer_px  # a peak needs its whole ring in the image: a clipped one sees less
+    x0, x1, y0, y1 = max(x0, edge), min(x1, width - edge), max(y0, edge), min(y1, height - edge)
+    if x1 <= x0 or y1 <= y0:
         return None, "no dot"
-    threshold = max(float(config.min_dominance), config.dominance_fraction * peak)
-    above = (dominance >= threshold).astype(np.uint8)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(above, connectivity=8)
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    sized = (areas >= config.min_dot_area_px) & (areas <= config.max_dot_area_px)
-    if not np.any(sized):
-        return None, "green area too large" if np.any(areas > config.max_dot_area_px) else "no dot"
-    mask = above.astype(bool)  # only the few pixels over the threshold: cheap per-blob peaks
-    blob_of = labels[mask] - 1
-    peaks, greens = np.zeros(count - 1), np.zeros(count - 1)
-    np.maximum.at(peaks, blob_of, dominance[mask])
-    np.maximum.at(greens, blob_of, green[mask])
-    sized &= greens >= config.min_green_level
-    if not np.any(sized):
+    margin = config.ring_outer_px + 1  # the ring of a peak at the window's edge, and the box average
+    ax0, ax1, ay0, ay1 = max(x0 - margin, 0), min(x1 + margin, width), max(y0 - margin, 0), min(y1 + margin, height)
+    area = image[ay0:ay1, ax0:ax1]
+    response = dot_response(area)
+    blue, green, red = cv2.split(np.ascontiguousarray(area))
+    dominance = cv2.blur(cv2.subtract(green, cv2.max(blue, red)), (3, 3))
+    surroundings = cv2.dilate(response, ring_kernel(config.ring_inner_px, config.ring_outer_px))
+    contrast = response - surroundings
+    # Noise, not texture: the median of the response's pixel-to-pixel roughness is a few units
+    # on surfaces (their edges are a small share of the pixels) and tens on a noisy image,
+    # whose random peaks would otherwise pass the contrast test here and there.
+    roughness = float(np.median(np.abs(np.diff(response, axis=1))))
+    min_contrast = max(float(config.min_contrast), config.noise_contrast_factor * roughness)
+    inner = (slice(y0 - ay0, y1 - ay0), slice(x0 - ax0, x1 - ax0))
+    searched = contrast[inner]
+    peaks = ((searched >= min_contrast) & (dominance[inner] >= config.min_dominance)
+             & (searched >= cv2.dilate(searched, np.ones((3, 3), np.uint8))))
+    ys, xs = np.nonzero(peaks)
+    if len(ys) == 0:
         return None, "no dot"
-    strongest = peaks[sized].max()
-    dots = np.flatnonzero(sized & (peaks >= config.candidate_peak_fraction * strongest)) + 1
-    if len(dots) > config.max_candidates:
+    ys, xs = ys + (y0 - ay0), xs + (x0 - ax0)
+    order = np.argsort(-contrast[ys, xs], kind="stable")
+    r = config.ring_outer_px
+    dots: list[tuple[int, int, float, tuple[float, float]]] = []
+    for i in order[: _MAX_CANDIDATES]:
+        y, x = int(ys[i]), int(xs[i])
+        if any(abs(y - dy) <= 3 and abs(x - dx) <= 3 for dy, dx, _, _ in dots):
+            continue  # a plateau's other maximum
+        peak = float(contrast[y, x])
+        top, left = max(y - r, 0), max(x - r, 0)
+        box = response[top : y + r + 1, left : x + r + 1]
+        half = float(surroundings[y, x]) + 0.5 * peak
+        _, labels, stats, _ = cv2.connectedComponentsWithStats((box >= half).astype(np.uint8), connectivity=8)
+        label = labels[y - top, x - left]
+        if label == 0:
+            continue
+        w, h = int(stats[label, cv2.CC_STAT_WIDTH]), int(stats[label, cv2.CC_STAT_HEIGHT])
+        if max(w, h) > config.max_dot_size_px or max(w, h) > config.max_dot_aspect * min(w, h) + 1:
+            continue  # broad, or long and thin: a surface
+        weights = np.where(labels == label, box - half + 1.0, 0.0)
+        gy, gx = np.mgrid[top : top + box.shape[0], left : left + box.shape[1]]
+        total = float(weights.sum())
+        dots.append((y, x, peak, (float((weights * gx).sum() / total + ax0), float((weights * gy).sum() / total + ay0))))
+    if not dots:
+        return None, "no dot"
+    if len(dots) > 1 and dots[1][2] >= config.candidate_peak_fraction * dots[0][2]:
         return None, "ambiguous"
-    label = int(dots[0])
-    left, top = stats[label, cv2.CC_STAT_LEFT], stats[label, cv2.CC_STAT_TOP]
-    width, height = stats[label, cv2.CC_STAT_WIDTH], stats[label, cv2.CC_STAT_HEIGHT]
-    box = (slice(top, top + height), slice(left, left + width))
-    weights = np.where(labels[box] == label, dominance[box].astype(float) - threshold + 1.0, 0.0)
-    ys, xs = np.mgrid[top : top + height, left : left + width]
-    total = weights.sum()
-    return (float((weights * xs).sum() / total + x0), float((weights * ys).sum() / total + y0)), ""
+    return dots[0][3], ""
+
+
+_MAX_CANDIDATES = 6  # the strongest peaks looked at; a frame with more bright green specks is ambiguous anyway
 
 
 def delta_y_px(pixel: tuple[float, float], camera: CameraConfig) -> float:

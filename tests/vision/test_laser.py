@@ -60,13 +60,55 @@ def test_no_dot_two_dots_and_green_areas_are_rejected(texture):
     assert find_dot(near_two, FINDER) == (None, "ambiguous")
     green = np.zeros((360, 640, 3), np.uint8)
     green[..., 1] = 255
-    assert find_dot(green, FINDER) == (None, "green area too large")
+    assert find_dot(green, FINDER) == (None, "no dot")  # green everywhere: nothing stands out
     board = scene.copy()
     board[50:150, 50:200] = (30, 220, 30)  # a green poster is a surface, not a dot
     assert find_dot(draw_dot(board, 320.0, 250.0), FINDER)[0] == pytest.approx((320.0, 250.0), abs=0.1)
     dim = scene.copy()
-    dim[240:243, 300:303] = (20, 150, 20)  # a small dim green speck is scene colour
+    dim[240:243, 300:303] = (20, 130, 20)  # a small speck far dimmer than the dot is scene colour
     assert find_dot(draw_dot(dim, 320.0, 200.0), FINDER)[0] == pytest.approx((320.0, 200.0), abs=0.1)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_hostile_images_give_no_dot(seed):
+    rng = np.random.default_rng(seed)
+    window = search_window(CameraConfig(), LaserConfig(), FINDER, 640, 360)
+    noise = rng.integers(0, 256, (360, 640, 3), dtype=np.uint8)
+    green_noise = noise.copy()
+    green_noise[..., 1] = np.maximum(green_noise[..., 1], 200)  # green speckle everywhere
+    saturated = np.full((360, 640, 3), 255, np.uint8)
+    green = np.zeros((360, 640, 3), np.uint8)
+    green[..., 1] = 255
+    for image in (noise, green_noise, saturated, green):
+        assert find_dot(image, FINDER)[0] is None
+        assert find_dot(image, FINDER, window)[0] is None
+        assert not RangeFinder().step(image, 0.0).valid
+
+
+def test_a_dot_the_video_dimmed_is_found_and_floor_patches_are_not(texture):
+    """What H.264 does to a small dot (its green well under 255, its colour washed out) does not
+    lose it; green patches larger than the dot, or long and thin as the far floor's are, are not
+    taken for one, even where they are greener than the dot."""
+    scene = shifted(texture, 0.0, 0.0)
+    u, v = dot_pixel(0.8)
+    row = int(round(v))
+    dimmed = draw_dot(scene, u, v, bgr=(90.0, 190.0, 100.0))  # green 180-190 at its peak, dominance ~80
+    assert find_dot(dimmed, FINDER)[0] == pytest.approx((u, v), abs=0.3)
+    floor = scene.copy()
+    floor[row - 30 : row - 28, 312:324] = (30, 230, 40)  # a far floor patch: 12 x 2 px
+    floor[row + 20 : row + 32, 314:326] = (30, 230, 40)  # a nearer one: 12 x 12 px
+    window = search_window(CameraConfig(), LaserConfig(), FINDER, 640, 360)
+    assert find_dot(floor, FINDER, window) == (None, "no dot")
+    assert find_dot(draw_dot(floor, u, v), FINDER, window)[0] == pytest.approx((u, v), abs=0.1)
+
+
+@pytest.mark.parametrize("wall", [(40, 150, 50), (20, 20, 20), (245, 245, 245), (90, 200, 60)],
+                         ids=["green", "black", "white", "bright-green"])
+def test_the_dot_is_found_on_any_wall(wall):
+    u, v = dot_pixel(1.0)
+    image = np.full((360, 640, 3), wall, np.uint8)
+    reading = RangeFinder().step(draw_dot(image, u, v), 0.0)
+    assert reading.valid and reading.range_m == pytest.approx(1.0, rel=0.02)
 
 
 def test_the_search_window_follows_the_laser_column(texture):

@@ -157,6 +157,7 @@ class NavConfig:
     clear_frames: int = 6  # ...for this many frames in a row: a traversable path
     stop_range_m: float = 1.2  # following: a laser range below this...
     near_frames: int = 4  # ...for this many frames in a row stops, as a short TTC does...
+    lost_dot_s: float = 0.5  # "no dot" this soon after a dot within clear_range_m: the dot missed, not gone
     ttc_stop_s: float = 1.5  # ...a time to collision below this (the laser's within clear_range_m; the flow's without it)
     # A dot nearer than this is not a wall ahead: the drone stops at stop_range_m long before, and
     # the band's lowest rows see the far floor, whose green patches pass for a dot there.
@@ -184,7 +185,7 @@ class LaserFinderConfig:
     ring_inner_px: int = 4  # the ring the dot is compared with: a spot of σ ≈ 1.6 px has faded there
     ring_outer_px: int = 5
     max_dot_size_px: int = 8  # the dot's pixels above half its contrast fit in this, each way...
-    max_dot_aspect: float = 2.0  # ...and are no longer one way than this times the other (+1 px)
+    max_dot_aspect: float = 1.5  # ...and are no longer one way than this times the other (+1 px)
     candidate_peak_fraction: float = 0.7  # a second spot with this × the dot's contrast: "ambiguous"
     search_half_width_px: int = 4  # search this many px either side of the dot's column (0: all)
     min_range_m: float = 0.2  # the nearest the dot is looked for (with max_range_m: the band's rows)

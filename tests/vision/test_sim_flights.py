@@ -5,9 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gcs.config import CameraConfig, LaserConfig
+from gcs.config import CameraConfig, Config, LaserConfig
 from gcs.geometry import euler_zyx_to_quat
+from gcs.link.ardrone.pave import PaveSplitter, decode_pave_frames
+from gcs.link.video import H264Decoder
 from gcs.messages import ImuSample
+from gcs.sim.firmware import VideoEncoder
 from gcs.sim.render import Renderer
 from gcs.sim.world import make_world
 from gcs.vision.flow import FlowBalancer
@@ -133,3 +136,60 @@ def test_flow_expansion_ttc_approaching_the_end_wall(end_wall):
         result = balancer.step(image, k * DT, gyro((k - 1) * DT, k * DT, [0.0, 0.0, 0.0]) if k else [])
         if k >= 20:
             assert result.ttc_s == pytest.approx(range_m / speed, rel=0.2), k
+
+
+class WireVideo:
+    """Frames through the simulated drone's H.264 encoder and PaVE framing, then the station's
+    splitter and decoder, as they travel on the wire."""
+
+    def __init__(self) -> None:
+        self._encoder = VideoEncoder(Config())
+        self._splitter = PaveSplitter()
+        self._decoder = H264Decoder()
+
+    def __call__(self, k: int, image: np.ndarray) -> np.ndarray:
+        frames = []
+        for data, _ in self._encoder.encode(k * DT, k, image):
+            for packet in self._splitter.feed(data):
+                frames.extend(decode_pave_frames(self._decoder, packet))
+        assert len(frames) == 1
+        return frames[0].image
+
+
+@pytest.mark.slow
+def test_laser_through_h264_on_a_fast_approach_with_the_drone_swaying(end_wall):
+    """2.5 m to 0.3 m at 0.9 m/s, yawing ±0.25 rad and pitched forward, every frame through H.264:
+    the dot is read in nearly every frame, and nearly always within 0.2 m."""
+    finder, video = RangeFinder(), WireVideo()
+    read = within = 0
+    frames = int((2.5 - 0.3) / 0.9 / DT)
+    for k in range(frames):
+        range_m = 2.5 - 0.9 * k * DT
+        yaw = 0.25 * np.sin(2.0 * k * DT)
+        q_WB = euler_zyx_to_quat(0.0, 0.08, HEADING + yaw)
+        render = end_wall.render(np.array([CENTRE_X, -18.0 + range_m, HEIGHT]), q_WB, k)
+        assert render.laser_pixel is not None
+        reading = finder.step(video(k, render.image), k * DT)
+        read += reading.valid
+        within += reading.valid and abs(reading.range_m - render.laser_range_m) <= 0.2
+    assert read >= 0.95 * frames and within >= 0.95 * frames, (read, within, frames)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_laser_through_h264_sees_no_dot_down_the_corridor(seed):
+    """Flying down the corridor (its end far beyond the laser's 3 m), pitched forward as in
+    flight and yawing a little, through H.264: the far floor's green patches in the dot's band
+    are not read as a dot (the finder that took a dot's green level for it read one in half of
+    such frames; this one reads 2-3 %, small round green pieces of the floor's patterns)."""
+    world = make_world("corridor", seed)
+    renderer, finder, video = Renderer(world, CameraConfig(), LaserConfig(), seed=seed), RangeFinder(), WireVideo()
+    false_dots = frames = 0
+    for k, y in enumerate(np.arange(-0.5, -12.0, -0.9 * DT)):
+        q_WB = euler_zyx_to_quat(0.0, 0.1, HEADING + 0.1 * np.sin(1.5 * k * DT))
+        render = renderer.render(np.array([CENTRE_X, y, HEIGHT]), q_WB, k)
+        if render.laser_pixel is not None:
+            continue
+        frames += 1
+        false_dots += finder.step(video(k, render.image), k * DT).valid
+    assert frames > 300 and false_dots <= 0.05 * frames, (false_dots, frames)

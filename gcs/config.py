@@ -187,6 +187,10 @@ class LaserFinderConfig:
     max_dot_size_px: int = 8  # the dot's pixels above half its contrast fit in this, each way...
     max_dot_aspect: float = 1.5  # ...and are no longer one way than this times the other (+1 px)
     candidate_peak_fraction: float = 0.7  # a second spot with this × the dot's contrast: "ambiguous"
+    # Tracking: where the previous frame's dot was (within these px), this fraction of min_contrast will do
+    track_contrast_fraction: float = 0.5
+    track_dx_px: float = 2.0
+    track_dy_px: float = 4.0
     search_half_width_px: int = 4  # search this many px either side of the dot's column (0: all)
     min_range_m: float = 0.2  # the nearest the dot is looked for (with max_range_m: the band's rows)
     range_alpha: float = 0.4  # α-β filter on range: position gain

@@ -110,8 +110,8 @@ def ring_kernel(inner_px: int, outer_px: int) -> np.ndarray:
     return ((r >= inner_px) & (r <= outer_px + 0.5)).astype(np.uint8)
 
 
-def find_dot(image: np.ndarray, config: LaserFinderConfig,
-             window: tuple[int, int, int, int] | None = None) -> tuple[tuple[float, float] | None, str]:
+def find_dot(image: np.ndarray, config: LaserFinderConfig, window: tuple[int, int, int, int] | None = None,
+             previous: tuple[float, float] | None = None) -> tuple[tuple[float, float] | None, str]:
     """The sub-pixel centroid of the laser dot, or why there is none.
 
     A laser dot is a small round spot of added green light, brighter than *all* of its
@@ -132,6 +132,12 @@ def find_dot(image: np.ndarray, config: LaserFinderConfig,
     3. the strongest candidate is the dot, unless another (more than 3 px away) has at least
        ``candidate_peak_fraction`` of its contrast: "ambiguous".
 
+    Given the ``previous`` frame's dot, a candidate within ``track_dx_px`` across and
+    ``track_dy_px`` along the column of it needs only ``track_contrast_fraction`` of the contrast:
+    the dot is fixed to the camera (it moves only along its column, as the range changes, a few
+    pixels a frame at most), while the scene's green moves with the scene, so a dot once found is
+    kept through the frames where a texture edge or a green wall beside it takes its contrast down.
+
     Its centroid is weighted by the response above the half level. Only peaks inside ``window``
     count, and no nearer the image's edge than the ring's radius; the ring looks beyond the window.
 
@@ -139,6 +145,7 @@ def find_dot(image: np.ndarray, config: LaserFinderConfig,
         image: (H, W, 3) uint8 BGR frame.
         config: the detection thresholds.
         window: ``(x0, x1, y0, y1)`` to search, or ``None`` for the whole image.
+        previous: the dot's ``(x, y)`` in the frame before, or ``None``.
 
     Returns:
         ``((x, y), "")`` in pixels, or ``(None, reason)``: ``"no dot"`` or ``"ambiguous"``.
@@ -168,7 +175,10 @@ def find_dot(image: np.ndarray, config: LaserFinderConfig,
     min_contrast = max(float(config.min_contrast), config.noise_contrast_factor * roughness)
     inner = (slice(y0 - ay0, y1 - ay0), slice(x0 - ax0, x1 - ax0))
     searched = contrast[inner]
-    peaks = ((searched >= min_contrast) & (dominance[inner] >= config.min_dominance)
+    floor = min_contrast
+    if previous is not None and config.track_contrast_fraction < 1:
+        floor = max(config.track_contrast_fraction * min_contrast, config.noise_contrast_factor * roughness)
+    peaks = ((searched >= floor) & (dominance[inner] >= config.min_dominance)
              & (searched >= cv2.dilate(searched, np.ones((3, 3), np.uint8))))
     ys, xs = np.nonzero(peaks)
     if len(ys) == 0:
@@ -182,6 +192,9 @@ def find_dot(image: np.ndarray, config: LaserFinderConfig,
         if any(abs(y - dy) <= 3 and abs(x - dx) <= 3 for dy, dx, _, _ in dots):
             continue  # a plateau's other maximum
         peak = float(contrast[y, x])
+        if peak < min_contrast and not (previous is not None and abs(x + ax0 - previous[0]) <= config.track_dx_px
+                                        and abs(y + ay0 - previous[1]) <= config.track_dy_px):
+            continue  # weaker than a dot must be, and not where the dot was a frame ago
         top, left = max(y - r, 0), max(x - r, 0)
         box = response[top : y + r + 1, left : x + r + 1]
         half = float(surroundings[y, x]) + 0.5 * peak
@@ -352,10 +365,12 @@ class RangeFinder:
         self._t_s = float("nan")
         self._window_size: tuple[int, int] | None = None
         self._window = (0, 0, 0, 0)
+        self._previous: tuple[float, float] | None = None
 
     def reset(self) -> None:
-        """Forget the range filter."""
+        """Forget the range filter and the previous frame's dot."""
         self._range_m, self._rate_mps, self._t_s = float("nan"), 0.0, float("nan")
+        self._previous = None
 
     def step(self, image: np.ndarray, t_s: float) -> LaserReading:
         """Find the dot in ``image`` and update the range filter.
@@ -366,7 +381,8 @@ class RangeFinder:
 
         Returns:
             The reading; invalid (``range_m`` nan, ``reason`` set) without exactly one dot or when
-            the dot is beyond ``max_range_m``. The rate and TTC come from the filter, which
+            the dot is beyond ``max_range_m``. The dot found is the next frame's ``previous``
+            (:func:`find_dot`). The rate and TTC come from the filter, which
             coasts through short gaps and restarts after ``max_gap_s``.
 
         Raises:
@@ -379,7 +395,8 @@ class RangeFinder:
                 self._window = search_window(self.camera, self.laser, self.config, *size)
                 self._window_size = size
             window = self._window
-        pixel, reason = find_dot(image, self.config, window)
+        pixel, reason = find_dot(image, self.config, window, self._previous)
+        self._previous = pixel
         return self.read(pixel, reason, t_s)
 
     def read(self, pixel: tuple[float, float] | None, reason: str, t_s: float) -> LaserReading:

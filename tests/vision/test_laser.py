@@ -249,3 +249,20 @@ def test_the_fitted_calibration_ranges_through_the_finder(texture):
     for r in (0.4, 1.0, 2.2):
         reading = RangeFinder(camera, calibrated).step(draw_dot(scene, *dot_pixel(r, camera, truth)), 0.0)
         assert reading.range_m == pytest.approx(r, rel=0.01)
+
+
+def test_a_dot_found_is_tracked_where_a_bright_edge_beside_it_takes_its_contrast_down():
+    u, v = dot_pixel(1.0)
+    wall = np.full((360, 640, 3), 90, np.uint8)
+    wall[:, int(round(u)) + 4 :] = 255  # a white door frame 4 px right of the dot
+    image = draw_dot(wall, u, v, bgr=(60.0, 220.0, 90.0))  # dimmed by the video
+    window = search_window(CameraConfig(), LaserConfig(), FINDER, 640, 360)
+    assert find_dot(image, FINDER, window) == (None, "no dot")  # alone, too little contrast
+    tracked, reason = find_dot(image, FINDER, window, previous=(u, v + 1.5))
+    assert reason == "" and tracked == pytest.approx((u, v), abs=0.5)
+    assert find_dot(image, FINDER, window, previous=(u, v + 20.0))[0] is None  # not where it was
+    finder = RangeFinder()
+    assert finder.step(draw_dot(np.full((360, 640, 3), 90, np.uint8), u, v), 0.0).valid  # found in the clear...
+    assert finder.step(image, 1 / 30).valid  # ...then kept beside the edge
+    finder.reset()
+    assert not finder.step(image, 2 / 30).valid

@@ -25,7 +25,8 @@ turning camera sees no depth.
 
 A path is *clear* when the laser's range exceeds ``clear_range_m``, or no dot is found in range (it
 is farther than the finder sees), for ``clear_frames`` frames in a row: one frame's reading can be
-a dot lost in the texture. A turn holds its heading while it confirms a clear frame, so that how
+a dot lost in the texture. While following, a frame without a dot soon after a near one is the
+dot missed (:func:`dot_lost`): it neither counts towards a stop nor breaks the count. A turn holds its heading while it confirms a clear frame, so that how
 many frames confirm it does not depend on the turn rate or on how many frames the station keeps
 up with. A dot nearer than ``min_trusted_range_m`` is taken for no dot: the drone
 stops at ``stop_range_m``, long before a wall could be that near, and the finder's lowest rows
@@ -124,6 +125,8 @@ class NavMemory:
     frame_t_s: float = -math.inf  # the newest frame the law has seen
     clear_frames: int = 0  # frames in a row whose laser saw a clear path
     near_frames: int = 0  # frames in a row whose laser range was below stop_range_m
+    dot_range_m: float = math.nan  # the newest trusted laser range...
+    dot_t_s: float = -math.inf  # ...and its frame's time
     turn_sign: float = -1.0  # search and avoidance: +1 turns left, −1 right (clockwise)
     turn_from_rad: float = math.nan  # the navdata yaw where the turn began
     braked: bool = False  # avoiding: stopped, now turning
@@ -192,6 +195,15 @@ def trusted(laser: LaserReading | None, config: NavConfig) -> LaserReading | Non
         return dataclasses.replace(laser, valid=False, range_m=math.nan, reason="no dot",
                                    ttc_s=math.inf)
     return laser
+
+
+def dot_lost(memory: NavMemory, laser: LaserReading | None, t_s: float, config: NavConfig) -> bool:
+    """Whether a frame without a dot is the dot missed rather than gone beyond range: a dot nearer
+    than ``clear_range_m`` was read within ``lost_dot_s`` before. A wall near enough to matter
+    shows a dot; one that vanished from a wall that near was not read, it did not go away (a wall
+    does not move off, and a straight flight does not turn the dot off it)."""
+    return (laser is not None and not laser.valid and laser.reason == "no dot"
+            and t_s - memory.dot_t_s <= config.lost_dot_s and memory.dot_range_m < config.clear_range_m)
 
 
 def path_clear(laser: LaserReading | None, config: NavConfig) -> tuple[bool, str]:
@@ -310,15 +322,20 @@ def nav_step(memory: NavMemory, inputs: NavInput, config: NavConfig) -> tuple[Na
         laser = trusted(inputs.laser, config)
         clear = path_clear(laser, config)[0]
         near_frames = memory.near_frames
-        if laser is None or laser.valid or laser.reason in _FAR_REASONS:
+        if (laser is None or laser.valid or laser.reason in _FAR_REASONS) and not dot_lost(memory, laser, flow.t_s,
+                                                                                           config):
             near = laser is not None and laser.valid and (laser.range_m < config.stop_range_m or (
                 laser.range_m < config.clear_range_m and laser.ttc_s < config.ttc_stop_s))
             near_frames = near_frames + 1 if near else 0
-        # else (ambiguous, a green area): the dot is among a near wall's own green; the count holds
+        # else (ambiguous, a green area, a near dot lost): the dot is among a near wall's own
+        # green, or the video's compression dimmed it for a few frames; the count holds
+        dot_range_m, dot_t_s = memory.dot_range_m, memory.dot_t_s
+        if laser is not None and laser.valid:
+            dot_range_m, dot_t_s = laser.range_m, flow.t_s
         memory = dataclasses.replace(memory, frame_t_s=flow.t_s,
                                      yaw_command=balance_yaw(memory.yaw_command, flow.omega, flow.confidence, config),
                                      clear_frames=memory.clear_frames + 1 if clear else 0,
-                                     near_frames=near_frames)
+                                     near_frames=near_frames, dot_range_m=dot_range_m, dot_t_s=dot_t_s)
     memory, ekf_lost = _watch_vision(memory, inputs, config)
     command: Command | None = None
     speed = math.nan

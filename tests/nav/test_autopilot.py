@@ -210,3 +210,33 @@ def test_the_autopilot_reports_a_take_over_at_once_and_as_a_change_at_its_next_s
     assert pilot.status.mode == "manual" and "emergency" in pilot.status.reason  # before any step
     assert pilot.step(NavInput(0.06, drone(), 0.01)) is None
     assert pilot.status.previous == NavState.HOVER and pilot.status.state == NavState.MANUAL
+
+
+def test_a_near_dot_the_finder_misses_for_a_few_frames_still_stops_and_a_far_one_does_not():
+    """No dot, soon after a dot near enough to matter, is the dot missed (the video dimmed it), not
+    a clear path: the near count holds through it. After a far dot, or once the near one has been
+    missing for longer than ``lost_dot_s``, no dot is no dot."""
+    near = CONFIG.stop_range_m - 0.3
+    memory, t = following(), 10.0
+    for k in range(2 * CONFIG.near_frames):  # near, missed, near, missed, ...
+        reading = {"range_m": near} if k % 2 == 0 else {"reason": "no dot"}
+        memory, _, status = tick(memory, t, drone(v_x=0.9), **reading)
+        t += PERIOD
+    assert status.state == NavState.AVOID and "laser range" in status.reason
+    memory, t = following(), 10.0  # the same with the near dot last seen too long ago
+    memory, _, _ = tick(memory, t, drone(v_x=0.9), range_m=near)
+    t += CONFIG.lost_dot_s + PERIOD
+    for k in range(2 * CONFIG.near_frames):
+        memory, _, status = tick(memory, t, drone(v_x=0.9), reason="no dot")
+        t += PERIOD
+        assert status.state == NavState.FOLLOW_CORRIDOR and memory.near_frames == 0
+    memory, t = following(), 10.0  # a far dot gone: nothing held
+    memory, _, _ = tick(memory, t, drone(v_x=0.9), range_m=CONFIG.clear_range_m + 0.2)
+    memory, _, _ = tick(memory, t + PERIOD, drone(v_x=0.9), range_m=near)
+    memory, _, _ = tick(memory, t + 2 * PERIOD, drone(v_x=0.9), range_m=near)
+    assert memory.near_frames == 2
+    memory, _, _ = tick(memory, t + 3 * PERIOD, drone(v_x=0.9), reason="no dot")
+    assert memory.near_frames == 2  # held: the near dot was seen a frame ago
+    far, _, _ = tick(following(), t, drone(v_x=0.9), range_m=CONFIG.clear_range_m + 0.2)
+    far, _, _ = tick(far, t + PERIOD, drone(v_x=0.9), reason="no dot")
+    assert far.near_frames == 0 and far.clear_frames == 2  # beyond range: clear

@@ -304,8 +304,8 @@ def autopilot_table(config: Config, scenarios: list[str], seeds: list[int], dura
     """Every scenario × seed × sensor set flown (:func:`fly_autopilot`), ``jobs`` at a time in
     worker processes, or as Ray tasks with ``use_ray``; ``{"runs": [...], "summary": ...,
     "laser": ...}`` (:func:`summarize_flights`, and the range finder's figures against the truth,
-    :func:`gcs.eval.laser.summarize`, each run's counts replaced by its figures), the runs in the
-    order asked for."""
+    :func:`gcs.eval.laser.summarize`, each run's counts replaced by its figures, ``laser_finder``),
+    the runs in the order asked for."""
     work = [(scenario, seed, laser) for laser in sensors for scenario in scenarios for seed in seeds]
     results: list[dict | None] = [None] * len(work)
     if use_ray:
@@ -346,12 +346,12 @@ def autopilot_table(config: Config, scenarios: list[str], seeds: list[int], dura
 
 def laser_figures(runs: list[dict]) -> dict:
     """The finder's figures over ``runs`` (:func:`gcs.eval.laser.summarize`), each run's
-    ``laser_counts`` replaced by its own figures (``laser``), in place."""
+    ``laser_counts`` replaced by its own figures (``laser_finder``), in place."""
     summary = summarize_laser(runs)
     for run in runs:
         counts = run.pop("laser_counts", None)
         if counts is not None:
-            run["laser"] = summarize_laser([{"scenario": run["scenario"], "laser_counts": counts}])["all"]
+            run["laser_finder"] = summarize_laser([{"scenario": run["scenario"], "laser_counts": counts}])["all"]
     return summary
 
 

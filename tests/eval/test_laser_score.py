@@ -88,8 +88,8 @@ def test_gcs_eval_laser_prints_the_finders_figures_per_scenario():
         assert main(["eval", "--laser", "--scenario", "corridor", "--seed", "0", "--duration", "4",
                      "--no-estimators", "--json"]) == 0
     run = json.loads(out.getvalue())
-    assert run["laser_truth"] is True and run["laser"]["dot_frames"] > 0
-    assert run["laser"]["detected_percent"] > 90
+    assert run["laser_truth"] is True and run["laser"] is True  # flown with the laser on
+    assert run["laser_finder"]["dot_frames"] > 0 and run["laser_finder"]["detected_percent"] > 90
     text = io.StringIO()
     with contextlib.redirect_stdout(text):
         assert main(["eval", "--laser", "--scenario", "corridor", "--seed", "0", "--duration", "4",

@@ -33,9 +33,10 @@ def main(args: argparse.Namespace) -> int:
         raise EvalError("--link-faults is for --live flights: lock-step runs have no sockets to fault")
     config = gcs_config.load(getattr(args, "config", None))
     frame_rate = getattr(args, "frame_rate", None)
-    if frame_rate is not None and (args.euroc is not None or args.live or getattr(args, "autopilot", False)):
-        raise EvalError("--frame-rate is for lock-step runs of the estimators, not --euroc, --live or --autopilot "
-                        "(a live station keeps what its CPU allows)")
+    if frame_rate is not None and (args.euroc is not None or args.live or getattr(args, "autopilot", False)
+                                   or getattr(args, "laser", False)):
+        raise EvalError("--frame-rate is for lock-step runs of the estimators, not --euroc, --live, --autopilot or "
+                        "--laser (a live station keeps what its CPU allows)")
     if args.ideal and (args.euroc is not None or args.live):
         raise EvalError("--ideal is for lock-step runs: a dataset is what it is, and --live flies gcs serve's "
                         "simulated drone, which is the ideal one")

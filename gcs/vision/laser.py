@@ -2,10 +2,11 @@
 
 A green laser beside the camera, parallel to the optical axis and ``h`` below it, puts a dot ``δy``
 pixels below the focal centre; the ray to the dot makes the angle ``θ = m·δy + b`` with the optical
-axis and the range is ``D = h / tan θ``. The dot is the peak of *green dominance*
-``2G − max(R, B)`` standing out of its surroundings (a ring round it), small and round: not of
-raw green, so that white or grey surfaces (high G, but as high R and B) do not look like the dot,
-and not above an absolute level, which the video's compression takes a small dot under. Time to collision comes from an α-β filter on the range.
+axis and the range is ``D = h / tan θ``. The dot is a small, round peak of added green light,
+``2G − max(R, B)``, standing out of its surroundings (a ring round it): not of raw green, so that
+white or grey surfaces (high G, but as high R and B) do not look like the dot, and not above an
+absolute level, which the video's compression takes a small dot under (:func:`find_dot`). Time to
+collision comes from an α-β filter on the range.
 
 The pure functions do the math; :class:`RangeFinder` holds the range filter. No I/O here.
 """
@@ -208,7 +209,8 @@ def find_dot(image: np.ndarray, config: LaserFinderConfig, window: tuple[int, in
         weights = np.where(labels == label, box - half + 1.0, 0.0)
         gy, gx = np.mgrid[top : top + box.shape[0], left : left + box.shape[1]]
         total = float(weights.sum())
-        dots.append((y, x, peak, (float((weights * gx).sum() / total + ax0), float((weights * gy).sum() / total + ay0))))
+        centroid = (float((weights * gx).sum() / total + ax0), float((weights * gy).sum() / total + ay0))
+        dots.append((y, x, peak, centroid))
     if not dots:
         return None, "no dot"
     if len(dots) > 1 and dots[1][2] >= config.candidate_peak_fraction * dots[0][2]:

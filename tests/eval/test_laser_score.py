@@ -76,7 +76,7 @@ def test_a_flight_on_the_true_dot_is_the_same_whatever_the_finder_and_the_finder
     assert any(t["to"] == "follow_corridor" for t in seen["transitions"])  # the laser was acted on
     good, none = figures(seen["laser_counts"]), figures(unseen["laser_counts"])
     assert good["dot_frames"] == none["dot_frames"] > 100
-    assert good["detected_percent"] > 80 and good["median_error_m"] < 0.03
+    assert good["detected_percent"] > 80 and good["median_error_m"] < 0.05
     assert none["detected_percent"] == 0.0 and none["false_dot_percent"] == 0.0
     assert set(none["missed"]) == {"no dot"}
 

@@ -26,13 +26,14 @@ turning camera sees no depth.
 A path is *clear* when the laser's range exceeds ``clear_range_m``, or no dot is found in range (it
 is farther than the finder sees), for ``clear_frames`` frames in a row: one frame's reading can be
 a dot lost in the texture. While following, a frame without a dot soon after a near one is the
-dot missed (:func:`dot_lost`): it neither counts towards a stop nor breaks the count. A turn holds its heading while it confirms a clear frame, so that how
-many frames confirm it does not depend on the turn rate or on how many frames the station keeps
-up with. A dot nearer than ``min_trusted_range_m`` is taken for no dot: the drone
-stops at ``stop_range_m``, long before a wall could be that near, and the finder's lowest rows
-look at the far floor, whose green patches pass for a dot. Stick values follow :class:`gcs.messages.Move` (FLU: yaw > 0
-turns left); forward speed is a set-point, flown by a speed loop on the navdata's body velocity,
-and the altitude is held on the navdata's altitude.
+dot missed (:func:`dot_lost`): it neither counts towards a stop nor breaks the count. A turn
+holds its heading while it confirms a clear frame, so that how many frames confirm it does not
+depend on the turn rate or on how many frames the station keeps up with. A dot nearer than
+``min_trusted_range_m`` is taken for no dot: the drone stops at ``stop_range_m``, long before a
+wall could be that near, and the finder's lowest rows look at the far floor, whose green patches
+pass for a dot. Stick values follow :class:`gcs.messages.Move` (FLU: yaw > 0 turns left);
+forward speed is a set-point, flown by a speed loop on the navdata's body velocity, and the
+altitude is held on the navdata's altitude.
 
 :func:`nav_step` is pure: the memory and one control tick's inputs in, the next memory, the
 command (``None``: nothing new to send) and the status out; :class:`Autopilot` holds the memory.

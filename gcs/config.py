@@ -362,9 +362,6 @@ class EkfConfig:
     camera_rotation_sigma_rad: float = 0.0  # R_BC's prior σ per axis: > 0 estimates the mount's rotation
     intrinsics_sigma_px: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # fx, fy, cx, cy: > 0 estimates each
     accel_bias_prior_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)  # σ per axis of B; 0: ImuConfig's turn-on
-    gyro_scale_sigma: float = 0.0  # the gyro's scale factors' error (σ per axis), not estimated: rate-proportional noise
-    gyro_misalignment_sigma_rad: float = 0.0  # the gyro axes' misalignment against B (σ per axis), the same way
-    gyro_error_correlation_s: float = 2.0  # that noise gives a turn this long its systematic error's variance
     imu_noise_scale: float = 1.0  # × ImuConfig densities (> 1: an IMU noisier in flight than its ImuConfig says)
     max_imu_gap_s: float = 0.5  # an IMU gap is bridged with the last sample held up to this, then coasted blind
     gap_noise_scale: float = 10.0  # process noise std × this while the last sample is held

@@ -176,9 +176,6 @@ def real_world(config: Config, seed: int) -> World:
         calibration_pixel_sigma_px=calibration_pixel_sigma_px(config),
         mount_attitude_sigma_rad=mount_attitude_sigma_rad(config),
         accel_bias_prior_mps2=bias_prior,
-        # The gyro's scale factors and misalignment are not covered (EkfConfig.gyro_scale_sigma
-        # stays as configured, 0 by default): as rate-proportional attitude noise set to the
-        # plant's spreads they made the real-drone table worse (docs/evaluation.md).
     )
     filter_config = dataclasses.replace(config, camera=camera, ekf=ekf)
     sim_config = dataclasses.replace(config, plant=plant)

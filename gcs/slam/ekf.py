@@ -111,9 +111,6 @@ class Ekf:
         self._state: State | None = None
         self._start_samples: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, f_B, ω_B) of a tilted start
         self._P0 = np.diag(sigmas**2)
-        tau = e.gyro_error_correlation_s  # the gyro's scale and misalignment errors, as noise (propagate)
-        self._gyro_error_var_s = ((e.gyro_scale_sigma**2 * tau, e.gyro_misalignment_sigma_rad**2 * tau)
-                                  if e.gyro_scale_sigma > 0.0 or e.gyro_misalignment_sigma_rad > 0.0 else None)
         self._last_u: tuple[np.ndarray, np.ndarray] | None = None
         self._last_u_t = -math.inf  # when the last sample held in _last_u was measured
         self._blind_s = 0.0  # time coasted without IMU (:meth:`_bridge`)
@@ -244,7 +241,7 @@ class Ekf:
         if dt > 1.5 * period:  # a gap: bridge it (the last sample held, then blind), then this one's period
             self._bridge(dt - period)
             dt = t - self._state.t_s
-        propagate(self._state, a, w, dt, self._config.imu, e.imu_noise_scale, self._gyro_error_var_s)
+        propagate(self._state, a, w, dt, self._config.imu, e.imu_noise_scale)
         self._last_u, self._last_u_t = (a, w), t
         self._imu_since_frame += 1
 
@@ -312,7 +309,7 @@ class Ekf:
             steps = max(1, int(math.ceil(held_s / period - 1e-9)))
             scale = e.imu_noise_scale * e.gap_noise_scale
             for _ in range(steps):
-                propagate(state, *self._last_u, held_s / steps, self._config.imu, scale, self._gyro_error_var_s)
+                propagate(state, *self._last_u, held_s / steps, self._config.imu, scale)
         blind_s = duration_s - held_s
         if blind_s <= 1e-12:
             return
@@ -372,7 +369,7 @@ class Ekf:
         if dt > 1.5 / self._config.imu.rate_hz:
             self._bridge(dt)
         else:
-            propagate(state, *self._last_u, dt, self._config.imu, self._ekf.imu_noise_scale, self._gyro_error_var_s)
+            propagate(state, *self._last_u, dt, self._config.imu, self._ekf.imu_noise_scale)
         state.t_s = t
 
     def _grey(self, image: np.ndarray) -> np.ndarray | None:

@@ -128,26 +128,8 @@ def _noise_terms(imu: ImuConfig, scale: float) -> tuple[np.ndarray, np.ndarray, 
     return A, B, C
 
 
-def gyro_rate_error_noise(R_WB: np.ndarray, omega_B: np.ndarray, dt: float, scale_var_s: float,
-                          misalignment_var_s: float) -> np.ndarray:
-    """Process noise (3, 3) on the world-frame attitude error over one step from a gyro whose scale
-    factors and axis misalignment are not estimated.
-
-    Such a gyro reads ``(I + E) ω`` with ``E`` the unit's scale errors on the diagonal and its
-    misalignment off it, constant: a turn by an angle Δ leaves an attitude error ``E Δ`` that grows
-    with the turn, not with time, and that nothing but a view of what was seen before the turn
-    corrects (yaw is unobservable otherwise). Covered as white noise of variance
-    ``(σ_s² ω_i² + σ_m² (ω_j² + ω_k²)) τ dt`` per body axis ``i``, which gives a turn lasting ``τ``
-    exactly the systematic error's variance; ``scale_var_s`` is ``σ_s² τ``, ``misalignment_var_s``
-    ``σ_m² τ``. The body's axes are turned into W's: ``R diag(·) Rᵀ``.
-    """
-    w2 = np.asarray(omega_B, dtype=float) ** 2
-    var_B = scale_var_s * w2 + misalignment_var_s * (w2.sum() - w2)
-    return (R_WB * (var_B * dt)) @ R_WB.T
-
-
 def propagate(state: State, accel_mps2: np.ndarray, gyro_rad_s: np.ndarray, dt: float, imu: ImuConfig,
-              noise_scale: float = 1.0, gyro_error_var_s: tuple[float, float] | None = None) -> None:
+              noise_scale: float = 1.0) -> None:
     """Advance ``state`` (nominal and ``P``) by one IMU step of length ``dt`` (eq. 8).
 
     Args:
@@ -156,16 +138,11 @@ def propagate(state: State, accel_mps2: np.ndarray, gyro_rad_s: np.ndarray, dt: 
         dt: step [s] (> 0).
         imu: noise densities.
         noise_scale: multiplies the noise standard deviations (e.g. across a gap).
-        gyro_error_var_s: ``(σ_s² τ, σ_m² τ)`` of a gyro's scale and misalignment error covered as
-            noise (:func:`gyro_rate_error_noise`); ``None``: a gyro whose readings are exact but
-            for its bias and white noise.
     """
     f_B = np.asarray(accel_mps2, dtype=float) - state.b_a
     omega_B = np.asarray(gyro_rad_s, dtype=float) - state.b_g
     Phi = imu_transition(state.q_WB, f_B, omega_B, dt)
     Q = imu_process_noise(imu, dt, noise_scale)
-    if gyro_error_var_s is not None:
-        Q[THETA_SLICE, THETA_SLICE] += gyro_rate_error_noise(quat_to_rotation(state.q_WB), omega_B, dt, *gyro_error_var_s)
     state.p_B_in_W_m, state.v_B_in_W_mps, state.q_WB = strapdown_step(state.p_B_in_W_m, state.v_B_in_W_mps, state.q_WB, f_B, omega_B, dt)
     state.omega_B = omega_B
     state.t_s += dt

@@ -66,33 +66,3 @@ def test_the_accelerometer_bias_prior_is_per_axis_when_given():
     P0 = Ekf(told)._P0
     np.testing.assert_allclose(np.sqrt(np.diag(P0)[9:12]), [0.25, 0.25, 0.67])
     assert np.sqrt(np.diag(Ekf(config)._P0)[9:12]) == pytest.approx([config.imu.accel_turn_on_bias] * 3)
-
-
-def test_a_turn_grows_the_attitude_sigma_by_the_gyro_scale_and_misalignment_it_is_told():
-    """Not estimated, the gyro's scale and misalignment errors are noise in proportion to the rate:
-    a turn lasting the correlation time gets the systematic error's variance, ``(σ Δ)²``; hovering
-    gets nothing from them."""
-    config = Config()
-    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, gyro_scale_sigma=0.01,
-                                                               gyro_misalignment_sigma_rad=0.005,
-                                                               gyro_error_correlation_s=2.0))
-    rate, seconds = 0.8, 2.0
-    plain, covered = _turning(Ekf(config), seconds, rate), _turning(Ekf(told), seconds, rate)
-    extra = np.diag(covered.pose_covariance)[3:6] - np.diag(plain.pose_covariance)[3:6]
-    angle = rate * (seconds - IMU_DT)  # the first sample starts the filter
-    np.testing.assert_allclose(extra, [(0.005 * angle) ** 2, (0.005 * angle) ** 2, (0.01 * angle) ** 2], rtol=0.02)
-    still_plain, still_covered = _turning(Ekf(config), seconds, 0.0), _turning(Ekf(told), seconds, 0.0)
-    np.testing.assert_array_equal(still_covered.pose_covariance, still_plain.pose_covariance)
-
-
-def test_the_gyro_cover_is_the_configured_one_in_both_worlds():
-    """Off by default (docs/evaluation.md: as rate-proportional noise it competes with the time
-    offset's state); a configured one reaches the real-drone filter unchanged."""
-    from gcs.eval.perturb import ideal_world, real_world
-
-    config = Config()
-    assert real_world(config, 0).filter_config.ekf.gyro_scale_sigma == 0.0
-    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, gyro_scale_sigma=0.01,
-                                                               gyro_misalignment_sigma_rad=0.005))
-    for world in (real_world(told, 0), ideal_world(told)):
-        assert (world.filter_config.ekf.gyro_scale_sigma, world.filter_config.ekf.gyro_misalignment_sigma_rad) == (0.01, 0.005)

@@ -142,6 +142,10 @@ class NavConfig:
     min_confidence: float = 0.3  # below it the command decays to 0 instead of following Ω
     # forward speed: pitch = feed_forward · v + gain · (v − v_navdata)
     cruise_mps: float = 0.9
+    # ...but at most this far per frame the station keeps: a station short of CPU sees a wall in
+    # fewer frames, and its counts (near_frames, clear_frames) take longer, so it flies slower
+    max_step_per_frame_m: float = 0.1
+    frame_period_alpha: float = 0.2  # weight of the newest interval in the frame period's running mean
     speed_feed_forward_per_mps: float = 0.39  # steady tilt per m/s, as a stick fraction (drag / g / tilt max)
     speed_gain: float = 0.5  # pitch stick per m/s of forward speed error
     lateral_gain: float = 0.5  # roll stick per m/s of sideways speed (damps side-slip)

@@ -11,7 +11,7 @@ range exceeds a minimum. The states (:class:`NavState`):
 | ``acquire_target`` | hold still | ``hover`` when the EKF has the target, or after ``acquire_max_s`` |
 | ``hover`` | hold still | ``search`` after ``hover_s`` |
 | ``search`` | turn clockwise on the spot, holding while a clear path is confirmed | ``follow_corridor`` once the path is clear; ``land`` after ``search_max_s`` |
-| ``follow_corridor`` | cruise, yaw from the balance law | ``avoid`` on a short TTC or range; ``hover`` when vision is lost |
+| ``follow_corridor`` | cruise (slower when frames come seldom: :func:`cruise_mps`), yaw from the balance law | ``avoid`` on a short TTC or range; ``hover`` when vision is lost |
 | ``avoid`` | brake, then turn towards the side of less flow | ``follow_corridor`` once the path is clear; ``land`` after ``search_max_s`` |
 | ``land`` | Land, once | (stays) |
 | ``failsafe`` | Hover, once | ``hover`` when navdata is back; ``land`` when it stays silent |
@@ -124,6 +124,7 @@ class NavMemory:
     entry_sent: bool = False  # the state's one-shot command (TakeOff, Land, Hover) has gone
     yaw_command: float = 0.0  # the balance law's output after the newest frame
     frame_t_s: float = -math.inf  # the newest frame the law has seen
+    frame_period_s: float = math.nan  # the running mean of the interval between frames it has seen
     clear_frames: int = 0  # frames in a row whose laser saw a clear path
     near_frames: int = 0  # frames in a row whose laser range was below stop_range_m
     dot_range_m: float = math.nan  # the newest trusted laser range...
@@ -307,6 +308,25 @@ def _turn(memory: NavMemory, inputs: NavInput, config: NavConfig, stick: float) 
     return memory, hold(state, 0.0, memory.turn_sign * stick, config), done
 
 
+def _frame_period(memory: NavMemory, t_s: float, config: NavConfig) -> float:
+    """The running mean of the frame interval with a frame at ``t_s`` (the first frame: none yet)."""
+    if not math.isfinite(memory.frame_t_s):
+        return memory.frame_period_s
+    interval = t_s - memory.frame_t_s
+    if math.isnan(memory.frame_period_s):
+        return interval
+    return (1.0 - config.frame_period_alpha) * memory.frame_period_s + config.frame_period_alpha * interval
+
+
+def cruise_mps(memory: NavMemory, config: NavConfig) -> float:
+    """The forward speed to follow a corridor at: ``cruise_mps``, or slower when the frames come so
+    seldom that it would fly more than ``max_step_per_frame_m`` between two (a station short of
+    CPU: at 2.5 frames a second, 0.25 m/s instead of 0.9)."""
+    if not memory.frame_period_s > 0.0:
+        return config.cruise_mps
+    return min(config.cruise_mps, config.max_step_per_frame_m / memory.frame_period_s)
+
+
 def nav_step(memory: NavMemory, inputs: NavInput, config: NavConfig) -> tuple[NavMemory, Command | None, NavStatus]:
     """One control tick of the strategy (module doc).
 
@@ -334,6 +354,7 @@ def nav_step(memory: NavMemory, inputs: NavInput, config: NavConfig) -> tuple[Na
         if laser is not None and laser.valid:
             dot_range_m, dot_t_s = laser.range_m, flow.t_s
         memory = dataclasses.replace(memory, frame_t_s=flow.t_s,
+                                     frame_period_s=_frame_period(memory, flow.t_s, config),
                                      yaw_command=balance_yaw(memory.yaw_command, flow.omega, flow.confidence, config),
                                      clear_frames=memory.clear_frames + 1 if clear else 0,
                                      near_frames=near_frames, dot_range_m=dot_range_m, dot_t_s=dot_t_s)
@@ -403,7 +424,8 @@ def _autonomous(memory: NavMemory, inputs: NavInput, config: NavConfig,
             return _go(memory, S.HOVER, lost, t_s, few_features_since_s=math.nan), hold(state, 0.0, 0.0, config), 0.0
         close = too_close(memory, inputs, config)
         if close is None:
-            return memory, hold(state, config.cruise_mps, memory.yaw_command, config), config.cruise_mps
+            cruise = cruise_mps(memory, config)
+            return memory, hold(state, cruise, memory.yaw_command, config), cruise
         flow = inputs.flow
         less_flow_left = flow is not None and flow.omega < 0.0  # Ω < 0: the right side flows more
         side = "left" if less_flow_left else "right"
@@ -421,7 +443,8 @@ def _autonomous(memory: NavMemory, inputs: NavInput, config: NavConfig,
     if done is None:
         return memory, command, 0.0
     memory = _go(memory, S.FOLLOW_CORRIDOR, done, t_s)
-    return memory, hold(state, config.cruise_mps, memory.yaw_command, config), config.cruise_mps
+    cruise = cruise_mps(memory, config)
+    return memory, hold(state, cruise, memory.yaw_command, config), cruise
 
 
 class Autopilot:

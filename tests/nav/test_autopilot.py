@@ -9,7 +9,7 @@ import pytest
 
 from gcs.config import NavConfig
 from gcs.messages import DroneState, FlightState, FlowResult, Hover, Land, LaserReading, Move, TakeOff
-from gcs.nav.autopilot import NavInput, NavMemory, NavState, engage, hold, nav_step, path_clear, take_over
+from gcs.nav.autopilot import NavInput, NavMemory, NavState, cruise_mps, engage, hold, nav_step, path_clear, take_over
 
 CONFIG = NavConfig()
 PERIOD = CONFIG.control_period_s
@@ -240,3 +240,18 @@ def test_a_near_dot_the_finder_misses_for_a_few_frames_still_stops_and_a_far_one
     far, _, _ = tick(following(), t, drone(v_x=0.9), range_m=CONFIG.clear_range_m + 0.2)
     far, _, _ = tick(far, t + PERIOD, drone(v_x=0.9), reason="no dot")
     assert far.near_frames == 0 and far.clear_frames == 2  # beyond range: clear
+
+
+def test_a_station_that_keeps_few_frames_follows_slower():
+    """At 30 frames a second the corridor is followed at cruise_mps; at 2.5 (a station short of CPU)
+    at most max_step_per_frame_m per frame, so that a wall is still seen in time: such a flight
+    once met the corridor's end at 0.9 m/s, its stop counts taking 1.6 s."""
+    for fps, expected in ((30.0, CONFIG.cruise_mps), (2.5, CONFIG.max_step_per_frame_m * 2.5)):
+        memory, t = following(), 10.0
+        for _ in range(40):
+            t += 1.0 / fps
+            memory, command, status = tick(memory, t, drone(v_x=0.5))
+        assert status.state == NavState.FOLLOW_CORRIDOR
+        assert memory.frame_period_s == pytest.approx(1.0 / fps)
+        assert status.speed_set_mps == pytest.approx(expected) == cruise_mps(memory, CONFIG)
+    assert cruise_mps(NavMemory(), CONFIG) == CONFIG.cruise_mps  # no frames yet: nothing to go by

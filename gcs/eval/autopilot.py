@@ -36,6 +36,7 @@ from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval import metrics
 from gcs.eval.laser import LaserScore, print_laser
+from gcs.eval.laser import figures as finder_figures
 from gcs.eval.laser import summarize as summarize_laser
 from gcs.eval.pilot import start_placement
 from gcs.eval.scoring import EkfRow, Recorder, report
@@ -351,7 +352,7 @@ def laser_figures(runs: list[dict]) -> dict:
     for run in runs:
         counts = run.pop("laser_counts", None)
         if counts is not None:
-            run["laser_finder"] = summarize_laser([{"scenario": run["scenario"], "laser_counts": counts}])["all"]
+            run["laser_finder"] = finder_figures(counts)
     return summary
 
 

@@ -106,13 +106,15 @@ def figures(counts: dict) -> dict:
     }
 
 
+_FRAME_COUNTS = ("no_dot_frames", "false_dots", "false_dots_near", "dot_frames", "detected", "within_0_2_m",
+                 "within_10_percent")  # the plain counts of LaserScore.counts, summed as they are
+
+
 def add_counts(many: list[dict]) -> dict:
     """The sum of several runs' :meth:`LaserScore.counts`."""
-    total = {"no_dot_frames": 0, "false_dots": 0, "false_dots_near": 0, "dot_frames": 0, "detected": 0,
-             "within_0_2_m": 0, "within_10_percent": 0, "errors_m": [], "missed": Counter(), "bands": {}}
+    total = {**dict.fromkeys(_FRAME_COUNTS, 0), "errors_m": [], "missed": Counter(), "bands": {}}
     for counts in many:
-        for key in ("no_dot_frames", "false_dots", "false_dots_near", "dot_frames", "detected", "within_0_2_m",
-                    "within_10_percent"):
+        for key in _FRAME_COUNTS:
             total[key] += counts[key]
         total["errors_m"].extend(counts["errors_m"])
         total["missed"].update(counts["missed"])

@@ -51,6 +51,11 @@ MAX_WS_MESSAGE = 4096  # a layer toggle is a few dozen bytes
 # the station stops anyway. Unbounded (uvicorn's default), one viewer that stopped reading kept
 # the station up for good: the close of a socket with unsent data waits for the peer to read it.
 GRACEFUL_SHUTDOWN_S = 1
+# How long an idle HTTP connection is kept open. uvicorn's default (5 s) equals httpx's idle expiry
+# (5 s): a client reusing its connection just as the server closed it got a ReadError instead of an
+# answer, which failed a live flight's status poll. The server must outwait its clients; a stop
+# closes idle connections at once whatever this is.
+KEEP_ALIVE_S = 30
 # From the first SIGTERM or Ctrl-C, the stop (landing included) has this long; past it, every
 # thread's stack goes to stderr, for the next engineer, and the process exits at once (its
 # children end with it: gcs.lifeline). A station that hangs in its stop is worse than one that
@@ -614,8 +619,8 @@ def _server(app: FastAPI, station: Station, **options):
                 station.begin_stopping()
             await super().shutdown(sockets)
 
-    return StationServer(uvicorn.Config(app, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, ws=StationWebSocket,
-                                        **options))
+    return StationServer(uvicorn.Config(app, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, timeout_keep_alive=KEEP_ALIVE_S,
+                                        ws=StationWebSocket, **options))
 
 
 def _exit_watchdog(deadline_s: float) -> None:

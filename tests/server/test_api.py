@@ -6,6 +6,7 @@ import asyncio
 import json
 import os
 import signal
+import socket
 import time
 
 import cv2
@@ -65,6 +66,30 @@ def test_status_reports_link_flight_and_counters(api, station):
     assert resources["rss_bytes"] > 10e6  # a Python with numpy, OpenCV and FastAPI loaded
     assert resources["pipeline_backlog"] >= 0 and resources["scene_pending"] >= 0
     assert status["flight_state_received_s"] is not None  # navdata came, in some state
+
+
+def _get_status(sock: socket.socket) -> bytes:
+    """One ``GET /api/status`` on an open keep-alive connection; the answer's status line."""
+    sock.sendall(b"GET /api/status HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+    answer = b""
+    while b"\r\n\r\n" not in answer:
+        chunk = sock.recv(65536)
+        assert chunk, "the station closed the connection"
+        answer += chunk
+    head, _, body = answer.partition(b"\r\n\r\n")
+    length = int(next(line.split(b":")[1] for line in head.split(b"\r\n") if line.lower().startswith(b"content-length")))
+    while len(body) < length:
+        body += sock.recv(65536)
+    return head.split(b"\r\n")[0]
+
+
+def test_an_idle_connection_outlives_a_clients_keep_alive(station):
+    """HTTP clients keep an idle connection for 5 s (httpx) and reuse it; the station must still hold
+    it then, or a request sent as it closes fails."""
+    with socket.create_connection(("127.0.0.1", station.port), timeout=10.0) as sock:
+        assert _get_status(sock) == b"HTTP/1.1 200 OK"
+        time.sleep(6.0)
+        assert _get_status(sock) == b"HTTP/1.1 200 OK"
 
 
 # ------------------------------------------------------------------------------------------------

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import contextlib
 import dataclasses
 import functools
 import logging
@@ -174,8 +173,7 @@ class ReplayLink:
     async def stop(self) -> None:
         if self._task is not None:
             self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+            await asyncio.gather(self._task, return_exceptions=True)  # a cancel of stop() itself goes through
         if self._worker is not None:
             self._worker.shutdown(wait=True, cancel_futures=True)
         for stream in (self._frames, self._imu, self._states):

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import contextlib
 import dataclasses
 import functools
 import json
@@ -645,8 +644,9 @@ class SimServer:
     async def stop(self) -> None:
         for task in self._tasks:
             task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        # gather, not ``await task`` under suppress(CancelledError): that would also swallow a
+        # cancel of stop() itself, and a caller bounding the stop with a timeout would wait on.
+        await asyncio.gather(*self._tasks, return_exceptions=True)
         for closer in self._closers:
             closer.close()
         for client in self._video_clients:

@@ -124,9 +124,7 @@ class ArDroneLink:
         """Stop every task and close the sockets; the streams end."""
         for task in self._tasks:
             task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await asyncio.gather(*self._tasks, return_exceptions=True)  # a cancel of stop() itself goes through
         self._tasks = []
         for endpoint in (self._nav_socket, self._at_socket):
             if endpoint is not None:
@@ -287,8 +285,8 @@ class ArDroneLink:
                 await asyncio.sleep(self._config.video_reconnect_s)
             first = False
             try:
-                reader, writer = await asyncio.wait_for(
-                    asyncio.open_connection(self._host_ip, self._config.video_port), timeout=VIDEO_CONNECT_TIMEOUT_S)
+                async with asyncio.timeout(VIDEO_CONNECT_TIMEOUT_S):
+                    reader, writer = await asyncio.open_connection(self._host_ip, self._config.video_port)
             except (OSError, asyncio.TimeoutError) as exc:
                 log.debug("video connect failed: %s", exc)
                 continue
@@ -300,7 +298,8 @@ class ArDroneLink:
                 self.tap.link_event("video_connected", self._clock())
             try:
                 while True:
-                    data = await asyncio.wait_for(reader.read(1 << 16), timeout=VIDEO_SILENCE_S)
+                    async with asyncio.timeout(VIDEO_SILENCE_S):
+                        data = await reader.read(1 << 16)
                     if not data:
                         break
                     now = self._clock()

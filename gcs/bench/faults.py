@@ -291,7 +291,8 @@ async def _storm_client(url_of, deadline: float, rng: random.Random, counts: dic
                 stay = time.monotonic() + rng.uniform(0.2, 2.0)
                 with contextlib.suppress(TimeoutError):
                     while (left := stay - time.monotonic()) > 0:
-                        await asyncio.wait_for(ws.recv(), left)
+                        async with asyncio.timeout(left):
+                            await ws.recv()
                 if rng.random() < 1 / 3:
                     ws.transport.abort()  # gone without a close frame
                     counts["aborted"] += 1

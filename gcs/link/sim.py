@@ -79,7 +79,8 @@ class SimulatedArDrone:
                                          stdin=subprocess.PIPE, text=True)
         self.child_pid = self._process.pid
         try:
-            line = await asyncio.wait_for(asyncio.to_thread(self._process.stdout.readline), START_TIMEOUT_S)
+            async with asyncio.timeout(START_TIMEOUT_S):
+                line = await asyncio.to_thread(self._process.stdout.readline)
             ready = json.loads(line)
         except (asyncio.TimeoutError, json.JSONDecodeError) as exc:
             await self._end_child()

@@ -451,7 +451,8 @@ async def _serve_client(ws: WebSocket, clients: set[Client], client: Client, sen
         while True:
             item = await client.get()
             try:
-                await asyncio.wait_for(send(item), STALL_S)
+                async with asyncio.timeout(STALL_S):
+                    await send(item)
             except TimeoutError:
                 log.info("WebSocket client %d stopped reading (a send waited %.0f s): dropped", client.id, STALL_S)
                 return

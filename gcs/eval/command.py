@@ -11,7 +11,7 @@ import sys
 
 from gcs import config as gcs_config
 from gcs.errors import EvalError
-from gcs.eval.perturb import parse_departures, with_departures
+from gcs.sim.perturb import parse_departures, with_departures
 from gcs.eval.run import DEFAULT_DURATION_S, fly, fly_table, parse_scenarios, parse_seeds, parse_waits, write_tum_files
 from gcs.eval.scoring import report
 from gcs.eval.text import print_report, print_table, text

@@ -26,7 +26,7 @@ import numpy as np
 from gcs.config import Config
 from gcs.errors import EvalError
 from gcs.eval import metrics
-from gcs.eval.perturb import ideal_world, real_world
+from gcs.sim.perturb import ideal_world, real_world
 from gcs.eval.pilot import PathPilot, PilotConfig, cruise_speed_mps, start_placement
 from gcs.eval.scoring import EkfRow, EvalRun, Recorder, frame_nees, report, summarize
 from gcs.eval.tum import write_tum
@@ -64,7 +64,7 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         ideal: the simulated drone is exactly the filter's model (``config.imu``,
             ``config.camera``); False flies the real-drone plant (``config.plant``,
             ``config.plant_camera``, navdata losses) with the filter's calibration drawn round it
-            per seed (:func:`gcs.eval.perturb.real_world`). The run's ``draws`` say which.
+            per seed (:func:`gcs.sim.perturb.real_world`). The run's ``draws`` say which.
         frame_rate_hz: the station takes frames at this rate at most, dropping the others before
             the pipeline, as a station short of CPU keeps the latest frame (``None``: every frame
             of the camera's ``fps``).

@@ -73,7 +73,7 @@ class EvalRun:
         known_target: the EKF was given the known target; without it, it is monocular VIO
             whose scale only the IMU gives, and :func:`score` adds the Sim(3)-aligned figures.
         draws: the world flown (``{"world": "ideal"}``, or the real drone's calibration errors and
-            per-unit IMU errors: :func:`gcs.eval.perturb.real_world`); ``None``: not known (a
+            per-unit IMU errors: :func:`gcs.sim.perturb.real_world`); ``None``: not known (a
             recording's).
     """
 

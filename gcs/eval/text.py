@@ -68,7 +68,7 @@ def print_table(result: dict) -> None:
 
 
 def draws_text(draws: dict) -> str:
-    """A real-drone run's draws (:func:`gcs.eval.perturb.real_world`) on one line, with what the
+    """A real-drone run's draws (:func:`gcs.sim.perturb.real_world`) on one line, with what the
     filter made of the clock offset when the run says."""
     u = draws["imu_unit"]
     estimate = ""

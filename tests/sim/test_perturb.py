@@ -8,7 +8,7 @@ import pytest
 
 from gcs.config import CameraConfig, Config, ImuConfig, PlantConfig, from_dict
 from gcs.errors import EvalError
-from gcs.eval.perturb import ideal_world, parse_departures, perturbed_camera, real_world, with_departures
+from gcs.sim.perturb import ideal_world, parse_departures, perturbed_camera, real_world, with_departures
 from gcs.geometry import camera_mount, quat_to_rotvec, rotation_to_quat
 from gcs.sim.firmware import Lockstep, SimDrone
 

@@ -1,4 +1,5 @@
-"""The real-drone world of ``gcs eval``: a plant the filter does not know exactly.
+"""The real-drone world: a plant the filter does not know exactly, as ``gcs eval`` flies it in
+lock-step and a simulated drone can be built from.
 
 OpenVINS evaluates its filter in simulation against perturbed calibration
 (``sim_do_perturbation``); so does this. Per seed, :func:`real_world` draws how far the filter's

@@ -112,7 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
                        "navdata every E s), reorder=P, dup=P, delay=S, at_loss=P, video_cut=T[/D], video_stall=T/D, "
                        "reboot=T[/D] (sim only), seed=N; times in s from the start, e.g. "
                        "loss=0.1,burst=0.1/3,video_cut=20,reboot=40")
-    replay.set_defaults(sim_port_base=None, record=None, no_record=True, link_faults=None)
+    serve.add_argument("--plant", type=int, metavar="SEED",
+                       help="--source sim: fly seed SEED's real-drone plant (its IMU unit's biases, scale factors and "
+                       "misalignment, its camera, mount and late clock, its lossy navdata link; [plant], "
+                       "[plant_camera] of the config) with the EKF on the calibration drawn round it "
+                       "([calibration_spread]), as gcs eval --seed SEED does; SEED is the simulator's seed too "
+                       "(default: the ideal drone, exactly the filter's model)")
+    replay.set_defaults(sim_port_base=None, record=None, no_record=True, link_faults=None, plant=None)
 
     # gcs record repair FILE
     record = commands.add_parser("record", help="flight recordings")
@@ -142,6 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="move every port: navdata B, video B+1, AT B+2, control B+5 "
         "(default: the standard 5554, 5555, 5556, 5559)",
     )
+    sim.add_argument("--plant", type=int, metavar="SEED",
+                     help="be seed SEED's real-drone plant ([plant], [plant_camera] of the config, the camera's "
+                     "clock late by the seed's draw, navdata lost as on WiFi), as gcs eval --seed SEED flies it; "
+                     "SEED is the seed too (default: the ideal drone, exactly the filter's model)")
     sim.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     sim.add_argument("--exit-with", type=int, metavar="PID",
                      help="end when process PID, the parent, ends (however it ends): on its parent-death signal, "
@@ -227,19 +237,20 @@ def build_parser() -> argparse.ArgumentParser:
                           help="start the simulated drone exactly at W's origin, as gcs serve's does, instead of "
                           "drawing its start from the filter's start prior (to compare with --live)")
     evaluate.add_argument("--ideal", action="store_true",
-                          help="lock-step: fly the ideal drone, exactly the filter's model (its IMU noise, its "
+                          help="fly the ideal drone, exactly the filter's model (its IMU noise, its "
                           "camera, no clock offset, no lost navdata), instead of the real-drone plant with the "
                           "filter's calibration drawn round it per seed ([plant], [plant_camera], "
-                          "[calibration_spread] of the config)")
+                          "[calibration_spread] of the config); lock-step or --live (gcs serve without --plant)")
     evaluate.add_argument("--departures", metavar="LIST",
-                          help="lock-step, real-drone plant: which of its departures from the filter's model to fly "
+                          help="real-drone plant (lock-step or --live): which of its departures from the filter's model to fly "
                           "(default all; none, or a comma list of imu_bias, imu_scale, imu_misalignment, intrinsics, "
                           "mount, lever, time_offset, navdata): the others are taken back to the filter's model")
     evaluate.add_argument("--frame-rate", type=float, metavar="HZ",
                           help="lock-step: the station takes frames at this rate at most and drops the others, as "
                           "a station short of CPU does (default: all of the camera's 30 fps)")
     evaluate.add_argument("--live", action="store_true",
-                          help="fly a real gcs serve in real time over REST instead of lock-step, and add the "
+                          help="fly a real gcs serve in real time over REST instead of lock-step (gcs serve --plant "
+                          "SEED: the seed's real-drone plant, unless --ideal), and add the "
                           "station's figures: frames per stage, latency, CPU per process")
     evaluate.add_argument("--viewers", type=int, default=1, metavar="N",
                           help="--live: video viewers connected during the flight (default 1)")

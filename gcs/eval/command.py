@@ -37,12 +37,12 @@ def main(args: argparse.Namespace) -> int:
                                    or getattr(args, "laser", False)):
         raise EvalError("--frame-rate is for lock-step runs of the estimators, not --euroc, --live, --autopilot or "
                         "--laser (a live station keeps what its CPU allows)")
-    if args.ideal and (args.euroc is not None or args.live):
-        raise EvalError("--ideal is for lock-step runs: a dataset is what it is, and --live flies gcs serve's "
-                        "simulated drone, which is the ideal one")
+    if args.ideal and args.euroc is not None:
+        raise EvalError("--ideal is for simulated flights, lock-step or --live: a dataset is what it is")
     if getattr(args, "departures", None) is not None:
-        if args.ideal or args.euroc is not None or args.live:
-            raise EvalError("--departures is for lock-step runs of the real-drone plant, not --ideal, --euroc or --live")
+        if args.ideal or args.euroc is not None:
+            raise EvalError("--departures is for flights of the real-drone plant (lock-step or --live), not --ideal "
+                            "or --euroc")
         config = with_departures(config, parse_departures(args.departures))
     if args.euroc is not None:
         from gcs.eval.euroc import main as euroc_main  # a dataset replayed: no simulator, no known target

@@ -74,6 +74,9 @@ class LiveOptions:
             (:mod:`gcs.link.faults`), or ``None``.
         autopilot: the station's autopilot flies (module docstring), not the harness's pilot.
         laser: with ``autopilot``, False flies on the flow alone (``[nav] use_laser``).
+        ideal: the station's simulated drone is exactly the filter's model; False flies the seed's
+            real-drone plant with the EKF on the calibration drawn round it (``gcs serve --plant
+            SEED``, the lock-step evaluation's world for the seed: :func:`gcs.sim.perturb.plant_world`).
     """
 
     scenario: str = "corridor"
@@ -87,6 +90,7 @@ class LiveOptions:
     link_faults: str | None = None
     autopilot: bool = False
     laser: bool = True
+    ideal: bool = True
 
 
 # ------------------------------------------------------------------------------------------------
@@ -351,10 +355,15 @@ def fly_live(options: LiveOptions, config: Config | None = None) -> LiveFlight:
     sections = {"sim": {"scenario": options.scenario, "seed": options.seed}}
     if options.autopilot:
         sections["nav"] = {"use_laser": options.laser}
+    if not options.ideal:
+        # The plant and the spreads its calibration is drawn with, as this config has them
+        # (``--departures`` applied): the station and its simulated drone both read them.
+        sections.update(plant_sections(config))
     started = time.perf_counter()
     if options.link_faults is not None:
         parse_fault_spec(options.link_faults)  # refused here, in one line, rather than by the station
-    with ServeProcess(config=sections, link_faults=options.link_faults) as station:
+    with ServeProcess(config=sections, link_faults=options.link_faults,
+                      plant=None if options.ideal else options.seed) as station:
         raw = asyncio.run(_fly(station, options, config, world))
     recorder, seen = Recorder(), set()
     for received, message in raw["flight"].messages:
@@ -367,13 +376,33 @@ def fly_live(options: LiveOptions, config: Config | None = None) -> LiveFlight:
         recorder.add(t_s, truth, _imu(message), _ekf(message), math.nan if ekf is None else ekf["processing_ms"],
                      math.nan)
     figures = _station_figures(raw, config.camera.fps)
+    told = raw["flight"].polls[-1][2].get("world") if raw["flight"].polls else None
+    if told is None or told.get("world") != ("ideal" if options.ideal else "real"):
+        raise EvalError(f"the live station says it flies {told!r}, not the {'ideal' if options.ideal else 'real'} "
+                        "drone asked for")
     run = recorder.run(options.scenario, options.seed, options.duration_s, time.perf_counter() - started,
                        legs=raw["legs"], cruise_mps=raw["cruise_mps"], frames_in=figures["frames_in"],
                        frames_processed=figures["frames_processed"], frames_estimated=figures["estimator_frames"])
+    run = dataclasses.replace(run, draws=told)
     autopilot = None
     if options.autopilot:
         autopilot = autopilot_live_report(raw["flight"].messages, raw["t_command"], raw["t_end"], world)
     return LiveFlight(run, figures, autopilot)
+
+
+def plant_sections(config: Config) -> dict:
+    """The config sections a live station and its simulated drone draw a plant's world from
+    (``[plant]``, ``[plant_camera]``, ``[calibration_spread]``), as TOML-ready dicts."""
+    return {name: _toml_ready(dataclasses.asdict(getattr(config, name)))
+            for name in ("plant", "plant_camera", "calibration_spread")}
+
+
+def _toml_ready(value):
+    if isinstance(value, dict):
+        return {k: _toml_ready(v) for k, v in value.items() if v is not None}
+    if isinstance(value, (tuple, list)):
+        return [_toml_ready(v) for v in value]
+    return value
 
 
 def autopilot_live_report(messages: list[tuple[float, dict]], t_command: float, t_end: float,
@@ -466,7 +495,7 @@ def main(args, config: Config) -> int:
     sensors = parse_sensors(args.sensors) if autopilot else [True]
     duration = args.duration if args.duration is not None else LiveOptions.duration_s
     work = [LiveOptions(scenario, seed, duration, wait, viewers=args.viewers, link_faults=args.link_faults,
-                        autopilot=autopilot, laser=laser)
+                        autopilot=autopilot, laser=laser, ideal=bool(args.ideal))
             for laser in sensors for scenario in scenarios for seed in seeds for wait in waits]
     reports = []
     for k, options in enumerate(work, start=1):
@@ -479,7 +508,8 @@ def main(args, config: Config) -> int:
             flown = (f"autopilot ({'flow+laser' if options.laser else 'flow'}): "
                      f"{'COLLISION' if a['collision'] else 'no collision'}, {a['distance_m']:.1f} m at "
                      f"{a['mean_speed_mps']:.2f} m/s; ")
-        print(f"[{k}/{len(work)}] live {options.scenario} seed {options.seed}, {options.wait_s:g} s on the ground: "
+        world = "ideal drone" if options.ideal else "real-drone plant"
+        print(f"[{k}/{len(work)}] live {options.scenario} seed {options.seed} ({world}), {options.wait_s:g} s on the ground: "
               f"{flown}EKF final error {_text(e['final_error_m'], 3)} m (goal {e['final_error_goal_m']:.3f}), "
               f"ok {_text(e['ok_fraction_after_acquisition'], 3)} after acquisition; frames {st['vision_fraction']:.3f} "
               f"through vision, {st['estimator_fraction']:.3f} through the estimators", file=sys.stderr, flush=True)
@@ -507,13 +537,13 @@ def _text(value: float | None, digits: int) -> str:
 
 def _print(result: dict) -> None:
     runs = result["runs"] if "runs" in result else [result]
-    print("| scenario | seed | wait [s] | distance [m] | EKF final error [m] | goal [m] | ok after acq. | beyond walls "
+    print("| scenario | seed | world | wait [s] | distance [m] | EKF final error [m] | goal [m] | ok after acq. | beyond walls "
           "| vision | estimators | latency [ms] | CPU station / sim / EKF [%] |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in runs:
         e, st = r["ekf"], r["station"]
         cpu = st["cpu_percent"]
-        print(f"| {r['scenario']} | {r['seed']} | {r['wait_s']:g} | {r['distance_m']:.1f} | {_text(e['final_error_m'], 3)} "
+        print(f"| {r['scenario']} | {r['seed']} | {r.get('world', 'n/a')} | {r['wait_s']:g} | {r['distance_m']:.1f} | {_text(e['final_error_m'], 3)} "
               f"| {e['final_error_goal_m']:.3f} | {_text(e['ok_fraction_after_acquisition'], 3)} | {e['beyond_walls']} "
               f"| {st['vision_fraction']:.3f} | {st['estimator_fraction']:.3f} | {_text(st['latency_ms_median'], 1)} "
               f"| {cpu.get('station')} / {cpu.get('simulator')} / {cpu.get('estimators')} |")

@@ -103,6 +103,8 @@ class ServeProcess:
         home: the station's home: a new temporary folder unless given before :meth:`start` (a
             test's, prepared with a drone profile); removed by :meth:`stop` either way.
         link_faults: ``--link-faults`` (:mod:`gcs.link.faults`), or ``None``.
+        plant: ``--plant SEED``: the simulated drone is that seed's real-drone plant and the EKF
+            starts from its drawn calibration; ``None``: the ideal drone.
     """
 
     host: str = "127.0.0.1"
@@ -120,6 +122,7 @@ class ServeProcess:
     sim_pid: int | None = None
     home: Path | None = None
     link_faults: str | None = None
+    plant: int | None = None
 
     @property
     def base_url(self) -> str:
@@ -161,6 +164,8 @@ class ServeProcess:
             args += ["--token", self.token]
         if self.link_faults is not None:
             args += ["--link-faults", self.link_faults]
+        if self.plant is not None:
+            args += ["--plant", str(self.plant)]
         env = {**os.environ, "HOME": str(self.home), "XDG_CONFIG_HOME": str(self.home / ".config"),
                "XDG_DATA_HOME": str(self.home / ".local" / "share")}
         env.pop("GCS_CONFIG", None)

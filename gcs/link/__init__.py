@@ -81,7 +81,7 @@ EUROC = "euroc:"  # a EuRoC MAV dataset folder, replayed
 
 def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
               config_path: str | None = None, replay_speed: float = 1.0, replay_start_s: float = 0.0,
-              faults: FaultSpec | None = None) -> Link:
+              faults: FaultSpec | None = None, plant_seed: int | None = None) -> Link:
     """The link for a source string (module docstring); not started yet.
 
     Args:
@@ -94,6 +94,8 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
         replay_speed, replay_start_s: for a recording or a dataset, its speed and where to start [s].
         faults: put a fault-injecting relay between the station and the drone
             (:mod:`gcs.link.faults`); a live drone's source only.
+        plant_seed: the simulated drone is that seed's real-drone plant (``gcs sim --plant``);
+            ``sim`` only.
 
     Raises:
         LinkError: an unknown source or a malformed address.
@@ -105,7 +107,11 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
     if source == "sim":
         from gcs.link.sim import SimulatedArDrone
 
-        return SimulatedArDrone(config, port_base=sim_port_base, config_path=config_path, faults=faults)
+        return SimulatedArDrone(config, port_base=sim_port_base, config_path=config_path, faults=faults,
+                                plant_seed=plant_seed)
+    if plant_seed is not None:
+        raise ConfigError(f"--plant is for the simulated drone (--source sim), not {source!r}: a real drone or a "
+                          "recording is what it is")
     try:
         host = ardrone_host(source)
     except ConfigError as exc:

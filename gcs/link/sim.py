@@ -44,13 +44,19 @@ class SimulatedArDrone:
         config_path: the config file in force, handed to the child (the same camera, laser, IMU).
         faults: talk to the child through a fault-injecting relay (:mod:`gcs.link.faults`); its
             ``reboot=`` reboots the child (SIGUSR1).
+        plant_seed: the child is that seed's real-drone plant (``gcs sim --plant SEED``);
+            ``None``: the ideal drone.
+
+    Attributes:
+        world: which world the child says it flies, from its ready line (``{"world": "ideal"}``, or
+            the plant's seed and draws with its IMU unit); ``None`` until started.
     """
 
     simulated = True
     replay = None
 
     def __init__(self, config: Config, *, port_base: int | None = None, config_path: str | None = None,
-                 faults: FaultSpec | None = None) -> None:
+                 faults: FaultSpec | None = None, plant_seed: int | None = None) -> None:
         sim = config.sim
         ports = (sim.navdata_port, sim.video_port, sim.at_port, sim.control_port) if port_base is None else (
             port_base, port_base + 1, port_base + 2, port_base + 5)
@@ -62,6 +68,9 @@ class SimulatedArDrone:
             self._args += ["--port-base", str(port_base)]
         if config_path is not None:
             self._args += ["--config", str(config_path)]
+        if plant_seed is not None:
+            self._args += ["--plant", str(plant_seed)]
+        self.world: dict | None = None
         self._process: subprocess.Popen | None = None
         self._link = ArDroneLink(self._link_config, sim_truth=True, faults=faults, reboot=self._reboot_child)
         self.target_corners_W: np.ndarray | None = None
@@ -89,6 +98,7 @@ class SimulatedArDrone:
             await self._end_child()
             raise LinkError(f"the simulated drone could not start: {ready['error']} (or --sim-port-base B)")
         self.target_corners_W = np.asarray(ready["target_corners_W"], dtype=float)
+        self.world = ready.get("world")
         log.info("simulated drone (pid %d) ready: %s seed %s on ports %s", self.child_pid, ready["scenario"],
                  ready["seed"], ready["ports"])
         await self._link.start()

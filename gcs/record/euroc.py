@@ -164,6 +164,7 @@ class EurocTape:
 
     simulated = False
     target_corners_W = None
+    world = None  # a dataset is a real drone's
     camera: Camera = "front"
 
     def __init__(self, dataset: EurocDataset) -> None:

@@ -26,8 +26,9 @@ topic                         encoding / schema          what
 Foxglove's schemas go in as protobuf (``foxglove-schemas-protobuf``): their JSON form carries
 bytes as base64, a third more for the video, and protobuf is what Foxglove decodes fastest. Our
 own small messages are JSON with a JSON schema. Metadata records: ``gcs`` (version, source, start
-time, format version), ``config`` (the config in force, as TOML) and ``target`` (the known
-target's corners in W, JSON), when there is one.
+time, format version), ``config`` (the config in force, as TOML), ``target`` (the known
+target's corners in W, JSON), when there is one, and ``world`` (which world a simulated drone
+flew: ideal, or a real-drone plant's seed and draws, JSON), when known.
 """
 
 from __future__ import annotations
@@ -245,11 +246,15 @@ class FlightRecorder:
         clock: the monotonic clock the link's receive times are on (mapped to wall time here).
         truth_in_W: ``(R, t)`` taking the simulator's frame into W, where they differ (an
             evaluation that placed the drone's start), kept as metadata ``truth`` for scoring.
+        world: which world a simulated drone flew (``{"world": "ideal"}`` or a plant's seed and
+            draws), kept as metadata ``world``; ``None``: not said.
     """
 
     def __init__(self, path: str | Path, *, source: str, config: Config, target_corners_W: np.ndarray | None,
-                 clock=time.monotonic, truth_in_W: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 clock=time.monotonic, truth_in_W: tuple[np.ndarray, np.ndarray] | None = None,
+                 world: dict | None = None) -> None:
         self.path = Path(path)
+        self._world = world
         self._source = source
         self._config = config
         self._target = target_corners_W
@@ -292,6 +297,8 @@ class FlightRecorder:
             R, t = self._truth_in_W
             self._writer.add_metadata("truth", {"R_W_sim": json.dumps(np.asarray(R).tolist()),
                                                 "t_W_sim_m": json.dumps(np.asarray(t).tolist())})
+        if self._world is not None:
+            self._writer.add_metadata("world", {"json": json.dumps(self._world)})
         self._writer.flush()
         self._thread = threading.Thread(target=self._run, name="gcs-recorder", daemon=True)
         self._thread.start()

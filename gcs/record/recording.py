@@ -73,6 +73,7 @@ class RecordingInfo:
     end_s: float
     counts: dict[str, int]
     stats: ReadStats
+    world: dict | None = None
 
     @property
     def duration_s(self) -> float:
@@ -128,7 +129,20 @@ def inspect_recording(path: str | Path) -> RecordingInfo:
         path=path, source=gcs_meta.get("source", "unknown"), version=gcs_meta.get("version", "unknown"),
         config=_config(meta.get("config", {}).get("toml"), path), target_corners_W=_target(meta.get("target"), path),
         truth_in_W=_truth_in_W(meta.get("truth"), path), start_s=start, end_s=end, counts=counts,
-        stats=contents.stats)
+        stats=contents.stats, world=_world(meta.get("world"), path))
+
+
+def _world(meta: dict | None, path: Path) -> dict | None:
+    if not meta or "json" not in meta:
+        return None
+    try:
+        world = json.loads(meta["json"])
+    except ValueError:
+        world = None
+    if not isinstance(world, dict) or not isinstance(world.get("world"), str):
+        log.warning("%s: its 'world' metadata is not readable; the replay does not say which world it flew", path)
+        return None
+    return world
 
 
 def _config(toml: str | None, path: Path) -> Config | None:

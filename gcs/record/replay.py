@@ -57,6 +57,7 @@ class Tape(Protocol):
     simulated: bool
     target_corners_W: np.ndarray | None
     damage: str
+    world: dict | None  # which world a simulated drone flew (the recording's ``world`` metadata), if said
 
     def steps(self, from_s: float) -> Iterator[tuple[float, bool, Callable[[], list]]]:
         """From ``from_s`` on: ``(seconds into the tape, costly, inputs)``; a costly step (a video
@@ -91,6 +92,7 @@ class RecordingTape:
         self.duration_s = self.info.duration_s
         self.simulated = self.info.simulated
         self.target_corners_W = self.info.target_corners_W
+        self.world = self.info.world
         self.damage = self.info.stats.describe()
         self._full_navdata = config.ardrone.full_navdata
         self._drone = RecordedDrone(self._full_navdata)
@@ -142,6 +144,7 @@ class ReplayLink:
         self.tape = tape
         self.simulated = tape.simulated
         self.target_corners_W = tape.target_corners_W
+        self.world = tape.world
         self._check_speed(speed)
         self._speed = speed
         self._position_s = self._check_time(start_s)

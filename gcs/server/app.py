@@ -20,7 +20,7 @@ import struct
 import sys
 import threading
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.encoders import jsonable_encoder
@@ -31,7 +31,7 @@ from pydantic import BaseModel, Field
 
 from gcs import config as gcs_config
 from gcs.config import LaserConfig, ardrone_host
-from gcs.errors import GcsError, LinkError, RecordingError
+from gcs.errors import ConfigError, GcsError, LinkError, RecordingError
 from gcs.link import EUROC, open_link
 from gcs.link.faults import parse_fault_spec
 from gcs.record.library import RecordingLibrary, default_directory
@@ -42,6 +42,7 @@ from gcs.server.security import StationGuard, is_loopback, new_token
 from gcs.server.commands import CommandRefused
 from gcs.server.station import Station, StationSettings
 from gcs.server.telemetry import Telemetry
+from gcs.sim.perturb import plant_world
 from gcs.vision.overlay import LAYERS, layers_of
 
 log = logging.getLogger(__name__)
@@ -226,6 +227,10 @@ class StatusModel(BaseModel):
     processes: dict[str, int | None]
     recording: RecordingModel | None
     replay: ReplayModel | None
+    # Which world is flown: {"world": "ideal"} (the simulated drone is the filter's model) or
+    # {"world": "real", "seed": N, ...its draws} (gcs serve --plant N); a replay's is its recording's;
+    # None: a real drone, or a recording that does not say.
+    world: dict[str, Any] | None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -656,8 +661,21 @@ def main(args) -> int:
               f"     open http://{args.host}:{args.port}/?token={token}", file=sys.stderr, flush=True)
     # viser has no authentication of its own: the 3D view stays on loopback whatever --host says.
     faults = None if args.link_faults is None else parse_fault_spec(args.link_faults)
+    plant_seed = getattr(args, "plant", None)
+    world = {"world": "ideal"} if args.source == "sim" else None
+    if plant_seed is not None:
+        if args.source != "sim":
+            raise ConfigError(f"--plant is for the simulated drone (--source sim), not {args.source!r}: a real "
+                              "drone or a recording is what it is")
+        # The station's filter starts from the seed's calibration, drawn round the plant's; the child
+        # draws the same plant from the same config file and seed (gcs sim --plant SEED).
+        drawn = plant_world(config, plant_seed)
+        config, world = drawn.filter_config, drawn.draws
+        print(f"gcs: flying seed {plant_seed}'s real-drone plant; the EKF starts from its drawn calibration "
+              f"(intrinsics x {drawn.draws['intrinsics_factors']}, mount {drawn.draws['camera_rotation_deg']} deg, "
+              f"clock {1000 * drawn.draws['time_offset_error_s']:.1f} ms late)", file=sys.stderr, flush=True)
     link = open_link(args.source, config, sim_port_base=args.sim_port_base, config_path=args.config,
-                     replay_speed=args.speed, replay_start_s=args.start, faults=faults)
+                     replay_speed=args.speed, replay_start_s=args.start, faults=faults, plant_seed=plant_seed)
     if link.replay is not None:
         config = link.replay.config(config)  # a dataset brings its own camera
     library = None
@@ -666,7 +684,8 @@ def main(args) -> int:
             Path(config.recording.directory) if config.recording.directory else default_directory())
         library = RecordingLibrary(directory, config.recording.max_total_mb * 1_000_000)
         print(f"gcs: recording to {directory}/ (--no-record to stop)", file=sys.stderr, flush=True)
-    station = Station(config, link, StationSettings(source=args.source, viser_port=args.viser_port), library)
+    station = Station(config, link, StationSettings(source=args.source, viser_port=args.viser_port, world=world),
+                      library)
     app = create_app(station, token=token, loopback_only=loopback)
     print(f"gcs: dashboard on http://{args.host}:{args.port}/  3D view on http://127.0.0.1:{args.viser_port}/",
           file=sys.stderr, flush=True)

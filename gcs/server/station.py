@@ -57,12 +57,16 @@ class StationSettings:
         viser_host, viser_port: the 3D view's address.
         move_timeout_s: a move without a duration ends (hover) after this long unless repeated:
             a browser that dies with a key held must not fly the drone into a wall.
+        world: which world a simulated drone flies (:mod:`gcs.sim.perturb`: ``{"world": "ideal"}``
+            or a plant's seed and draws), shown in the status and kept in the recordings; ``None``
+            for a real drone.
     """
 
     source: str = "sim"
     viser_host: str = "127.0.0.1"
     viser_port: int = 8080
     move_timeout_s: float = 1.0
+    world: dict | None = None
 
 
 class Station:
@@ -245,7 +249,7 @@ class Station:
             raise CommandRefused(f"already recording to {self.recorder.path.name}")
         path = self.library.new_path(self.settings.source)
         recorder = FlightRecorder(path, source=self.settings.source, config=self.config,
-                                  target_corners_W=self.link.target_corners_W)
+                                  target_corners_W=self.link.target_corners_W, world=self.world)
         recorder.start()
         self.library.enforce_cap(keep=path)
         self.recorder = recorder
@@ -402,7 +406,20 @@ class Station:
                           "simulator": self.link.child_pid},
             "recording": self.recording_status(),
             "replay": None if self.link.replay is None else self.link.replay.status(),
+            "world": self.world,
         })
+
+    @property
+    def world(self) -> dict | None:
+        """Which world is flown (:attr:`StationSettings.world`), with what the simulated drone says
+        of itself (its IMU unit); a replay's is its recording's."""
+        if self.link.replay is not None:
+            return getattr(self.link.replay, "world", None)
+        world = self.settings.world
+        told = getattr(self.link, "world", None)
+        if world is not None and told is not None:
+            world = {**world, **{k: v for k, v in told.items() if k not in world}}
+        return world
 
     def resources(self) -> dict:
         """What the station holds, counted on the objects: tasks on the loop, open file descriptors,

@@ -75,7 +75,7 @@ from gcs.link.ardrone.navdata import (
     TimeOption,
     encode_navdata,
 )
-from gcs.errors import LinkError
+from gcs.errors import LinkError, SimError
 from gcs.lifeline import die_with_parent, watch_pipe
 from gcs.link.ardrone.pave import PaveFrameType, encode_pave, h264_pave_header
 from gcs.link.ports import port_in_use
@@ -84,6 +84,7 @@ from gcs.link.video import H264Encoder
 from gcs.messages import DroneState, FlightState, Frame, ImuSample, SimTruth
 from gcs.sim.dynamics import DroneDynamics
 from gcs.sim.imu import ImuModel
+from gcs.sim.perturb import plant_world
 from gcs.sim.plant import NavdataLoss, PoseHistory
 from gcs.sim.render import Render, Renderer
 from gcs.sim.ultrasound import Ultrasound
@@ -597,6 +598,8 @@ class SimServer:
         self._control_writers: list[asyncio.StreamWriter] = []
         self._handlers: set[asyncio.Task] = set()  # one per connected TCP client
         self._encoder = VideoEncoder(drone.config)
+        # A plant's navdata crosses a lossy WiFi, as in lock-step: the datagrams it loses are never sent.
+        self.navdata_loss = None if drone.plant is None else NavdataLoss(drone.plant, drone.seed)
         self._render_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-render")
         self._encode_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-encode")
         self._render_busy = False
@@ -673,6 +676,9 @@ class SimServer:
             due = int((time.monotonic() - start) / TICK_S)
             while self.drone.ticks < due:
                 datagram = self.drone.tick()
+                if datagram is not None and self.navdata_loss is not None and self.navdata_loss.loses(
+                        self.drone.t_s, TICK_S):
+                    datagram = None
                 if datagram is not None and self.navdata_client is not None and self._navdata is not None:
                     self._navdata.sendto(datagram, self.navdata_client)
                 if self.drone.frame_due():
@@ -877,14 +883,15 @@ class Lockstep:
 
 
 def server_from_config(config: Config, *, scenario: str | None = None, seed: int | None = None,
-                       host: str | None = None, port_base: int | None = None) -> SimServer:
-    """A :class:`SimServer` on the configured (or moved) ports."""
+                       host: str | None = None, port_base: int | None = None, plant: bool = False) -> SimServer:
+    """A :class:`SimServer` on the configured (or moved) ports; ``plant``: the drone as built
+    (:class:`SimDrone`), with its navdata losses."""
     sim = config.sim
     if port_base is not None:
         ports = (port_base, port_base + 1, port_base + 2, port_base + 5)
     else:
         ports = (sim.navdata_port, sim.video_port, sim.at_port, sim.control_port)
-    return SimServer(SimDrone(config, scenario, seed), host or sim.host, *ports)
+    return SimServer(SimDrone(config, scenario, seed, plant=plant), host or sim.host, *ports)
 
 
 async def serve(server: SimServer, duration_s: float | None = None, ready=None) -> None:
@@ -908,13 +915,24 @@ def main(args) -> int:
         die_with_parent(args.exit_with)
         watch_pipe(sys.stdin.buffer)
     config = gcs_config.load(args.config)
-    server = server_from_config(config, scenario=args.scenario, seed=args.seed, host=args.host,
-                                port_base=args.port_base)
+    plant_seed = getattr(args, "plant", None)
+    world = {"world": "ideal"}
+    if plant_seed is not None:
+        if args.seed is not None and args.seed != plant_seed:
+            raise SimError(f"--plant {plant_seed} is the drone's seed too: --seed {args.seed} contradicts it "
+                           "(leave --seed out)")
+        drawn = plant_world(config, plant_seed)
+        config, world = drawn.sim_config, drawn.draws
+    server = server_from_config(config, scenario=args.scenario, seed=args.seed if plant_seed is None else plant_seed,
+                                host=args.host, port_base=args.port_base, plant=plant_seed is not None)
+    if plant_seed is not None:
+        world = {**world, "imu_unit": server.drone.imu.unit.as_dict()}
 
     def ready(srv: SimServer) -> None:
         # One JSON line on stdout: what a parent process (gcs.link.sim) needs to fly it.
         print(json.dumps({"scenario": srv.drone.scenario, "seed": srv.drone.seed, "host": srv.host,
-                          "ports": srv.ports, "target_corners_W": srv.drone.world.target_corners_W.tolist()}),
+                          "ports": srv.ports, "target_corners_W": srv.drone.world.target_corners_W.tolist(),
+                          "world": world}),
               flush=True)
         print(f"simulated AR.Drone 2.0 ready on {srv.host}: navdata {srv.ports['navdata']}, "
               f"video {srv.ports['video']}, AT {srv.ports['at']}, control {srv.ports['control']}",

@@ -1,5 +1,5 @@
 """The real-drone world: a plant the filter does not know exactly, as ``gcs eval`` flies it in
-lock-step and a simulated drone can be built from.
+lock-step and ``gcs serve --plant SEED`` (``gcs sim --plant SEED``) flies it live.
 
 OpenVINS evaluates its filter in simulation against perturbed calibration
 (``sim_do_perturbation``); so does this. Per seed, :func:`real_world` draws how far the filter's
@@ -11,6 +11,9 @@ rotation and the intrinsics as states from priors of those spreads (``EkfConfig.
 ``camera_rotation_sigma_rad``, ``intrinsics_sigma_px``), the biases from the real spread
 (``accel_bias_prior_mps2``), and covers the rest in its noise model (``calibration_pixel_sigma_px``,
 ``mount_attitude_sigma_rad``).
+
+A world is a pure draw from the config and the seed, so the station and its simulated drone, in
+two processes, each draw the same one from the same config file and seed.
 
 :func:`ideal_world` is the other table's: the plant is exactly the filter's model.
 :func:`with_departures` keeps only some of the plant's departures from that model (``gcs eval
@@ -25,7 +28,7 @@ import math
 import numpy as np
 
 from gcs.config import CameraConfig, Config
-from gcs.errors import EvalError
+from gcs.errors import EvalError, SimError
 from gcs.geometry import camera_mount, quat_from_rotvec, quat_to_rotation
 
 # A feature's typical distance from the principal point [px]: the calibration's intrinsics
@@ -189,5 +192,34 @@ def real_world(config: Config, seed: int) -> World:
     return World(filter_config, sim_config, True, draws)
 
 
-__all__ = ["DEPARTURES", "World", "calibration_pixel_sigma_px", "ideal_world", "mount_attitude_sigma_rad", "parse_departures",
+SEED_MAX = 2**32 - 1  # the random streams take a seed of 32 bits (the navdata losses' is masked to them)
+
+
+def check_plant_seed(seed: int) -> int:
+    """``seed`` as a plant's seed (``--plant SEED``): an integer from 0 to :data:`SEED_MAX`.
+
+    Raises:
+        SimError: anything else.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise SimError(f"--plant: expected a seed from 0 to {SEED_MAX}, got {seed!r}")
+    return seed
+
+
+def plant_world(config: Config, seed: int) -> World:
+    """The world ``gcs serve --plant SEED`` flies: :func:`real_world` of ``seed`` with the
+    simulator's seed (its scenario's textures, its IMU unit, its navdata losses) set to ``seed``
+    too, as one ``gcs eval --seed SEED`` run has them. The station runs
+    ``filter_config``; its simulated drone, ``sim_config`` with ``SimDrone(plant=True)``.
+
+    Raises:
+        SimError: a seed :func:`check_plant_seed` refuses.
+    """
+    seed = check_plant_seed(seed)
+    config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, seed=seed))
+    world = real_world(config, seed)
+    return dataclasses.replace(world, draws={**world.draws, "seed": seed})
+
+
+__all__ = ["DEPARTURES", "SEED_MAX", "World", "check_plant_seed", "plant_world", "calibration_pixel_sigma_px", "ideal_world", "mount_attitude_sigma_rad", "parse_departures",
            "perturbed_camera", "real_world", "with_departures"]

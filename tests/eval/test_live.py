@@ -119,8 +119,8 @@ def test_the_live_harness_flies_the_autopilot_and_scores_it_as_lock_step_does(ca
     """``gcs eval --autopilot --live``: engaged on a real gcs serve, it takes off, finds the target,
     searches and follows the corridor on its own; the harness scores it from the telemetry (whether
     it collides is the lock-step table's to measure, over many flights)."""
-    assert main(["eval", "--autopilot", "--live", "--scenario", "corridor", "--seed", "0", "--duration", "25",
-                 "--json"]) == 0
+    assert main(["eval", "--autopilot", "--live", "--ideal", "--scenario", "corridor", "--seed", "0", "--duration",
+                 "25", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     flight = result["autopilot"]
     states = flight["time_in_state_s"]

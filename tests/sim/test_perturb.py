@@ -101,8 +101,10 @@ def test_a_plant_config_is_checked_like_any_section():
 def test_ideal_is_refused_where_there_is_no_plant_to_choose(capsys):
     from gcs.cli import main
 
-    assert main(["eval", "--ideal", "--live"]) == 2
-    assert "--ideal is for lock-step runs" in capsys.readouterr().err
+    assert main(["eval", "--ideal", "--euroc", "/nonexistent"]) == 2
+    assert "--ideal is for simulated flights" in capsys.readouterr().err
+    assert main(["eval", "--ideal", "--live", "--departures", "mount"]) == 2
+    assert "--departures is for flights of the real-drone plant" in capsys.readouterr().err
     assert main(["eval", "corridor", "--ideal"]) == 2
     assert "--ideal" in capsys.readouterr().err
 

@@ -269,7 +269,9 @@ async function pollStatus() {
   const s = result.data;
   $("st-camera").textContent = s.camera;
   showLosses(s.link);
-  $("st-source").textContent = s.replay ? `replay of ${s.source.split("/").pop()}` : s.simulated ? "simulated drone" : s.source;
+  // A seed's real-drone plant (gcs serve --plant SEED, or a replay of its recording) is said as such.
+  const plant = s.world && s.world.world === "real" ? `, real-drone plant seed ${s.world.seed}` : "";
+  $("st-source").textContent = (s.replay ? `replay of ${s.source.split("/").pop()}` : s.simulated ? "simulated drone" : s.source) + plant;
   showRecording(s);
   showReplay(s.replay);
   if (!cameraRequest) {

@@ -4,6 +4,7 @@ and the status and the recording say so. Bad seeds and sources are refused befor
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import math
 import time
@@ -14,7 +15,8 @@ import pytest
 
 from gcs.cli import main
 from gcs.config import Config
-from gcs.eval.station import ServeProcess
+from gcs.eval.station import SIM_PORT_SPAN, ServeProcess, free_ports
+from gcs.link.ardrone.navdata import decode_navdata
 from gcs.record.flight import FlightRecorder
 from gcs.record.recording import inspect_recording
 from gcs.sim.firmware import SimDrone, server_from_config
@@ -103,3 +105,47 @@ def test_gcs_serve_flies_the_seeds_plant_with_the_filter_on_its_drawn_calibratio
 
 def test_gcs_serve_without_plant_says_it_flies_the_ideal_drone(api):
     assert api.get("/api/status").json()["world"] == {"world": "ideal"}
+
+
+class _Navdata(asyncio.DatagramProtocol):
+    def __init__(self) -> None:
+        self.sequences: list[int] = []
+
+    def datagram_received(self, data: bytes, addr: tuple) -> None:
+        self.sequences.append(decode_navdata(data).sequence)
+
+
+def _lost_on_the_socket(config: Config, plant: bool, seconds: float) -> tuple[int, int | None, int]:
+    """Run a simulated drone in real time for ``seconds``, a client waking its navdata every 0.2 s:
+    (sequence numbers missing on the socket, the server's own count of losses, datagrams received)."""
+
+    async def scenario() -> tuple[int, int | None, int]:
+        server = server_from_config(config, seed=SEED, plant=plant, port_base=free_ports(SIM_PORT_SPAN))
+        await server.start()
+        loop = asyncio.get_running_loop()
+        transport, receiver = await loop.create_datagram_endpoint(_Navdata, local_addr=("127.0.0.1", 0))
+        try:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                transport.sendto(b"\x01\x00\x00\x00", ("127.0.0.1", server.ports["navdata"]))
+                await asyncio.sleep(0.2)
+        finally:
+            transport.close()
+            await server.stop()
+        seq = receiver.sequences
+        missing = sum(b - a - 1 for a, b in zip(seq, seq[1:]) if b > a)
+        return missing, None if server.navdata_loss is None else server.navdata_loss.lost, len(seq)
+
+    return asyncio.run(asyncio.wait_for(scenario(), seconds + 10.0))
+
+
+@pytest.mark.slow
+def test_the_plants_navdata_is_lost_on_the_socket_as_in_lock_step_and_the_ideal_drones_is_not():
+    """On loopback nothing is lost but what the plant's WiFi loses: the sequence numbers missing
+    are the server's own count (1 % singly and bursts of 20–39 ms: a few in 4 s of 200 Hz)."""
+    world = plant_world(Config(), SEED)
+    missing, lost, received = _lost_on_the_socket(world.sim_config, True, 4.0)
+    assert received > 100 and lost is not None and lost > 0
+    assert missing == lost, (missing, lost, received)
+    missing, lost, received = _lost_on_the_socket(Config(), False, 2.0)
+    assert received > 100 and lost is None and missing == 0

@@ -56,6 +56,9 @@ log = logging.getLogger(__name__)
 
 CLOCK_TICKS_PER_S = os.sysconf("SC_CLK_TCK")
 TELEMETRY_TIMEOUT_S = 5.0
+# A station on a machine that other work oversubscribes (load average 15 on 2 cores) took over a
+# minute to start: one slow start must not end a table of flights.
+START_TIMEOUT_S = 180.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -362,7 +365,7 @@ def fly_live(options: LiveOptions, config: Config | None = None) -> LiveFlight:
     started = time.perf_counter()
     if options.link_faults is not None:
         parse_fault_spec(options.link_faults)  # refused here, in one line, rather than by the station
-    with ServeProcess(config=sections, link_faults=options.link_faults,
+    with ServeProcess(config=sections, link_faults=options.link_faults, start_timeout_s=START_TIMEOUT_S,
                       plant=None if options.ideal else options.seed) as station:
         raw = asyncio.run(_fly(station, options, config, world))
     recorder, seen = Recorder(), set()

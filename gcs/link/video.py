@@ -25,6 +25,7 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 _START_CODE = b"\x00\x00\x01"
+DEFAULT_BIT_RATE = 1_500_000  # [bit/s] what the encoder aims at unless told
 _SLICE_TYPES = frozenset(range(1, 6))  # NAL types that carry picture data
 
 
@@ -67,6 +68,9 @@ class DecoderStats:
         frames: images returned.
         skipped_before_keyframe: packets skipped before the stream's first IDR.
         skipped_after_error: packets skipped after a decoder error, waiting for the next IDR.
+        skipped_after_loss: packets skipped after frames lost before them (:meth:`H264Decoder.lost`),
+            waiting for the next IDR.
+        losses: the times frames were lost.
         errors: packets FFmpeg rejected.
     """
 
@@ -74,6 +78,8 @@ class DecoderStats:
     frames: int = 0
     skipped_before_keyframe: int = 0
     skipped_after_error: int = 0
+    skipped_after_loss: int = 0
+    losses: int = 0
     errors: int = 0
 
 
@@ -88,6 +94,9 @@ class H264Decoder:
         self._frames = 0
         self._skipped_before_keyframe = 0
         self._skipped_after_error = 0
+        self._skipped_after_loss = 0
+        self._losses = 0
+        self._lost = False  # the wait for an IDR is a loss's, not an error's
         self._errors = 0
 
     @property
@@ -96,8 +105,17 @@ class H264Decoder:
         return DecoderStats(
             packets=self._packets, frames=self._frames,
             skipped_before_keyframe=self._skipped_before_keyframe,
-            skipped_after_error=self._skipped_after_error, errors=self._errors,
+            skipped_after_error=self._skipped_after_error, skipped_after_loss=self._skipped_after_loss,
+            losses=self._losses, errors=self._errors,
         )
+
+    def lost(self) -> None:
+        """Frames of the stream were lost before the next access unit: skip until the next IDR,
+        since what follows is predicted from a picture this decoder never had (FFmpeg would
+        conceal the hole and hand on a smeared picture without an error)."""
+        self._losses += 1
+        if self._started and not self._waiting:
+            self._waiting, self._lost = True, True
 
     @property
     def framerate(self) -> float | None:
@@ -130,13 +148,15 @@ class H264Decoder:
             return []
         if self._waiting:
             if NalType.IDR not in types:
-                if self._started:
-                    self._skipped_after_error += 1
-                else:
+                if not self._started:
                     self._skipped_before_keyframe += 1
+                elif self._lost:
+                    self._skipped_after_loss += 1
+                else:
+                    self._skipped_after_error += 1
                 return []
             self._started = True
-            self._waiting = False
+            self._waiting = self._lost = False
         return self._decode_packet(av.Packet(payload), display_size)
 
     def decode_annexb(self, data: bytes) -> list[np.ndarray]:
@@ -175,7 +195,7 @@ class H264Decoder:
             images = [_to_bgr(frame, display_size) for frame in self._codec.decode(packet)]
         except (av.FFmpegError, ValueError) as exc:
             self._errors += 1
-            self._waiting = True
+            self._waiting, self._lost = True, False
             logger.debug("H.264 packet rejected (%s); waiting for the next IDR", exc)
             return []
         self._frames += len(images)
@@ -202,7 +222,7 @@ class H264Encoder:
 
     def __init__(
         self, width: int = 640, height: int = 360, fps: float = 30.0, gop: int = 15,
-        bit_rate: int = 1_500_000, preset: str = "ultrafast",
+        bit_rate: int = DEFAULT_BIT_RATE, preset: str = "ultrafast",
     ) -> None:
         """Args:
             width, height: image size [px].

@@ -537,7 +537,8 @@ class VideoEncoder:
                 payload, frame_number=frame_number, timestamp_ms=int(round(t_s * 1000)),
                 display_size=(self._width, self._height), stream_position=self._position,
             )
-            self._position += header.payload_size
+            # The drone's count, as in a real stream: the parameter sets are not counted.
+            self._position += header.payload_size - header.header1_size - header.header2_size
             packets.append((encode_pave(header, payload), header.frame_type == PaveFrameType.IDR))
         self._keyframe_wanted = False
         return packets

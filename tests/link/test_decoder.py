@@ -17,9 +17,11 @@ from gcs.link.ardrone.navdata import (
     TimeOption,
     encode_navdata,
 )
-from gcs.link.ardrone.pave import encode_pave, h264_pave_header
+from gcs.link.ardrone.pave import decode_pave_header, encode_pave, h264_pave_header
+from gcs.config import Config
 from gcs.link.video import H264Encoder
 from gcs.messages import Emergency, FlatTrim, Hover, Land, Move, SelectCamera, TakeOff
+from gcs.sim.firmware import VideoEncoder
 
 
 def _navdata(sequence: int, t_s: float | None = 10.0, state: int = 0) -> bytes:
@@ -269,3 +271,54 @@ def test_the_watchdog_bit_is_answered_and_bad_commands_raise():
         commander.send("take off", None)
     with pytest.raises(at.AtArgumentError):
         commander.send(Move(roll=float("nan")), None)
+
+
+def _drone_stream(frames: int, t0_s: float = 10.0) -> list[bytes]:
+    """PaVE packets as the simulated drone sends them (with its stream byte count), an IDR every
+    15 frames, of a picture that changes from frame to frame."""
+    encoder = VideoEncoder(Config())
+    ramp = np.tile(np.arange(640, dtype=np.uint8), (360, 1))
+    packets = []
+    for k in range(frames):
+        image = np.dstack([np.roll(ramp, 3 * k, axis=1)] * 3)
+        packets += [data for data, _ in encoder.encode(t0_s + k / 30, k, image)]
+    return packets
+
+
+def _decoded_numbers(packets: list[bytes]) -> tuple[list[int], ArDroneDecoder]:
+    decoder = ArDroneDecoder()
+    decoder.navdata(_navdata(1, t_s=10.0), 0.0)
+    return [f.frame_number for p in packets for f in decoder.video(p, 0.0)], decoder
+
+
+def test_a_frame_lost_before_the_station_breaks_the_stream_until_the_next_idr():
+    """The drone's byte count says a frame never came: the P-frames after it are predicted from a
+    picture the station never had, so they are skipped and counted up to the next IDR (FFmpeg
+    would hand them on smeared, without an error); from the IDR on, every frame comes."""
+    packets = _drone_stream(32)
+    numbers, _ = _decoded_numbers(packets)
+    assert numbers == list(range(32))
+    del packets[5]
+    numbers, decoder = _decoded_numbers(packets)
+    assert numbers == [0, 1, 2, 3, 4, *range(15, 32)]
+    assert decoder.video_health(0.0).drops == 9  # frames 6–14
+
+
+def _with_position(packet: bytes, position: int) -> bytes:
+    forged = bytearray(packet)
+    forged[32:36] = (position & 0xFFFFFFFF).to_bytes(4, "little")
+    forged[36:40] = (position >> 32).to_bytes(4, "little")
+    return bytes(forged)
+
+
+def test_a_stream_count_that_starts_again_is_no_loss_and_one_that_jumps_is_one():
+    """A byte count that starts again from 0 (a drone that restarted its stream) loses nothing; a
+    packet whose count jumps far ahead is one loss, and the stream is back at the next IDR."""
+    packets = _drone_stream(32)
+    start = decode_pave_header(packets[20]).stream_position
+    restarted = packets[:20] + [_with_position(p, decode_pave_header(p).stream_position - start) for p in packets[20:]]
+    assert _decoded_numbers(restarted)[0] == list(range(32))
+    jumped = packets[:20] + [_with_position(packets[20], (1 << 64) - 1)] + packets[21:]
+    numbers, decoder = _decoded_numbers(jumped)
+    assert numbers == [*range(20), 30, 31]
+    assert decoder.video_health(0.0).drops == 10

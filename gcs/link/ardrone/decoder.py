@@ -101,6 +101,7 @@ class ArDroneDecoder:
         self._h264 = H264Decoder()
         self._closed_stream_drops = 0  # drops of the video streams before the current one
         self._stream_early_frames = 0
+        self._next_position: int | None = None  # where the stream's next frame starts, by the drone's count
 
     # ---------------------------------------------------------------------------------------
     # Navdata
@@ -189,6 +190,7 @@ class ArDroneDecoder:
         self._closed_stream_drops += self._stream_drops()
         self._splitter, self._h264 = PaveSplitter(), H264Decoder()
         self._stream_early_frames = 0
+        self._next_position = None
 
     def video(self, data: bytes, received_s: float, camera: Camera = "front") -> list[Frame]:
         """Bytes of the video stream, received at ``received_s``: the frames they complete.
@@ -198,7 +200,11 @@ class ArDroneDecoder:
         self._video.bytes += len(data)
         frames = []
         for packet in self._splitter.feed(data):
-            images = self._h264.decode(packet.payload, packet.header.display_size)
+            header = packet.header
+            if self._next_position is not None and header.stream_position > self._next_position:
+                self._h264.lost()  # the drone encoded frames that never came: broken until the next IDR
+            self._next_position = header.stream_position + header.payload_size - header.header1_size - header.header2_size
+            images = self._h264.decode(packet.payload, header.display_size)
             self._video.packets += 1
             self._video.last_s = received_s
             t_s = self.frame_time(packet.header.t_s, received_s)
@@ -236,4 +242,4 @@ class ArDroneDecoder:
     def _stream_drops(self) -> int:
         split, decoded = self._splitter.stats, self._h264.stats
         return (self._stream_early_frames + split.oversized + split.bad_headers + decoded.errors
-                + decoded.skipped_after_error)
+                + decoded.skipped_after_error + decoded.skipped_after_loss)

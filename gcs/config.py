@@ -288,6 +288,17 @@ class PlantConfig:
     navdata_loss_fraction: float = 0.01
     navdata_gap_rate_per_s: float = 10.0 / 73.0
     navdata_gap_max_s: float = 0.039
+    # Video. H.264 at the real drone's rate: the ar-drone capture's 19 consecutive frames (an IDR
+    # every 15, as here) are 98,835 bytes, 1.25 Mbit/s at 30 fps. The rest is not measured on an
+    # AR.Drone and is said as such: an indoor exposure of 10 ms (a small CMOS camera's
+    # auto-exposure under room light at 30 fps takes 5-20 ms), the auto-exposure's gain wandering
+    # by σ 5 % with a 2 s time constant, and one P-frame in 200 lost before it leaves the drone
+    # (its send buffer full on a busy WiFi): what follows it up to the next IDR is broken.
+    video_bit_rate_bps: int = 1_250_000
+    exposure_s: float = 0.010
+    exposure_gain_sigma: float = 0.05
+    exposure_gain_tau_s: float = 2.0
+    video_frame_loss_fraction: float = 0.005
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ import numpy as np
 from gcs.config import CameraConfig, Config
 from gcs.errors import EvalError
 from gcs.geometry import camera_mount, quat_from_rotvec, quat_to_rotation
+from gcs.link.video import DEFAULT_BIT_RATE
 
 # A feature's typical distance from the principal point [px]: the calibration's intrinsics
 # error is taken as white noise at this radius (the AR.Drone image is 640 × 360).
@@ -61,6 +62,7 @@ DEPARTURES: dict[str, str] = {
     "lever": "the camera ahead of the IMU (the filter knows the lever)",
     "time_offset": "the camera's clock late against the IMU's by a drawn offset",
     "navdata": "navdata datagrams lost on the WiFi, singly and in bursts",
+    "video": "the real stream's bit rate, motion blur, the auto-exposure's drift and P-frames lost before the next IDR",
 }
 
 
@@ -87,7 +89,7 @@ def with_departures(config: Config, kept: frozenset[str] | set[str]) -> Config:
     """``config`` with the plant's departures (:data:`DEPARTURES`) not in ``kept`` taken back to the
     filter's model: the plant's IMU biases to the filter's turn-on spread, its scale factors and
     misalignment to none, the camera's lever to the filter's camera's, the calibration spreads to
-    zero, no navdata lost. The random streams stay the seed's, so a departure draws the same
+    zero, no navdata lost, the video as the ideal drone's. The random streams stay the seed's, so a departure draws the same
     values whichever others fly with it."""
     plant, spread, imu = config.plant, config.calibration_spread, config.imu
     changes: dict = {}
@@ -100,6 +102,9 @@ def with_departures(config: Config, kept: frozenset[str] | set[str]) -> Config:
         changes.update(misalignment_sigma_rad=0.0)
     if "navdata" not in kept:
         changes.update(navdata_loss_fraction=0.0, navdata_gap_rate_per_s=0.0)
+    if "video" not in kept:
+        changes.update(video_bit_rate_bps=DEFAULT_BIT_RATE, exposure_s=0.0, exposure_gain_sigma=0.0,
+                       video_frame_loss_fraction=0.0)
     spread = dataclasses.replace(
         spread,
         intrinsics_ratio=spread.intrinsics_ratio if "intrinsics" in kept else 0.0,

@@ -155,6 +155,7 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
         draws["imu_unit"] = drone.imu.unit.as_dict()
         draws["navdata_lost"] = lockstep.navdata_loss.lost
         draws["navdata_gaps"] = lockstep.navdata_loss.gaps
+        draws["video_frames_lost"] = lockstep.video_loss.lost
         if last_ekf is not None:  # what the filter made of the drawn clock offset, at the end
             # as time_offset_error_s: beyond the plant's nominal offset (filter_config.plant is the nominal plant)
             draws["time_offset_estimate_s"] = round(last_ekf.camera_time_offset_s - config.plant.camera_time_offset_s, 5)

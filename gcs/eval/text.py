@@ -42,15 +42,15 @@ def print_table(result: dict) -> None:
     if real:
         print("\nThe real-drone plant: each run's draws (the filter's calibration error, the IMU unit's errors)\n")
         print("| scenario | seed | fx, fy, cx, cy × | camera rotation [°] | time offset [ms] | accel bias [m/s²] "
-              "| accel scale − 1 [%] | navdata lost (gaps) |")
-        print("|---|---|---|---|---|---|---|---|")
+              "| accel scale − 1 [%] | navdata lost (gaps) | video frames lost |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for r in real:
             d = r["draws"]
             u = d["imu_unit"]
             print(f"| {r['scenario']} | {r['seed']} | {_vector(d['intrinsics_factors'], 4)} "
                   f"| {_vector(d['camera_rotation_deg'], 2)} | {1000 * d['time_offset_error_s']:.1f} "
                   f"| {_vector(u['accel_bias_mps2'], 2)} | {_vector([100 * (x - 1) for x in u['accel_scale']], 1)} "
-                  f"| {d['navdata_lost']} ({d['navdata_gaps']}) |")
+                  f"| {d['navdata_lost']} ({d['navdata_gaps']}) | {d['video_frames_lost']} |")
     elif result["runs"] and result["runs"][0].get("world") == "ideal":
         print("\nThe ideal drone: the plant is the filter's model.")
     s = result["summary"]
@@ -78,7 +78,8 @@ def draws_text(draws: dict) -> str:
     return (f"intrinsics × {_vector(draws['intrinsics_factors'], 4)}, camera rotation "
             f"{_vector(draws['camera_rotation_deg'], 2)}°, time offset {1000 * draws['time_offset_error_s']:.1f} ms{estimate}, "
             f"accel bias {_vector(u['accel_bias_mps2'], 2)} m/s², accel scale {_vector(u['accel_scale'], 3)}, "
-            f"navdata lost {draws['navdata_lost']} in {draws['navdata_gaps']} gaps and singles")
+            f"navdata lost {draws['navdata_lost']} in {draws['navdata_gaps']} gaps and singles, "
+            f"{draws['video_frames_lost']} video frames lost")
 
 
 def _vector(values: list[float], digits: int) -> str:

@@ -54,8 +54,8 @@ from collections.abc import Iterator
 import numpy as np
 
 from gcs import config as gcs_config
-from gcs.config import Config
-from gcs.geometry import euler_zyx_to_quat, quat_multiply, quat_to_euler_zyx
+from gcs.config import Config, PlantConfig
+from gcs.geometry import camera_mount, euler_zyx_to_quat, quat_multiply, quat_to_euler_zyx, quat_to_rotation
 from gcs.inertial import GRAVITY_MPS2
 from gcs.link.ardrone import at
 from gcs.link.ardrone.commander import ArDroneCommander, session_configs
@@ -83,7 +83,7 @@ from gcs.link.video import H264Encoder
 from gcs.messages import DroneState, FlightState, Frame, ImuSample, SimTruth
 from gcs.sim.dynamics import DroneDynamics
 from gcs.sim.imu import ImuModel
-from gcs.sim.plant import NavdataLoss, PoseHistory
+from gcs.sim.plant import CameraExposure, NavdataLoss, PoseHistory, VideoLoss
 from gcs.sim.render import Render, Renderer
 from gcs.sim.ultrasound import Ultrasound
 from gcs.sim.world import make_world
@@ -176,6 +176,7 @@ class FrameShot:
     camera: str
     p_B_in_W_m: np.ndarray
     q_WB: np.ndarray
+    omega_C_rad_s: np.ndarray  # the camera's turn rate, in C (its exposure blurs by it)
 
 
 class SimDrone:
@@ -209,6 +210,8 @@ class SimDrone:
         offset_s = 0.0 if self.plant is None else self.plant.camera_time_offset_s
         self._camera_offset_s = offset_s
         self._poses = PoseHistory(offset_s, TICK_S) if offset_s > 0.0 else None
+        self.exposure = None if self.plant is None else CameraExposure(self.plant, self.camera_config, self.seed)
+        self._R_BC = camera_mount(self.camera_config)[0]
         self.ultrasound = Ultrasound(self.world, config.ultrasound, self.seed)
         self._raw_altitude_m = 0.0  # the ultrasound's last height while the motors run, else 0
         self._echo = False  # its last measurement heard an echo
@@ -410,19 +413,31 @@ class SimDrone:
         clock the drone reports (since its last boot); a plant's camera with a time offset shows the
         pose of that long ago (its stamp is late)."""
         shot = self.frame_shot()
-        render = self.renderer.render(shot.p_B_in_W_m, shot.q_WB, shot.frame_number)
+        render = self.shoot(shot)
         self.frame_rendered(shot, render)
         return shot.t_s, shot.frame_number, render
+
+    def shoot(self, shot: FrameShot) -> Render:
+        """The frame of ``shot`` as the camera takes it: rendered at its pose and, for a plant,
+        exposed (:class:`~gcs.sim.plant.CameraExposure`: motion blur, the auto-exposure's gain).
+        Frames must be shot in order (the exposure's gain is a process in time); any thread."""
+        render = self.renderer.render(shot.p_B_in_W_m, shot.q_WB, shot.frame_number)
+        if self.exposure is None:
+            return render
+        return dataclasses.replace(render, image=self.exposure.expose(render.image, shot.t_s, shot.omega_C_rad_s))
 
     def frame_shot(self) -> FrameShot:
         """The next frame's stamp, number and camera pose (:meth:`render`'s first half: what a
         renderer elsewhere needs, taken at the tick the frame is due)."""
         p_B_in_W_m, q_WB = self.dynamics.p_B_in_W_m, self.dynamics.q_WB
+        omega_B = self.dynamics.omega_B_rad_s
         if self._poses is not None:
             p_B_in_W_m, q_WB = self._poses.at(self.t_s - self._camera_offset_s)
         if self.camera == "bottom":
             q_WB = quat_multiply(q_WB, Q_FRONT_TO_BOTTOM)
-        shot = FrameShot(self.t_s - self._boot_t_s, self._frame_number, self.camera, p_B_in_W_m, q_WB)
+            omega_B = quat_to_rotation(Q_FRONT_TO_BOTTOM).T @ omega_B
+        shot = FrameShot(self.t_s - self._boot_t_s, self._frame_number, self.camera, p_B_in_W_m, q_WB,
+                         self._R_BC.T @ omega_B)
         self._frame_number += 1
         return shot
 
@@ -516,14 +531,23 @@ class SimDrone:
 
 
 class VideoEncoder:
-    """Encodes rendered frames and frames them as PaVE, as the drone's video thread does."""
+    """Encodes rendered frames and frames them as PaVE, as the drone's video thread does.
 
-    def __init__(self, config: Config) -> None:
+    Args:
+        config: the camera's size and rate.
+        plant: the drone as built: its stream's bit rate, and the encoded frames it loses
+            (:class:`~gcs.sim.plant.VideoLoss`); ``None`` is the ideal drone.
+        seed: the losses' draws.
+    """
+
+    def __init__(self, config: Config, plant: PlantConfig | None = None, seed: int = 0) -> None:
         cam = config.camera
-        self._encoder = H264Encoder(cam.width_px, cam.height_px, cam.fps, gop=GOP)
+        bit_rate = {} if plant is None else {"bit_rate": plant.video_bit_rate_bps}
+        self._encoder = H264Encoder(cam.width_px, cam.height_px, cam.fps, gop=GOP, **bit_rate)
         self._width, self._height = cam.width_px, cam.height_px
         self._keyframe_wanted = True
         self._position = 0
+        self.loss = None if plant is None else VideoLoss(plant, seed)
 
     def request_keyframe(self) -> None:
         """The next frame is an IDR (a new client must start on one)."""
@@ -539,7 +563,10 @@ class VideoEncoder:
             )
             # The drone's count, as in a real stream: the parameter sets are not counted.
             self._position += header.payload_size - header.header1_size - header.header2_size
-            packets.append((encode_pave(header, payload), header.frame_type == PaveFrameType.IDR))
+            keyframe = header.frame_type == PaveFrameType.IDR
+            if self.loss is not None and self.loss.loses(keyframe):
+                continue  # encoded and counted in the stream's position, never sent
+            packets.append((encode_pave(header, payload), keyframe))
         self._keyframe_wanted = False
         return packets
 
@@ -596,7 +623,7 @@ class SimServer:
         self._video_clients: list[_VideoClient] = []
         self._control_writers: list[asyncio.StreamWriter] = []
         self._handlers: set[asyncio.Task] = set()  # one per connected TCP client
-        self._encoder = VideoEncoder(drone.config)
+        self._encoder = VideoEncoder(drone.config, drone.plant, drone.seed)
         self._render_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-render")
         self._encode_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-encode")
         self._render_busy = False
@@ -695,7 +722,7 @@ class SimServer:
         self._render_busy = True
         shot = self.drone.frame_shot()
         future = asyncio.get_running_loop().run_in_executor(
-            self._render_thread, self.drone.renderer.render, shot.p_B_in_W_m, shot.q_WB, shot.frame_number)
+            self._render_thread, self.drone.shoot, shot)
         future.add_done_callback(functools.partial(self._rendered, shot))
 
     def _rendered(self, shot: FrameShot, future: asyncio.Future) -> None:
@@ -820,11 +847,12 @@ class Lockstep:
         self._video = video
         self._tap = tap
         self._tapped_camera: str | None = None
-        self._encoder = VideoEncoder(drone.config)
+        self._encoder = VideoEncoder(drone.config, drone.plant, drone.seed)
         self.decoder = ArDroneDecoder(full_navdata=True)
         self._commander = ArDroneCommander(session_configs(full_navdata=True, sim_truth=True))
         self._ticks_per_keepalive = max(1, round(drone.config.ardrone.keepalive_s / TICK_S))
         self.navdata_loss = None if drone.plant is None else NavdataLoss(drone.plant, drone.seed)
+        self.video_loss = self._encoder.loss  # the plant's encoded frames never sent (None: the ideal drone)
         drone.wake()
         self._transmit(urgent=False)
         if tap is not None and video:

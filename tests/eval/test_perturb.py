@@ -10,7 +10,8 @@ from gcs.config import CameraConfig, Config, ImuConfig, PlantConfig, from_dict
 from gcs.errors import EvalError
 from gcs.eval.perturb import ideal_world, parse_departures, perturbed_camera, real_world, with_departures
 from gcs.geometry import camera_mount, quat_to_rotvec, rotation_to_quat
-from gcs.sim.firmware import Lockstep, SimDrone
+from gcs.sim.firmware import Lockstep, SimDrone, VideoEncoder
+from gcs.sim.plant import CameraExposure
 
 
 def test_the_plant_and_the_filters_model_are_separate_objects():
@@ -113,6 +114,12 @@ def test_each_departure_can_fly_alone_and_the_others_are_the_filters_model():
     assert none.plant.accel_bias_mean_mps2 == (0.0, 0.0, 0.0) and none.plant.accel_scale_sigma == 0.0
     assert none.plant.navdata_loss_fraction == 0.0 and none.plant.navdata_gap_rate_per_s == 0.0
     assert none.plant_camera.p_C_in_B_m == config.camera.p_C_in_B_m
+    # the video as the ideal drone's: the same stream from the same pictures, nothing blurred, dimmed or lost
+    image = np.random.default_rng(0).integers(0, 255, (360, 640, 3), dtype=np.uint8)
+    assert (VideoEncoder(config, none.plant, 0).encode(0.0, 0, image)
+            == VideoEncoder(config).encode(0.0, 0, image))
+    exposed = CameraExposure(none.plant, config.camera, 0).expose(image, 0.0, np.array([0.0, 2.0, 0.0]))
+    np.testing.assert_array_equal(exposed, image)
     world = real_world(none, 0)
     assert world.draws["intrinsics_factors"] == [1.0] * 4 and world.draws["time_offset_error_s"] == 0.0
     assert with_departures(config, parse_departures("all")) == config  # every departure: the real drone as it is

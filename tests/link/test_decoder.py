@@ -322,3 +322,17 @@ def test_a_stream_count_that_starts_again_is_no_loss_and_one_that_jumps_is_one()
     numbers, decoder = _decoded_numbers(jumped)
     assert numbers == [*range(20), 30, 31]
     assert decoder.video_health(0.0).drops == 10
+
+
+def test_a_stream_counted_by_whole_payloads_loses_nothing_until_a_frame_is_lost():
+    """Recordings of gcs's simulated drone from before it counted as the drone does count the
+    parameter sets too: that count is no loss, and a frame missing from it still is one."""
+    packets, position = [], 0
+    for packet in _drone_stream(32):
+        packets.append(_with_position(packet, position))
+        position += decode_pave_header(packet).payload_size
+    assert _decoded_numbers(packets)[0] == list(range(32))
+    del packets[5]
+    numbers, decoder = _decoded_numbers(packets)
+    assert numbers == [0, 1, 2, 3, 4, *range(15, 32)]
+    assert decoder.video_health(0.0).drops == 9

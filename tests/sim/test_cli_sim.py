@@ -121,6 +121,7 @@ def test_gcs_sim_prints_its_ports_serves_them_and_stops_after_the_duration(empty
     args = ("--port-base", str(base), "--duration", "2", "--config", str(empty_config))
     with gcs_sim(*args) as (process, ready):
         corners = ready.pop("target_corners_W")  # what a parent needs to know of the known target
+        assert ready.pop("world") == {"world": "ideal"}  # without --plant, exactly the filter's model
         assert ready == {"scenario": "corridor", "seed": 0, "host": "127.0.0.1",
                          "ports": {name: base + offset for name, offset in PORT_OFFSETS.items()}}
         np.testing.assert_array_equal(corners, make_world("corridor", 0).target_corners_W)

@@ -101,7 +101,9 @@ class ArDroneDecoder:
         self._h264 = H264Decoder()
         self._closed_stream_drops = 0  # drops of the video streams before the current one
         self._stream_early_frames = 0
-        self._next_position: int | None = None  # where the stream's next frame starts, by the drone's count
+        # Where the stream's next frame starts: by the drone's count (without the parameter sets),
+        # or by the whole payload, as gcs's simulated drone counted before it counted as the drone.
+        self._next_positions: tuple[int, int] | None = None
 
     # ---------------------------------------------------------------------------------------
     # Navdata
@@ -190,7 +192,7 @@ class ArDroneDecoder:
         self._closed_stream_drops += self._stream_drops()
         self._splitter, self._h264 = PaveSplitter(), H264Decoder()
         self._stream_early_frames = 0
-        self._next_position = None
+        self._next_positions = None
 
     def video(self, data: bytes, received_s: float, camera: Camera = "front") -> list[Frame]:
         """Bytes of the video stream, received at ``received_s``: the frames they complete.
@@ -201,9 +203,11 @@ class ArDroneDecoder:
         frames = []
         for packet in self._splitter.feed(data):
             header = packet.header
-            if self._next_position is not None and header.stream_position > self._next_position:
+            expected = self._next_positions
+            if expected is not None and header.stream_position > expected[0] and header.stream_position not in expected:
                 self._h264.lost()  # the drone encoded frames that never came: broken until the next IDR
-            self._next_position = header.stream_position + header.payload_size - header.header1_size - header.header2_size
+            whole = header.stream_position + header.payload_size
+            self._next_positions = (whole - header.header1_size - header.header2_size, whole)
             images = self._h264.decode(packet.payload, header.display_size)
             self._video.packets += 1
             self._video.last_s = received_s

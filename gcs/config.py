@@ -377,6 +377,12 @@ class EkfConfig:
     camera_rotation_sigma_rad: float = 0.0  # R_BC's prior σ per axis: > 0 estimates the mount's rotation
     intrinsics_sigma_px: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # fx, fy, cx, cy: > 0 estimates each
     accel_bias_prior_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)  # σ per axis of B; 0: ImuConfig's turn-on
+    # The IMU unit's scale factors and gyro axis misalignment, estimated as states from priors of
+    # these σ (per axis; 0: taken as exact, not estimated). gcs eval's real-drone runs set them from
+    # the plant's spreads (PlantConfig.accel_scale_sigma, gyro_scale_sigma, misalignment_sigma_rad).
+    accel_scale_sigma: float = 0.0
+    gyro_scale_sigma: float = 0.0
+    gyro_misalignment_sigma_rad: float = 0.0
     imu_noise_scale: float = 1.0  # × ImuConfig densities (> 1: an IMU noisier in flight than its ImuConfig says)
     max_imu_gap_s: float = 0.5  # an IMU gap is bridged with the last sample held up to this, then coasted blind
     gap_noise_scale: float = 10.0  # process noise std × this while the last sample is held

@@ -9,7 +9,8 @@ its IMU's per-unit errors (:mod:`gcs.sim.imu`). The filter is told the spreads (
 calibration's datasheet states), never the draws: it estimates the time offset, the mount's
 rotation and the intrinsics as states from priors of those spreads (``EkfConfig.camera_time_offset_sigma_s``,
 ``camera_rotation_sigma_rad``, ``intrinsics_sigma_px``), the biases from the real spread
-(``accel_bias_prior_mps2``), and covers the rest in its noise model (``calibration_pixel_sigma_px``,
+(``accel_bias_prior_mps2``), the IMU's scale factors and gyro misalignment from the plant's spreads
+(``accel_scale_sigma``, ``gyro_scale_sigma``, ``gyro_misalignment_sigma_rad``), and covers the rest in its noise model (``calibration_pixel_sigma_px``,
 ``mount_attitude_sigma_rad``).
 
 A world is a pure draw from the config and the seed, so the station and its simulated drone, in
@@ -29,6 +30,7 @@ import numpy as np
 
 from gcs.config import CameraConfig, Config
 from gcs.errors import EvalError, SimError
+from gcs.inertial import GRAVITY_MPS2
 from gcs.geometry import camera_mount, quat_from_rotvec, quat_to_rotation
 from gcs.link.video import DEFAULT_BIT_RATE
 
@@ -167,7 +169,10 @@ def real_world(config: Config, seed: int) -> World:
     # The filter assumes the plant's nominal offset; the drone's clock is later by the draw.
     plant = dataclasses.replace(config.plant, camera_time_offset_s=config.plant.camera_time_offset_s + offset_error_s)
     p = config.plant
-    bias_prior = tuple(float(math.hypot(m, s)) for m, s in zip(p.accel_bias_mean_mps2, p.accel_bias_sigma_mps2))
+    # The accelerometer's misalignment δ is not a state: near level it reads as a bias of g·δ on x
+    # and y (a tilt of 0.2 rad changes that by 0.2·g·δ, 0.01 m/s² at δ = 0.005 rad), in the bias prior.
+    tilt_bias = (GRAVITY_MPS2 * p.misalignment_sigma_rad,) * 2 + (0.0,)
+    bias_prior = tuple(float(math.hypot(m, s, t)) for m, s, t in zip(p.accel_bias_mean_mps2, p.accel_bias_sigma_mps2, tilt_bias))
     cam = config.plant_camera
     ekf = dataclasses.replace(
         config.ekf,
@@ -185,6 +190,10 @@ def real_world(config: Config, seed: int) -> World:
         calibration_pixel_sigma_px=calibration_pixel_sigma_px(config),
         mount_attitude_sigma_rad=mount_attitude_sigma_rad(config),
         accel_bias_prior_mps2=bias_prior,
+        # The unit's scale factors and gyro misalignment are states, from the plant's spreads.
+        accel_scale_sigma=p.accel_scale_sigma,
+        gyro_scale_sigma=p.gyro_scale_sigma,
+        gyro_misalignment_sigma_rad=p.misalignment_sigma_rad,
     )
     filter_config = dataclasses.replace(config, camera=camera, ekf=ekf)
     sim_config = dataclasses.replace(config, plant=plant)

@@ -107,6 +107,9 @@ class Ekf:
             [e.camera_time_offset_sigma_s],  # 0: the offset is taken as known, and so on
             np.full(3, e.camera_rotation_sigma_rad),
             np.asarray(e.intrinsics_sigma_px, dtype=float),
+            np.full(3, e.accel_scale_sigma),  # 0: the unit's scale and axes are taken as exact
+            np.full(3, e.gyro_scale_sigma),
+            np.full(3, e.gyro_misalignment_sigma_rad),
         ])
         self._state: State | None = None
         self._start_samples: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, f_B, ω_B) of a tilted start
@@ -168,8 +171,8 @@ class Ekf:
         estimate, the target's PnP pose, the drone's own velocity) with the standard deviations
         ``sigmas`` (9,) of ``[δp (m), δθ (rad, world frame), δv (m/s)]``; the bias estimates and
         their covariance are kept (what the view does not change). Not waiting for the target
-        afterwards: :meth:`init_target` again to acquire it. The camera's calibration is kept
-        with the biases.
+        afterwards: :meth:`init_target` again to acquire it. The camera's and the IMU's
+        calibration are kept with the biases.
         """
         sigmas = np.asarray(sigmas, dtype=float)
         if sigmas.shape != (9,) or not np.all(np.isfinite(sigmas)) or np.any(sigmas <= 0.0):
@@ -185,6 +188,7 @@ class Ekf:
         if old is not None:
             state.b_a, state.b_g, state.omega_B = old.b_a.copy(), old.b_g.copy(), old.omega_B.copy()
             state.t_d_s, state.camera = old.t_d_s, old.camera
+            state.s_a, state.s_g, state.m_g = old.s_a.copy(), old.s_g.copy(), old.m_g.copy()
         self._state = state
         self._start_samples = []  # a start still waiting for gravity is overruled
         self._target_acquired = False
@@ -318,8 +322,8 @@ class Ekf:
         steps = max(1, int(math.ceil(blind_s / e.blind_step_s - 1e-9)))
         for _ in range(steps):
             # The specific force of no acceleration, and no turn, each as the IMU would read it
-            # (propagate takes the bias estimates off).
-            f_B = quat_to_rotation(state.q_WB).T @ np.array([0.0, 0.0, GRAVITY_MPS2]) + state.b_a
+            # (propagate takes the bias estimates and the scale corrections off).
+            f_B = quat_to_rotation(state.q_WB).T @ np.array([0.0, 0.0, GRAVITY_MPS2]) / (1.0 + state.s_a) + state.b_a
             propagate(state, f_B, state.b_g.copy(), blind_s / steps, blind_imu)
         self._blind_s += blind_s
 

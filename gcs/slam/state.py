@@ -4,12 +4,13 @@ Error-state EKF. The nominal state holds the paper's body state (eq. 6) plus the
 the map (eq. 5)::
 
     x = [p_B_in_W_m (3), q_WB (4), v_B_in_W_mps (3), b_a (3), b_g (3), t_d_s (1), R_BC (3×3),
-         (fx, fy, cx, cy) (4), y_1, y_2, ...]
+         (fx, fy, cx, cy) (4), s_a (3), s_g (3), m_g (3), y_1, y_2, ...]
 
 with each feature ``y_i`` either inverse depth ``[x y z θ φ ρ]`` (eq. 11–13, 6 values) or a
 Euclidean point ``[X Y Z]`` in W (3 values). ``P`` is the covariance of the *error* state::
 
-    δx = [δp (3), δθ (3), δv (3), δb_a (3), δb_g (3), δt_d (1), δφ (3), δk (4), δy_1, δy_2, ...]
+    δx = [δp (3), δθ (3), δv (3), δb_a (3), δb_g (3), δt_d (1), δφ (3), δk (4), δs_a (3), δs_g (3),
+          δm_g (3), δy_1, δy_2, ...]
 
 where the attitude error is a world-frame rotation vector: ``q_WB = exp(δθ) ⊗ q̂_WB``, i.e.
 ``R = (I + [δθ]×) R̂``; every other error is additive. The quaternion stays unit because it is
@@ -22,8 +23,15 @@ camera's mount with its error a rotation in the camera's frame (``R_BC = R̂_BC 
 pinhole intrinsics additive. All are constants: the IMU steps leave them as they are, and vision
 observes them (:func:`gcs.slam.update.predict`, :func:`gcs.slam.update.add_time_offset_columns`).
 The nominal mount and intrinsics live in ``State.camera`` (a :class:`gcs.config.CameraConfig`; the
-lever and the distortion are taken as known). The first 23 error-state entries are "the IMU
-block" below: the body, its biases and the calibration.
+lever and the distortion are taken as known).
+
+The IMU's own calibration is in the state as well, as OpenVINS estimates its IMU intrinsics
+(``Dw``, ``Da``): per-axis scale corrections ``s_a``, ``s_g`` and the gyro's small axis
+misalignment ``m_g`` (a rotation vector), so that the filter takes as its input
+``f_B = (1 + s_a) ⊙ (a_m − b_a)`` and ``ω_B = (I + [m_g]×) ((1 + s_g) ⊙ (ω_m − b_g))``
+(:func:`gcs.slam.propagate.corrected_imu`). They are constants too, all errors additive; the IMU
+steps observe them. The first 32 error-state entries are "the IMU block" below: the body, its
+biases and the calibration.
 
 The paper's ``ω_B`` is not a separate filter variable: with the IMU as the control input (eq. 7)
 the body rate is the gyro reading minus the gyro bias, so ``State.omega_B`` is that value and its
@@ -57,7 +65,7 @@ from scipy.linalg.lapack import dpotrf, dpotrs
 from gcs.config import CameraConfig
 from gcs.geometry import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_rotation
 
-IMU_DIM = 23
+IMU_DIM = 32
 P_SLICE = slice(0, 3)  # δp, position of B in W [m]
 THETA_SLICE = slice(3, 6)  # δθ, world-frame attitude error [rad]
 V_SLICE = slice(6, 9)  # δv, velocity of B in W [m/s]
@@ -66,6 +74,9 @@ BG_SLICE = slice(12, 15)  # δb_g, gyro bias in B [rad/s]
 TD_SLICE = slice(15, 16)  # δt_d, the camera's time offset against the IMU [s]
 MOUNT_SLICE = slice(16, 19)  # δφ, the camera mount's rotation error in C [rad]
 INTRINSICS_SLICE = slice(19, 23)  # δfx, δfy, δcx, δcy [px]
+ACCEL_SCALE_SLICE = slice(23, 26)  # δs_a, the accelerometer's per-axis scale correction [1]
+GYRO_SCALE_SLICE = slice(26, 29)  # δs_g, the gyro's per-axis scale correction [1]
+GYRO_MISALIGNMENT_SLICE = slice(29, 32)  # δm_g, the gyro axes' rotation into B [rad]
 POSE_SLICE = slice(0, 6)
 
 INVERSE_DEPTH = "inverse_depth"
@@ -142,6 +153,8 @@ class State:
         b_a: (3,) accelerometer bias in B [m/s²].
         b_g: (3,) gyro bias in B [rad/s].
         t_d_s: the camera–IMU time offset [s]: a frame stamped t was exposed at t − t_d_s.
+        s_a, s_g: (3,) the accelerometer's and the gyro's scale corrections (0: the unit reads true).
+        m_g: (3,) the gyro's axis misalignment, a rotation vector from its axes to B [rad].
         omega_B: (3,) last bias-corrected body rate [rad/s] (not a filter variable, see module).
         at_exposure: the pose is that of a frame's exposure (:meth:`to_exposure`), not of ``t_s``.
         camera: the camera as the state has calibrated it (its ``R_BC`` and intrinsics; ``None``:
@@ -158,6 +171,9 @@ class State:
         self.b_a = np.zeros(3)
         self.b_g = np.zeros(3)
         self.t_d_s = 0.0
+        self.s_a = np.zeros(3)
+        self.s_g = np.zeros(3)
+        self.m_g = np.zeros(3)
         self.omega_B = np.zeros(3)
         self.at_exposure = False
         self.camera: CameraConfig | None = None
@@ -200,7 +216,7 @@ class State:
 
         The features are static, so each step maps ``P_IF ← Φ_j P_IF`` and ``S_I ← Φ_j S_I`` and
         nothing else reads them between two frames: ``Φ_k (⋯ (Φ_1 P_IF))`` is ``(Φ_k ⋯ Φ_1) P_IF``
-        (associativity; only the rounding differs), one (23, 23) × (23, dim − 23) product per
+        (associativity; only the rounding differs), one (32, 32) × (32, dim − 32) product per
         frame instead of one per sample.
         """
         Phi = self._Phi_pending
@@ -221,6 +237,7 @@ class State:
         other.p_B_in_W_m, other.q_WB, other.v_B_in_W_mps = self.p_B_in_W_m.copy(), self.q_WB.copy(), self.v_B_in_W_mps.copy()
         other.b_a, other.b_g, other.omega_B = self.b_a.copy(), self.b_g.copy(), self.omega_B.copy()
         other.t_d_s, other.at_exposure, other.camera = self.t_d_s, self.at_exposure, self.camera
+        other.s_a, other.s_g, other.m_g = self.s_a.copy(), self.s_g.copy(), self.m_g.copy()
         other.features = [replace(f, value=f.value.copy(), residual_px=f.residual_px.copy()) for f in self.features]
         other._Phi_pending = None
         other._P = self.P
@@ -272,6 +289,11 @@ class State:
         d_calibration = dx[MOUNT_SLICE.start:INTRINSICS_SLICE.stop]
         if self.camera is not None and np.any(d_calibration):  # exactly as it was when not corrected
             self.camera = corrected_camera(self.camera, d_calibration[:3], d_calibration[3:])
+        d_imu = dx[ACCEL_SCALE_SLICE.start:GYRO_MISALIGNMENT_SLICE.stop]
+        if np.any(d_imu):  # known (σ 0): exactly zero, as before
+            self.s_a = self.s_a + d_imu[0:3]
+            self.s_g = self.s_g + d_imu[3:6]
+            self.m_g = self.m_g + d_imu[6:9]
         if self.features:
             # One addition for the whole map (the features' blocks follow each other from IMU_DIM);
             # each value becomes a view of the sum, which nothing writes in place.
@@ -358,8 +380,8 @@ def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
     (:meth:`State._apply_pending_transition`), ``P_FF`` unchanged.
 
     Args:
-        Phi: (23, 23) error-state transition of the IMU block.
-        Q: (23, 23) discrete process noise of the IMU block.
+        Phi: (32, 32) error-state transition of the IMU block.
+        Q: (32, 32) discrete process noise of the IMU block.
     """
     P = state._P
     _propagate_imu_block(P, Phi, Q)
@@ -371,7 +393,7 @@ def propagate_covariance(state: State, Phi: np.ndarray, Q: np.ndarray) -> None:
 @njit(cache=True)
 def _propagate_imu_block(P: np.ndarray, Phi: np.ndarray, Q: np.ndarray) -> None:
     """``P_II ← ½ (M + Mᵀ)``, ``M = Φ P_II Φᵀ + Q``, in place; compiled (numba): at every IMU
-    sample, where numpy's five calls on 23 × 23 cost more than their arithmetic."""
+    sample, where numpy's five calls on 32 × 32 cost more than their arithmetic."""
     M = Phi @ np.ascontiguousarray(P[:IMU_DIM, :IMU_DIM]) @ Phi.T + Q
     for i in range(IMU_DIM):
         for j in range(IMU_DIM):
@@ -461,7 +483,7 @@ def augment(state: State, feature: Feature, J_imu: np.ndarray, cov_new: np.ndarr
 
     Args:
         feature: the new feature (its offset is set here).
-        J_imu: (d, 23) Jacobian of ``y`` w.r.t. the IMU error state (zeros: independent).
+        J_imu: (d, 32) Jacobian of ``y`` w.r.t. the IMU error state (zeros: independent).
         cov_new: (d, d) covariance of ``y`` from the measurement and the depth prior.
         prior_component: the parameter that is the prior's mean (its variance is in ``cov_new``),
             to be taken out later by :func:`remove_prior`; ``None``: no such prior.

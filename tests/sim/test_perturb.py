@@ -86,6 +86,23 @@ def test_the_ideal_world_is_the_filters_model():
     world = ideal_world(config)
     assert not world.real and world.filter_config is config and world.sim_config is config
     assert world.draws == {"world": "ideal"}
+    e = world.filter_config.ekf  # the IMU taken as exact: its calibration states stay out of the filter
+    assert e.accel_scale_sigma == e.gyro_scale_sigma == e.gyro_misalignment_sigma_rad == 0.0
+
+
+def test_the_filter_estimates_the_imus_scale_and_axes_from_the_plants_spreads():
+    config = Config()
+    plant = config.plant
+    e = real_world(config, 3).filter_config.ekf
+    assert (e.accel_scale_sigma, e.gyro_scale_sigma, e.gyro_misalignment_sigma_rad) == (
+        plant.accel_scale_sigma, plant.gyro_scale_sigma, plant.misalignment_sigma_rad)
+    # the accelerometer's misalignment is in the bias prior: g·δ on x and y, nothing on z
+    tilt = 9.80665 * plant.misalignment_sigma_rad
+    assert e.accel_bias_prior_mps2[0] == pytest.approx(math.hypot(plant.accel_bias_sigma_mps2[0], tilt))
+    assert e.accel_bias_prior_mps2[2] == pytest.approx(math.hypot(plant.accel_bias_mean_mps2[2], plant.accel_bias_sigma_mps2[2]))
+    # a plant flown without them tells the filter so: nothing to estimate
+    bare = real_world(with_departures(config, parse_departures("imu_bias,mount")), 3).filter_config.ekf
+    assert bare.accel_scale_sigma == bare.gyro_scale_sigma == bare.gyro_misalignment_sigma_rad == 0.0
 
 
 def test_a_plant_config_is_checked_like_any_section():

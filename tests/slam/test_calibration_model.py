@@ -11,7 +11,7 @@ from gcs.config import Config
 from gcs.geometry import quat_to_rotvec
 from gcs.messages import Frame, ImuSample
 from gcs.slam import Ekf
-from gcs.slam.state import TD_SLICE
+from gcs.slam.state import ACCEL_SCALE_SLICE, GYRO_MISALIGNMENT_SLICE, GYRO_SCALE_SLICE, TD_SLICE
 
 from .test_ekf import AT_REST, IMU_DT
 
@@ -66,3 +66,39 @@ def test_the_accelerometer_bias_prior_is_per_axis_when_given():
     P0 = Ekf(told)._P0
     np.testing.assert_allclose(np.sqrt(np.diag(P0)[9:12]), [0.25, 0.25, 0.67])
     assert np.sqrt(np.diag(Ekf(config)._P0)[9:12]) == pytest.approx([config.imu.accel_turn_on_bias] * 3)
+
+
+def test_the_imus_scale_and_misalignment_are_states_with_the_priors_told():
+    config = Config()
+    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, accel_scale_sigma=0.02, gyro_scale_sigma=0.01,
+                                                               gyro_misalignment_sigma_rad=0.005))
+    P0 = Ekf(told)._P0
+    np.testing.assert_allclose(np.sqrt(np.diag(P0)[ACCEL_SCALE_SLICE]), [0.02] * 3)
+    np.testing.assert_allclose(np.sqrt(np.diag(P0)[GYRO_SCALE_SLICE]), [0.01] * 3)
+    np.testing.assert_allclose(np.sqrt(np.diag(P0)[GYRO_MISALIGNMENT_SLICE]), [0.005] * 3)
+    assert not np.any(np.diag(Ekf(config)._P0)[ACCEL_SCALE_SLICE.start:GYRO_MISALIGNMENT_SLICE.stop])  # told nothing: exact
+
+
+def test_a_turn_makes_the_gyro_scale_uncertain_in_yaw_and_its_correction_turns_the_estimate():
+    """Turning at 1 rad/s for 0.5 s, a gyro scale σ of 1 % adds (0.5 rad · 1 %)² to the yaw's
+    variance; a scale correction of the state turns the estimate by that fraction more."""
+    config = Config()
+    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, gyro_scale_sigma=0.01))
+    exact, scaled = Ekf(config), Ekf(told)
+    a, b = _turning(exact, 0.5, 1.0), _turning(scaled, 0.5, 1.0)
+    yaw = 99 * IMU_DT  # the first sample starts the filter
+    assert b.pose_covariance[5, 5] - a.pose_covariance[5, 5] == pytest.approx((0.01 * yaw) ** 2, rel=1e-3)
+    corrected = Ekf(told)
+    _turning(corrected, 0.0, 0.0)  # started
+    corrected.state.s_g = np.array([0.0, 0.0, 0.02])
+    c = _turning_from(corrected, 0.5, 1.0)
+    assert quat_to_rotvec(c.q_WB)[2] == pytest.approx(1.02 * 0.5, abs=1e-9)
+
+
+def _turning_from(ekf: Ekf, seconds: float, rate_rad_s: float):
+    """:func:`_turning` continued from the filter's current time."""
+    t0, gyro = ekf.state.t_s, np.array([0.0, 0.0, rate_rad_s])
+    steps = int(round(seconds / IMU_DT))
+    for k in range(1, steps + 1):
+        ekf.feed_imu(ImuSample(t0 + k * IMU_DT, AT_REST.copy(), gyro.copy()))
+    return ekf.feed_frame(Frame(t0 + steps * IMU_DT, BLANK, 1))

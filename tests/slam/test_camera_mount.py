@@ -172,7 +172,7 @@ def test_level_attitude_puts_gravity_up_and_the_camera_heading_along_x():
 # `gcs eval --ideal --scenario corridor --seed 0 --duration 3` (the ideal drone, altitude held on
 # its ultrasound, the iterated vision update): the default camera, however the camera model is generalised, must give these
 # figures. Within 1e-4: the last digits differ between CPUs (BLAS and SIMD sum in different orders),
-# a change of the model moves more. (The camera's calibration in the state, 15 → 23 IMU-block
+# a change of the model moves more. (The calibration in the state, the camera's and the IMU's, 15 → 32 IMU-block
 # entries with zero variance here, changes nothing: the same figures.)
 BEFORE_EKF = {"ate_rmse_m": 0.013397, "ate_rmse_se3_m": 0.006731, "rpe_m": 0.012412, "drift_percent": 0.867116,
               "final_error_m": 0.008526, "nees_mean": 2.726975, "samples": 89}

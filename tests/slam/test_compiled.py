@@ -18,14 +18,18 @@ def _left_jacobian_reference(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) + (1 - np.cos(theta)) / theta**2 * K + (theta - np.sin(theta)) / theta**3 * K @ K
 
 
-def _transition_reference(q_WB, f_B, omega_B, dt):
+def _transition_reference(q_WB, f_B, omega_B, dt, F_a=None, F_g=None):
+    """Φ with the inputs' Jacobians ``F_a`` (3, 6) and ``F_g`` (3, 9); ``None``: a calibration of zero."""
+    skew = lambda x: np.array([[0.0, -x[2], x[1]], [x[2], 0.0, -x[0]], [-x[1], x[0], 0.0]])  # noqa: E731
+    F_a = np.hstack([-np.eye(3), np.diag(f_B)]) if F_a is None else F_a
+    F_g = np.hstack([-np.eye(3), np.diag(omega_B), -skew(omega_B)]) if F_g is None else F_g
     R = quat_to_rotation(q_WB)
-    a = R @ f_B
-    da = -np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    da = -skew(R @ f_B)
+    accel, gyro = np.r_[9:12, 23:26], np.r_[12:15, 26:32]
     Phi = np.eye(IMU_DIM)
-    Phi[0:3, 3:6], Phi[0:3, 6:9], Phi[0:3, 9:12] = 0.5 * dt * dt * da, dt * np.eye(3), -0.5 * dt * dt * R
-    Phi[6:9, 3:6], Phi[6:9, 9:12] = dt * da, -dt * R
-    Phi[3:6, 12:15] = -dt * R @ _left_jacobian_reference(omega_B * dt)
+    Phi[0:3, 3:6], Phi[0:3, 6:9], Phi[0:3, accel] = 0.5 * dt * dt * da, dt * np.eye(3), 0.5 * dt * dt * R @ F_a
+    Phi[6:9, 3:6], Phi[6:9, accel] = dt * da, dt * R @ F_a
+    Phi[3:6, gyro] = dt * R @ _left_jacobian_reference(omega_B * dt) @ F_g
     return Phi
 
 
@@ -40,6 +44,9 @@ def test_compiled_imu_transition_and_noise_equal_numpy():
                                    rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(imu_transition(q, f_B, omega_B, dt), _transition_reference(q, f_B, omega_B, dt),
                                    rtol=1e-12, atol=1e-15)
+        F_a, F_g = rng.normal(size=(3, 6)), rng.normal(size=(3, 9))
+        np.testing.assert_allclose(imu_transition(q, f_B, omega_B, dt, (F_a, F_g)),
+                                   _transition_reference(q, f_B, omega_B, dt, F_a, F_g), rtol=1e-12, atol=1e-15)
         A = np.zeros((IMU_DIM, IMU_DIM))
         var_a = imu.accel_noise_density**2
         A[6:9, 6:9], A[3:6, 3:6] = var_a * np.eye(3), imu.gyro_noise_density**2 * np.eye(3)

@@ -15,10 +15,10 @@ from gcs.slam.features import (
     inverse_depth_from_pixel, inverse_depth_to_xyz, projection_jacobian_normalized, ray_angles, ray_direction,
 )
 from gcs.config import ImuConfig
-from gcs.slam.propagate import imu_process_noise, imu_transition, left_jacobian_so3
+from gcs.slam.propagate import corrected_imu, imu_process_noise, imu_transition, left_jacobian_so3
 from gcs.slam.state import (
-    BA_SLICE, BG_SLICE, IMU_DIM, INTRINSICS_SLICE, INVERSE_DEPTH, MOUNT_SLICE, P_SLICE, TD_SLICE, THETA_SLICE, V_SLICE,
-    XYZ, Feature, State, augment, corrected_camera, remove_features,
+    ACCEL_SCALE_SLICE, BA_SLICE, BG_SLICE, GYRO_MISALIGNMENT_SLICE, GYRO_SCALE_SLICE, IMU_DIM, INTRINSICS_SLICE,
+    INVERSE_DEPTH, MOUNT_SLICE, P_SLICE, TD_SLICE, THETA_SLICE, V_SLICE, XYZ, Feature, State, augment, corrected_camera, remove_features,
 )
 from gcs.slam.update import predict
 
@@ -50,25 +50,57 @@ def test_left_jacobian_so3():
         np.testing.assert_allclose(left_jacobian_so3(phi), numeric, atol=1e-7)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_imu_transition_is_the_jacobian_of_the_strapdown_step(seed):
+def _corrected_inputs(f_m, w_m, b_a, b_g, s_a, s_g, m_g):
+    """The model :func:`corrected_imu` documents, written out: ``(1 + s_a) ⊙ (f_m − b_a)`` and
+    ``(I + [m_g]×) ((1 + s_g) ⊙ (ω_m − b_g))``."""
+    w = (1.0 + s_g) * (w_m - b_g)
+    return (1.0 + s_a) * (f_m - b_a), w + np.cross(m_g, w)
+
+
+@pytest.mark.parametrize(("seed", "calibrated"), [(0, False), (1, False), (2, False), (3, True), (4, True), (5, True)])
+def test_imu_transition_is_the_jacobian_of_the_strapdown_step(seed, calibrated):
+    """Φ against the step's central differences, the IMU's scale corrections and gyro misalignment
+    included (zero, as a unit taken as exact, or drawn as a plant's)."""
     rng = np.random.default_rng(seed)
     p, v = rng.normal(size=3), rng.normal(size=3)
     q = euler_zyx_to_quat(*rng.uniform(-1.0, 1.0, 3))
     b_a, b_g = 0.2 * rng.normal(size=3), 0.01 * rng.normal(size=3)
+    s_a, s_g, m_g = ((0.02 * rng.normal(size=3), 0.01 * rng.normal(size=3), 0.005 * rng.normal(size=3)) if calibrated
+                     else (np.zeros(3), np.zeros(3), np.zeros(3)))
     f_m = np.array([0.3, -0.5, 9.8]) + rng.normal(size=3)
     w_m = rng.normal(size=3)
     dt = 0.05  # long, so that second-order terms in dt would show
 
     def step(dx):
         q_true = quat_multiply(quat_from_rotvec(dx[3:6]), q)
-        p1, v1, q1 = strapdown_step(p + dx[0:3], v + dx[6:9], q_true, f_m - b_a - dx[9:12], w_m - b_g - dx[12:15], dt)
-        return np.concatenate([p1, rotation_error(q1, q_nominal), v1, dx[9:IMU_DIM]])  # biases and the camera time offset: constants
+        f, w = _corrected_inputs(f_m, w_m, b_a + dx[BA_SLICE], b_g + dx[BG_SLICE], s_a + dx[ACCEL_SCALE_SLICE],
+                                 s_g + dx[GYRO_SCALE_SLICE], m_g + dx[GYRO_MISALIGNMENT_SLICE])
+        p1, v1, q1 = strapdown_step(p + dx[0:3], v + dx[6:9], q_true, f, w, dt)
+        return np.concatenate([p1, rotation_error(q1, q_nominal), v1, dx[9:IMU_DIM]])  # the biases and the calibration: constants
 
-    p_nominal, v_nominal, q_nominal = strapdown_step(p, v, q, f_m - b_a, w_m - b_g, dt)
+    state = State(0.0, np.eye(IMU_DIM))
+    state.b_a, state.b_g, state.s_a, state.s_g, state.m_g = b_a, b_g, s_a, s_g, m_g
+    f_B, omega_B, F_a, F_g = corrected_imu(state, f_m, w_m)
+    np.testing.assert_allclose(np.concatenate([f_B, omega_B]), np.concatenate(_corrected_inputs(f_m, w_m, b_a, b_g, s_a, s_g, m_g)),
+                               rtol=0, atol=1e-12)
+    p_nominal, v_nominal, q_nominal = strapdown_step(p, v, q, f_B, omega_B, dt)
     numeric = numeric_jacobian(step, np.zeros(IMU_DIM))
-    Phi = imu_transition(q, f_m - b_a, w_m - b_g, dt)
+    Phi = imu_transition(q, f_B, omega_B, dt, (F_a, F_g))
     np.testing.assert_allclose(Phi, numeric, atol=1e-7)
+    if not calibrated:  # the calibration's own default: inputs only bias-corrected
+        np.testing.assert_array_equal(imu_transition(q, f_B, omega_B, dt), Phi)
+
+
+def test_an_imu_taken_as_exact_is_only_bias_corrected():
+    """Zero scale corrections and misalignment leave the inputs ``a_m − b_a`` and ``ω_m − b_g``
+    bit for bit (what keeps the ideal filter's figures)."""
+    rng = np.random.default_rng(7)
+    state = State(0.0, np.eye(IMU_DIM))
+    state.b_a, state.b_g = rng.normal(size=3), rng.normal(size=3)
+    f_m, w_m = rng.normal(size=3) * 9.8, rng.normal(size=3)
+    f_B, omega_B, _, _ = corrected_imu(state, f_m, w_m)
+    np.testing.assert_array_equal(f_B, f_m - state.b_a)
+    np.testing.assert_array_equal(omega_B, w_m - state.b_g)
 
 
 @pytest.mark.parametrize(("dt", "scale"), [(0.005, 1.0), (0.0123, 2.5)])

@@ -454,6 +454,10 @@ class EkfSnapshot:
         phase_reason: why it is there, for the operator (``"lost: no match for 1.0 s; ..."``).
         camera_time_offset_s: the estimated camera–IMU time offset (a frame stamped t was exposed
             at t − this) [s]; ``camera_time_offset_sigma_s`` its standard deviation (0: taken as known).
+        imu_calibration: (9,) the IMU's estimated calibration ``[s_a (3), s_g (3), m_g (3)]``: the
+            accelerometer's and the gyro's scale corrections and the gyro's misalignment [rad]
+            (:mod:`gcs.slam.state`); ``imu_calibration_sigma`` (9,) their standard deviations
+            (0: taken as exact).
     """
 
     t_s: float
@@ -487,3 +491,5 @@ class EkfSnapshot:
     phase_reason: str = ""
     camera_time_offset_s: float = 0.0
     camera_time_offset_sigma_s: float = 0.0
+    imu_calibration: np.ndarray = field(default_factory=lambda: np.zeros(9))
+    imu_calibration_sigma: np.ndarray = field(default_factory=lambda: np.zeros(9))

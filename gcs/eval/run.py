@@ -160,6 +160,15 @@ def fly(config: Config, scenario: str, seed: int, duration_s: float, pilot: Pilo
             # as time_offset_error_s: beyond the plant's nominal offset (filter_config.plant is the nominal plant)
             draws["time_offset_estimate_s"] = round(last_ekf.camera_time_offset_s - config.plant.camera_time_offset_s, 5)
             draws["time_offset_estimate_sigma_s"] = round(last_ekf.camera_time_offset_sigma_s, 5)
+            # and of the IMU unit, in the unit's terms (imu_unit): its scale factors 1/(1 + s) and
+            # the gyro's misalignment, each with its σ
+            s, sigma = last_ekf.imu_calibration, last_ekf.imu_calibration_sigma
+            draws["imu_estimate"] = {
+                "accel_scale": [round(float(1.0 / (1.0 + x)), 6) for x in s[0:3]],
+                "gyro_scale": [round(float(1.0 / (1.0 + x)), 6) for x in s[3:6]],
+                "gyro_misalignment_rad": [round(float(x), 6) for x in s[6:9]],
+                "sigma": [round(float(x), 6) for x in sigma],
+            }
     return dataclasses.replace(recorder.run(drone.scenario, drone.seed, duration_s, time.perf_counter() - started, start,
                         legs=navigator.legs, cruise_mps=navigator.cruise_mps, frames_in=counters.frames_in,
                         frames_processed=counters.frames_processed, frames_estimated=counters.estimator_frames,

@@ -48,7 +48,7 @@ from gcs.slam.blas import single_threaded_blas
 from gcs.slam.propagate import propagate
 from gcs.slam.target import find_target
 from gcs.slam.state import (
-    BA_SLICE, BG_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, TD_SLICE, V_SLICE, XYZ,
+    BA_SLICE, BG_SLICE, IMU_CALIBRATION_SLICE, IMU_DIM, INVERSE_DEPTH, POSE_SLICE, TD_SLICE, V_SLICE, XYZ,
     Feature, State, augment, covariance_times, ekf_update, remove_features, remove_prior, reparametrize,
 )
 from gcs.slam.update import (
@@ -686,6 +686,8 @@ class Ekf:
             processing_ms=(time.perf_counter() - start) * 1000.0,
             camera_time_offset_s=float(state.t_d_s),
             camera_time_offset_sigma_s=float(np.sqrt(max(P[TD_SLICE.start, TD_SLICE.start], 0.0))),
+            imu_calibration=np.concatenate([state.s_a, state.s_g, state.m_g]),
+            imu_calibration_sigma=np.sqrt(np.clip(np.diag(P)[IMU_CALIBRATION_SLICE], 0.0, None)),
         )
         self._imu_since_frame = 0
         self._last = snapshot

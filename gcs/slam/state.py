@@ -77,6 +77,7 @@ INTRINSICS_SLICE = slice(19, 23)  # δfx, δfy, δcx, δcy [px]
 ACCEL_SCALE_SLICE = slice(23, 26)  # δs_a, the accelerometer's per-axis scale correction [1]
 GYRO_SCALE_SLICE = slice(26, 29)  # δs_g, the gyro's per-axis scale correction [1]
 GYRO_MISALIGNMENT_SLICE = slice(29, 32)  # δm_g, the gyro axes' rotation into B [rad]
+IMU_CALIBRATION_SLICE = slice(23, 32)  # δs_a, δs_g, δm_g
 POSE_SLICE = slice(0, 6)
 
 INVERSE_DEPTH = "inverse_depth"

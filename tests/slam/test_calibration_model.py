@@ -93,6 +93,10 @@ def test_a_turn_makes_the_gyro_scale_uncertain_in_yaw_and_its_correction_turns_t
     corrected.state.s_g = np.array([0.0, 0.0, 0.02])
     c = _turning_from(corrected, 0.5, 1.0)
     assert quat_to_rotvec(c.q_WB)[2] == pytest.approx(1.02 * 0.5, abs=1e-9)
+    # the snapshot says what the filter holds of the unit, and how well
+    np.testing.assert_array_equal(c.imu_calibration, [0, 0, 0, 0, 0, 0.02, 0, 0, 0])
+    np.testing.assert_allclose(c.imu_calibration_sigma[3:6], [0.01] * 3, rtol=1e-9)
+    assert not np.any(a.imu_calibration_sigma)  # taken as exact
 
 
 def _turning_from(ekf: Ekf, seconds: float, rate_rad_s: float):

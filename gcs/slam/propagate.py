@@ -43,7 +43,7 @@ def corrected_imu(state: State, accel_mps2: np.ndarray, gyro_rad_s: np.ndarray
 
     The accelerometer's misalignment is not a state: at the AR.Drone's small tilts the specific
     force in B is nearly gravity's, so it reads as a constant bias on x and y that ``b_a``
-    takes (:func:`gcs.eval.perturb.real_world` widens its prior by it).
+    takes (:func:`gcs.sim.perturb.real_world` widens its prior by it).
 
     Args:
         accel_mps2, gyro_rad_s: (3,) a sample's specific force [m/s²] and rate [rad/s] in the sensor's axes.

@@ -13,19 +13,25 @@ import pytest
 import websockets
 
 from gcs.cli import main
+from gcs.sim.perturb import DEPARTURES
 
 EVAL_SECONDS = 3.0
+# Every departure of the plant but the video's, whose lost frames would leave some of the camera's
+# frames unscored and 30 frames not always 1 s (evo's RPE counts frames).
+EVAL_DEPARTURES = ",".join(d for d in DEPARTURES if d != "video")
 
 
 @pytest.fixture(scope="session")
 def eval_cli_run(tmp_path_factory):
-    """``gcs eval --json --plot DIR --tum FILE`` on a 3 s corridor run: (report, tum path, plot dir)."""
+    """``gcs eval --json --plot DIR --tum FILE`` on a 3 s corridor run of the real-drone plant with
+    :data:`EVAL_DEPARTURES`: (report, tum path, plot dir)."""
     out = tmp_path_factory.mktemp("eval")
     tum, plots = out / "traj.tum", out / "plots"
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
         code = main(["eval", "--scenario", "corridor", "--seed", "1", "--duration", str(EVAL_SECONDS),
-                     "--json", "--plot", str(plots), "--tum", str(tum)])
+                     "--departures", EVAL_DEPARTURES, "--json",
+                     "--plot", str(plots), "--tum", str(tum)])
     assert code == 0
     return json.loads(stdout.getvalue()), tum, plots
 

@@ -18,7 +18,7 @@ from gcs.eval.run import fly, parse_scenarios, parse_seeds
 from gcs.eval.scoring import report
 from gcs.geometry import quat_to_euler_zyx
 
-from .conftest import EVAL_SECONDS
+from .conftest import EVAL_DEPARTURES, EVAL_SECONDS
 
 KEYS = ("ate_rmse_m", "rpe_m", "drift_percent", "nees_mean")
 
@@ -152,7 +152,7 @@ def test_a_station_that_keeps_one_frame_in_five_still_knows_where_it_is():
 def test_a_table_of_runs_is_the_single_runs_and_their_summary(eval_cli_run, capsys):
     single, _, _ = eval_cli_run  # corridor seed 1, the same seconds
     code = main(["eval", "--scenario", "corridor,office", "--seed", "1", "--duration", str(EVAL_SECONDS),
-                 "--json", "--jobs", "2"])
+                 "--departures", EVAL_DEPARTURES, "--json", "--jobs", "2"])
     assert code == 0
     out = capsys.readouterr()
     table = json.loads(out.out)

@@ -123,8 +123,11 @@ def find_dot(image: np.ndarray, config: LaserFinderConfig, window: tuple[int, in
     1. *contrast*: the response minus its maximum over a ring ``ring_inner_px``–``ring_outer_px``
        round each pixel (a spot of σ ≈ 1.6 px has faded by then); a pixel is a candidate where this
        is at least ``min_contrast``, it is a local maximum, and its (3 × 3 averaged) green dominance
-       is at least ``min_dominance`` (a white speck is bright, not green). Relative, not absolute:
-       the video's compression lowers a small dot's green from 255 to 170–195. On a noisy image
+       is at least ``min_dominance`` (a white speck is bright, not green) or stands that far above
+       the (signed) dominance's maximum on the ring: green light added to a surface of a strong
+       colour that is not green (magenta, purple, red, blue), whose colour the video's halved
+       chroma mixes into the small dot's. Relative, not absolute: the video's compression lowers
+       a small dot's green from 255 to 170–195. On a noisy image
        the contrast must also be ``noise_contrast_factor`` times the median roughness of the
        response (its mean absolute difference between neighbouring pixels).
     2. *shape*: the candidate's pixels above half its contrast (connected to it) fit in
@@ -167,7 +170,14 @@ def find_dot(image: np.ndarray, config: LaserFinderConfig, window: tuple[int, in
     response = dot_response(area)
     blue, green, red = cv2.split(np.ascontiguousarray(area))
     dominance = cv2.blur(cv2.subtract(green, cv2.max(blue, red)), (3, 3))
-    surroundings = cv2.dilate(response, ring_kernel(config.ring_inner_px, config.ring_outer_px))
+    ring = ring_kernel(config.ring_inner_px, config.ring_outer_px)
+    surroundings = cv2.dilate(response, ring)
+    # Green light added to a surface that is not green: on a magenta or purple wall the video's
+    # halved chroma mixes the surface's colour into the small dot's, and its own dominance falls
+    # under min_dominance (15-40, its contrast 200 and more), but it is still far greener than
+    # everything round it. A white speck on a grey surface is no greener than the surface.
+    signed = cv2.blur(green.astype(np.float32) - cv2.max(blue, red).astype(np.float32), (3, 3))
+    greener = signed - cv2.dilate(signed, ring)
     contrast = response - surroundings
     # Noise, not texture: the median of the response's pixel-to-pixel roughness is a few units
     # on surfaces (their edges are a small share of the pixels) and tens on a noisy image,
@@ -179,7 +189,8 @@ def find_dot(image: np.ndarray, config: LaserFinderConfig, window: tuple[int, in
     floor = min_contrast
     if previous is not None and config.track_contrast_fraction < 1:
         floor = max(config.track_contrast_fraction * min_contrast, config.noise_contrast_factor * roughness)
-    peaks = ((searched >= floor) & (dominance[inner] >= config.min_dominance)
+    green_enough = (dominance[inner] >= config.min_dominance) | (greener[inner] >= config.min_dominance)
+    peaks = ((searched >= floor) & green_enough
              & (searched >= cv2.dilate(searched, np.ones((3, 3), np.uint8))))
     ys, xs = np.nonzero(peaks)
     if len(ys) == 0:

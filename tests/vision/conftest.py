@@ -35,6 +35,17 @@ def draw_dot(image: np.ndarray, x: float, y: float, sigma_px: float = 1.6, bgr=(
     return np.round(out).astype(np.uint8)
 
 
+def halved_chroma(image: np.ndarray) -> np.ndarray:
+    """``image`` with its colour at half resolution each way, as H.264's 4:2:0 video keeps it (the
+    brightness, luma, at full resolution): a small dot takes on the colour of the surface round it."""
+    ycc = cv2.cvtColor(image, cv2.COLOR_BGR2YCrCb)
+    height, width = image.shape[:2]
+    for channel in (1, 2):
+        half = cv2.resize(ycc[..., channel], (width // 2, height // 2), interpolation=cv2.INTER_AREA)
+        ycc[..., channel] = cv2.resize(half, (width, height), interpolation=cv2.INTER_LINEAR)
+    return cv2.cvtColor(ycc, cv2.COLOR_YCrCb2BGR)
+
+
 @pytest.fixture(scope="session")
 def texture() -> np.ndarray:
     return make_texture(600, 900)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -20,7 +21,7 @@ from gcs.vision.laser import (
     search_window,
 )
 
-from .conftest import draw_dot, shifted
+from .conftest import draw_dot, halved_chroma, shifted
 
 FINDER = LaserFinderConfig()
 
@@ -109,6 +110,24 @@ def test_the_dot_is_found_on_any_wall(wall):
     image = np.full((360, 640, 3), wall, np.uint8)
     reading = RangeFinder().step(draw_dot(image, u, v), 0.0)
     assert reading.valid and reading.range_m == pytest.approx(1.0, rel=0.02)
+
+
+@pytest.mark.parametrize("wall", [(219, 59, 209), (114, 48, 175), (200, 40, 60), (40, 40, 200)],
+                         ids=["magenta", "purple", "blue", "red"])
+def test_the_dot_is_found_on_a_strongly_coloured_wall_through_the_videos_halved_colour(wall):
+    """On a wall of a strong colour that is not green, the video's halved chroma mixes the wall's
+    colour into the small dot's: its own green dominance falls to 17-30 (the flights' magenta and
+    purple walls: 15-40, so that it went unread for 1-2 s at 1.4-0.4 m, and the drone flew into
+    the wall), but it is far greener than everything round it. A white speck on a grey wall is
+    not: it stays no dot."""
+    u, v = dot_pixel(1.0)
+    image = halved_chroma(draw_dot(np.full((360, 640, 3), wall, np.uint8), u, v))
+    averaged = cv2.blur(green_dominance(image), (3, 3))  # as the finder weighs it
+    assert averaged[int(round(v)), int(round(u))] < FINDER.min_dominance  # not green enough on its own
+    reading = RangeFinder().step(image, 0.0)
+    assert reading.valid and reading.range_m == pytest.approx(1.0, rel=0.02)
+    speck = halved_chroma(draw_dot(np.full((360, 640, 3), 90, np.uint8), u, v, bgr=(255.0, 255.0, 255.0)))
+    assert find_dot(speck, FINDER) == (None, "no dot")
 
 
 def test_the_search_window_follows_the_laser_column(texture):

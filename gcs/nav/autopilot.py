@@ -31,8 +31,9 @@ holds its heading while it confirms a clear frame, so that how many frames confi
 depend on the turn rate or on how many frames the station keeps up with. A dot nearer than
 ``min_trusted_range_m`` is taken for no dot: the drone stops at ``stop_range_m``, long before a
 wall could be that near, and the finder's lowest rows look at the far floor, whose green patches
-pass for a dot. Stick values follow :class:`gcs.messages.Move` (FLU: yaw > 0 turns left);
-forward speed is a set-point, flown by a speed loop on the navdata's body velocity, and the
+pass for a dot; unless a dot nearer than ``stop_range_m`` was read just before (:func:`wall_near`):
+then it is that wall come nearer (a drone braking from cruise, a turn towards a side wall). Stick
+values follow :class:`gcs.messages.Move` (FLU: yaw > 0 turns left); forward speed is a set-point, flown by a speed loop on the navdata's body velocity, and the
 altitude is held on the navdata's altitude.
 
 :func:`nav_step` is pure: the memory and one control tick's inputs in, the next memory, the
@@ -190,10 +191,19 @@ def take_over(memory: NavMemory, t_s: float, reason: str) -> NavMemory:
     return _go(dataclasses.replace(memory, mode="manual"), NavState.MANUAL, reason, t_s)
 
 
-def trusted(laser: LaserReading | None, config: NavConfig) -> LaserReading | None:
+def wall_near(memory: NavMemory, t_s: float, config: NavConfig) -> bool:
+    """Whether a trusted dot nearer than ``stop_range_m`` was read within ``lost_dot_s`` before
+    ``t_s``: a wall is that near, and a dot nearer still is the same wall come nearer, not the far
+    floor (:func:`trusted`)."""
+    return t_s - memory.dot_t_s <= config.lost_dot_s and memory.dot_range_m < config.stop_range_m
+
+
+def trusted(laser: LaserReading | None, config: NavConfig, near_before: bool = False) -> LaserReading | None:
     """The reading as the strategy takes it: a dot nearer than ``min_trusted_range_m`` is taken
-    for no dot (module doc)."""
-    if laser is not None and laser.valid and laser.range_m < config.min_trusted_range_m:
+    for no dot (module doc), unless ``near_before`` (:func:`wall_near`): braking from cruise, or
+    turning in front of a wall, a drone stopped at ``stop_range_m`` can come that near, and that
+    wall is then no clear path."""
+    if laser is not None and laser.valid and laser.range_m < config.min_trusted_range_m and not near_before:
         return dataclasses.replace(laser, valid=False, range_m=math.nan, reason="no dot",
                                    ttc_s=math.inf)
     return laser
@@ -208,9 +218,10 @@ def dot_lost(memory: NavMemory, laser: LaserReading | None, t_s: float, config: 
             and t_s - memory.dot_t_s <= config.lost_dot_s and memory.dot_range_m < config.clear_range_m)
 
 
-def path_clear(laser: LaserReading | None, config: NavConfig) -> tuple[bool, str]:
-    """Whether the laser sees a traversable path ahead (module doc), and what it saw."""
-    laser = trusted(laser, config)
+def path_clear(laser: LaserReading | None, config: NavConfig, near_before: bool = False) -> tuple[bool, str]:
+    """Whether the laser sees a traversable path ahead (module doc), and what it saw; ``near_before``
+    as for :func:`trusted`."""
+    laser = trusted(laser, config, near_before)
     if laser is None:
         return False, "no frame"
     if laser.valid:
@@ -229,7 +240,7 @@ def too_close(memory: NavMemory, inputs: NavInput, config: NavConfig) -> str | N
     flow's time to collision below ``flow_ttc_stop_s``, for the wall the laser missed. Without the
     laser: the flow's time to collision below ``ttc_stop_s``."""
     if config.use_laser:
-        laser = trusted(inputs.laser, config)
+        laser = trusted(inputs.laser, config, wall_near(memory, inputs.t_s, config))
         if laser is None:
             return None
         flow = inputs.flow
@@ -298,7 +309,7 @@ def _turn(memory: NavMemory, inputs: NavInput, config: NavConfig, stick: float) 
     if not math.isfinite(memory.turn_from_rad) and state is not None:
         memory = dataclasses.replace(memory, turn_from_rad=state.yaw_rad)
     if config.use_laser:
-        seen = path_clear(inputs.laser, config)[1]
+        seen = path_clear(inputs.laser, config, wall_near(memory, inputs.t_s, config))[1]
         done = f"path clear for {memory.clear_frames} frames: {seen}" if memory.clear_frames >= config.clear_frames else None
         if memory.clear_frames > 0:
             stick = 0.0  # the newest frame saw a way: hold the heading while the next frames confirm it
@@ -340,8 +351,8 @@ def nav_step(memory: NavMemory, inputs: NavInput, config: NavConfig) -> tuple[Na
         memory = dataclasses.replace(memory, entered_s=t_s)
     flow = inputs.flow
     if flow is not None and flow.t_s > memory.frame_t_s:  # the law and the laser's counts move once per frame
-        laser = trusted(inputs.laser, config)
-        clear = path_clear(laser, config)[0]
+        laser = trusted(inputs.laser, config, wall_near(memory, flow.t_s, config))
+        clear = path_clear(laser, config, True)[0]  # trusted already
         near_frames = memory.near_frames
         if (laser is None or laser.valid or laser.reason in _FAR_REASONS) and not dot_lost(memory, laser, flow.t_s,
                                                                                            config):
@@ -490,4 +501,4 @@ class Autopilot:
 
 
 __all__ = ["Autopilot", "MODES", "NavInput", "NavMemory", "NavState", "NavStatus", "engage", "hold", "nav_step",
-           "path_clear", "take_over", "too_close", "trusted"]
+           "path_clear", "take_over", "too_close", "trusted", "wall_near"]

@@ -183,6 +183,28 @@ def test_a_dot_too_near_to_be_a_wall_ahead_is_taken_for_no_dot():
     assert not path_clear(laser(t, reason="ambiguous"), CONFIG)[0]
 
 
+def test_a_wall_come_nearer_than_the_trusted_range_is_no_clear_path():
+    """A drone that stopped for a wall at stop_range_m can brake or turn to nearer than
+    min_trusted_range_m (corridor seed 0: from 1.03 m at 0.69 m/s to 0.43 m); that dot, read right
+    after the near ones, is the wall, not the far floor: the turn goes on, it does not fly on."""
+    memory, t = following(), 10.0
+    for _ in range(CONFIG.near_frames + 1):
+        memory, _, status = tick(memory, t, drone(v_x=0.9), range_m=1.0)
+        t += PERIOD
+    assert status.state == NavState.AVOID
+    for range_m in np.linspace(0.9, CONFIG.min_trusted_range_m, 10):  # braking towards it
+        memory, _, status = tick(memory, t, drone(v_x=0.05), range_m=float(range_m))
+        t += PERIOD
+    for _ in range(3 * CONFIG.clear_frames):
+        memory, command, status = tick(memory, t, drone(v_x=0.0), range_m=CONFIG.min_trusted_range_m - 0.03)
+        t += PERIOD
+        assert status.state == NavState.AVOID and command.yaw != 0  # turning on, away from the wall
+    memory, t = following(), 10.0  # no wall read before: the far floor, taken for no dot
+    memory, _, _ = tick(memory, t, drone(v_x=0.9), range_m=CONFIG.clear_range_m + 0.5)
+    memory, _, _ = tick(memory, t + PERIOD, drone(v_x=0.9), range_m=CONFIG.min_trusted_range_m - 0.03)
+    assert memory.clear_frames == 2 and memory.near_frames == 0
+
+
 def test_ambiguous_frames_near_a_wall_do_not_break_the_count_and_the_flow_backs_the_laser_up():
     memory, t = following(), 10.0
     near = CONFIG.stop_range_m - 0.3

@@ -33,8 +33,9 @@ depend on the turn rate or on how many frames the station keeps up with. A dot n
 wall could be that near, and the finder's lowest rows look at the far floor, whose green patches
 pass for a dot; unless a dot nearer than ``stop_range_m`` was read just before (:func:`wall_near`):
 then it is that wall come nearer (a drone braking from cruise, a turn towards a side wall). Stick
-values follow :class:`gcs.messages.Move` (FLU: yaw > 0 turns left); forward speed is a set-point, flown by a speed loop on the navdata's body velocity, and the
-altitude is held on the navdata's altitude.
+values follow :class:`gcs.messages.Move` (FLU: yaw > 0 turns left); forward speed is a set-point,
+flown by a speed loop on the navdata's body velocity, and the altitude is held on the navdata's
+altitude.
 
 :func:`nav_step` is pure: the memory and one control tick's inputs in, the next memory, the
 command (``None``: nothing new to send) and the status out; :class:`Autopilot` holds the memory.

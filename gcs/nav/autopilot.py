@@ -353,7 +353,9 @@ def nav_step(memory: NavMemory, inputs: NavInput, config: NavConfig) -> tuple[Na
     flow = inputs.flow
     if flow is not None and flow.t_s > memory.frame_t_s:  # the law and the laser's counts move once per frame
         laser = trusted(inputs.laser, config, wall_near(memory, flow.t_s, config))
-        clear = path_clear(laser, config, True)[0]  # trusted already
+        # a dot missed soon after a near one is no clear path in a turn either: the turn goes on
+        # (a turn holds its heading on a clear frame, and would keep the dot on what hid it)
+        clear = path_clear(laser, config, True)[0] and not dot_lost(memory, laser, flow.t_s, config)
         near_frames = memory.near_frames
         if (laser is None or laser.valid or laser.reason in _FAR_REASONS) and not dot_lost(memory, laser, flow.t_s,
                                                                                            config):

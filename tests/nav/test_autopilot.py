@@ -264,6 +264,29 @@ def test_a_near_dot_the_finder_misses_for_a_few_frames_still_stops_and_a_far_one
     assert far.near_frames == 0 and far.clear_frames == 2  # beyond range: clear
 
 
+def test_a_turn_goes_on_through_a_dot_missed_after_a_near_one():
+    """Turning away from a wall, frames without a dot just after it was read near are the dot
+    missed (a green patch of the wall: t_junction seed 2 turned away twice at 0.78 and 0.52 m),
+    not a clear path: the turn does not hold its heading on them, so the dot moves off what hid
+    it. Once no dot has been read for lost_dot_s, no dot is a clear path, confirmed as before."""
+    memory, t = following(), 10.0
+    for _ in range(CONFIG.near_frames + 1):
+        memory, _, status = tick(memory, t, drone(v_x=0.9), range_m=0.8)
+        t += PERIOD
+    memory, _, status = tick(memory, t, drone(v_x=0.0), range_m=0.8)  # braked: turning
+    t += PERIOD
+    assert status.state == NavState.AVOID and memory.braked
+    last_dot = t - PERIOD
+    while t - last_dot <= CONFIG.lost_dot_s:
+        memory, command, status = tick(memory, t, drone(v_x=0.0), reason="no dot")
+        t += PERIOD
+        assert status.state == NavState.AVOID and memory.clear_frames == 0 and command.yaw != 0
+    for _ in range(CONFIG.clear_frames + 1):
+        memory, command, status = tick(memory, t, drone(v_x=0.0), reason="no dot")
+        t += PERIOD
+    assert status.state == NavState.FOLLOW_CORRIDOR and "laser: no dot" in status.reason
+
+
 def test_a_station_that_keeps_few_frames_follows_slower():
     """At 30 frames a second the corridor is followed at cruise_mps; at 2.5 (a station short of CPU)
     at most max_step_per_frame_m per frame, so that a wall is still seen in time: such a flight

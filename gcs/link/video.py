@@ -70,7 +70,6 @@ class DecoderStats:
         skipped_after_error: packets skipped after a decoder error, waiting for the next IDR.
         skipped_after_loss: packets skipped after frames lost before them (:meth:`H264Decoder.lost`),
             waiting for the next IDR.
-        losses: the times frames were lost.
         errors: packets FFmpeg rejected.
     """
 
@@ -79,7 +78,6 @@ class DecoderStats:
     skipped_before_keyframe: int = 0
     skipped_after_error: int = 0
     skipped_after_loss: int = 0
-    losses: int = 0
     errors: int = 0
 
 
@@ -95,7 +93,6 @@ class H264Decoder:
         self._skipped_before_keyframe = 0
         self._skipped_after_error = 0
         self._skipped_after_loss = 0
-        self._losses = 0
         self._lost = False  # the wait for an IDR is a loss's, not an error's
         self._errors = 0
 
@@ -106,14 +103,13 @@ class H264Decoder:
             packets=self._packets, frames=self._frames,
             skipped_before_keyframe=self._skipped_before_keyframe,
             skipped_after_error=self._skipped_after_error, skipped_after_loss=self._skipped_after_loss,
-            losses=self._losses, errors=self._errors,
+            errors=self._errors,
         )
 
     def lost(self) -> None:
         """Frames of the stream were lost before the next access unit: skip until the next IDR,
         since what follows is predicted from a picture this decoder never had (FFmpeg would
         conceal the hole and hand on a smeared picture without an error)."""
-        self._losses += 1
         if self._started and not self._waiting:
             self._waiting, self._lost = True, True
 

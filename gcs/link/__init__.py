@@ -79,6 +79,17 @@ class Link(Protocol):
 EUROC = "euroc:"  # a EuRoC MAV dataset folder, replayed
 
 
+def check_plant_source(source: str, plant_seed: int | None) -> None:
+    """Refuse a real-drone plant seed for any source but the simulated drone.
+
+    Raises:
+        ConfigError: ``plant_seed`` given with a real drone or a recording.
+    """
+    if plant_seed is not None and source != "sim":
+        raise ConfigError(f"--plant is for the simulated drone (--source sim), not {source!r}: a real drone or a "
+                          "recording is what it is")
+
+
 def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
               config_path: str | None = None, replay_speed: float = 1.0, replay_start_s: float = 0.0,
               faults: FaultSpec | None = None, plant_seed: int | None = None) -> Link:
@@ -109,9 +120,7 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
 
         return SimulatedArDrone(config, port_base=sim_port_base, config_path=config_path, faults=faults,
                                 plant_seed=plant_seed)
-    if plant_seed is not None:
-        raise ConfigError(f"--plant is for the simulated drone (--source sim), not {source!r}: a real drone or a "
-                          "recording is what it is")
+    check_plant_source(source, plant_seed)
     try:
         host = ardrone_host(source)
     except ConfigError as exc:
@@ -136,4 +145,4 @@ def open_link(source: str, config: Config, *, sim_port_base: int | None = None,
     raise LinkError(f"unknown source {source!r}: expected sim, ardrone://HOST, FILE.mcap or euroc:DIR")
 
 
-__all__ = ["EUROC", "Link", "open_link"]
+__all__ = ["EUROC", "Link", "check_plant_source", "open_link"]

@@ -31,8 +31,8 @@ from pydantic import BaseModel, Field
 
 from gcs import config as gcs_config
 from gcs.config import LaserConfig, ardrone_host
-from gcs.errors import ConfigError, GcsError, LinkError, RecordingError
-from gcs.link import EUROC, open_link
+from gcs.errors import GcsError, LinkError, RecordingError
+from gcs.link import EUROC, check_plant_source, open_link
 from gcs.link.faults import parse_fault_spec
 from gcs.record.library import RecordingLibrary, default_directory
 from gcs.resources import web_dir
@@ -664,10 +664,8 @@ def main(args) -> int:
     faults = None if args.link_faults is None else parse_fault_spec(args.link_faults)
     plant_seed = getattr(args, "plant", None)
     world = {"world": "ideal"} if args.source == "sim" else None
+    check_plant_source(args.source, plant_seed)
     if plant_seed is not None:
-        if args.source != "sim":
-            raise ConfigError(f"--plant is for the simulated drone (--source sim), not {args.source!r}: a real "
-                              "drone or a recording is what it is")
         # The station's filter starts from the seed's calibration, drawn round the plant's; the child
         # draws the same plant from the same config file and seed (gcs sim --plant SEED).
         drawn = plant_world(config, plant_seed)

@@ -395,17 +395,8 @@ def fly_live(options: LiveOptions, config: Config | None = None) -> LiveFlight:
 
 def plant_sections(config: Config) -> dict:
     """The config sections a live station and its simulated drone draw a plant's world from
-    (``[plant]``, ``[plant_camera]``, ``[calibration_spread]``), as TOML-ready dicts."""
-    return {name: _toml_ready(dataclasses.asdict(getattr(config, name)))
-            for name in ("plant", "plant_camera", "calibration_spread")}
-
-
-def _toml_ready(value):
-    if isinstance(value, dict):
-        return {k: _toml_ready(v) for k, v in value.items() if v is not None}
-    if isinstance(value, (tuple, list)):
-        return [_toml_ready(v) for v in value]
-    return value
+    (``[plant]``, ``[plant_camera]``, ``[calibration_spread]``), as dicts for ``tomli_w``."""
+    return {name: dataclasses.asdict(getattr(config, name)) for name in ("plant", "plant_camera", "calibration_spread")}
 
 
 def autopilot_live_report(messages: list[tuple[float, dict]], t_command: float, t_end: float,

@@ -371,7 +371,7 @@ class EkfConfig:
     # beyond the matching noise and ImuConfig's turn-on biases). gcs eval's real-drone runs set
     # them from CalibrationSpreadConfig.
     calibration_pixel_sigma_px: float = 0.0  # intrinsics and mount errors, as white pixel noise
-    mount_attitude_sigma_rad: float = 0.0  # R_BC's (and the principal point's) error, in the reported body attitude
+    mount_heading_sigma_rad: float = 0.0  # the mount's pan (and cx's error) about body z, in the reported attitude
     camera_time_offset_s: float = 0.0  # a frame stamped t was exposed at t − this: vision measures that pose
     camera_time_offset_sigma_s: float = 0.0  # the offset's prior σ: > 0 estimates it (a state)
     camera_rotation_sigma_rad: float = 0.0  # R_BC's prior σ per axis: > 0 estimates the mount's rotation

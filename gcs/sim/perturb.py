@@ -11,7 +11,7 @@ rotation and the intrinsics as states from priors of those spreads (``EkfConfig.
 ``camera_rotation_sigma_rad``, ``intrinsics_sigma_px``), the biases from the real spread
 (``accel_bias_prior_mps2``), the IMU's scale factors and gyro misalignment from the plant's spreads
 (``accel_scale_sigma``, ``gyro_scale_sigma``, ``gyro_misalignment_sigma_rad``), and covers the rest in its noise model (``calibration_pixel_sigma_px``,
-``mount_attitude_sigma_rad``).
+``mount_heading_sigma_rad``).
 
 A world is a pure draw from the config and the seed, so the station and its simulated drone, in
 two processes, each draw the same one from the same config file and seed.
@@ -143,16 +143,17 @@ def perturbed_camera(camera: CameraConfig, intrinsic_factors: np.ndarray, rotati
 def calibration_pixel_sigma_px(config: Config) -> float:
     """The pixel σ that covers the focal lengths' error as white noise: U(−r, r) (σ r/√3) at
     :data:`TYPICAL_RADIUS_PX`. (A principal point or a mount that is off turns every ray alike:
-    that is an attitude error, :func:`mount_attitude_sigma_rad`.)"""
+    that is an attitude error, :func:`mount_heading_sigma_rad`.)"""
     return config.calibration_spread.intrinsics_ratio / math.sqrt(3.0) * TYPICAL_RADIUS_PX
 
 
-def mount_attitude_sigma_rad(config: Config) -> float:
-    """The body attitude's σ from what turns every ray alike: the mount's U(−a, a) per axis and the
-    principal point's U(−r, r) × (cx, cy), over the focal length, in quadrature (σ s/√3 each)."""
+def mount_heading_sigma_rad(config: Config) -> float:
+    """The heading's σ from what pans every ray alike, which no flight without turns about another
+    axis observes: the mount's U(−a, a) about the camera's vertical axis and the principal point's
+    U(−r, r) × cx, over the focal length, in quadrature (σ s/√3 each). (Their tilt and roll the
+    accelerometer measures against gravity: the mount's state takes them.)"""
     spread, cam = config.calibration_spread, config.plant_camera
-    centre_rad = spread.intrinsics_ratio * math.hypot(cam.cx_px / cam.fx_px, cam.cy_px / cam.fy_px)
-    return math.hypot(spread.rotation_rad, centre_rad) / math.sqrt(3.0)
+    return math.hypot(spread.rotation_rad, spread.intrinsics_ratio * cam.cx_px / cam.fx_px) / math.sqrt(3.0)
 
 
 def real_world(config: Config, seed: int) -> World:
@@ -188,7 +189,7 @@ def real_world(config: Config, seed: int) -> World:
         # estimates converge, and the camera's pan against the body, which only the camera itself
         # would observe (its state's σ shrinks faster than its error), on the reported attitude.
         calibration_pixel_sigma_px=calibration_pixel_sigma_px(config),
-        mount_attitude_sigma_rad=mount_attitude_sigma_rad(config),
+        mount_heading_sigma_rad=mount_heading_sigma_rad(config),
         accel_bias_prior_mps2=bias_prior,
         # The unit's scale factors and gyro misalignment are states, from the plant's spreads.
         accel_scale_sigma=p.accel_scale_sigma,
@@ -235,5 +236,5 @@ def plant_world(config: Config, seed: int) -> World:
     return dataclasses.replace(world, draws={**world.draws, "seed": seed})
 
 
-__all__ = ["DEPARTURES", "SEED_MAX", "World", "check_plant_seed", "plant_world", "calibration_pixel_sigma_px", "ideal_world", "mount_attitude_sigma_rad", "parse_departures",
+__all__ = ["DEPARTURES", "SEED_MAX", "World", "check_plant_seed", "plant_world", "calibration_pixel_sigma_px", "ideal_world", "mount_heading_sigma_rad", "parse_departures",
            "perturbed_camera", "real_world", "with_departures"]

@@ -637,16 +637,17 @@ class Ekf:
         return points, feat.position_sigmas(state.P, offsets, dims, J, SIGMA_CAP_M)
 
     def _pose_covariance(self, P: np.ndarray) -> np.ndarray:
-        """The body pose's covariance ``[δp, δθ]`` (6, 6): the filter's, plus the camera mount's
-        error (``mount_attitude_sigma_rad``, per axis) on the attitude: vision measures the
-        camera's attitude, and the body's is that through an ``R_BC`` known only that well: taken
-        as known, nothing else carries its error; estimated (``camera_rotation_sigma_rad``), its
-        state's σ shrinks faster than its error where the flight barely observes it (a pan on a
-        straight corridor)."""
+        """The body pose's covariance ``[δp, δθ]`` (6, 6): the filter's, plus the heading error no
+        flight observes (``mount_heading_sigma_rad``, about the body's z axis): vision measures the
+        camera's attitude and the gyro the body's turns, so a pan of the camera on its mount (or a
+        principal point off sideways, which turns every ray alike) is a heading error of the body
+        that only a turn about another axis would show. Roll and pitch are measured against
+        gravity too, where the mount's state converges."""
         cov = P[POSE_SLICE, POSE_SLICE].copy()
-        sigma = self._ekf.mount_attitude_sigma_rad
+        sigma = self._ekf.mount_heading_sigma_rad
         if sigma > 0.0:
-            cov[3:6, 3:6] += np.eye(3) * sigma**2
+            z_W = quat_to_rotation(self._state.q_WB)[:, 2]
+            cov[3:6, 3:6] += sigma**2 * np.outer(z_W, z_W)
         return cov
 
     def _snapshot(self, start: float, status: str, stats: tuple[int, int, int, int], matched_ids: set[int]) -> EkfSnapshot:

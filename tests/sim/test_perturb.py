@@ -64,7 +64,7 @@ def test_real_world_draws_stay_in_their_spread_and_repeat_for_a_seed():
         assert f.ekf.camera_rotation_sigma_rad == pytest.approx(spread.rotation_rad / math.sqrt(3))
         assert f.ekf.intrinsics_sigma_px[0] == pytest.approx(spread.intrinsics_ratio / math.sqrt(3) * config.plant_camera.fx_px)
         # and covers what the states do not take
-        assert f.ekf.calibration_pixel_sigma_px > 0 and f.ekf.mount_attitude_sigma_rad > 0
+        assert f.ekf.calibration_pixel_sigma_px > 0 and f.ekf.mount_heading_sigma_rad > 0
         assert f.ekf.accel_bias_prior_mps2[2] > abs(config.plant.accel_bias_mean_mps2[2])
         offsets.append(d["time_offset_error_s"])
         angles.append(d["camera_rotation_deg"])

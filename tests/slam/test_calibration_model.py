@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from gcs.config import Config
-from gcs.geometry import quat_to_rotvec
+from gcs.geometry import quat_to_rotation, quat_to_rotvec
 from gcs.messages import Frame, ImuSample
 from gcs.slam import Ekf
 from gcs.slam.state import ACCEL_SCALE_SLICE, GYRO_MISALIGNMENT_SLICE, GYRO_SCALE_SLICE, TD_SLICE
@@ -52,12 +52,14 @@ def test_the_time_offset_is_a_state_with_the_prior_it_is_told_and_no_pixel_noise
     assert _turning(Ekf(config), 0.2, 1.0) is not None and Ekf(config)._P0[TD_SLICE, TD_SLICE] == 0.0  # known: not estimated
 
 
-def test_the_mount_spread_is_on_the_reported_attitude_only():
+def test_the_mount_spread_is_on_the_reported_heading_only():
     config = Config()
-    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, mount_attitude_sigma_rad=0.01))
+    told = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, mount_heading_sigma_rad=0.01))
     a, b = _turning(Ekf(config), 0.2, 0.0), _turning(Ekf(told), 0.2, 0.0)
-    np.testing.assert_allclose(b.pose_covariance[3:, 3:] - a.pose_covariance[3:, 3:], np.eye(3) * 1e-4, atol=1e-12)
+    z_W = quat_to_rotation(b.q_WB)[:, 2]  # the body's vertical axis, in W
+    np.testing.assert_allclose(b.pose_covariance[3:, 3:] - a.pose_covariance[3:, 3:], 1e-4 * np.outer(z_W, z_W), atol=1e-12)
     np.testing.assert_allclose(b.pose_covariance[:3, :3], a.pose_covariance[:3, :3], atol=1e-15)
+    np.testing.assert_array_equal(b.p_B_in_W_m, a.p_B_in_W_m)  # the estimate itself is untouched
 
 
 def test_the_accelerometer_bias_prior_is_per_axis_when_given():

@@ -72,6 +72,18 @@ def test_real_world_draws_stay_in_their_spread_and_repeat_for_a_seed():
     assert real_world(config, 1).draws != real_world(config, 2).draws
 
 
+def test_the_heading_the_filter_covers_is_the_mounts_pan_and_cxs_error_only():
+    config = Config()
+    spread, cam = config.calibration_spread, config.plant_camera
+    pan = math.hypot(spread.rotation_rad, spread.intrinsics_ratio * cam.cx_px / cam.fx_px) / math.sqrt(3)
+    assert real_world(config, 0).filter_config.ekf.mount_heading_sigma_rad == pytest.approx(pan)
+    # no spread told, nothing covered; only the mount's: its pan alone
+    assert real_world(with_departures(config, set()), 0).filter_config.ekf.mount_heading_sigma_rad == 0.0
+    mount_only = real_world(with_departures(config, {"mount"}), 0).filter_config.ekf
+    assert mount_only.mount_heading_sigma_rad == pytest.approx(spread.rotation_rad / math.sqrt(3))
+    assert ideal_world(config).filter_config.ekf.mount_heading_sigma_rad == 0.0
+
+
 def test_perturbed_camera_turns_the_mount_in_the_cameras_frame():
     camera = CameraConfig()
     turned = perturbed_camera(camera, np.ones(4), np.array([0.0, 0.0, 0.01]))

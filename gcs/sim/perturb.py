@@ -143,7 +143,8 @@ def perturbed_camera(camera: CameraConfig, intrinsic_factors: np.ndarray, rotati
 def calibration_pixel_sigma_px(config: Config) -> float:
     """The pixel σ that covers the focal lengths' error as white noise: U(−r, r) (σ r/√3) at
     :data:`TYPICAL_RADIUS_PX`. (A principal point or a mount that is off turns every ray alike:
-    that is an attitude error, :func:`mount_heading_sigma_rad`.)"""
+    an attitude error, whose tilt the mount's state takes and whose pan is covered as a heading
+    error, :func:`mount_heading_sigma_rad`.)"""
     return config.calibration_spread.intrinsics_ratio / math.sqrt(3.0) * TYPICAL_RADIUS_PX
 
 
@@ -186,8 +187,8 @@ def real_world(config: Config, seed: int) -> World:
         intrinsics_sigma_px=tuple(float(spread.intrinsics_ratio / math.sqrt(3.0) * x)
                                   for x in (cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px)),
         # What the states do not take: the focal lengths' error as white pixel noise while their
-        # estimates converge, and the camera's pan against the body, which only the camera itself
-        # would observe (its state's σ shrinks faster than its error), on the reported attitude.
+        # estimates converge, and the camera's pan against the body, which no flight without turns
+        # about another axis observes, on the reported heading.
         calibration_pixel_sigma_px=calibration_pixel_sigma_px(config),
         mount_heading_sigma_rad=mount_heading_sigma_rad(config),
         accel_bias_prior_mps2=bias_prior,
